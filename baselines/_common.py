@@ -1,0 +1,67 @@
+"""Pieces shared by the baselines: the sensor / mount part of every config and levelling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pcground.methods import MethodConfig
+from pcground.sensors import SensorProfile, get_sensor
+
+
+@dataclass(frozen=True)
+class MountConfig(MethodConfig):
+    """Sensor and mount fields common to every baseline.
+
+    Attributes
+    ----------
+    sensor : str
+        Sensor profile name (:func:`pcground.sensors.list_sensors`), default ``"HDL-64E"``.
+    sensor_height : float or None
+        Height of the sensor above the local ground, metres; ``None`` takes the profile's
+        typical mount height (1.73 m for KITTI's HDL-64E).
+    roll_deg, pitch_deg : float
+        Mount rotation of the sensor relative to level, degrees (roll about x, pitch about y,
+        right-handed). Points are levelled with ``R = Ry(pitch) @ Rx(roll)`` before any test.
+    """
+
+    sensor: str = "HDL-64E"
+    sensor_height: float | None = None
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        get_sensor(self.sensor)  # raises ValueError naming the valid profiles
+        if self.sensor_height is not None:
+            self._check_positive("sensor_height")
+        self._check_finite("roll_deg", "pitch_deg")
+        self._check("roll_deg", abs(self.roll_deg) < 45, "must be within +-45 degrees")
+        self._check("pitch_deg", abs(self.pitch_deg) < 45, "must be within +-45 degrees")
+
+    @property
+    def profile(self) -> SensorProfile:
+        """The sensor profile."""
+        return get_sensor(self.sensor)
+
+    @property
+    def height(self) -> float:
+        """Effective sensor height, metres."""
+        return float(self.sensor_height if self.sensor_height is not None
+                     else self.profile.mount_height)
+
+
+def mount_rotation(roll_deg: float, pitch_deg: float) -> np.ndarray:
+    """(3, 3) float64 rotation taking sensor coordinates to the levelled frame."""
+    r, p = np.radians(roll_deg), np.radians(pitch_deg)
+    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    return ry @ rx
+
+
+def levelled_xyz(xyz: np.ndarray, cfg: MountConfig) -> np.ndarray:
+    """Points in the levelled sensor frame (float32, C-contiguous); no copy when level."""
+    if cfg.roll_deg == 0 and cfg.pitch_deg == 0:
+        return xyz
+    rot = mount_rotation(cfg.roll_deg, cfg.pitch_deg).astype(np.float32)
+    return np.ascontiguousarray(xyz @ rot.T)

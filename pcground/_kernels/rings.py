@@ -1,0 +1,42 @@
+"""Ring-recovery kernels."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Ring id by counting front crossings in scan order (KITTI-ordered frames).
+
+    The ring id of a point is the number of times the azimuth has gone from the quadrant
+    [-90 deg, 0) into [0, 90 deg) before it. Invalid points take the current ring.
+
+    Parameters
+    ----------
+    xyz : float32 (N, 3)
+    valid : bool (N,)
+
+    Returns
+    -------
+    int32 (N,)
+    """
+    n = xyz.shape[0]
+    out = np.empty(n, dtype=np.int32)
+    ring = 0
+    have_prev = False
+    prev_neg = False
+    half_pi = 0.5 * math.pi
+    for i in range(n):
+        if valid[i]:
+            a = math.atan2(xyz[i, 1], xyz[i, 0])
+            now_pos = 0.0 <= a < half_pi
+            if have_prev and prev_neg and now_pos:
+                ring += 1
+            prev_neg = -half_pi <= a < 0.0
+            have_prev = True
+        out[i] = ring
+    return out

@@ -1,0 +1,196 @@
+"""The ``pcground`` command line.
+
+Subcommands (``pcground <command> --help`` for each):
+
+``methods``   list registered methods with their parameters
+``segment``   segment a file or a folder of frames, one label file per frame
+``demo``      simulate a scene, run every method, print a table, write plots
+
+Heavy imports happen inside the handlers, so ``pcground --help`` is instant. Every handler
+returns an exit code; :func:`main` never calls ``sys.exit`` (``console_main`` does).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from ._version import __version__
+
+log = logging.getLogger("pcground")
+
+#: SemanticKITTI classes written by ``segment --format label``.
+LABEL_GROUND, LABEL_NONGROUND, LABEL_INVALID = 49, 99, 0
+
+
+class CLIError(Exception):
+    """A user error reported as ``pcground: error: ...`` with exit code 2."""
+
+
+def _parse_params(items: list[str] | None) -> dict[str, Any]:
+    params: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise CLIError(f"--param expects NAME=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key] = value
+    return params
+
+
+def frame_stem(path: Path) -> str:
+    """File name without its cloud ending (``000001.pcd.bin`` -> ``000001``)."""
+    name = path.name
+    for suffix in (".pcd.bin", ".bin", ".pcd", ".ply", ".npy"):
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
+    return path.stem
+
+
+def write_config(out: Path, payload: dict[str, Any], name: str = "config.json") -> Path:
+    """Write the effective configuration of a run next to its outputs (atomically)."""
+    from .io import atomic_write_text
+
+    payload = {"pcground_version": __version__,
+               "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **payload}
+    return atomic_write_text(out / name, json.dumps(payload, indent=2, default=str) + "\n")
+
+
+def _cmd_methods(args: argparse.Namespace) -> int:
+    from . import methods as m
+
+    default = m.default_method()
+    for name in m.list_methods():
+        cls = m.get_method(name)
+        fields = dataclasses.fields(cls.Config)
+        desc = ", ".join(f"{f.name}={getattr(cls.Config(), f.name)!r}" for f in fields)
+        mark = " (default)" if name == default else ""
+        print(f"{name}{mark}: {desc}")
+    return 0
+
+
+def _cmd_segment(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from . import io
+    from .methods import make_segmenter
+
+    try:
+        frames = io.find_frames(args.input)
+    except FileNotFoundError as err:
+        raise CLIError(str(err)) from None
+    if not frames:
+        raise CLIError(f"no point-cloud files in {args.input}")
+    try:
+        seg = make_segmenter(args.method, **_parse_params(args.param))
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ins = {f.resolve() for f in frames}
+    suffix = {"npy": [".npy"], "label": [".label"], "both": [".npy", ".label"]}[args.format]
+    write_config(out, {"command": "segment", "method": seg.name, "params": seg.params,
+                       "input": str(args.input), "frames": len(frames), "format": args.format,
+                       "xyz_only": args.xyz_only, "scores": args.scores,
+                       "label_values": {"npy": "uint8 1 ground, 0 not ground or invalid",
+                                        "label": {"ground": LABEL_GROUND,
+                                                  "not_ground": LABEL_NONGROUND,
+                                                  "invalid": LABEL_INVALID}}})
+    done = skipped = 0
+    times = []
+    for f in tqdm(frames, desc=f"segment[{seg.name}]", unit="frame", disable=args.quiet):
+        stem = frame_stem(f)
+        targets = [out / (stem + s) for s in suffix]
+        if args.scores:
+            targets.append(out / (stem + ".score.npy"))
+        if any(t.resolve() in ins for t in targets):
+            raise CLIError(f"output {targets[0]} would overwrite an input; choose another --out")
+        if args.resume and all(t.exists() for t in targets):
+            skipped += 1
+            continue
+        cloud = io.read_cloud(f, xyz_only=args.xyz_only)
+        res = seg.segment(cloud)
+        times.append(res.timings["total"])
+        if ".npy" in suffix:
+            with io.atomic_open(out / (stem + ".npy"), protect=(f,)) as fh:
+                np.save(fh, res.mask.astype(np.uint8), allow_pickle=False)
+        if ".label" in suffix:
+            lab = np.where(res.mask, LABEL_GROUND, LABEL_NONGROUND).astype(np.uint32)
+            lab[~res.valid] = LABEL_INVALID
+            io.write_label(out / (stem + ".label"), lab, protect=(f,))
+        if args.scores:
+            with io.atomic_open(out / (stem + ".score.npy"), protect=(f,)) as fh:
+                np.save(fh, res.score, allow_pickle=False)
+        done += 1
+    med = float(np.median(times)) if times else float("nan")
+    print(f"segmented {done} frame(s) with {seg.name} into {out} "
+          f"(skipped {skipped} finished; median {med:.1f} ms/frame)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``pcground`` command."""
+    p = argparse.ArgumentParser(prog="pcground", description=__doc__.split("\n")[0])
+    p.add_argument("--version", action="version", version=f"pcground {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("methods", help="list registered methods and their parameters")
+    s.set_defaults(func=_cmd_methods)
+
+    s = sub.add_parser("segment", help="segment a file or a folder of frames")
+    s.add_argument("input", help="a point-cloud file or a folder of them")
+    s.add_argument("--method", "-m", default=None, help="method name (default: best available)")
+    s.add_argument("--param", "-p", action="append", metavar="NAME=VALUE",
+                   help="method parameter (JSON value), repeatable")
+    s.add_argument("--out", "-o", required=True, help="output folder")
+    s.add_argument("--format", choices=("npy", "label", "both"), default="npy",
+                   help="npy: uint8 0/1 per point; label: SemanticKITTI uint32 "
+                        f"({LABEL_GROUND} ground, {LABEL_NONGROUND} not ground, "
+                        f"{LABEL_INVALID} invalid)")
+    s.add_argument("--scores", action="store_true", help="also write float32 <stem>.score.npy")
+    s.add_argument("--xyz-only", action="store_true", help=".bin files hold float32 x 3")
+    s.add_argument("--resume", action="store_true", help="skip frames whose outputs exist")
+    s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_segment)
+
+    from .cli_demo import add_demo_parser
+
+    add_demo_parser(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line with ``argv``; return the exit code."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, usage errors
+        return int(exc.code or 0)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as err:
+        print(f"pcground: error: {err}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, OSError) as err:
+        print(f"pcground: error: {err}", file=sys.stderr)
+        return 1
+
+
+def console_main() -> None:  # pragma: no cover - thin shell wrapper
+    """Entry point of the ``pcground`` console script."""
+    sys.exit(main())

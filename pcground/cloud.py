@@ -1,0 +1,359 @@
+"""The point-cloud data model and the library's single input boundary, :func:`as_cloud`.
+
+Every public entry point of pcground calls :func:`as_cloud` first, so every method sees the
+same validated representation:
+
+* ``xyz`` -- float32, shape (N, 3), C-contiguous, metres, sensor at the origin, x forward,
+  y left, z up.
+* ``attrs`` -- a dict of per-point attributes, each a 1-D array of length N (``intensity``,
+  ``ring``, ``time``, ``semantic`` ...).
+* ``valid`` -- (N,) bool: the point is finite in x, y, z and is not the all-zero "no return"
+  placeholder that organised sensors (Ouster, some drivers) write.
+
+Policy for bad rows: non-finite rows (NaN / inf in x, y or z) and all-zero rows are *kept* in
+their input position so that every per-point output stays aligned with the caller's array;
+they are marked ``valid=False`` and every segmenter labels them not-ground with score 0.
+
+``as_cloud`` never imports open3d: Open3D objects are recognised by their type's module and
+read through their public attributes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Cloud", "as_cloud", "FIELD_ALIASES", "input_kind"]
+
+#: Accepted field names (lower case) for each canonical attribute.
+FIELD_ALIASES: dict[str, tuple[str, ...]] = {
+    "intensity": ("intensity", "remission", "reflectivity", "signal", "i"),
+    "ring": ("ring", "channel", "laser_id", "ring_id", "beam", "laser"),
+    "time": ("time", "timestamp", "t", "time_offset"),
+}
+_XYZ_NAMES = ("x", "y", "z")
+
+
+@dataclass(frozen=True, eq=False)
+class Cloud:
+    """A validated point cloud.
+
+    Parameters
+    ----------
+    xyz : ndarray, float32, shape (N, 3)
+        Point coordinates in metres (x forward, y left, z up), C-contiguous.
+    attrs : dict of str to ndarray
+        Per-point attributes, each of shape (N,).
+    valid : ndarray, bool, shape (N,)
+        Finite, non-placeholder points.
+    meta : dict
+        Free-form information about the source, e.g. ``{"width": W, "height": H}`` for an
+        organised cloud, ``{"path": ...}`` for a file read by :mod:`pcground.io`.
+
+    Notes
+    -----
+    Construct through :func:`as_cloud`, which validates. The arrays are made read-only so a
+    ``Cloud`` can be shared safely between segmenters.
+    """
+
+    xyz: np.ndarray
+    attrs: dict[str, np.ndarray] = field(default_factory=dict)
+    valid: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.valid is None:
+            object.__setattr__(self, "valid", _valid_rows(self.xyz))
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+    @property
+    def n(self) -> int:
+        """Number of points."""
+        return len(self)
+
+    @property
+    def intensity(self) -> np.ndarray | None:
+        """(N,) float32 intensity, or None when the cloud has none."""
+        return self.attrs.get("intensity")
+
+    @property
+    def ring(self) -> np.ndarray | None:
+        """(N,) int32 laser (ring) index, or None when unknown.
+
+        Rings recovered by :func:`pcground.rings.estimate_rings` number the top (highest
+        elevation) beam 0; rings read from a file keep the sensor's own numbering.
+        """
+        return self.attrs.get("ring")
+
+    @property
+    def time(self) -> np.ndarray | None:
+        """(N,) float64 per-point time stamp, or None."""
+        return self.attrs.get("time")
+
+    @property
+    def all_valid(self) -> bool:
+        """True when every point is valid."""
+        return bool(self.valid.all())
+
+    def with_attrs(self, **attrs: np.ndarray) -> Cloud:
+        """Return a new cloud sharing ``xyz`` with attributes added or replaced."""
+        new = dict(self.attrs)
+        for name, value in attrs.items():
+            new[name] = _attr_array(name, value, len(self))
+        return Cloud(self.xyz, new, self.valid, dict(self.meta))
+
+    def subset(self, index: np.ndarray) -> Cloud:
+        """Return the points selected by a bool mask or an integer index array (copies)."""
+        index = np.asarray(index)
+        if index.dtype == bool and index.shape != (len(self),):
+            raise ValueError(f"mask has shape {index.shape}, expected ({len(self)},)")
+        xyz = np.ascontiguousarray(self.xyz[index])
+        attrs = {k: _readonly(np.ascontiguousarray(v[index])) for k, v in self.attrs.items()}
+        meta = {k: v for k, v in self.meta.items() if k not in ("width", "height")}
+        return Cloud(_readonly(xyz), attrs, _readonly(self.valid[index]), meta)
+
+    def to_numpy(self, columns: tuple[str, ...] = ("intensity",)) -> np.ndarray:
+        """Return an (N, 3 + k) float32 array of xyz followed by the named attributes.
+
+        A missing attribute is written as zeros.
+        """
+        out = np.zeros((len(self), 3 + len(columns)), dtype=np.float32)
+        out[:, :3] = self.xyz
+        for j, name in enumerate(columns):
+            if name in self.attrs:
+                out[:, 3 + j] = self.attrs[name]
+        return out
+
+    def __repr__(self) -> str:
+        names = ", ".join(sorted(self.attrs)) or "none"
+        n_bad = int((~self.valid).sum())
+        return f"Cloud(n={len(self)}, attrs=[{names}], invalid={n_bad})"
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    """A read-only view: the caller's own array keeps its flags."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+def _valid_rows(xyz: np.ndarray) -> np.ndarray:
+    finite = np.isfinite(xyz).all(axis=1)
+    nonzero = (xyz != 0).any(axis=1)
+    return _readonly(finite & nonzero)
+
+
+def _attr_array(name: str, value: Any, n: int) -> np.ndarray:
+    a = np.asarray(value)
+    if a.ndim == 2 and a.shape[1] == 1:
+        a = a[:, 0]
+    if a.ndim != 1 or a.shape[0] != n:
+        raise ValueError(f"attribute {name!r} has shape {a.shape}, expected ({n},) or ({n}, 1)")
+    if name == "ring":
+        if a.dtype.kind == "f":
+            if not np.isfinite(a).all():
+                raise ValueError("attribute 'ring' contains NaN or inf")
+            if not np.array_equal(a, np.round(a)):
+                raise ValueError("attribute 'ring' must hold whole numbers (laser indices)")
+        elif a.dtype.kind not in "iub":
+            raise ValueError(f"attribute 'ring' has dtype {a.dtype}, expected an integer type")
+        if a.size and (a.min() < 0 or a.max() > 65535):
+            raise ValueError(
+                f"attribute 'ring' has values in [{a.min()}, {a.max()}], expected 0..65535"
+            )
+        return _readonly(np.ascontiguousarray(a, dtype=np.int32))
+    if name == "time":
+        return _readonly(np.ascontiguousarray(a, dtype=np.float64))
+    if a.dtype.kind not in "fiub":
+        raise ValueError(f"attribute {name!r} has non-numeric dtype {a.dtype}")
+    if name == "intensity":
+        return _readonly(np.ascontiguousarray(a, dtype=np.float32))
+    return _readonly(np.ascontiguousarray(a))
+
+
+def _xyz_array(a: np.ndarray, what: str) -> np.ndarray:
+    if a.dtype.kind not in "fiu":
+        raise ValueError(f"{what} has dtype {a.dtype}, expected a real number type")
+    if a.dtype == np.float32 and a.flags.c_contiguous:
+        return _readonly(a)  # zero copy (read-only view)
+    return _readonly(np.ascontiguousarray(a, dtype=np.float32))
+
+
+def input_kind(obj: Any) -> str:
+    """Name the kind of point-cloud object: ``'cloud'``, ``'numpy'``, ``'structured'``,
+    ``'o3d_legacy'``, ``'o3d_tensor'`` or ``'unknown'``. Never imports open3d."""
+    if isinstance(obj, Cloud):
+        return "cloud"
+    mod = type(obj).__module__ or ""
+    name = type(obj).__name__
+    if mod.startswith("open3d") and name == "PointCloud":
+        return "o3d_tensor" if ".t." in mod or mod.endswith(".t.geometry") else "o3d_legacy"
+    if isinstance(obj, np.ndarray):
+        return "structured" if obj.dtype.names else "numpy"
+    return "unknown"
+
+
+def _from_structured(a: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    names = {n.lower(): n for n in a.dtype.names}
+    missing = [c for c in _XYZ_NAMES if c not in names]
+    if missing:
+        raise ValueError(
+            f"structured array lacks field(s) {missing}; it has {list(a.dtype.names)}"
+        )
+    a = a.reshape(-1)
+    xyz = np.empty((a.shape[0], 3), dtype=np.float32)
+    for j, c in enumerate(_XYZ_NAMES):
+        xyz[:, j] = a[names[c]]
+    attrs: dict[str, np.ndarray] = {}
+    used = {names[c] for c in _XYZ_NAMES}
+    for canon, aliases in FIELD_ALIASES.items():
+        for alias in aliases:
+            if alias in names:
+                attrs[canon] = a[names[alias]]
+                used.add(names[alias])
+                break
+    for orig in a.dtype.names:
+        if orig not in used and a.dtype[orig].shape == () and a.dtype[orig].kind in "fiub":
+            attrs.setdefault(orig.lower(), a[orig])
+    return xyz, attrs
+
+
+def _from_o3d_legacy(pc: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    xyz = np.asarray(pc.points)
+    return xyz, {}
+
+
+def _from_o3d_tensor(pc: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    point = pc.point
+    keys = [k for k in ("positions",) if k in point]
+    if not keys:
+        return np.zeros((0, 3), np.float32), {}
+    xyz = point["positions"].numpy()
+    attrs: dict[str, np.ndarray] = {}
+    # TensorMap supports iteration over its keys in Open3D >= 0.17
+    try:
+        names = [str(k) for k in point]
+    except TypeError:  # pragma: no cover - very old Open3D
+        names = []
+    lower = {n.lower(): n for n in names if n != "positions"}
+    used = set()
+    for canon, aliases in FIELD_ALIASES.items():
+        for alias in aliases:
+            if alias in lower:
+                attrs[canon] = point[lower[alias]].numpy()
+                used.add(lower[alias])
+                break
+    for low, orig in lower.items():
+        if orig in used or low in ("colors", "normals"):
+            continue
+        val = point[orig].numpy()
+        if val.ndim == 1 or (val.ndim == 2 and val.shape[1] == 1):
+            attrs.setdefault(low, val)
+    return xyz, attrs
+
+
+def as_cloud(
+    obj: Any,
+    *,
+    intensity: Any = None,
+    ring: Any = None,
+    time: Any = None,
+    attrs: Mapping[str, Any] | None = None,
+    meta: Mapping[str, Any] | None = None,
+) -> Cloud:
+    """Convert any supported point-cloud object into a validated :class:`Cloud`.
+
+    Parameters
+    ----------
+    obj : array_like or Cloud or open3d PointCloud
+        * ndarray of shape (N, 3), (N, 4) or (N, 5): x, y, z [, intensity [, ring]]; any real
+          dtype (float64 is converted to float32).
+        * structured ndarray with fields ``x``, ``y``, ``z`` and optional aliases
+          ``intensity|remission|reflectivity|signal``, ``ring|channel|laser_id``,
+          ``time|timestamp``; other scalar numeric fields are kept as attributes.
+        * ``open3d.geometry.PointCloud`` (xyz only) or ``open3d.t.geometry.PointCloud``
+          (``positions`` plus any (N,) or (N, 1) attributes).
+        * an existing :class:`Cloud` (returned as is unless attributes are added).
+    intensity, ring, time : array_like, shape (N,) or (N, 1), optional
+        Per-point attributes that override those found in ``obj``.
+    attrs : mapping, optional
+        Further per-point attributes.
+    meta : mapping, optional
+        Information about the source to keep in ``Cloud.meta``.
+
+    Returns
+    -------
+    Cloud
+
+    Raises
+    ------
+    ValueError
+        Wrong shape or dtype, attribute of the wrong length, non-integer or negative ring ids.
+    TypeError
+        An object of an unsupported type.
+
+    Notes
+    -----
+    The input is never modified. A C-contiguous float32 (N, 3) array is used without a copy
+    (as a read-only view). Rows with NaN/inf coordinates are kept and flagged invalid.
+    """
+    kind = input_kind(obj)
+    extra: dict[str, Any] = dict(attrs or {})
+    for name, value in (("intensity", intensity), ("ring", ring), ("time", time)):
+        if value is not None:
+            extra[name] = value
+    if kind == "cloud":
+        if not extra and not meta:
+            return obj
+        cloud = obj.with_attrs(**extra) if extra else obj
+        if meta:
+            cloud = Cloud(cloud.xyz, cloud.attrs, cloud.valid, {**cloud.meta, **dict(meta)})
+        return cloud
+
+    found: dict[str, np.ndarray] = {}
+    if kind == "o3d_legacy":
+        xyz, found = _from_o3d_legacy(obj)
+    elif kind == "o3d_tensor":
+        xyz, found = _from_o3d_tensor(obj)
+    elif kind == "structured":
+        xyz, found = _from_structured(obj)
+    elif kind == "numpy" or isinstance(obj, (list, tuple)):
+        a = np.asarray(obj)
+        if a.dtype.names:
+            xyz, found = _from_structured(a)
+        else:
+            if a.ndim == 1 and a.size == 0:
+                a = a.reshape(0, 3)
+            if a.ndim != 2 or a.shape[1] not in (3, 4, 5):
+                raise ValueError(
+                    f"point array has shape {a.shape}; expected (N, 3), (N, 4) or (N, 5) "
+                    "with columns x, y, z[, intensity[, ring]]"
+                )
+            if a.dtype.kind not in "fiu":
+                raise ValueError(f"point array has dtype {a.dtype}, expected a real number type")
+            xyz = a[:, :3] if a.shape[1] > 3 else a
+            if a.shape[1] >= 4:
+                found["intensity"] = a[:, 3]
+            if a.shape[1] == 5:
+                found["ring"] = a[:, 4]
+    else:
+        raise TypeError(
+            f"cannot make a point cloud from {type(obj).__module__}.{type(obj).__name__}; "
+            "pass an (N,3)/(N,4)/(N,5) array, a structured array with x/y/z fields, "
+            "an open3d PointCloud or a pcground.Cloud"
+        )
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"xyz has shape {xyz.shape}, expected (N, 3)")
+    xyz = _xyz_array(xyz, "xyz")
+    n = xyz.shape[0]
+    found.update(extra)
+    out_attrs: dict[str, np.ndarray] = {}
+    for name, value in found.items():
+        out_attrs[name] = _attr_array(name, value, n)
+    return Cloud(xyz, out_attrs, None, dict(meta or {}))

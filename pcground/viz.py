@@ -1,0 +1,104 @@
+"""Pictures (matplotlib, Agg backend): bird's-eye views and precision-recall plots."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["plot_bev", "plot_pr"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | os.PathLike) -> Path:
+    from .io import atomic_open
+
+    path = Path(path)
+    with atomic_open(path) as f:
+        fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=110, bbox_inches="tight")
+    return path
+
+
+def plot_bev(
+    xyz: np.ndarray,
+    pred: np.ndarray,
+    gt: np.ndarray | None,
+    path: str | os.PathLike,
+    *,
+    extent: float = 40.0,
+    title: str = "",
+) -> Path:
+    """Bird's-eye view coloured by prediction (and error, when ``gt`` is given).
+
+    Colours: green true ground, grey true non-ground, red false ground (FP), blue missed
+    ground (FN). Without ``gt``: green predicted ground, grey the rest.
+    """
+    plt = _plt()
+    xyz = np.asarray(xyz)
+    pred = np.asarray(pred, dtype=bool)
+    near = (np.abs(xyz[:, 0]) < extent) & (np.abs(xyz[:, 1]) < extent)
+    colours = np.empty((xyz.shape[0], 3))
+    if gt is None:
+        colours[:] = (0.55, 0.55, 0.55)
+        colours[pred] = (0.2, 0.65, 0.25)
+    else:
+        g = np.asarray(gt, dtype=bool)
+        colours[pred & g] = (0.2, 0.65, 0.25)
+        colours[~pred & ~g] = (0.55, 0.55, 0.55)
+        colours[pred & ~g] = (0.9, 0.1, 0.1)
+        colours[~pred & g] = (0.1, 0.3, 0.95)
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.scatter(xyz[near, 0], xyz[near, 1], s=0.3, c=colours[near], linewidths=0)
+    ax.set_aspect("equal")
+    ax.set_xlim(-extent, extent)
+    ax.set_ylim(-extent, extent)
+    ax.set_xlabel("x [m] (forward)")
+    ax.set_ylabel("y [m] (left)")
+    ax.set_title(title)
+    if gt is not None:
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], marker="o", ls="", color=c, label=lab) for c, lab in (
+            ((0.2, 0.65, 0.25), "ground (correct)"), ((0.55, 0.55, 0.55), "not ground"),
+            ((0.9, 0.1, 0.1), "false ground"), ((0.1, 0.3, 0.95), "missed ground"))]
+        ax.legend(handles=handles, loc="upper right", fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_pr(curves: dict, path: str | os.PathLike, *, title: str = "Ground precision-recall",
+            points: dict | None = None) -> Path:
+    """Precision-recall curves.
+
+    Parameters
+    ----------
+    curves : dict name -> (precision array, recall array, ap)
+    points : dict name -> (precision, recall), optional
+        Methods drawn as single operating points (the paper draws Zhang et al. so).
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for name, (prec, rec, ap) in curves.items():
+        ax.plot(rec, prec, lw=1.4, label=f"{name} (AP {ap:.3f})")
+    for name, (p, r) in (points or {}).items():
+        ax.plot([r], [p], "o", ms=6, label=f"{name} (P {p:.3f}, R {r:.3f})")
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0.5, 1.0)
+    ax.set_ylim(0.5, 1.0)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    ax.legend(loc="lower left", fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out

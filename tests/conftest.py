@@ -1,0 +1,37 @@
+"""Shared fixtures: the real-data folder (skipped when absent) and small synthetic scans."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(os.environ.get("PCGROUND_DATA", _DEFAULT))
+
+
+def data_path(*parts: str) -> Path:
+    """Path inside the real-data folder; skips the test with a reason when it is absent."""
+    p = DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"real data not available: {p} (set PCGROUND_DATA to ../shared/data)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def urban_scan():
+    from pcground import sim
+
+    return sim.scan(sim.scenes.urban(seed=3), sensor="HDL-64E", seed=3)
+
+
+@pytest.fixture
+def small_cloud():
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-20, 20, (300, 2)), rng.normal(-1.73, 0.02, 300)]
+    wall = np.c_[np.full(100, 8.0), rng.uniform(-3, 3, 100), rng.uniform(-1.2, 1.5, 100)]
+    xyz = np.vstack([ground, wall]).astype(np.float32)
+    inten = rng.uniform(0, 1, len(xyz)).astype(np.float32)
+    return np.c_[xyz, inten].astype(np.float32)

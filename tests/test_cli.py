@@ -1,0 +1,80 @@
+import json
+
+import numpy as np
+import pytest
+
+from pcground import io
+from pcground.cli import LABEL_GROUND, LABEL_INVALID, main
+
+
+def _frames(tmp_path, n=2):
+    from pcground import sim
+
+    d = tmp_path / "frames"
+    for i in range(n):
+        c, _ = sim.scan(sim.scenes.suburban(seed=i), seed=i)
+        pts = c.to_numpy(("intensity",))
+        pts[5] = np.nan
+        io.write_kitti_bin(d / f"{i:06d}.bin", pts)
+    return d
+
+
+def test_version_and_methods(capsys):
+    assert main(["--version"]) == 0
+    assert "pcground 0.1.0" in capsys.readouterr().out
+    assert main(["methods"]) == 0
+    assert "height" in capsys.readouterr().out
+
+
+def test_segment_folder_and_resume(tmp_path, capsys):
+    d = _frames(tmp_path)
+    out = tmp_path / "out"
+    assert main(["segment", str(d), "--out", str(out), "-m", "height", "--format", "both",
+                 "--scores", "-q", "-p", "max_height=0.3"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["method"] == "height" and cfg["params"]["max_height"] == 0.3
+    m = np.load(out / "000000.npy")
+    n = len(io.read_kitti_bin(d / "000000.bin"))
+    assert m.shape == (n,) and m.dtype == np.uint8 and set(np.unique(m)) <= {0, 1}
+    lab = io.read_label(out / "000000.label", n)
+    assert lab[5] == LABEL_INVALID and (lab[m == 1] == LABEL_GROUND).all()
+    assert np.load(out / "000001.score.npy").dtype == np.float32
+    capsys.readouterr()
+    assert main(["segment", str(d), "--out", str(out), "-q", "--resume", "-m", "height",
+                 "--format", "both", "--scores"]) == 0
+    assert "skipped 2 finished" in capsys.readouterr().out
+
+
+def test_segment_errors(tmp_path, capsys):
+    d = _frames(tmp_path, 1)
+    assert main(["segment", str(d), "--out", str(tmp_path / "o"), "-m", "nope"]) == 2
+    assert "valid methods" in capsys.readouterr().err
+    assert main(["segment", str(d), "--out", str(tmp_path / "o"), "-p", "bogus=1", "-q"]) == 2
+    assert main(["segment", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
+    # an output may never replace an input
+    (d / "000000.npy").write_bytes(b"")
+    np.save(d / "000000.npy", np.zeros((3, 3), np.float32))
+    assert main(["segment", str(d / "000000.npy"), "--out", str(d), "-q"]) == 2
+    assert "would overwrite an input" in capsys.readouterr().err
+
+
+def test_demo(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--scene", "suburban", "--repeat", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "| height |" in text
+    for f in ("results.md", "results.csv", "pr.png", "bev_height.png", "config.json"):
+        assert (out / f).stat().st_size > 0
+    rows = (out / "results.csv").read_text().splitlines()
+    f1 = float(rows[1].split(",")[3])
+    assert 0.5 < f1 <= 1.0
+
+
+def test_demo_bad_scene(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--scene", "moon"]) == 2
+    assert "unknown scene preset" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [[], ["segment", "--help"]])
+def test_help(argv, capsys):
+    assert main(argv) == 0

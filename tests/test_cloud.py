@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+
+import pcground
+from pcground import as_cloud
+
+
+def test_shapes_and_columns():
+    a = np.arange(20, dtype=np.float64).reshape(4, 5)
+    a[:, 4] = [0, 1, 2, 63]
+    c = as_cloud(a)
+    assert c.xyz.dtype == np.float32 and c.xyz.shape == (4, 3) and c.xyz.flags.c_contiguous
+    np.testing.assert_array_equal(c.intensity, a[:, 3].astype(np.float32))
+    np.testing.assert_array_equal(c.ring, [0, 1, 2, 63])
+    assert as_cloud(a[:, :3]).intensity is None
+    assert as_cloud(a[:, :4]).ring is None
+
+
+def test_zero_copy_and_no_mutation():
+    a = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+    before = a.copy()
+    c = as_cloud(a)
+    assert np.shares_memory(c.xyz, a)
+    assert not c.xyz.flags.writeable
+    assert a.flags.writeable  # the caller's array is untouched
+    np.testing.assert_array_equal(a, before)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((5, 2)), np.zeros((5, 6)), np.zeros((2, 3, 3)),
+                                 np.zeros(7)])
+def test_bad_shapes(bad):
+    with pytest.raises(ValueError, match="shape"):
+        as_cloud(bad)
+
+
+def test_bad_dtype_and_type():
+    with pytest.raises(ValueError, match="dtype"):
+        as_cloud(np.array([["a", "b", "c"]]))
+    with pytest.raises(TypeError, match="cannot make a point cloud"):
+        as_cloud({"x": 1})
+
+
+def test_attribute_validation():
+    xyz = np.ones((3, 3), np.float32)
+    with pytest.raises(ValueError, match="'ring' has shape"):
+        as_cloud(xyz, ring=[1, 2])
+    with pytest.raises(ValueError, match="ring"):
+        as_cloud(xyz, ring=[0, -1, 2])
+    with pytest.raises(ValueError, match="NaN"):
+        as_cloud(xyz, ring=[0.0, np.nan, 2.0])
+    with pytest.raises(ValueError, match="whole numbers"):
+        as_cloud(xyz, ring=[0.5, 1, 2])
+    assert as_cloud(xyz, intensity=np.ones((3, 1))).intensity.shape == (3,)
+
+
+def test_nonfinite_and_zero_rows_are_invalid_but_kept():
+    a = np.array([[1, 2, 3], [np.nan, 0, 0], [np.inf, 1, 1], [0, 0, 0], [4, 5, 6]], np.float32)
+    c = as_cloud(a)
+    assert len(c) == 5
+    np.testing.assert_array_equal(c.valid, [True, False, False, False, True])
+
+
+def test_empty():
+    c = as_cloud(np.zeros((0, 4), np.float32))
+    assert len(c) == 0 and c.intensity.shape == (0,)
+    assert len(as_cloud(np.zeros(0))) == 0
+
+
+def test_structured_aliases():
+    dt = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("remission", "f4"), ("laser_id", "u2"),
+          ("timestamp", "f8"), ("extra", "i4")]
+    a = np.zeros(4, dtype=dt)
+    a["x"] = [1, 2, 3, 4]
+    a["remission"] = 0.5
+    a["laser_id"] = [3, 2, 1, 0]
+    c = as_cloud(a)
+    np.testing.assert_array_equal(c.ring, [3, 2, 1, 0])
+    np.testing.assert_allclose(c.intensity, 0.5)
+    assert c.time.dtype == np.float64 and "extra" in c.attrs
+    for name in ("channel", "ring"):
+        b = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), (name, "u1")])
+        b[name] = [5, 6]
+        np.testing.assert_array_equal(as_cloud(b).ring, [5, 6])
+    with pytest.raises(ValueError, match="lacks field"):
+        as_cloud(np.zeros(2, dtype=[("x", "f4"), ("y", "f4")]))
+
+
+def test_open3d_inputs(small_cloud):
+    o3d = pytest.importorskip("open3d")
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(small_cloud[:, :3].astype(float)))
+    c1 = as_cloud(legacy)
+    np.testing.assert_allclose(c1.xyz, small_cloud[:, :3], atol=1e-6)
+    t = o3d.t.geometry.PointCloud(o3d.core.Tensor(small_cloud[:, :3]))
+    t.point.intensity = o3d.core.Tensor(small_cloud[:, 3:4])
+    t.point.ring = o3d.core.Tensor(np.arange(len(small_cloud), dtype=np.int32)[:, None] % 64)
+    c2 = as_cloud(t)
+    np.testing.assert_array_equal(c2.xyz, small_cloud[:, :3])
+    np.testing.assert_array_equal(c2.intensity, small_cloud[:, 3])
+    np.testing.assert_array_equal(c2.ring, np.arange(len(small_cloud)) % 64)
+
+
+def test_cloud_passthrough_and_subset(small_cloud):
+    c = as_cloud(small_cloud)
+    assert as_cloud(c) is c
+    s = c.subset(np.arange(10))
+    assert len(s) == 10 and s.intensity.shape == (10,)
+    assert "Cloud(n=400" in repr(c)
+    assert isinstance(c, pcground.Cloud)

@@ -1,0 +1,114 @@
+"""One suite over every registered method (scikit-learn's check_estimator, for segmenters)."""
+
+import numpy as np
+import pytest
+
+import pcground
+
+METHODS = pcground.list_methods()
+
+
+@pytest.fixture(scope="module")
+def scan():
+    from pcground import sim
+
+    cloud, ground = sim.scan(sim.scenes.urban(seed=7), sensor="HDL-64E", seed=7)
+    return cloud.to_numpy(("intensity",)), ground
+
+
+@pytest.fixture(scope="module", params=METHODS)
+def method(request):
+    return request.param
+
+
+def _seg(method):
+    return pcground.make_segmenter(method)
+
+
+def _check_result(res, n):
+    assert res.mask.shape == (n,) and res.mask.dtype == bool
+    assert res.score.shape == (n,) and res.score.dtype == np.float32
+    assert res.valid.shape == (n,) and res.valid.dtype == bool
+    assert np.isfinite(res.score).all() and (res.score >= 0).all() and (res.score <= 1).all()
+    assert not res.mask[~res.valid].any()
+    assert res.timings["total"] >= 0
+
+
+def test_empty_cloud(method):
+    res = _seg(method).segment(np.zeros((0, 4), np.float32))
+    _check_result(res, 0)
+
+
+def test_one_point(method):
+    res = _seg(method).segment(np.array([[10.0, 0.0, -1.73, 0.3]], np.float32))
+    _check_result(res, 1)
+
+
+def test_nan_inf_rows_are_not_ground_and_keep_order(method, scan):
+    pts, _ = scan
+    bad = pts.copy()
+    idx = np.arange(0, len(bad), 97)
+    bad[idx[::2], 0] = np.nan
+    bad[idx[1::2], 2] = np.inf
+    res = _seg(method).segment(bad)
+    _check_result(res, len(bad))
+    assert not res.valid[idx].any() and not res.mask[idx].any()
+    assert (res.score[idx] == 0).all()
+
+
+def test_reasonable_on_simulated_urban(method, scan):
+    pts, ground = scan
+    res = _seg(method).segment(pts)
+    _check_result(res, len(pts))
+    acc = np.mean(res.mask == ground)
+    assert acc > 0.8, f"{method} accuracy {acc:.3f} on a simple simulated scene"
+
+
+def test_xyz_vs_xyzi_and_float64(method, scan):
+    pts, _ = scan
+    s = _seg(method)
+    a = s.segment(pts)
+    b = s.segment(pts[:, :3].copy())
+    c = s.segment(pts.astype(np.float64))
+    if not s.uses_intensity:
+        np.testing.assert_array_equal(a.mask, b.mask)
+    np.testing.assert_array_equal(a.mask, c.mask)
+
+
+def test_numpy_vs_open3d_inputs(method, scan):
+    o3d = pytest.importorskip("open3d")
+    pts, _ = scan
+    s = _seg(method)
+    ref = s.segment(pts[:, :3].copy())
+    leg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[:, :3].astype(np.float64)))
+    np.testing.assert_array_equal(s.segment(leg).mask, ref.mask)
+    t = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts[:, :3].copy()))
+    t.point.intensity = o3d.core.Tensor(pts[:, 3:4].copy())
+    np.testing.assert_array_equal(s.segment(t).mask, s.segment(pts).mask)
+
+
+def test_input_not_mutated_and_deterministic(method, scan):
+    pts, _ = scan
+    before = pts.copy()
+    s = _seg(method)
+    r1 = s.segment(pts)
+    r2 = _seg(method).segment(pts)
+    np.testing.assert_array_equal(pts, before)
+    np.testing.assert_array_equal(r1.mask, r2.mask)
+    np.testing.assert_array_equal(r1.score, r2.score)
+
+
+def test_mask_follows_input_order(method, scan):
+    pts, _ = scan
+    s = _seg(method)
+    ref = s.segment(pts)
+    rev = s.segment(pts[::-1].copy())
+    # order-sensitive methods (scan order, rings) may differ slightly; most points must agree
+    agree = np.mean(rev.mask[::-1] == ref.mask)
+    assert agree > 0.97
+
+
+def test_params_are_recorded(method):
+    s = _seg(method)
+    res = s.segment(np.array([[10.0, 0.0, -1.73]], np.float32))
+    assert res.method == method and res.params == s.params

@@ -1,0 +1,15 @@
+import subprocess
+import sys
+
+
+def test_import_is_light():
+    code = ("import sys, pcground; heavy = [m for m in ('torch', 'open3d', 'sklearn', 'numba', "
+            "'matplotlib') if m in sys.modules]; print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+
+
+def test_version_exposed():
+    import pcground
+
+    assert pcground.__version__.count(".") == 2

@@ -1,0 +1,96 @@
+import importlib.metadata as md
+
+import numpy as np
+import pytest
+
+import pcground
+from pcground.methods import GroundSegmenter, MethodConfig, get_method
+
+
+def test_registry_lists_height_via_entry_point():
+    assert "height" in pcground.list_methods()
+    eps = {ep.name: ep.value for ep in md.entry_points(group="pcground.methods")}
+    assert eps.get("height") == "baselines.height:HeightSegmenter"
+    assert get_method("height").name == "height"
+
+
+def test_unknown_method_and_parameter():
+    with pytest.raises(ValueError, match="valid methods: .*height"):
+        pcground.make_segmenter("nope")
+    with pytest.raises(ValueError, match="valid parameters: .*max_height"):
+        pcground.make_segmenter("height", max_hieght=1)
+    with pytest.raises(ValueError, match="softness"):
+        pcground.make_segmenter("height", softness=-1)
+    with pytest.raises(ValueError, match="unknown sensor"):
+        pcground.make_segmenter("height", sensor="XYZ")
+
+
+def test_segment_ground_is_make_segmenter(small_cloud):
+    a = pcground.segment_ground(small_cloud, method="height", max_height=0.3)
+    b = pcground.make_segmenter("height", max_height=0.3).segment(small_cloud)
+    np.testing.assert_array_equal(a.mask, b.mask)
+    assert a.params["max_height"] == 0.3 and a.method == "height"
+    assert "total" in a.timings
+
+
+def test_result_fields(small_cloud):
+    r = pcground.segment_ground(small_cloud, method="height")
+    assert r.mask.dtype == bool and r.score.dtype == np.float32
+    assert ((r.score >= 0) & (r.score <= 1)).all()
+    np.testing.assert_array_equal(r.mask, r.score >= 0.5)
+    assert r.ground_indices.dtype == np.int64
+    assert len(r.ground_indices) + len(r.nonground_indices) == len(small_cloud)
+    assert r.mask[:300].mean() > 0.95 and r.mask[300:].mean() < 0.5
+    g = r.select(small_cloud)
+    assert isinstance(g, np.ndarray) and len(g) == r.n_ground
+    assert len(r.select(small_cloud, invert=True)) == len(small_cloud) - r.n_ground
+    assert "height:" in r.summary()
+    with pytest.raises(ValueError, match="points"):
+        r.select(small_cloud[:10])
+
+
+def test_select_open3d_types(small_cloud):
+    o3d = pytest.importorskip("open3d")
+    r = pcground.segment_ground(small_cloud, method="height")
+    leg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(small_cloud[:, :3].astype(float)))
+    out = r.select(leg)
+    assert isinstance(out, o3d.geometry.PointCloud) and len(out.points) == r.n_ground
+    t = o3d.t.geometry.PointCloud(o3d.core.Tensor(small_cloud[:, :3]))
+    out_t = r.select(t, invert=True)
+    assert isinstance(out_t, o3d.t.geometry.PointCloud)
+    assert out_t.point.positions.shape[0] == len(small_cloud) - r.n_ground
+    c = r.select(pcground.as_cloud(small_cloud))
+    assert isinstance(c, pcground.Cloud) and len(c) == r.n_ground
+
+
+def test_register_method_at_runtime(small_cloud):
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Cfg(MethodConfig):
+        level: float = 0.0
+
+    class Below(GroundSegmenter):
+        name = "below_test"
+        Config = Cfg
+
+        def _segment(self, cloud, timings):
+            m = cloud.xyz[:, 2] < self.config.level
+            return m.astype(np.float32), m
+
+    pcground.register_method("below_test", Below)
+    r = pcground.segment_ground(small_cloud, method="below_test")
+    np.testing.assert_array_equal(r.mask, small_cloud[:, 2] < 0)
+
+
+def test_tilted_mount_is_undone():
+    from baselines._common import mount_rotation
+
+    rng = np.random.default_rng(2)
+    level = np.c_[rng.uniform(5, 30, 500), rng.uniform(-10, 10, 500), np.full(500, -1.73)]
+    rot = mount_rotation(4.0, -3.0)
+    sensor_pts = (level @ rot).astype(np.float32)  # p_sensor = R^T p_level
+    plain = pcground.segment_ground(sensor_pts, method="height")
+    fixed = pcground.segment_ground(sensor_pts, method="height", roll_deg=4.0, pitch_deg=-3.0)
+    assert fixed.mask.all()
+    assert plain.mask.mean() < 0.9

@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+
+from pcground import as_cloud, io
+from pcground.rings import elevation_deg, estimate_rings
+
+from conftest import data_path
+
+
+def _median_elevation(xyz, rings, origin=(0.0, 0.0, 0.0)):
+    el = elevation_deg(xyz, origin)
+    return np.array([np.median(el[rings == r]) for r in np.unique(rings)])
+
+
+def test_scan_order_on_simulated_scan(urban_scan):
+    cloud, _ = urban_scan
+    rings = estimate_rings(cloud.xyz, "HDL-64E", method="scan_order")
+    np.testing.assert_array_equal(rings, cloud.ring)
+
+
+def test_elevation_on_simulated_scan_shuffled(urban_scan):
+    cloud, _ = urban_scan
+    perm = np.random.default_rng(0).permutation(len(cloud))
+    rings = estimate_rings(cloud.xyz[perm], "HDL-64E")  # not in scan order any more
+    assert np.mean(rings == cloud.ring[perm]) > 0.99
+
+
+def test_bad_method():
+    with pytest.raises(ValueError, match="valid"):
+        estimate_rings(np.ones((3, 3)), method="magic")
+    assert estimate_rings(np.zeros((0, 3))).shape == (0,)
+
+
+@pytest.mark.parametrize("rel", ["semantickitti/seq00_000000.bin", "semantickitti/p3d_000056.bin",
+                                 "kitti_unlabeled/object_000000.bin",
+                                 "kitti_unlabeled/raw_bin/0000000000.bin",
+                                 "kitti_unlabeled/raw_pcd/0000000000.pcd"])
+def test_kitti_frames_have_64_falling_rings(rel):
+    cloud = io.read_cloud(data_path(rel))
+    rings = estimate_rings(cloud, "HDL-64E", method="scan_order")
+    assert rings.max() + 1 == 64 and rings.min() == 0
+    med = _median_elevation(cloud.xyz[cloud.valid], rings[cloud.valid])
+    assert np.all(np.diff(med) < 0)
+    assert med[0] > 0 and med[-1] < -20
+
+
+def test_kitti_xyz_only():
+    cloud = io.read_cloud(data_path("kitti_unlabeled/xyz_only/001000.bin"), xyz_only=True)
+    rings = estimate_rings(cloud)
+    assert rings.max() + 1 == 64
+    assert np.all(np.diff(_median_elevation(cloud.xyz, rings)) < 0)
+
+
+def test_nuscenes_rings_match_ring_column():
+    cloud = io.read_cloud(data_path("other_sensors/nuscenes_hdl32e.pcd.bin"))
+    bare = as_cloud(cloud.xyz, intensity=cloud.intensity)
+    rings = estimate_rings(bare, "HDL-32E", numbering="native")
+    assert np.mean(rings == cloud.ring) == 1.0
+    el_only = estimate_rings(bare, "HDL-32E", method="elevation", numbering="native")
+    far = np.hypot(cloud.xyz[:, 0], cloud.xyz[:, 1]) > 5
+    assert np.mean(el_only[far] == cloud.ring[far]) > 0.9
+
+
+def test_os128_organised_index_arithmetic():
+    cloud = io.read_cloud(data_path("other_sensors/os128_000000.pcd"))
+    assert cloud.meta["width"] == 1875 and cloud.meta["height"] == 128
+    rings = estimate_rings(as_cloud(cloud.xyz, meta=cloud.meta), "OS-128", method="organized")
+    # the file's ring field counts bottom-up (recovered rings are top-down); invalid (all-zero)
+    # returns carry ring 0 in the file, index arithmetic still places them in their row
+    v = cloud.valid
+    np.testing.assert_array_equal(rings[v], 127 - cloud.ring[v])
+    np.testing.assert_array_equal(rings, 127 - np.arange(len(cloud)) // 1875)
+
+
+def test_vlp32c_firing_order_by_elevation():
+    cloud = io.read_cloud(data_path("other_sensors/rellis_vlp32_000104.bin"))
+    rings = estimate_rings(cloud, "VLP-32C")
+    assert len(np.unique(rings)) == 32
+    el = elevation_deg(cloud.xyz)
+    spread = max(np.ptp(el[rings == r]) for r in np.unique(rings))
+    assert spread < 0.2  # every recovered ring is one laser
+    assert np.all(np.diff(_median_elevation(cloud.xyz, rings)) < 0)
+
+
+def test_argoverse_merged_cloud():
+    xyz = np.load(data_path("other_sensors/argoverse2_xyz.npy"))
+    rings = estimate_rings(xyz, "VLP-32C", origin=(0.0, 0.0, 1.9))
+    assert rings.min() >= 0 and rings.max() < 32
+    assert len(np.unique(rings)) >= 30
+    med = _median_elevation(xyz, rings, (0.0, 0.0, 1.9))
+    assert np.all(np.diff(med) < 0)
