@@ -76,26 +76,29 @@ def _falls(med: np.ndarray, tolerance: float = 0.9) -> bool:
     return float(np.mean(np.diff(m) < 0)) >= tolerance
 
 
-def _scan_order(cloud: Cloud, sensor: SensorProfile, el: np.ndarray) -> np.ndarray | None:
-    from ._kernels.rings import front_crossing_rings
+def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
+    from ._kernels.rings import front_crossing_rings, ring_mean_slope
 
-    rings = front_crossing_rings(cloud.xyz, np.ascontiguousarray(cloud.valid))
+    valid = np.ascontiguousarray(cloud.valid)
+    rings = front_crossing_rings(cloud.xyz, valid)
     n = int(rings.max()) + 1 if rings.size else 0
     if n > sensor.n_beams or n < sensor.n_beams - 2:
         log.debug("scan order gives %d rings for a %d-beam sensor: rejected", n, sensor.n_beams)
         return None
-    v = cloud.valid
-    if not _falls(_ring_elevation_medians(el[v], rings[v], n)):
+    sums, counts = ring_mean_slope(cloud.xyz, valid, rings, n)
+    mean = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    if not _falls(mean):
         log.debug("scan-order rings do not fall in elevation: rejected")
         return None
     return rings
 
 
-def _organized(cloud: Cloud, sensor: SensorProfile, el: np.ndarray) -> np.ndarray | None:
+def _organized(cloud: Cloud, sensor: SensorProfile, elev) -> np.ndarray | None:
     w, h = cloud.meta.get("width"), cloud.meta.get("height")
     if not w or not h or int(w) * int(h) != len(cloud) or int(h) < 2:
         return None
     w, h = int(w), int(h)
+    el = elev()
     rings = (np.arange(len(cloud), dtype=np.int64) // w).astype(np.int32)
     v = cloud.valid
     med = _ring_elevation_medians(el[v], rings[v], h)
@@ -231,8 +234,14 @@ def estimate_rings(
     prof = get_sensor(sensor)
     if len(cloud) == 0:
         return np.zeros(0, dtype=np.int32)
-    with np.errstate(invalid="ignore"):
-        el = elevation_deg(cloud.xyz, origin)
+    _el: list[np.ndarray] = []
+
+    def el() -> np.ndarray:  # elevation angles, computed once and only when needed
+        if not _el:
+            with np.errstate(invalid="ignore"):
+                _el.append(elevation_deg(cloud.xyz, origin))
+        return _el[0]
+
     rings = None
     used = method
     if method in ("auto", "organized"):
@@ -241,7 +250,7 @@ def estimate_rings(
         if rings is None and method == "organized":
             raise ValueError("cloud is not organised (needs meta width*height == N, height > 1)")
     if rings is None and method in ("auto", "scan_order"):
-        rings = _scan_order(cloud, prof, el)
+        rings = _scan_order(cloud, prof)
         used = "scan_order"
         if rings is None and method == "scan_order":
             raise ValueError(
@@ -256,10 +265,10 @@ def estimate_rings(
             reliable = cloud.valid & (d >= prof.min_range)
         if reliable.sum() < 8 * prof.n_beams:
             reliable = cloud.valid
-        el_rings = _elevation(el, reliable, prof)
+        el_rings = _elevation(el(), reliable, prof)
         used = "elevation"
         if method in ("auto", "firing_order"):
-            rings = _firing_order(el_rings, el, reliable, cloud.valid, prof.n_beams)
+            rings = _firing_order(el_rings, el(), reliable, cloud.valid, prof.n_beams)
             used = "firing_order"
             if rings is None and method == "firing_order":
                 raise ValueError(
@@ -268,7 +277,7 @@ def estimate_rings(
                 )
         if rings is None:
             rings, used = el_rings, "elevation"
-    log.debug("rings recovered by %s: %d distinct", used, len(np.unique(rings)))
+    log.debug("rings recovered by %s", used)
     if numbering == "native":
         rings = prof.to_native_rings(rings).astype(np.int32)
     return np.ascontiguousarray(rings, dtype=np.int32)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_bev", "plot_pr"]
+__all__ = ["plot_bev", "plot_pr", "plot_range_image"]
 
 
 def _plt():
@@ -99,6 +99,34 @@ def plot_pr(curves: dict, path: str | os.PathLike, *, title: str = "Ground preci
     ax.grid(alpha=0.3)
     ax.set_title(title)
     ax.legend(loc="lower left", fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_range_image(image, path: str | os.PathLike, *, title: str = "") -> Path:
+    """The paper's Fig. 4 for any frame: the three encoded channels and the validity mask.
+
+    Parameters
+    ----------
+    image : pcground.encoding.RangeImage
+    path : path-like
+        PNG to write.
+    """
+    plt = _plt()
+    names = ("height z / H", "log range", "intensity", "bins with points")
+    fig, axes = plt.subplots(4, 1, figsize=(12, 7.5), sharex=True)
+    layers = [image.data[0], image.data[1], image.data[2], image.valid.astype(np.float32)]
+    cmaps = ("viridis", "magma", "gray", "Greys_r")
+    for ax, layer, name, cmap in zip(axes, layers, names, cmaps):
+        im = ax.imshow(layer, aspect="auto", cmap=cmap, interpolation="nearest",
+                       extent=(-180, 180, image.n_rings - 0.5, -0.5))
+        ax.set_ylabel("ring")
+        ax.set_title(name, fontsize=9, loc="left")
+        fig.colorbar(im, ax=ax, fraction=0.02, pad=0.01)
+    axes[-1].set_xlabel("azimuth [deg] (column = floor((atan2(y, x) + 180) / (360 / C)))")
+    if title:
+        fig.suptitle(title)
     out = _save(fig, path)
     plt.close(fig)
     return out

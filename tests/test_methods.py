@@ -94,3 +94,25 @@ def test_tilted_mount_is_undone():
     fixed = pcground.segment_ground(sensor_pts, method="height", roll_deg=4.0, pitch_deg=-3.0)
     assert fixed.mask.all()
     assert plain.mask.mean() < 0.9
+
+
+@pytest.mark.parametrize("rel", [
+    "semantickitti/seq00_000000.bin", "kitti_unlabeled/object_000001.bin",
+    "kitti_unlabeled/raw_bin/0000000001.bin", "kitti_unlabeled/raw_pcd/0000000003.pcd",
+    "kitti_unlabeled/xyz_only/001001.bin", "other_sensors/nuscenes_hdl32e.pcd.bin",
+    "other_sensors/os128_000002.pcd", "other_sensors/rellis_vlp32_000104.bin",
+    "other_sensors/argoverse2_xyz.npy",
+])
+def test_segment_every_real_file_kind(rel):
+    from pcground import io
+
+    from conftest import data_path
+
+    path = data_path(rel)
+    cloud = io.read_cloud(path, xyz_only="xyz_only" in rel)
+    res = pcground.segment_ground(cloud)
+    assert len(res) == len(cloud)
+    assert not res.mask[~res.valid].any()
+    np.testing.assert_array_equal(res.valid, cloud.valid)
+    if "kitti" in rel:  # HDL-64E at 1.73 m, the default profile: a plausible ground share
+        assert 0.2 < res.mask[res.valid].mean() < 0.8

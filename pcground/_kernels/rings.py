@@ -29,14 +29,34 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
     ring = 0
     have_prev = False
     prev_neg = False
-    half_pi = 0.5 * math.pi
     for i in range(n):
         if valid[i]:
-            a = math.atan2(xyz[i, 1], xyz[i, 0])
-            now_pos = 0.0 <= a < half_pi
+            x = xyz[i, 0]
+            y = xyz[i, 1]
+            # atan2(y, x) in [0, 90 deg) <=> x > 0, y >= 0; in [-90 deg, 0) <=> x >= 0, y < 0
+            now_pos = x > 0.0 and y >= 0.0
             if have_prev and prev_neg and now_pos:
                 ring += 1
-            prev_neg = -half_pi <= a < 0.0
+            prev_neg = x >= 0.0 and y < 0.0
             have_prev = True
         out[i] = ring
     return out
+
+
+@njit(cache=True, nogil=True)
+def ring_mean_slope(xyz: np.ndarray, valid: np.ndarray, rings: np.ndarray, n_rings: int):
+    """Per-ring mean of z / ||(x, y)|| (tangent of the elevation) and point counts.
+
+    Rings outside [0, n_rings) are skipped.
+    """
+    sums = np.zeros(n_rings, dtype=np.float64)
+    counts = np.zeros(n_rings, dtype=np.int64)
+    for i in range(xyz.shape[0]):
+        r = rings[i]
+        if not valid[i] or r < 0 or r >= n_rings:
+            continue
+        d = math.sqrt(np.float64(xyz[i, 0]) ** 2 + np.float64(xyz[i, 1]) ** 2)
+        if d > 1e-3:
+            sums[r] += xyz[i, 2] / d
+            counts[r] += 1
+    return sums, counts

@@ -1,0 +1,58 @@
+"""Helpers shared by the benchmark scripts: data discovery, Patchwork++ reference timing."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("PCGROUND_DATA", ROOT.parent / "shared" / "data"))
+
+
+def kitti_frames() -> list[Path]:
+    """The real HDL-64E KITTI frames (.bin, float32 x 4) in the shared data folder."""
+    frames = sorted((DATA / "semantickitti").glob("*.bin"))
+    frames += sorted((DATA / "kitti_unlabeled").glob("*.bin"))
+    frames += sorted((DATA / "kitti_unlabeled" / "raw_bin").glob("*.bin"))
+    if not frames:
+        sys.exit(f"no KITTI frames under {DATA}; set PCGROUND_DATA to the shared data folder")
+    return frames
+
+
+def median_ms(fn, repeat: int) -> float:
+    """Median wall time of ``fn()`` in milliseconds over ``repeat`` calls (after one warm-up)."""
+    fn()
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t) * 1e3)
+    return float(np.median(ts))
+
+
+def patchworkpp_ms(points: np.ndarray, repeat: int) -> float:
+    """Median ms of Patchwork++ (pypatchworkpp, default parameters, fresh instance per call as
+    for unrelated frames) on one (N, 4) float32 frame."""
+    import pypatchworkpp
+
+    params = pypatchworkpp.Parameters()
+    params.verbose = False
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+
+    def run():
+        pw = pypatchworkpp.patchworkpp(params)
+        pw.estimateGround(pts)
+        pw.getGroundIndices()
+
+    return median_ms(run, repeat)
+
+
+def machine() -> str:
+    import platform
+
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
+           f"Python {platform.python_version()}"

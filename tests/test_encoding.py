@@ -1,0 +1,164 @@
+"""The numba encoding against a slow, obviously-correct numpy reference."""
+
+import numpy as np
+import pytest
+
+from pcground import as_cloud, io
+from pcground.encoding import HEIGHT_NORM, backproject, encode, encode_batch
+
+from conftest import data_path
+
+
+def reference_means(xyz, inten, rings, valid, n_rings, columns):
+    """Bin sums and counts with np.add.at, in float64, in point order."""
+    x, y, z = (xyz[:, k].astype(np.float64) for k in range(3))
+    with np.errstate(invalid="ignore"):
+        col = np.floor((np.arctan2(y, x) + np.pi) / (2 * np.pi / columns))
+    col = np.clip(np.nan_to_num(col), 0, columns - 1).astype(np.int64)
+    ok = valid & (rings >= 0) & (rings < n_rings) & np.isfinite(xyz).all(axis=1)
+    flat = np.where(ok, rings * columns + col, -1)
+    sums = np.zeros((3, n_rings * columns))
+    counts = np.zeros(n_rings * columns, dtype=np.int64)
+    for ch, vals in enumerate((z, np.sqrt(x * x + y * y), inten.astype(np.float64))):
+        np.add.at(sums[ch], flat[ok], vals[ok])
+    np.add.at(counts, flat[ok], 1)
+    return flat, sums.reshape(3, n_rings, columns), counts.reshape(n_rings, columns)
+
+
+def reference_interpolate(img, valid):
+    """Ring-wise circular linear interpolation, then across rings (straightforward loops)."""
+    out = img.astype(np.float64).copy()
+    n_rings, columns = valid.shape
+    has = valid.any(axis=1)
+    for r in np.flatnonzero(has):
+        cols = np.flatnonzero(valid[r])
+        ext = np.r_[cols - columns, cols, cols + columns]
+        for ch in range(3):
+            vals = np.tile(out[ch, r, cols], 3)
+            out[ch, r] = np.interp(np.arange(columns), ext, vals)
+    rows = np.flatnonzero(has)
+    for r in np.flatnonzero(~has):
+        for ch in range(3):
+            out[ch, r] = [np.interp(r, rows, out[ch, rows, c]) for c in range(columns)]
+    return out
+
+
+def _check(cloud, rings, columns, n_rings=64):
+    c = as_cloud(cloud)
+    inten = c.intensity if c.intensity is not None else np.zeros(len(c), np.float32)
+    img = encode(c, columns, rings=rings, n_rings=n_rings)
+    flat, sums, counts = reference_means(c.xyz, inten, rings, c.valid, n_rings, columns)
+    np.testing.assert_array_equal(img.index, flat)
+    np.testing.assert_array_equal(img.counts, counts)
+    np.testing.assert_array_equal(img.valid, counts > 0)
+    v = counts > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        h = (sums[0] / counts / HEIGHT_NORM).astype(np.float32)
+        i = (sums[2] / counts).astype(np.float32)
+        d = np.log((sums[1] / counts).astype(np.float32))
+    np.testing.assert_array_equal(img.data[0][v], h[v])  # bit-exact bin means
+    np.testing.assert_array_equal(img.data[2][v], i[v])
+    np.testing.assert_allclose(img.data[1][v], d[v], rtol=0, atol=1e-6)
+    if v.any():
+        raw = np.zeros_like(img.data)
+        raw[0][v], raw[1][v], raw[2][v] = h[v], d[v], i[v]
+        ref = reference_interpolate(raw, v)
+        np.testing.assert_allclose(img.data, ref, rtol=0, atol=2e-5)
+    assert img.data.dtype == np.float32 and img.data.shape == (3, n_rings, columns)
+    return img
+
+
+@pytest.mark.parametrize("columns", [360, 512, 1024, 2048, 7])
+def test_random_cloud_matches_reference(columns):
+    rng = np.random.default_rng(columns)
+    n = 20000
+    xyz = rng.normal(0, 20, (n, 3)).astype(np.float32)
+    xyz[:50, 1] = 0.0  # exactly on the +-180 / 0 column edges
+    xyz[50:100, 0] = -np.abs(xyz[50:100, 0])
+    xyz[50:100, 1] = 0.0
+    inten = rng.uniform(0, 1, n).astype(np.float32)
+    rings = rng.integers(0, 70, n).astype(np.int32)  # some ring ids beyond the image
+    xyz[100:110] = np.nan
+    img = _check(np.c_[xyz, inten], rings, columns)
+    assert (img.index[rings >= 64] == -1).all() and (img.index[100:110] == -1).all()
+
+
+def test_float64_input_same_result():
+    rng = np.random.default_rng(1)
+    a = rng.normal(0, 10, (5000, 4))
+    rings = rng.integers(0, 64, 5000)
+    i32 = encode(a.astype(np.float32), rings=rings)
+    i64 = encode(a, rings=rings)
+    np.testing.assert_array_equal(i32.data, i64.data)
+
+
+def test_sparse_rows_interpolated_across_rings():
+    xyz = np.array([[10, 0, -1], [0, 10, -1], [10, 0, 1]], np.float32)
+    rings = np.array([2, 2, 5], np.int32)
+    img = _check(xyz, rings, 8, n_rings=8)
+    assert img.valid.sum() == 3
+    np.testing.assert_allclose(img.data[0, 0], img.data[0, 2])  # copied from below
+    np.testing.assert_allclose(img.data[0, 3:5].mean(axis=0).mean(),
+                               (img.data[0, 2].mean() + img.data[0, 5].mean()) / 2, atol=1e-6)
+
+
+def test_empty_and_all_invalid():
+    img = encode(np.zeros((0, 3), np.float32))
+    assert not img.valid.any() and (img.data == 0).all() and img.index.shape == (0,)
+    img = encode(np.full((4, 3), np.nan, np.float32), rings=np.zeros(4, np.int32))
+    assert (img.index == -1).all() and np.isfinite(img.data).all()
+
+
+def test_backproject_roundtrip_and_fill():
+    rng = np.random.default_rng(3)
+    xyz = rng.normal(0, 10, (3000, 3)).astype(np.float32)
+    rings = rng.integers(0, 64, 3000).astype(np.int32)
+    rings[:5] = 99
+    img = encode(xyz, 360, rings=rings)
+    pred = rng.random((64, 360)).astype(np.float32)
+    vals = backproject(pred, img)
+    ok = img.index >= 0
+    np.testing.assert_array_equal(vals[ok], pred.reshape(-1)[img.index[ok]])
+    assert np.isnan(vals[:5]).all()
+    assert (backproject(pred, img, fill=0.0)[:5] == 0).all()
+    multi = backproject(np.stack([pred, 1 - pred]), img)
+    assert multi.shape == (3000, 2)
+    with pytest.raises(ValueError, match="shape"):
+        backproject(pred[:, :100], img)
+    with pytest.raises(ValueError, match="columns"):
+        encode(xyz, 0, rings=rings)
+    with pytest.raises(ValueError, match="rings has shape"):
+        encode(xyz, rings=rings[:10])
+
+
+def test_batch():
+    rng = np.random.default_rng(4)
+    clouds = [rng.normal(0, 10, (1000, 4)).astype(np.float32) for _ in range(4)]
+    rings = [rng.integers(0, 64, 1000) for _ in range(4)]
+    data, valid, imgs = encode_batch([as_cloud(c, ring=r) for c, r in zip(clouds, rings)], 512)
+    assert data.shape == (4, 3, 64, 512) and valid.shape == (4, 64, 512) and len(imgs) == 4
+    np.testing.assert_array_equal(data[2], encode(clouds[2], 512, rings=rings[2]).data)
+
+
+def test_simulated_and_real_frames(urban_scan, tmp_path):
+    cloud, _ = urban_scan
+    img = _check(cloud, cloud.ring, 360)
+    assert img.valid.mean() > 0.7
+    from pcground.viz import plot_range_image
+
+    png = plot_range_image(img, tmp_path / "ri.png", title="sim")
+    assert png.stat().st_size > 10_000
+    real = io.read_cloud(data_path("semantickitti/seq00_000000.bin"))
+    from pcground.rings import estimate_rings
+
+    r = estimate_rings(real)
+    for columns in (360, 2048):
+        img = _check(real, r, columns)
+    assert encode(real).valid.sum() == encode(real, rings=r).valid.sum()
+
+
+def test_nuscenes_native_rings_are_flipped():
+    c = io.read_cloud(data_path("other_sensors/nuscenes_hdl32e.pcd.bin"))
+    img = encode(c, 360, sensor="HDL-32E")
+    # row 0 is the top beam: it sees farther (log range) than the bottom row
+    assert np.median(img.data[1, 0][img.valid[0]]) > np.median(img.data[1, -1][img.valid[-1]])
