@@ -146,7 +146,8 @@ def encode(
     data = np.empty((3, r_count, int(columns)), dtype=np.float32)
     vmask = np.empty((r_count, int(columns)), dtype=np.bool_)
     finish_image(sums, counts, float(height_norm), data, vmask)
-    return RangeImage(data, vmask, counts, index, rg, float(height_norm))
+    return RangeImage(data, vmask, counts.reshape(r_count, int(columns)), index, rg,
+                      float(height_norm))
 
 
 def encode_batch(clouds: Sequence, columns: int = 360, sensor: str | SensorProfile = "HDL-64E",

@@ -11,46 +11,43 @@ _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _fast_atan2(y: float, x: float) -> float:
-    """atan2 to ~1e-5 rad with a degree-9 odd minimax polynomial on [0, 1]."""
-    ax = abs(x)
-    ay = abs(y)
-    mx = max(ax, ay)
-    if mx == 0.0:
-        return 0.0
-    a = min(ax, ay) / mx
-    s = a * a
-    r = ((((-0.0117212 * s + 0.05265332) * s - 0.11643287) * s + 0.19354346) * s
-         - 0.33262347) * s * a + 0.99997726 * a
-    if ay > ax:
-        r = 1.5707963267948966 - r
-    if x < 0.0:
-        r = _PI - r
-    if y < 0.0:
-        r = -r
-    return r
+@njit(cache=True, nogil=True)
+def _azimuth_positions(xyz, columns, pos, rng):
+    """Fractional column ``(atan2(y, x) + pi) * C / (2 pi)`` (float32) and horizontal range
+    (float64) of every point.
 
-
-@njit(cache=True, nogil=True, inline="always")
-def column_of(x: float, y: float, columns: int, inv_width: float) -> int:
-    """Column ``floor((atan2(y, x) + pi) / (2 pi / C))`` clamped to [0, C-1].
-
-    A fast polynomial atan2 (error < 2e-6 rad) decides the column; when it lands within 1e-5
-    rad of a column edge the exact formula decides, so the result always equals the exact
-    formula.
+    x and y are first copied into contiguous buffers so that the branch-free loops vectorise:
+    a degree-11 odd minimax polynomial for atan on [0, 1] in float32 (error < 3e-6 rad,
+    measured); the caller decides columns near an edge with the exact formula.
     """
-    f = (_fast_atan2(y, x) + _PI) * inv_width
-    c = int(f)
-    frac = f - c
-    margin = 1e-5 * inv_width
-    if frac < margin or frac > 1.0 - margin:
-        c = int(math.floor((math.atan2(y, x) + _PI) / (_TWO_PI / columns)))
-    if c < 0:
-        c = 0
-    if c >= columns:
-        c = columns - 1
-    return c
+    n = xyz.shape[0]
+    xs = np.empty(n, dtype=np.float32)
+    ys = np.empty(n, dtype=np.float32)
+    for i in range(n):
+        xs[i] = xyz[i, 0]
+        ys[i] = xyz[i, 1]
+    inv_w = np.float32(columns / _TWO_PI)
+    pi = np.float32(_PI)
+    half_pi = np.float32(0.5 * _PI)
+    tiny = np.float32(1e-30)
+    for i in range(n):
+        x = xs[i]
+        y = ys[i]
+        ax = abs(x)
+        ay = abs(y)
+        a = min(ax, ay) / max(max(ax, ay), tiny)
+        s = a * a
+        r = (((((np.float32(-0.0117212) * s + np.float32(0.05265332)) * s
+                - np.float32(0.11643287)) * s + np.float32(0.19354346)) * s
+              - np.float32(0.33262347)) * s * a + np.float32(0.99997726) * a)
+        r = half_pi - r if ay > ax else r
+        r = pi - r if x < 0 else r
+        r = -r if y < 0 else r
+        pos[i] = (r + pi) * inv_w
+    for i in range(n):
+        x64 = np.float64(xs[i])
+        y64 = np.float64(ys[i])
+        rng[i] = math.sqrt(x64 * x64 + y64 * y64)
 
 
 @njit(cache=True, nogil=True)
@@ -65,33 +62,72 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
     -------
     index : int32 (N,)
         Flat bin ``r * C + c`` of each point, -1 for invalid points or rings outside
-        [0, n_rings).
-    sums : float64 (3, R, C)
-        Sums of z, horizontal range and intensity (in point order).
-    counts : int32 (R, C)
+        [0, n_rings). ``c = floor((atan2(y, x) + pi) / (2 pi / C))`` clamped to [0, C-1],
+        exactly: a point within 1e-5 rad of a column edge is decided by ``math.atan2``.
+    sums : float64 (R * C, 3)
+        Sums of z, horizontal range and intensity per flat bin, accumulated in point order.
+    counts : int32 (R * C,)
     """
     n = xyz.shape[0]
+    nb = n_rings * columns
     index = np.full(n, -1, dtype=np.int32)
-    sums = np.zeros((3, n_rings, columns), dtype=np.float64)
-    counts = np.zeros((n_rings, columns), dtype=np.int32)
-    inv_width = columns / _TWO_PI
+    sums = np.zeros((nb, 3), dtype=np.float64)
+    counts = np.zeros(nb, dtype=np.int32)
+    pos = np.empty(n, dtype=np.float32)
+    rng = np.empty(n, dtype=np.float64)
+    _azimuth_positions(xyz, columns, pos, rng)
+    margin = 1e-5 * columns / _TWO_PI
+    width = _TWO_PI / columns
+    # Scan-ordered clouds send runs of consecutive points into one bin: keep the running sums
+    # of the current bin in registers and store them when the bin changes. A bin met again
+    # resumes from its stored sums, so every bin is summed in point order.
+    cur = -1
+    acc_z = 0.0
+    acc_d = 0.0
+    acc_i = 0.0
+    acc_n = 0
     for i in range(n):
         if not valid[i]:
             continue
         r = rings[i]
         if r < 0 or r >= n_rings:
             continue
-        x = np.float64(xyz[i, 0])
-        y = np.float64(xyz[i, 1])
         z = np.float64(xyz[i, 2])
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        d = rng[i]
+        if not (math.isfinite(d) and math.isfinite(z)):
             continue
-        c = column_of(x, y, columns, inv_width)
-        index[i] = r * columns + c
-        sums[0, r, c] += z
-        sums[1, r, c] += math.sqrt(x * x + y * y)
-        sums[2, r, c] += np.float64(inten[i])
-        counts[r, c] += 1
+        f = np.float64(pos[i])
+        c = int(f)
+        frac = f - c
+        if frac < margin or frac > 1.0 - margin:
+            c = int(math.floor((math.atan2(np.float64(xyz[i, 1]), np.float64(xyz[i, 0]))
+                                + _PI) / width))
+        if c < 0:
+            c = 0
+        if c >= columns:
+            c = columns - 1
+        b = r * columns + c
+        index[i] = b
+        if b != cur:
+            if cur >= 0:
+                sums[cur, 0] = acc_z
+                sums[cur, 1] = acc_d
+                sums[cur, 2] = acc_i
+                counts[cur] = acc_n
+            cur = b
+            acc_z = sums[b, 0]
+            acc_d = sums[b, 1]
+            acc_i = sums[b, 2]
+            acc_n = counts[b]
+        acc_z += z
+        acc_d += d
+        acc_i += np.float64(inten[i])
+        acc_n += 1
+    if cur >= 0:
+        sums[cur, 0] = acc_z
+        sums[cur, 1] = acc_d
+        sums[cur, 2] = acc_i
+        counts[cur] = acc_n
     return index, sums, counts
 
 
@@ -110,24 +146,26 @@ def _fill_gap(out, r, a, b, gap, columns):
 @njit(cache=True, nogil=True)
 def finish_image(sums, counts, height_norm, out, valid):
     """Bin means -> normalised channels [z / H, log(d), intensity]; fills ``out`` (3, R, C)
-    float32 and ``valid`` (R, C) bool, then interpolates empty bins in place.
+    float32 and ``valid`` (R, C) bool, then interpolates empty bins in place. ``sums``
+    (R*C, 3) and ``counts`` (R*C,) come from :func:`bin_points`.
 
     Interpolation: along each ring first (linear between the nearest filled bins on both
     sides, circular across the +-180 deg seam); rings with no filled bin at all are then
     interpolated across rings per column (linear between the nearest filled rings above and
     below, or copied from the only side that has one). An image with no point is all zero.
     """
-    n_rings = counts.shape[0]
-    columns = counts.shape[1]
+    n_rings = out.shape[1]
+    columns = out.shape[2]
     for r in range(n_rings):
         for c in range(columns):
-            k = counts[r, c]
+            b = r * columns + c
+            k = counts[b]
             if k > 0:
                 valid[r, c] = True
-                out[0, r, c] = np.float32(sums[0, r, c] / k / height_norm)
-                d = np.float32(sums[1, r, c] / k)
+                out[0, r, c] = np.float32(sums[b, 0] / k / height_norm)
+                d = np.float32(sums[b, 1] / k)
                 out[1, r, c] = math.log(d if d > np.float32(1e-6) else np.float32(1e-6))
-                out[2, r, c] = np.float32(sums[2, r, c] / k)
+                out[2, r, c] = np.float32(sums[b, 2] / k)
             else:
                 valid[r, c] = False
                 out[0, r, c] = 0.0
