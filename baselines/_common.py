@@ -65,3 +65,59 @@ def levelled_xyz(xyz: np.ndarray, cfg: MountConfig) -> np.ndarray:
         return xyz
     rot = mount_rotation(cfg.roll_deg, cfg.pitch_deg).astype(np.float32)
     return np.ascontiguousarray(xyz @ rot.T)
+
+
+@dataclass(frozen=True)
+class LevelConfig(MountConfig):
+    """Fields shared by the baselines that estimate a local ground level.
+
+    Attributes
+    ----------
+    point_tol : float
+        A point is ground when it lies at most this far above the local ground level, metres
+        (default 0.2).
+    softness : float
+        Logistic scale of the score around that margin, metres (default 0.05).
+    max_slope_deg : float
+        Steepest ground the method accepts between neighbouring estimates, degrees
+        (default 12).
+    level_tol : float
+        Height noise allowed between neighbouring ground estimates on top of the slope,
+        metres (default 0.15).
+    """
+
+    point_tol: float = 0.2
+    softness: float = 0.05
+    max_slope_deg: float = 12.0
+    level_tol: float = 0.15
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_positive("point_tol", "softness", "level_tol")
+        self._check_positive("max_slope_deg")
+        self._check("max_slope_deg", self.max_slope_deg < 60, "must be < 60 degrees")
+
+    @property
+    def max_slope(self) -> float:
+        """tan(max_slope_deg)."""
+        return float(np.tan(np.radians(self.max_slope_deg)))
+
+
+def heights(cloud, cfg: MountConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Levelled xyz (float32) and height above the assumed ground plane (float32)."""
+    xyz = levelled_xyz(cloud.xyz, cfg)
+    h = np.ascontiguousarray(xyz[:, 2] + np.float32(cfg.height))
+    return xyz, h
+
+
+def rings_of(cloud, cfg: MountConfig) -> np.ndarray:
+    """Ring ids, top beam 0: the cloud's own (native numbering converted) or recovered."""
+    prof = cfg.profile
+    r = cloud.ring
+    if r is not None:
+        if cloud.meta.get("ring_numbering") == "native":
+            r = prof.from_native_rings(r)
+        return np.ascontiguousarray(r, dtype=np.int32)
+    from pcground.rings import estimate_rings
+
+    return estimate_rings(cloud, prof)

@@ -4,6 +4,7 @@ Subcommands (``pcground <command> --help`` for each):
 
 ``methods``   list registered methods with their parameters
 ``segment``   segment a file or a folder of frames, one label file per frame
+``label``     heuristic labels (baselines combined, with abstention) for whole datasets
 ``demo``      simulate a scene, run every method, print a table, write plots
 
 Heavy imports happen inside the handlers, so ``pcground --help`` is instant. Every handler
@@ -137,6 +138,49 @@ def _cmd_segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_label(args: argparse.Namespace) -> int:
+    from . import io
+    from .autolabel import DEFAULT_METHODS, AutoLabelConfig, label_dataset
+
+    try:
+        frames = io.find_frames(args.data)
+    except FileNotFoundError as err:
+        raise CLIError(str(err)) from None
+    if args.shard:
+        try:
+            i, n = (int(v) for v in args.shard.split("/"))
+        except ValueError:
+            raise CLIError(f"--shard expects I/N, got {args.shard!r}") from None
+        if not 0 <= i < n:
+            raise CLIError(f"--shard {args.shard}: need 0 <= I < N")
+        frames = frames[i::n]
+    if not frames:
+        raise CLIError(f"no point-cloud files to label in {args.data}")
+    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else \
+        DEFAULT_METHODS
+    try:
+        cfg = AutoLabelConfig(methods=methods, ground_min=args.ground_min,
+                              nonground_max=args.nonground_max, max_range=args.max_range,
+                              sensor=args.sensor, sensor_height=args.sensor_height)
+        from .autolabel import AutoLabeler
+
+        AutoLabeler(cfg)  # validates methods and parameters before any work
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(out, {"command": "label", "input": str(args.data), "frames": len(frames),
+                       "shard": args.shard, "autolabel": cfg.to_dict(),
+                       "label_values": "int8 .npy: 1 ground, 0 not ground, -1 abstain"},
+                 name="label_config.json")
+    st = label_dataset(frames, out, cfg, workers=max(1, args.workers), resume=args.resume,
+                       xyz_only=args.xyz_only, progress=not args.quiet)
+    pts = max(1, st["points"])
+    print(f"labelled {st['done']} frame(s) into {out} (skipped {st['skipped']} finished): "
+          f"{st['ground'] / pts:.1%} ground, {st['abstain'] / pts:.1%} abstained")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``pcground`` command."""
     p = argparse.ArgumentParser(prog="pcground", description=__doc__.split("\n")[0])
@@ -162,6 +206,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="skip frames whose outputs exist")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_segment)
+
+    s = sub.add_parser("label", help="heuristic ground labels for a folder of frames")
+    s.add_argument("data", help="a point-cloud file or a folder of them")
+    s.add_argument("--out", "-o", required=True, help="output folder (<stem>.npy int8 labels)")
+    s.add_argument("--methods", default=None,
+                   help="comma-separated baselines to combine (default: polar_grid,"
+                        "ring_breakpoint,range_diff,mrf)")
+    s.add_argument("--ground-min", type=float, default=0.8, help="score for a ground label")
+    s.add_argument("--nonground-max", type=float, default=0.2,
+                   help="score below which a point is labelled not ground")
+    s.add_argument("--max-range", type=float, default=None, help="abstain beyond, metres")
+    s.add_argument("--sensor", default="HDL-64E", help="sensor profile")
+    s.add_argument("--sensor-height", type=float, default=None, help="metres")
+    s.add_argument("--workers", type=int, default=1, help="processes")
+    s.add_argument("--shard", default=None, metavar="I/N", help="label every N-th frame from I")
+    s.add_argument("--resume", action="store_true", help="skip frames already labelled")
+    s.add_argument("--xyz-only", action="store_true", help=".bin files hold float32 x 3")
+    s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_label)
 
     from .cli_demo import add_demo_parser
 

@@ -14,7 +14,17 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Metrics", "evaluate", "confusion"]
+__all__ = ["Metrics", "evaluate", "confusion", "semantickitti_gt", "PROTOCOLS",
+           "SEMANTICKITTI_GROUND", "SEMANTICKITTI_IGNORE", "VEGETATION"]
+
+#: SemanticKITTI ground classes: road, parking, sidewalk, other-ground, lane-marking, terrain.
+SEMANTICKITTI_GROUND = frozenset({40, 44, 48, 49, 60, 72})
+#: Never scored: unlabeled, outlier.
+SEMANTICKITTI_IGNORE = frozenset({0, 1})
+#: Vegetation, treated per protocol.
+VEGETATION = 70
+#: Ground-truth protocols of :func:`semantickitti_gt`.
+PROTOCOLS = ("patchworkpp", "patchwork", "strict")
 
 
 @dataclass(frozen=True)
@@ -47,6 +57,60 @@ class Metrics:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def semantickitti_gt(
+    labels: np.ndarray,
+    xyz: np.ndarray | None = None,
+    *,
+    protocol: str = "patchworkpp",
+    sensor_height: float = 1.73,
+    class_map: dict[int, int] | None = None,
+) -> np.ndarray:
+    """Per-point binary ground truth from SemanticKITTI labels.
+
+    Parameters
+    ----------
+    labels : uint32 (N,)
+        Raw ``.label`` values (the semantic class is ``& 0xFFFF``) or semantic ids.
+    xyz : (N, 3), optional
+        Needed by the ``patchwork`` protocol.
+    protocol : {"patchworkpp", "patchwork", "strict"}
+        ``patchworkpp``: ground = {40, 44, 48, 49, 60, 72}, vegetation (70) and {0, 1} ignored
+        (Patchwork++ paper). ``patchwork``: as above but vegetation counts as ground where
+        ``z < -0.75 * sensor_height`` and as not ground elsewhere (Patchwork paper).
+        ``strict``: vegetation is not ground.
+    sensor_height : float
+        Metres, for ``patchwork``.
+    class_map : dict, optional
+        Custom map from semantic id to 1 (ground), 0 (not ground) or -1 (ignored); ids not in
+        the map fall back to the protocol.
+
+    Returns
+    -------
+    int8 (N,)
+        1 ground, 0 not ground, -1 ignored.
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; valid: {', '.join(PROTOCOLS)}")
+    sem = np.asarray(labels).astype(np.int64) & 0xFFFF
+    gt = np.zeros(sem.shape, dtype=np.int8)
+    gt[np.isin(sem, list(SEMANTICKITTI_GROUND))] = 1
+    gt[np.isin(sem, list(SEMANTICKITTI_IGNORE))] = -1
+    veg = sem == VEGETATION
+    if protocol == "patchworkpp":
+        gt[veg] = -1
+    elif protocol == "patchwork":
+        if xyz is None:
+            raise ValueError("the 'patchwork' protocol needs xyz (vegetation height test)")
+        z = np.asarray(xyz)[:, 2]
+        gt[veg & (z < -0.75 * sensor_height)] = 1
+    if class_map:
+        for cid, v in class_map.items():
+            if v not in (-1, 0, 1):
+                raise ValueError(f"class_map values must be -1, 0 or 1, got {v!r} for {cid}")
+            gt[sem == int(cid)] = v
+    return gt
 
 
 def _ratio(a: float, b: float) -> float:

@@ -35,12 +35,16 @@ ENTRY_POINT_GROUP = "pcground.methods"
 
 #: ``segment_ground``'s default is the first of these that is registered: the paper's CNN
 #: once its weights ship, else the strongest classical baseline available.
-DEFAULT_METHOD_PREFERENCE = ("cnn", "mrf", "polar_grid", "range_diff", "ring_breakpoint", "height")
+DEFAULT_METHOD_PREFERENCE = ("cnn", "polar_grid", "mrf", "ring_breakpoint", "range_diff", "height")
 
 #: Built-in methods by import path: used when the package runs from a source tree whose
 #: entry points are not installed. Entry points of installed distributions take precedence.
 _BUILTIN_METHODS = {
     "height": "baselines.height:HeightSegmenter",
+    "polar_grid": "baselines.polar_grid:PolarGridSegmenter",
+    "ring_breakpoint": "baselines.ring_breakpoint:RingBreakpointSegmenter",
+    "range_diff": "baselines.range_diff:RangeDiffSegmenter",
+    "mrf": "baselines.mrf:MRFSegmenter",
 }
 
 _registry: dict[str, Any] = {}

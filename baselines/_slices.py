@@ -1,0 +1,56 @@
+"""Shared driver of the vertical-slice baselines (``ring_breakpoint``, ``range_diff``)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._common import LevelConfig, heights, rings_of
+
+
+@dataclass(frozen=True)
+class SliceConfig(LevelConfig):
+    """Fields of the vertical-slice methods.
+
+    Attributes
+    ----------
+    columns : int
+        Azimuth slices per revolution (default 1024).
+    step_tol : float
+        Height step between adjacent rings that always continues the ground (range noise),
+        metres (default 0.05).
+    """
+
+    columns: int = 1024
+    step_tol: float = 0.05
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_positive("step_tol")
+        self._check("columns", isinstance(self.columns, int) and 8 <= self.columns <= 8192,
+                    "must be an integer in [8, 8192]")
+
+
+def segment_slices(cloud, cfg: SliceConfig, timings: dict, mode: int, ratio_min: float,
+                   dot_min: float):
+    from pcground._kernels.grid import label_by_level, slice_bins, walk_slices
+
+    t0 = time.perf_counter()
+    rings = rings_of(cloud, cfg)
+    t1 = time.perf_counter()
+    xyz, h = heights(cloud, cfg)
+    n_rings = max(cfg.profile.n_beams, int(rings.max()) + 1 if rings.size else 1)
+    bins, low_h, low_d, ring_tan = slice_bins(xyz, h, rings, n_rings, int(cfg.columns))
+    key = np.where(np.isfinite(ring_tan), ring_tan, np.inf)
+    order = np.argsort(key, kind="stable").astype(np.int64)  # lowest beam first
+    order = order[np.isfinite(key[order])]
+    level = walk_slices(low_h, low_d, ring_tan, order, mode, cfg.height, cfg.max_slope,
+                        float(cfg.level_tol), ratio_min, dot_min, float(cfg.step_tol))
+    t2 = time.perf_counter()
+    score, mask = label_by_level(bins, h, level.reshape(-1), 0.0, float(cfg.point_tol),
+                                 float(cfg.softness))
+    timings.update(rings=(t1 - t0) * 1e3, slices=(t2 - t1) * 1e3,
+                   label=(time.perf_counter() - t2) * 1e3)
+    return score, mask
