@@ -6,6 +6,10 @@ Subcommands (``pcground <command> --help`` for each):
 ``segment``   segment a file or a folder of frames, one label file per frame
 ``label``     heuristic labels (baselines combined, with abstention) for whole datasets
 ``demo``      simulate a scene, run every method, print a table, write plots
+``simulate``  write simulated scans with SemanticKITTI ground truth
+``compare``   run methods over a labelled dataset: tables, PR plot, per-frame CSV
+``eval``      score label files produced elsewhere
+``show``      bird's-eye / range-image / 3-D pictures coloured by prediction and error
 
 Heavy imports happen inside the handlers, so ``pcground --help`` is instant. Every handler
 returns an exit code; :func:`main` never calls ``sys.exit`` (``console_main`` does).
@@ -227,8 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_label)
 
     from .cli_demo import add_demo_parser
+    from .cli_eval import add_eval_parsers
 
     add_demo_parser(sub)
+    add_eval_parsers(sub)
     return p
 
 

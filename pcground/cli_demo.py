@@ -21,6 +21,29 @@ def add_demo_parser(sub) -> None:
     s.add_argument("--repeat", type=int, default=3, help="timed runs per method (median)")
     s.set_defaults(func=run_demo)
 
+    s = sub.add_parser("simulate", help="write simulated scans with SemanticKITTI labels")
+    s.add_argument("--scene", default="urban", help="urban, suburban, hilly, offroad or flat")
+    s.add_argument("--frames", type=int, default=5)
+    s.add_argument("--seed", type=int, default=0, help="first seed")
+    s.add_argument("--sensor", default="HDL-64E")
+    s.add_argument("--out", "-o", required=True)
+    s.set_defaults(func=run_simulate)
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from . import sim
+    from .cli import CLIError
+
+    if args.frames < 1:
+        raise CLIError("--frames must be >= 1")
+    try:
+        paths = sim.write_dataset(args.out, args.frames, scene=args.scene, sensor=args.sensor,
+                                  seed=args.seed)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    print(f"wrote {len(paths)} simulated {args.scene} frames (.bin + .label) into {args.out}")
+    return 0
+
 
 def run_demo(args: argparse.Namespace) -> int:
     import numpy as np

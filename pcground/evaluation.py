@@ -14,7 +14,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Metrics", "evaluate", "confusion", "semantickitti_gt", "PROTOCOLS",
+__all__ = ["Metrics", "evaluate", "confusion", "semantickitti_gt", "PROTOCOLS", "pr_curve",
+           "precision_at_recall", "recall_at_precision", "best_f", "Accumulator", "find_gt",
+           "load_gt",
            "SEMANTICKITTI_GROUND", "SEMANTICKITTI_IGNORE", "VEGETATION"]
 
 #: SemanticKITTI ground classes: road, parking, sidewalk, other-ground, lane-marking, terrain.
@@ -37,6 +39,11 @@ class Metrics:
         Of the ground class; NaN where undefined (e.g. no predicted ground for precision).
     ap : float
         Average precision of ``score`` (NaN without a score or without both classes).
+    best_f : float
+        Highest F1 over the score thresholds of the PR curve (the mask's F1 without a score).
+    best_threshold : float
+        Score threshold giving ``best_f`` (predict ground where ``score >= threshold``; NaN
+        without a score).
     tp, fp, fn, tn : int
         Confusion counts over the scored points.
     n : int
@@ -49,6 +56,8 @@ class Metrics:
     iou: float
     accuracy: float
     ap: float
+    best_f: float
+    best_threshold: float
     tp: int
     fp: int
     fn: int
@@ -128,13 +137,49 @@ def confusion(pred: np.ndarray, gt: np.ndarray) -> tuple[int, int, int, int]:
     return tp, fp, fn, tn
 
 
-def _metrics_from_counts(tp: int, fp: int, fn: int, tn: int, ap: float) -> Metrics:
+def _metrics_from_counts(tp: int, fp: int, fn: int, tn: int, ap: float = float("nan"),
+                         bf: float | None = None, bt: float = float("nan")) -> Metrics:
     p = _ratio(tp, tp + fp)
     r = _ratio(tp, tp + fn)
     f1 = _ratio(2 * tp, 2 * tp + fp + fn)
     iou = _ratio(tp, tp + fp + fn)
     acc = _ratio(tp + tn, tp + fp + fn + tn)
-    return Metrics(p, r, f1, iou, acc, ap, tp, fp, fn, tn, tp + fp + fn + tn)
+    return Metrics(p, r, f1, iou, acc, ap, f1 if bf is None else bf, bt, tp, fp, fn, tn,
+                   tp + fp + fn + tn)
+
+
+def pr_curve(score: np.ndarray, gt: np.ndarray):
+    """Precision-recall curve of ``score`` for the bool ground truth ``gt`` (scikit-learn).
+
+    Returns (precision, recall, thresholds) as :func:`sklearn.metrics.precision_recall_curve`.
+    """
+    from sklearn.metrics import precision_recall_curve
+
+    return precision_recall_curve(np.asarray(gt, dtype=bool), np.asarray(score, np.float64))
+
+
+def precision_at_recall(precision: np.ndarray, recall: np.ndarray, target: float) -> float:
+    """Highest precision on the curve where recall >= ``target`` (the paper's Precision*)."""
+    ok = np.asarray(recall) >= target
+    return float(np.max(np.asarray(precision)[ok])) if ok.any() else float("nan")
+
+
+def recall_at_precision(precision: np.ndarray, recall: np.ndarray, target: float) -> float:
+    """Highest recall on the curve where precision >= ``target`` (the paper's Recall*)."""
+    ok = np.asarray(precision) >= target
+    return float(np.max(np.asarray(recall)[ok])) if ok.any() else float("nan")
+
+
+def best_f(precision: np.ndarray, recall: np.ndarray, thresholds: np.ndarray):
+    """(best F1, its threshold) over a PR curve (the paper's best F-score)."""
+    p = np.asarray(precision[:-1], np.float64)
+    r = np.asarray(recall[:-1], np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = np.where(p + r > 0, 2 * p * r / (p + r), 0.0)
+    if f.size == 0:
+        return float("nan"), float("nan")
+    k = int(np.argmax(f))
+    return float(f[k]), float(thresholds[k])
 
 
 def evaluate(
@@ -195,7 +240,7 @@ def evaluate(
     g = gt[keep].astype(bool) if gt.dtype != bool else gt[keep]
     m = mask[keep]
     tp, fp, fn, tn = confusion(m, g)
-    ap = float("nan")
+    ap, bf, bt = float("nan"), None, float("nan")
     if score is not None:
         s = np.asarray(score, dtype=np.float64)
         if s.shape != (n,):
@@ -204,4 +249,115 @@ def evaluate(
             from sklearn.metrics import average_precision_score
 
             ap = float(average_precision_score(g, s[keep]))
-    return _metrics_from_counts(tp, fp, fn, tn, ap)
+            bf, bt = best_f(*pr_curve(s[keep], g))
+    return _metrics_from_counts(tp, fp, fn, tn, ap, bf, bt)
+
+
+class Accumulator:
+    """Per-frame and pooled metrics over a dataset.
+
+    ``add(result_or_mask, gt, ...)`` takes the same arguments as :func:`evaluate` and returns the
+    frame's :class:`Metrics`. :meth:`mean` averages the frames' metrics (the Patchwork papers'
+    per-frame mean); :meth:`pooled` sums confusion counts over all points ("micro" average) and
+    computes AP, best F and the paper's precision / recall at reference points from the pooled
+    scores.
+    """
+
+    def __init__(self) -> None:
+        self.frames: list[Metrics] = []
+        self._scores: list[np.ndarray] = []
+        self._gts: list[np.ndarray] = []
+
+    def add(self, result, gt, *, valid=None, score=None, xyz=None, max_range=None) -> Metrics:
+        m = evaluate(result, gt, valid=valid, score=score, xyz=xyz, max_range=max_range)
+        self.frames.append(m)
+        s = score if score is not None else getattr(result, "score", None)
+        if s is not None:
+            keep = np.asarray(gt) >= 0 if np.asarray(gt).dtype != bool else np.ones(len(gt), bool)
+            if valid is not None:
+                keep &= np.asarray(valid, bool)
+            if max_range is not None:
+                keep &= np.hypot(np.asarray(xyz)[:, 0], np.asarray(xyz)[:, 1]) <= max_range
+            self._scores.append(np.asarray(s, np.float32)[keep])
+            self._gts.append(np.asarray(gt)[keep].astype(bool))
+        return m
+
+    def mean(self) -> dict[str, float]:
+        """Per-frame mean of every float metric."""
+        if not self.frames:
+            return {}
+        keys = ("precision", "recall", "f1", "iou", "accuracy", "ap", "best_f")
+        out = {}
+        for k in keys:
+            v = np.array([getattr(m, k) for m in self.frames], dtype=np.float64)
+            out[k] = float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+        return out
+
+    def pooled(self, ref_recall: float = 0.992, ref_precision: float = 0.924) -> dict:
+        """Pooled ("micro") metrics plus, with scores, AP, best F and the reference points."""
+        tp = sum(m.tp for m in self.frames)
+        fp = sum(m.fp for m in self.frames)
+        fn = sum(m.fn for m in self.frames)
+        tn = sum(m.tn for m in self.frames)
+        out = _metrics_from_counts(tp, fp, fn, tn).to_dict()
+        out.update(precision_at_recall=float("nan"), recall_at_precision=float("nan"))
+        if self._scores and len(self._scores) == len(self.frames):
+            s = np.concatenate(self._scores)
+            g = np.concatenate(self._gts)
+            if g.any() and not g.all():
+                from sklearn.metrics import average_precision_score
+
+                p, r, t = pr_curve(s, g)
+                out["ap"] = float(average_precision_score(g, s))
+                out["best_f"], out["best_threshold"] = best_f(p, r, t)
+                out["precision_at_recall"] = precision_at_recall(p, r, ref_recall)
+                out["recall_at_precision"] = recall_at_precision(p, r, ref_precision)
+        return out
+
+    def curve(self):
+        """Pooled (precision, recall) arrays, or None without scores."""
+        if not self._scores or len(self._scores) != len(self.frames):
+            return None
+        g = np.concatenate(self._gts)
+        if not g.any() or g.all():
+            return None
+        p, r, _ = pr_curve(np.concatenate(self._scores), g)
+        return p, r
+
+
+def find_gt(frame):
+    """Ground-truth file of a frame: ``<stem>.label`` (SemanticKITTI), ``<file>.ann`` /
+    ``<stem>.bin.ann`` (the paper's binary labels) or ``<stem>.gt.npy`` (int8 1/0/-1); a
+    ``pathlib.Path`` or None."""
+    from pathlib import Path
+
+    from .cli import frame_stem
+
+    frame = Path(frame)
+    stem = frame_stem(frame)
+    for cand in (frame.with_name(stem + ".label"), frame.with_name(frame.name + ".ann"),
+                 frame.with_name(stem + ".bin.ann"), frame.with_name(stem + ".gt.npy")):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def load_gt(path, n_points: int, *, xyz=None, protocol: str = "patchworkpp",
+            sensor_height: float = 1.73) -> np.ndarray:
+    """Read a ground-truth file (see :func:`find_gt`) as int8 (N,): 1 / 0 / -1 ignored."""
+    from pathlib import Path
+
+    from . import io
+
+    path = Path(path)
+    name = path.name.lower()
+    if name.endswith(".label"):
+        return semantickitti_gt(io.read_label(path, n_points), xyz, protocol=protocol,
+                                sensor_height=sensor_height)
+    if name.endswith(".ann"):
+        return io.read_ann(path, n_points)
+    if name.endswith(".npy"):
+        from .autolabel import read_labels
+
+        return read_labels(path, n_points)
+    raise ValueError(f"{path}: unknown ground-truth file type (.label, .ann or .gt.npy)")

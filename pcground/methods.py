@@ -251,6 +251,10 @@ def _load_entry_points() -> None:
     _loaded = True
     for name, target in _BUILTIN_METHODS.items():
         _registry.setdefault(name, target)
+    from .peers import available_peers
+
+    for name, target in available_peers().items():  # only those whose package is installed
+        _registry.setdefault(name, target)
     try:
         eps = metadata.entry_points(group=ENTRY_POINT_GROUP)
     except TypeError:  # pragma: no cover - Python < 3.10

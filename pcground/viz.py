@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_bev", "plot_pr", "plot_range_image"]
+__all__ = ["plot_bev", "plot_pr", "plot_range_image", "plot_show", "prediction_colours",
+           "render_open3d"]
 
 
 def _plt():
@@ -94,8 +95,12 @@ def plot_pr(curves: dict, path: str | os.PathLike, *, title: str = "Ground preci
         ax.plot([r], [p], "o", ms=6, label=f"{name} (P {p:.3f}, R {r:.3f})")
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")
-    ax.set_xlim(0.5, 1.0)
-    ax.set_ylim(0.5, 1.0)
+    # zoom on the top-right corner where ground segmenters differ; keep every point visible
+    vals = [v for pr in (points or {}).values() for v in pr if np.isfinite(v)]
+    lo = min([0.9] + [v - 0.02 for v in vals])
+    lo = max(0.0, np.floor(lo * 50) / 50)
+    ax.set_xlim(lo, 1.0)
+    ax.set_ylim(lo, 1.0)
     ax.grid(alpha=0.3)
     ax.set_title(title)
     ax.legend(loc="lower left", fontsize=8)
@@ -130,3 +135,86 @@ def plot_range_image(image, path: str | os.PathLike, *, title: str = "") -> Path
     out = _save(fig, path)
     plt.close(fig)
     return out
+
+
+def prediction_colours(pred: np.ndarray, gt: np.ndarray | None) -> np.ndarray:
+    """(N, 3) colours: green ground, grey not ground; with ``gt``: red false ground, blue
+    missed ground (points whose ground truth is ignored, ``gt < 0``, are drawn light grey)."""
+    pred = np.asarray(pred, dtype=bool)
+    col = np.empty((pred.shape[0], 3))
+    col[:] = (0.55, 0.55, 0.55)
+    col[pred] = (0.2, 0.65, 0.25)
+    if gt is not None:
+        gt = np.asarray(gt)
+        g = gt > 0
+        col[pred & ~g] = (0.9, 0.1, 0.1)
+        col[~pred & g] = (0.1, 0.3, 0.95)
+        if gt.dtype != bool:
+            col[gt < 0] = (0.85, 0.85, 0.85)
+    return col
+
+
+def plot_show(xyz: np.ndarray, pred: np.ndarray, gt: np.ndarray | None, rings: np.ndarray,
+              path: str | os.PathLike, *, title: str = "", extent: float = 40.0) -> Path:
+    """Bird's-eye view and range-image view (ring x azimuth) coloured by prediction / error."""
+    plt = _plt()
+    xyz = np.asarray(xyz)
+    col = prediction_colours(pred, gt)
+    fig = plt.figure(figsize=(13, 9))
+    ax = fig.add_axes([0.05, 0.32, 0.5, 0.63])
+    near = (np.abs(xyz[:, 0]) < extent) & (np.abs(xyz[:, 1]) < extent)
+    ax.scatter(xyz[near, 0], xyz[near, 1], s=0.3, c=col[near], linewidths=0)
+    ax.set_aspect("equal")
+    ax.set_xlim(-extent, extent)
+    ax.set_ylim(-extent, extent)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("bird's-eye view")
+    from matplotlib.lines import Line2D
+
+    labels = [((0.2, 0.65, 0.25), "ground"), ((0.55, 0.55, 0.55), "not ground")]
+    if gt is not None:
+        labels += [((0.9, 0.1, 0.1), "false ground"), ((0.1, 0.3, 0.95), "missed ground")]
+    fig.legend(handles=[Line2D([], [], marker="o", ls="", color=c, label=t) for c, t in labels],
+               loc="upper right", fontsize=9)
+    ax2 = fig.add_axes([0.05, 0.05, 0.9, 0.22])
+    az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
+    ax2.scatter(az, rings, s=0.4, c=col, linewidths=0, marker="s")
+    ax2.set_xlim(180, -180)
+    ax2.set_ylim(float(np.max(rings)) + 0.5 if len(rings) else 1, -0.5)
+    ax2.set_xlabel("azimuth [deg]")
+    ax2.set_ylabel("ring")
+    ax2.set_title("range-image view")
+    if title:
+        fig.suptitle(title)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def render_open3d(xyz: np.ndarray, colours: np.ndarray, path: str | os.PathLike,
+                  timeout: float = 120.0) -> Path | None:
+    """Render with Open3D's offscreen legacy visualiser in a subprocess; None if it fails."""
+    import logging
+    import subprocess
+    import sys
+    import tempfile
+
+    path = Path(path)
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "cloud.npz"
+        np.savez(npz, xyz=np.asarray(xyz, np.float32), colors=np.asarray(colours, np.float32))
+        png = Path(tmp) / "render.png"
+        try:
+            proc = subprocess.run([sys.executable, "-m", "pcground._o3d_render", str(npz),
+                                   str(png)], capture_output=True, text=True, timeout=timeout)
+        except (subprocess.TimeoutExpired, OSError) as err:
+            logging.getLogger(__name__).warning("Open3D render failed: %s", err)
+            return None
+        if proc.returncode != 0 or not png.is_file() or png.stat().st_size == 0:
+            logging.getLogger(__name__).warning(
+                "Open3D render failed (exit %s): %s", proc.returncode, proc.stderr.strip()[-300:])
+            return None
+        from .io import atomic_write_bytes
+
+        return atomic_write_bytes(path, png.read_bytes())

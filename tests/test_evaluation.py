@@ -28,3 +28,48 @@ def test_ap_and_range():
         evaluate(score >= 0.5, gt, max_range=60)
     with pytest.raises(ValueError, match="shape"):
         evaluate(score[:3] >= 0.5, gt)
+
+
+def test_pr_helpers_hand_computed():
+    from pcground.evaluation import best_f, pr_curve, precision_at_recall, recall_at_precision
+
+    gt = np.array([1, 1, 0, 1, 0], bool)
+    score = np.array([0.9, 0.8, 0.7, 0.6, 0.1])
+    p, r, t = pr_curve(score, gt)
+    # thresholds 0.9: P 1, R 1/3; 0.8: P 1, R 2/3; 0.7: P 2/3, R 2/3; 0.6: P 3/4, R 1
+    assert precision_at_recall(p, r, 0.99) == pytest.approx(0.75)
+    assert recall_at_precision(p, r, 0.99) == pytest.approx(2 / 3)
+    f, thr = best_f(p, r, t)
+    assert f == pytest.approx(2 * 0.75 / 1.75) and thr == pytest.approx(0.6)
+    m = evaluate(score >= 0.65, gt, score=score)
+    assert m.best_f == pytest.approx(f) and m.best_threshold == pytest.approx(0.6)
+
+
+def test_accumulator_mean_vs_pooled():
+    from pcground.evaluation import Accumulator
+
+    acc = Accumulator()
+    # frame 1: tp 1 fp 1 -> P 0.5; frame 2: tp 3 fp 0 -> P 1.0
+    acc.add(np.array([1, 1, 0], bool), np.array([1, 0, 0]))
+    acc.add(np.array([1, 1, 1, 0], bool), np.array([1, 1, 1, 0]))
+    assert acc.mean()["precision"] == pytest.approx(0.75)
+    assert acc.pooled()["precision"] == pytest.approx(4 / 5)
+    assert acc.pooled()["tp"] == 4 and acc.curve() is None
+
+
+def test_semantickitti_protocols():
+    from pcground.evaluation import semantickitti_gt
+
+    lab = np.array([40, 48, 72, 70, 70, 0, 1, 10, 50, (7 << 16) | 44], np.uint32)
+    xyz = np.zeros((10, 3))
+    xyz[3, 2] = -1.6  # low vegetation
+    xyz[4, 2] = 0.5
+    np.testing.assert_array_equal(semantickitti_gt(lab),
+                                  [1, 1, 1, -1, -1, -1, -1, 0, 0, 1])
+    np.testing.assert_array_equal(semantickitti_gt(lab, xyz, protocol="patchwork")[3:5], [1, 0])
+    np.testing.assert_array_equal(semantickitti_gt(lab, protocol="strict")[3:5], [0, 0])
+    np.testing.assert_array_equal(semantickitti_gt(lab, class_map={10: -1})[7], -1)
+    with pytest.raises(ValueError, match="needs xyz"):
+        semantickitti_gt(lab, protocol="patchwork")
+    with pytest.raises(ValueError, match="unknown protocol"):
+        semantickitti_gt(lab, protocol="x")

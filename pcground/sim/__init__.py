@@ -8,8 +8,8 @@ ship real frames, so it ray-casts sensor profiles into procedural scenes instead
 """
 
 from . import scenes
-from .scanner import Mount, scan, to_semantickitti
+from .scanner import Mount, scan, to_semantickitti, write_dataset
 from .scenes import CLASSES, GROUND_CLASSES, Scene, make_scene
 
 __all__ = ["scan", "scenes", "Scene", "Mount", "CLASSES", "GROUND_CLASSES", "make_scene",
-           "to_semantickitti"]
+           "to_semantickitti", "write_dataset"]

@@ -10,7 +10,7 @@ from ..cloud import Cloud, as_cloud
 from ..sensors import SensorProfile, get_sensor
 from .scenes import CLASSES, GROUND_CLASSES, Scene
 
-__all__ = ["Mount", "scan", "to_semantickitti"]
+__all__ = ["Mount", "scan", "to_semantickitti", "write_dataset"]
 
 
 @dataclass(frozen=True)
@@ -157,3 +157,28 @@ def to_semantickitti(semantic: np.ndarray) -> np.ndarray:
     out = np.asarray(semantic).astype(np.uint32).copy()
     out[out == CLASSES["curb"]] = CLASSES["sidewalk"]
     return out
+
+
+def write_dataset(out, n_frames: int = 5, *, scene: str = "urban",
+                  sensor: str | SensorProfile = "HDL-64E", seed: int = 0,
+                  mount: Mount | None = None) -> list:
+    """Write ``n_frames`` simulated scans as KITTI ``<i>.bin`` with SemanticKITTI ``.label``
+    ground truth (curb mapped to sidewalk), seeds ``seed .. seed + n_frames - 1``.
+
+    Returns the list of written ``.bin`` paths. Files are written atomically.
+    """
+    from pathlib import Path
+
+    from ..io import write_kitti_bin, write_label
+    from .scenes import make_scene
+
+    out = Path(out)
+    paths = []
+    for k in range(int(n_frames)):
+        s = seed + k
+        cloud, _ = scan(make_scene(scene, seed=s), sensor=sensor, seed=s, mount=mount)
+        p = out / f"{scene}_{s:06d}.bin"
+        write_kitti_bin(p, cloud.to_numpy(("intensity",)))
+        write_label(out / f"{scene}_{s:06d}.label", to_semantickitti(cloud.attrs["semantic"]))
+        paths.append(p)
+    return paths
