@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # Open3D bundles an old TBB: keep numba off it.
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench results clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -35,7 +35,13 @@ lint: setup
 
 bench: setup
 	$(PY) -m pip install -q -r benchmarks/requirements.txt
-	$(PY) benchmarks/bench_encoding.py
+	cd benchmarks && ../$(PY) bench_encoding.py && ../$(PY) bench_baselines.py && ../$(PY) bench_sim.py
+
+# The comparison on the shared real frames shown in docs/results.md
+DATA ?= ../shared/data
+results: setup
+	$(VENV)/bin/pcground compare $(DATA)/semantickitti --methods all --out docs/results/all -q
+	$(VENV)/bin/pcground compare $(DATA)/semantickitti --methods all --max-range 60 --out docs/results/near60 -q
 
 clean:
 	rm -rf $(VENV) .numba_cache results build *.egg-info

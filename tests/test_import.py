@@ -13,3 +13,14 @@ def test_version_exposed():
     import pcground
 
     assert pcground.__version__.count(".") == 2
+
+
+def test_api_reference_lists_public_names():
+    from pathlib import Path
+
+    import pcground
+
+    api = (Path(__file__).resolve().parents[1] / "docs" / "api.md").read_text()
+    for name in pcground.__all__:
+        if name != "__version__":
+            assert f"pcground.{name}" in api, name

@@ -1,0 +1,54 @@
+"""Regenerate docs/api.md from the docstrings: ``python docs/gen_api.py``."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from pathlib import Path
+
+MODULES = {
+    "pcground": ["as_cloud", "Cloud", "segment_ground", "make_segmenter", "list_methods",
+                 "get_method", "register_method", "default_method", "GroundResult",
+                 "GroundSegmenter", "get_sensor", "custom_sensor", "list_sensors",
+                 "SensorProfile"],
+    "pcground.io": ["read_cloud", "write_cloud", "find_frames", "read_kitti_bin",
+                    "write_kitti_bin", "read_nuscenes_bin", "read_label", "write_label",
+                    "read_ann", "write_ann", "read_pcd", "write_pcd", "read_ply", "write_ply",
+                    "read_npy", "FormatError"],
+    "pcground.rings": ["estimate_rings", "elevation_deg"],
+    "pcground.encoding": ["encode", "encode_batch", "backproject", "RangeImage"],
+    "pcground.evaluation": ["evaluate", "Metrics", "Accumulator", "semantickitti_gt",
+                            "pr_curve", "precision_at_recall", "recall_at_precision", "best_f",
+                            "find_gt", "load_gt"],
+    "pcground.compare": ["compare"],
+    "pcground.autolabel": ["AutoLabeler", "AutoLabelConfig", "label_dataset", "read_labels"],
+    "pcground.sim": ["scan", "Mount", "make_scene", "write_dataset", "to_semantickitti"],
+    "pcground.viz": ["plot_bev", "plot_pr", "plot_range_image", "plot_show", "render_open3d"],
+}
+
+
+def first_paragraph(obj) -> str:
+    doc = inspect.getdoc(obj) or ""
+    return doc.split("\n\n")[0].replace("\n", " ")
+
+
+def main() -> None:
+    lines = ["# API reference", "",
+             "Generated from the docstrings by `python docs/gen_api.py`; the docstrings have "
+             "the parameters, shapes, dtypes and units.", ""]
+    for mod_name, names in MODULES.items():
+        mod = importlib.import_module(mod_name)
+        lines += [f"## `{mod_name}`", "", first_paragraph(mod), ""]
+        for name in names:
+            obj = getattr(mod, name)
+            try:
+                sig = str(inspect.signature(obj)) if callable(obj) else ""
+            except (TypeError, ValueError):
+                sig = ""
+            kind = "class " if inspect.isclass(obj) else ""
+            lines += [f"### `{kind}{mod_name}.{name}{sig}`", "", first_paragraph(obj), ""]
+    Path(__file__).with_name("api.md").write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
