@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # Open3D bundles an old TBB: keep numba off it.
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup demo test lint bench results clean
+.PHONY: setup browser demo test lint bench results weights clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -19,7 +19,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# the CPU wheel first: an open torch requirement would pull a multi-GB CUDA build
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test,peers]'
+	$(PY) -m pip install -q -e '.[test,peers,onnx]'
 	touch $@
 
 setup: $(VENV)/.installed
@@ -27,7 +27,18 @@ setup: $(VENV)/.installed
 demo: setup
 	$(VENV)/bin/pcground demo --out results/demo
 
-test: setup
+# headless Chromium for the annotation tool's end-to-end test (Debian's packages)
+browser:
+	@if ! command -v chromedriver >/dev/null 2>&1; then \
+	  if command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing chromium + chromium-driver (browser test)"; \
+	    (DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null || \
+	     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null)) || \
+	    echo "warning: could not install chromium; the browser test will be skipped"; \
+	  fi; \
+	fi
+
+test: setup browser
 	$(PY) -m pytest -q -p no:cacheprovider
 
 lint: setup
@@ -42,6 +53,28 @@ DATA ?= ../shared/data
 results: setup
 	$(VENV)/bin/pcground compare $(DATA)/semantickitti --methods all --out docs/results/all -q
 	$(VENV)/bin/pcground compare $(DATA)/semantickitti --methods all --max-range 60 --out docs/results/near60 -q
+
+# The shipped CNN weights: heuristic labels of the unlabelled real frames, then pre-training
+# (heuristic labels + simulated scans), fine-tuning on human labels, validation on held-out
+# frames of other sources, for each of the four topologies. See docs/cnn.md.
+WORK ?= results/weights
+SK := $(DATA)/semantickitti
+KU := $(DATA)/kitti_unlabeled
+MODELS := L05+deconv L04-conv-dec L03+deconv-inc L03+deconv-inc-multich
+TRAIN_ARGS ?= --sim 24 --pretrain-steps 800 --finetune-steps 300 --eval-every 100 --threads 2 --seed 0
+weights: setup
+	$(VENV)/bin/pcground label $(KU) --out $(WORK)/labels/kitti_top --workers 2 -q --resume
+	$(VENV)/bin/pcground label $(KU)/raw_pcd --out $(WORK)/labels/raw_pcd --workers 2 -q --resume
+	$(VENV)/bin/pcground label $(KU)/raw_bin --out $(WORK)/labels/raw_bin --workers 2 -q --resume
+	$(VENV)/bin/pcground label $(KU)/xyz_only --out $(WORK)/labels/xyz_only --xyz-only --workers 2 -q --resume
+	for m in $(MODELS); do \
+	  $(VENV)/bin/pcground train --model $$m $(TRAIN_ARGS) -q \
+	    --pretrain $(WORK)/labels/kitti_top $(WORK)/labels/raw_pcd $(WORK)/labels/raw_bin $(WORK)/labels/xyz_only \
+	    --finetune $(SK)/seq00_000000.bin $(SK)/seq00_000001.bin $(SK)/seq00_000002.bin \
+	    --val $(SK)/ssc_000720.bin $(SK)/ssc_001500.bin $(SK)/p3d_000056.bin \
+	    --out $(WORK)/$$m || exit 1; \
+	  cp $(WORK)/$$m/weights.pt pcground/cnn/weights/$$m.pt; \
+	done
 
 clean:
 	rm -rf $(VENV) .numba_cache results build *.egg-info

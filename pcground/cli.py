@@ -10,6 +10,9 @@ Subcommands (``pcground <command> --help`` for each):
 ``compare``   run methods over a labelled dataset: tables, PR plot, per-frame CSV
 ``eval``      score label files produced elsewhere
 ``show``      bird's-eye / range-image / 3-D pictures coloured by prediction and error
+``annotate``  the paper's flood annotation tool, served to the browser on 127.0.0.1
+``train``     train one of the paper's CNNs (pre-training, fine-tuning, validation)
+``export-onnx`` export a CNN to ONNX
 
 Heavy imports happen inside the handlers, so ``pcground --help`` is instant. Every handler
 returns an exit code; :func:`main` never calls ``sys.exit`` (``console_main`` does).
@@ -174,7 +177,8 @@ def _cmd_label(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"command": "label", "input": str(args.data), "frames": len(frames),
-                       "shard": args.shard, "autolabel": cfg.to_dict(),
+                       "shard": args.shard, "xyz_only": args.xyz_only,
+                       "autolabel": cfg.to_dict(),
                        "label_values": "int8 .npy: 1 ground, 0 not ground, -1 abstain"},
                  name="label_config.json")
     st = label_dataset(frames, out, cfg, workers=max(1, args.workers), resume=args.resume,
@@ -182,6 +186,32 @@ def _cmd_label(args: argparse.Namespace) -> int:
     pts = max(1, st["points"])
     print(f"labelled {st['done']} frame(s) into {out} (skipped {st['skipped']} finished): "
           f"{st['ground'] / pts:.1%} ground, {st['abstain'] / pts:.1%} abstained")
+    return 0
+
+
+def _cmd_annotate(args: argparse.Namespace) -> int:
+    from .annotate_server import AnnotationSession, make_server
+
+    try:
+        session = AnnotationSession(args.file, args.out, labels=args.labels, sensor=args.sensor,
+                                    xyz_only=args.xyz_only, t1=args.t1, t2=args.t2,
+                                    max_gap=args.max_gap)
+    except (ValueError, FileNotFoundError) as err:
+        raise CLIError(str(err)) from None
+    server = make_server(session, args.port)
+    url = f"http://127.0.0.1:{server.server_address[1]}/"
+    print(f"annotating {args.file} ({len(session.cloud)} points): open {url} "
+          f"(labels are saved to {args.out}); Ctrl-C to stop", flush=True)
+    if args.open:
+        import webbrowser
+
+        webbrowser.open(url)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
     return 0
 
 
@@ -230,11 +260,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_label)
 
+    s = sub.add_parser("annotate", help="semi-automatic ground annotation in the browser")
+    s.add_argument("file", help="the point-cloud file to annotate")
+    s.add_argument("--labels", default=None, help="start from these labels (int8 .npy, e.g. "
+                                                  "from 'pcground label')")
+    s.add_argument("--out", "-o", required=True, help="labels file to save (int8 .npy)")
+    s.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (0: any free)")
+    s.add_argument("--sensor", default="HDL-64E", help="profile for ring recovery")
+    s.add_argument("--t1", type=float, default=0.03, help="height step to the previous point, m")
+    s.add_argument("--t2", type=float, default=0.07, help="height difference to the seed, m")
+    s.add_argument("--max-gap", type=float, default=1.0, help="3-D gap along the ring, m")
+    s.add_argument("--xyz-only", action="store_true")
+    s.add_argument("--open", action="store_true", help="open the page in the default browser")
+    s.set_defaults(func=_cmd_annotate)
+
+    from .cli_cnn import add_cnn_parsers
     from .cli_demo import add_demo_parser
     from .cli_eval import add_eval_parsers
 
     add_demo_parser(sub)
     add_eval_parsers(sub)
+    add_cnn_parsers(sub)
     return p
 
 

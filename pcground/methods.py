@@ -40,6 +40,7 @@ DEFAULT_METHOD_PREFERENCE = ("cnn", "polar_grid", "mrf", "ring_breakpoint", "ran
 #: Built-in methods by import path: used when the package runs from a source tree whose
 #: entry points are not installed. Entry points of installed distributions take precedence.
 _BUILTIN_METHODS = {
+    "cnn": "pcground.cnn.segmenter:CNNSegmenter",
     "height": "baselines.height:HeightSegmenter",
     "polar_grid": "baselines.polar_grid:PolarGridSegmenter",
     "ring_breakpoint": "baselines.ring_breakpoint:RingBreakpointSegmenter",

@@ -35,3 +35,15 @@ def small_cloud():
     xyz = np.vstack([ground, wall]).astype(np.float32)
     inten = rng.uniform(0, 1, len(xyz)).astype(np.float32)
     return np.c_[xyz, inten].astype(np.float32)
+
+
+def patchworkpp_mask(pts):
+    """Ground mask of a direct pypatchworkpp call (default parameters, fresh instance)."""
+    pypatchworkpp = pytest.importorskip("pypatchworkpp")
+    params = pypatchworkpp.Parameters()
+    params.verbose = False
+    pw = pypatchworkpp.patchworkpp(params)
+    pw.estimateGround(np.ascontiguousarray(pts, dtype=np.float32))
+    mask = np.zeros(len(pts), bool)
+    mask[np.asarray(pw.getGroundIndices(), dtype=np.int64)] = True
+    return mask

@@ -7,7 +7,7 @@ import pcground
 from pcground import io, sim
 from pcground.cli import main
 
-from conftest import data_path
+from conftest import data_path, patchworkpp_mask
 
 
 @pytest.fixture(scope="module")
@@ -42,15 +42,9 @@ def test_compare_errors(tmp_path, capsys):
 
 
 def test_patchworkpp_matches_direct_call():
-    pypatchworkpp = pytest.importorskip("pypatchworkpp")
     p = data_path("semantickitti", "seq00_000001.bin")
     pts = io.read_kitti_bin(p)
-    params = pypatchworkpp.Parameters()
-    params.verbose = False
-    pw = pypatchworkpp.patchworkpp(params)
-    pw.estimateGround(pts)
-    direct = np.zeros(len(pts), bool)
-    direct[np.asarray(pw.getGroundIndices())] = True
+    direct = patchworkpp_mask(pts)
     ours = pcground.segment_ground(pts, method="patchworkpp")
     np.testing.assert_array_equal(ours.mask, direct)
 

@@ -110,7 +110,16 @@ def test_segment_every_real_file_kind(rel):
 
     path = data_path(rel)
     cloud = io.read_cloud(path, xyz_only="xyz_only" in rel)
-    res = pcground.segment_ground(cloud)
+    sensor = {"nuscenes": "HDL-32E", "os128": "OS-128", "rellis": "VLP-32C",
+              "argoverse2": "VLP-32C"}
+    other = next((v for k, v in sensor.items() if k in rel), None)
+    if other is None:  # HDL-64E: the default method (the CNN)
+        res = pcground.segment_ground(cloud)
+    else:  # the CNN's weights are for HDL-64E: it refuses, a classical method works
+        if cloud.ring is not None:
+            with pytest.raises(ValueError, match="trained for HDL-64E"):
+                pcground.segment_ground(cloud)
+        res = pcground.segment_ground(cloud, method="polar_grid", sensor=other)
     assert len(res) == len(cloud)
     assert not res.mask[~res.valid].any()
     np.testing.assert_array_equal(res.valid, cloud.valid)

@@ -1,0 +1,122 @@
+"""``pcground train`` and ``pcground export-onnx``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_cnn_parsers(sub) -> None:
+    from .cnn import MODEL_NAMES
+
+    s = sub.add_parser("train", help="train one of the paper's CNNs (pre-train, fine-tune)")
+    s.add_argument("--model", required=True, choices=MODEL_NAMES)
+    s.add_argument("--pretrain", nargs="*", default=[],
+                   help="'pcground label' output folders (heuristic labels) and/or labelled "
+                        "frames or folders")
+    s.add_argument("--sim", type=int, default=0, help="add N simulated scans to pre-training")
+    s.add_argument("--finetune", nargs="*", default=[],
+                   help="frames or folders with human ground truth beside them")
+    s.add_argument("--val", nargs="*", default=[], help="held-out labelled frames or folders")
+    s.add_argument("--out", "-o", required=True, help="output folder")
+    s.add_argument("--schedule", choices=("paper", "fast"), default="fast")
+    s.add_argument("--pretrain-steps", type=int, default=600)
+    s.add_argument("--finetune-steps", type=int, default=300)
+    s.add_argument("--batch", type=int, default=4)
+    s.add_argument("--lr", type=float, default=None)
+    s.add_argument("--eval-every", type=int, default=100)
+    s.add_argument("--columns", type=int, default=360)
+    s.add_argument("--sensor", default="HDL-64E")
+    s.add_argument("--protocol", default="patchworkpp", help="SemanticKITTI ground truth protocol")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-augment", action="store_true")
+    s.add_argument("--beam-subsample", type=int, default=1)
+    s.add_argument("--threads", type=int, default=None)
+    s.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    s.add_argument("--resume", action="store_true", help="continue from out/checkpoint.pt")
+    s.add_argument("--quiet", "-q", action="store_true")
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("export-onnx", help="export a CNN to ONNX (and check it with onnxruntime)")
+    s.add_argument("--model", default="L05+deconv", choices=MODEL_NAMES)
+    s.add_argument("--weights", default=None, help="weights file (default: shipped)")
+    s.add_argument("--out", "-o", required=True, help="ONNX file to write")
+    s.add_argument("--batch", type=int, default=1, help="batch size of the example input "
+                                                         "(the exported batch axis is dynamic)")
+    s.set_defaults(func=cmd_export_onnx)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .cli import CLIError
+    from .cnn.train import TrainConfig, load_frames, simulated_frames, train
+
+    try:
+        cfg = TrainConfig(model=args.model, columns=args.columns, sensor=args.sensor,
+                          schedule=args.schedule, pretrain_steps=args.pretrain_steps,
+                          finetune_steps=args.finetune_steps, batch=args.batch, lr=args.lr,
+                          eval_every=args.eval_every, seed=args.seed,
+                          augment=not args.no_augment, beam_subsample=args.beam_subsample,
+                          threads=args.threads,
+                          notes={"pretrain": args.pretrain, "sim": args.sim,
+                                 "finetune": args.finetune, "val": args.val,
+                                 "protocol": args.protocol})
+        kw = {"sensor": args.sensor, "protocol": args.protocol}
+        pre = load_frames(args.pretrain, **kw) + simulated_frames(args.sim, sensor=args.sensor)
+        fine = load_frames(args.finetune, **kw)
+        val = load_frames(args.val, **kw)
+        names = {f.name for f in fine} | {f.name for f in pre}
+        leak = sorted(names & {f.name for f in val})
+        if leak:
+            raise CLIError(f"validation frames also used for training: {', '.join(leak)}")
+        print(f"{args.model}: {len(pre)} pre-training, {len(fine)} fine-tuning, {len(val)} "
+              f"validation frames")
+        final = train(cfg, Path(args.out), pretrain=pre, finetune=fine, val=val,
+                      resume=args.resume, progress=not args.quiet, device=args.device)
+    except (ValueError, FileNotFoundError) as err:
+        raise CLIError(str(err)) from None
+    if final:
+        m, p = final["mean"], final["pooled"]
+        print(f"validation: F1 {m['f1']:.4f} (per-frame mean), AP {p['ap']:.4f}, "
+              f"precision {m['precision']:.4f}, recall {m['recall']:.4f}")
+    print(f"wrote {args.out}/weights.pt, history.csv, curve.png, metrics.json, "
+          "train_config.json")
+    return 0
+
+
+def cmd_export_onnx(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from .cli import CLIError
+    from .cnn.segmenter import CNNSegmenter
+
+    try:
+        seg = CNNSegmenter(model=args.model, weights=args.weights, device="cpu")
+    except (ValueError, FileNotFoundError) as err:
+        raise CLIError(str(err)) from None
+    x = torch.zeros(args.batch, int(seg.meta["in_channels"]), seg.n_rings, seg.columns)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer notes
+        torch.onnx.export(seg.net, x, str(tmp), input_names=["range_image"],
+                          output_names=["logits"], opset_version=17, dynamo=False,
+                          dynamic_axes={"range_image": {0: "batch"}, "logits": {0: "batch"}})
+    tmp.replace(out)
+    msg = f"wrote {out}"
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        print(msg + " (onnxruntime not installed: not checked)")
+        return 0
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    xin = rng.normal(size=tuple(x.shape)).astype(np.float32)
+    ref = seg.net(torch.from_numpy(xin)).detach().numpy()
+    got = sess.run(None, {"range_image": xin})[0]
+    err = float(np.abs(ref - got).max())
+    print(msg + f" (onnxruntime max abs difference to torch: {err:.2e})")
+    return 0

@@ -1,0 +1,446 @@
+"""Training the paper's CNNs: pre-training on heuristic labels (and simulated scans),
+fine-tuning on human labels, validation on held-out labelled frames.
+
+Samples are augmented at the point level and re-encoded every time (the numba encoding takes
+about a millisecond): azimuth rotation (the paper's column roll, exact), left-right mirror,
+sensor-height jitter, small roll / pitch tilts, and optional beam sub-sampling (every k-th
+ring, for sensors with fewer beams). A bin's target is the majority of the labelled points in
+it; bins without labelled points (empty, interpolated, or all abstained) are ignored by the
+loss.
+
+Schedules: ``paper`` -- SGD, momentum 0.9, lr 5e-4, weight decay 5e-4, lr x 0.1 at 2/3 of
+each phase, batch 4 (the paper: x 0.1 every 100k of 150k iterations); ``fast`` -- AdamW,
+lr 2e-3, weight decay 1e-4, one-cycle cosine, batch 4.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import io
+from ..cloud import Cloud, as_cloud
+from ..encoding import encode
+from ..sensors import get_sensor
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TrainConfig", "Frame", "load_frames", "train", "bin_targets", "evaluate_model"]
+
+IGNORE = -100
+
+
+@dataclass
+class Frame:
+    """A training / validation frame: a cloud with rings and per-point labels (1/0/-1)."""
+
+    name: str
+    cloud: Cloud
+    labels: np.ndarray
+    source: str = ""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training configuration (every field is recorded next to the outputs).
+
+    Attributes
+    ----------
+    model : str
+        Paper topology name.
+    columns : int
+        Azimuth bins of the encoding (paper 360).
+    sensor : str
+        Sensor profile of the training data.
+    schedule : {"paper", "fast"}
+    pretrain_steps, finetune_steps : int
+        Optimiser steps of each phase (a phase with no data is skipped).
+    batch : int
+        Frames per step (paper 4).
+    lr : float or None
+        Base learning rate (None: the schedule's).
+    eval_every : int
+        Validation (and checkpoint) interval in steps.
+    seed : int
+    augment : bool
+    height_jitter : float
+        Max sensor-height change, metres.
+    tilt_deg : float
+        Max roll / pitch, degrees.
+    beam_subsample : int
+        1: off; k: also train on every k-th ring (with probability 0.25).
+    threads : int or None
+        torch CPU threads.
+    """
+
+    model: str = "L05+deconv"
+    columns: int = 360
+    sensor: str = "HDL-64E"
+    schedule: str = "fast"
+    pretrain_steps: int = 600
+    finetune_steps: int = 300
+    batch: int = 4
+    lr: float | None = None
+    eval_every: int = 100
+    seed: int = 0
+    augment: bool = True
+    height_jitter: float = 0.15
+    tilt_deg: float = 2.0
+    beam_subsample: int = 1
+    threads: int | None = None
+    notes: dict = field(default_factory=dict, hash=False)
+
+    def __post_init__(self) -> None:
+        from . import MODEL_NAMES
+
+        if self.model not in MODEL_NAMES:
+            raise ValueError(f"unknown model {self.model!r}; valid: {', '.join(MODEL_NAMES)}")
+        if self.schedule not in ("paper", "fast"):
+            raise ValueError("schedule must be 'paper' or 'fast'")
+        for name in ("pretrain_steps", "finetune_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0")
+        if self.batch < 1 or self.eval_every < 1 or self.columns < 8:
+            raise ValueError("batch, eval_every must be >= 1 and columns >= 8")
+        if self.beam_subsample < 1:
+            raise ValueError("beam_subsample must be >= 1")
+        get_sensor(self.sensor)
+
+    @property
+    def base_lr(self) -> float:
+        return float(self.lr if self.lr is not None else (5e-4 if self.schedule == "paper"
+                                                          else 2e-3))
+
+
+# --- data -------------------------------------------------------------------------------------
+
+def _with_rings(cloud: Cloud, sensor) -> Cloud:
+    from ..rings import estimate_rings
+
+    prof = get_sensor(sensor)
+    if cloud.ring is not None:
+        r = cloud.ring
+        if cloud.meta.get("ring_numbering") == "native":
+            r = prof.from_native_rings(r)
+        return as_cloud(cloud, ring=r, meta={"ring_numbering": "top_down"})
+    return as_cloud(cloud, ring=estimate_rings(cloud, prof))
+
+
+def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "patchworkpp",
+                xyz_only: bool = False) -> list[Frame]:
+    """Frames with labels from files, folders or ``pcground label`` output folders.
+
+    * a folder written by ``pcground label`` (it has ``label_config.json``): its ``<stem>.npy``
+      heuristic labels with the frames of the folder the labels were made from;
+    * a frame file or a folder of frames: the ground truth beside each frame
+      (:func:`pcground.evaluation.find_gt`); frames without one are skipped.
+    """
+    from ..cli import frame_stem
+    from ..evaluation import find_gt, load_gt
+
+    out: list[Frame] = []
+    for p in paths:
+        p = Path(p)
+        cfg_file = p / "label_config.json"
+        if p.is_dir() and cfg_file.is_file():
+            info = json.loads(cfg_file.read_text())
+            src = Path(info["input"])
+            src_xyz_only = bool(info.get("xyz_only", xyz_only))
+            if not src.is_absolute() and not src.exists():
+                src = (p / src).resolve()
+            from ..autolabel import read_labels
+
+            for f in io.find_frames(src):
+                lab_file = p / (frame_stem(f) + ".npy")
+                if not lab_file.is_file():
+                    continue
+                cloud = io.read_cloud(f, xyz_only=src_xyz_only)
+                out.append(Frame(f.name, _with_rings(cloud, sensor),
+                                 read_labels(lab_file, len(cloud)), "heuristic"))
+            continue
+        for f in io.find_frames(p):
+            g = find_gt(f)
+            if g is None:
+                log.warning("no ground truth beside %s: skipped", f)
+                continue
+            cloud = io.read_cloud(f, xyz_only=xyz_only)
+            gt = load_gt(g, len(cloud), xyz=cloud.xyz, protocol=protocol)
+            out.append(Frame(f.name, _with_rings(cloud, sensor), gt.astype(np.int8), "human"))
+    return out
+
+
+def simulated_frames(n: int, *, sensor: str = "HDL-64E", seed: int = 1000) -> list[Frame]:
+    """``n`` simulated scans over the scene presets, with exact labels."""
+    from .. import sim
+
+    presets = ("urban", "suburban", "hilly", "offroad")
+    out = []
+    for k in range(n):
+        preset = presets[k % len(presets)]
+        rng = np.random.default_rng(seed + k)
+        mount = sim.Mount(height=float(get_sensor(sensor).mount_height + rng.uniform(-0.1, 0.1)))
+        cloud, ground = sim.scan(sim.make_scene(preset, seed=seed + k), sensor=sensor,
+                                 seed=seed + k, mount=mount)
+        out.append(Frame(f"sim-{preset}-{seed + k}", cloud, ground.astype(np.int8), "sim"))
+    return out
+
+
+def bin_targets(index: np.ndarray, labels: np.ndarray, n_bins: int) -> np.ndarray:
+    """Per-bin target: 0 ground, 1 not ground (class ids), IGNORE without a labelled majority."""
+    ok = (index >= 0) & (labels >= 0)
+    g = np.bincount(index[ok], weights=(labels[ok] == 1), minlength=n_bins)
+    n = np.bincount(index[ok], weights=(labels[ok] == 0), minlength=n_bins)
+    t = np.full(n_bins, IGNORE, dtype=np.int64)
+    t[g > n] = 0
+    t[n > g] = 1
+    return t
+
+
+def _augment(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, subsample: int = 1):
+    """A randomly rotated / mirrored / tilted / height-shifted copy of the frame (points), with
+    every ``subsample``-th ring kept. Returns (cloud, labels)."""
+    xyz = frame.cloud.xyz.astype(np.float64)
+    rings = frame.cloud.ring
+    labels = frame.labels
+    inten = frame.cloud.intensity
+    if cfg.augment:
+        a = rng.uniform(-np.pi, np.pi)
+        ca, sa = np.cos(a), np.sin(a)
+        rot = np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1.0]])
+        if rng.random() < 0.5:
+            rot = rot @ np.diag([1.0, -1.0, 1.0])  # left-right mirror
+        r, p = np.radians(rng.uniform(-cfg.tilt_deg, cfg.tilt_deg, 2))
+        rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+        ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+        xyz = xyz @ (ry @ rx @ rot).T
+        xyz[:, 2] -= rng.uniform(-cfg.height_jitter, cfg.height_jitter)
+    if subsample > 1:
+        keep = (rings % subsample) == int(rng.integers(0, subsample))
+        xyz, labels, rings = xyz[keep], labels[keep], (rings[keep] // subsample)
+        inten = inten[keep] if inten is not None else None
+    cloud = as_cloud(xyz.astype(np.float32), ring=rings.astype(np.int32), intensity=inten)
+    return cloud, labels
+
+
+def _sample(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, n_rings: int,
+            subsample: int = 1):
+    cloud, labels = _augment(frame, cfg, rng, subsample)
+    rows = n_rings // subsample
+    img = encode(cloud, cfg.columns, sensor=cfg.sensor, n_rings=rows)
+    t = bin_targets(img.index, labels, rows * cfg.columns).reshape(rows, cfg.columns)
+    t[~img.valid] = IGNORE
+    return img.data, t
+
+
+# --- evaluation -------------------------------------------------------------------------------
+
+def evaluate_model(net, frames: Sequence[Frame], cfg: TrainConfig, device,
+                   max_range: float | None = None) -> dict:
+    """Point-level metrics of ``net`` on ``frames`` (the ``cnn`` segmenter's pipeline)."""
+    import torch
+
+    from ..encoding import backproject
+    from ..evaluation import Accumulator
+
+    n_rings = get_sensor(cfg.sensor).n_beams
+    acc = Accumulator()
+    net.eval()
+    with torch.inference_mode():
+        for fr in frames:
+            img = encode(fr.cloud, cfg.columns, sensor=cfg.sensor, n_rings=n_rings)
+            prob = torch.softmax(net(torch.from_numpy(img.data[None]).to(device)), 1)[0, 0]
+            score = backproject(prob.cpu().numpy(), img, fill=0.0)
+            acc.add(score >= 0.5, fr.labels, valid=fr.cloud.valid, score=score,
+                    xyz=fr.cloud.xyz, max_range=max_range)
+    res = {"mean": acc.mean(), "pooled": acc.pooled(),
+           "per_frame": {fr.name: m.f1 for fr, m in zip(frames, acc.frames)}}
+    return res
+
+
+# --- training ---------------------------------------------------------------------------------
+
+def _optimizer(net, cfg: TrainConfig, steps: int):
+    import torch
+
+    if cfg.schedule == "paper":
+        opt = torch.optim.SGD(net.parameters(), lr=cfg.base_lr, momentum=0.9, weight_decay=5e-4)
+        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, int(steps * 2 / 3)),
+                                                gamma=0.1)
+    else:
+        opt = torch.optim.AdamW(net.parameters(), lr=cfg.base_lr, weight_decay=1e-4)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.base_lr,
+                                                    total_steps=max(1, steps), pct_start=0.15)
+    return opt, sched
+
+
+def train(
+    cfg: TrainConfig,
+    out: Path,
+    *,
+    pretrain: Sequence[Frame] = (),
+    finetune: Sequence[Frame] = (),
+    val: Sequence[Frame] = (),
+    resume: bool = False,
+    progress: bool = True,
+    device: str = "auto",
+) -> dict:
+    """Pre-train, fine-tune and validate; write weights, history, curve and config into ``out``.
+
+    Returns the final validation metrics (empty without validation frames).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from ..io import atomic_write_text
+    from .models import build_model
+    from .weights_io import save_weights
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    torch.manual_seed(cfg.seed)
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
+                       ("cpu" if device == "auto" else device))
+    n_rings = get_sensor(cfg.sensor).n_beams
+    net = build_model(cfg.model).to(dev)
+    phases = [(name, frames, steps) for name, frames, steps in
+              (("pretrain", list(pretrain), cfg.pretrain_steps),
+               ("finetune", list(finetune), cfg.finetune_steps)) if frames and steps > 0]
+    if not phases:
+        raise ValueError("nothing to train: give pre-training and/or fine-tuning frames "
+                         "and a positive number of steps")
+    history: list[dict] = []
+    start_phase, start_step = 0, 0
+    ckpt_path = out / "checkpoint.pt"
+    state = None
+    if resume and ckpt_path.is_file():
+        state = torch.load(ckpt_path, map_location=dev, weights_only=True)
+        net.load_state_dict(state["model"])
+        history = state["history"]
+        start_phase, start_step = state["phase"], state["step"]
+        log.info("resuming at phase %d step %d", start_phase, start_step)
+    loss_fn = torch.nn.CrossEntropyLoss(ignore_index=IGNORE)
+    t_start = time.time()
+    for pi, (pname, frames, steps) in enumerate(phases):
+        if pi < start_phase:
+            continue
+        opt, sched = _optimizer(net, cfg, steps)
+        first = 0
+        rng = np.random.default_rng(cfg.seed * 1000 + pi)
+        if state is not None and pi == start_phase:
+            opt.load_state_dict(state["optimizer"])
+            if state.get("phase_steps") == steps:
+                sched.load_state_dict(state["scheduler"])
+            else:  # the phase was lengthened or shortened: follow the new schedule from here
+                import warnings
+
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    for _ in range(min(start_step, steps)):
+                        sched.step()
+            rng.bit_generator.state = state["rng"]
+            torch.set_rng_state(state["torch_rng"])
+            first = start_step
+        bar = tqdm(range(first, steps), desc=f"{cfg.model} {pname}", unit="step",
+                   disable=not progress, initial=first, total=steps)
+        run_loss = None
+        for step in bar:
+            net.train()
+            idx = rng.integers(0, len(frames), cfg.batch)
+            sub = cfg.beam_subsample if cfg.beam_subsample > 1 and rng.random() < 0.25 else 1
+            xs, ts = zip(*(_sample(frames[i], cfg, rng, n_rings, sub) for i in idx))
+            x = torch.from_numpy(np.stack(xs)).to(dev)
+            t = torch.from_numpy(np.stack(ts)).to(dev)
+            loss = loss_fn(net(x), t)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            lv = float(loss.detach())
+            run_loss = lv if run_loss is None else 0.95 * run_loss + 0.05 * lv
+            bar.set_postfix(loss=f"{run_loss:.4f}")
+            done = step + 1
+            if done % cfg.eval_every == 0 or done == steps:
+                row = {"phase": pname, "step": done, "loss": run_loss,
+                       "lr": float(opt.param_groups[0]["lr"]),
+                       "elapsed_s": time.time() - t_start}
+                if val:
+                    ev = evaluate_model(net, val, cfg, dev)
+                    row.update(val_f1=ev["mean"]["f1"], val_ap=ev["pooled"]["ap"],
+                               val_precision=ev["mean"]["precision"],
+                               val_recall=ev["mean"]["recall"])
+                    log.info("%s step %d: loss %.4f val F1 %.4f AP %.4f", pname, done,
+                             run_loss, row["val_f1"], row["val_ap"])
+                history.append(row)
+                torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
+                            "scheduler": sched.state_dict(), "phase": pi, "step": done,
+                            "phase_steps": steps,
+                            "history": history, "rng": rng.bit_generator.state,
+                            "torch_rng": torch.get_rng_state()}, str(ckpt_path) + ".tmp")
+                Path(str(ckpt_path) + ".tmp").replace(ckpt_path)
+        bar.close()
+        state = None
+    final = evaluate_model(net, val, cfg, dev) if val else {}
+    final_near = evaluate_model(net, val, cfg, dev, max_range=60.0) if val else {}
+    meta = {"in_channels": 3, "n_rings": n_rings, "columns": cfg.columns, "sensor": cfg.sensor,
+            "height_norm": 3.0, "threshold": 0.5,
+            "training": {**{k: v for k, v in asdict(cfg).items() if k != "notes"},
+                         "notes": cfg.notes,
+                         "pretrain_frames": [f.name for f in pretrain],
+                         "finetune_frames": [f.name for f in finetune],
+                         "val_frames": [f.name for f in val],
+                         "seconds": time.time() - t_start},
+            "metrics": {"val": _jsonable(final), "val_60m": _jsonable(final_near)}}
+    save_weights(out / "weights.pt", cfg.model, net.state_dict(), meta)
+    atomic_write_text(out / "train_config.json", json.dumps(meta["training"], indent=2) + "\n")
+    atomic_write_text(out / "metrics.json", json.dumps(meta["metrics"], indent=2) + "\n")
+    keys = sorted({k for r in history for k in r})
+    lines = [",".join(keys)] + [",".join(str(r.get(k, "")) for k in keys) for r in history]
+    atomic_write_text(out / "history.csv", "\n".join(lines) + "\n")
+    _plot_curve(history, out / "curve.png", cfg.model)
+    return final
+
+
+def _jsonable(d):
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, float) and not math.isfinite(d):
+        return None
+    if isinstance(d, (np.floating, np.integer)):
+        return d.item()
+    return d
+
+
+def _plot_curve(history: list[dict], path: Path, title: str) -> None:
+    from ..viz import _plt, _save
+
+    if not history:
+        return
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(1, len(history) + 1)
+    ax.plot(x, [r["loss"] for r in history], "o-", label="training loss (smoothed)")
+    ax.set_xlabel("evaluation point")
+    ax.set_ylabel("loss")
+    ticks = [f"{r['phase'][:3]}{r['step']}" for r in history]
+    ax.set_xticks(x, ticks, rotation=60, fontsize=7)
+    if any("val_f1" in r for r in history):
+        ax2 = ax.twinx()
+        ax2.plot(x, [r.get("val_f1", np.nan) for r in history], "s-", color="tab:green",
+                 label="validation F1")
+        ax2.plot(x, [r.get("val_ap", np.nan) for r in history], "^-", color="tab:red",
+                 label="validation AP")
+        ax2.set_ylabel("validation")
+        ax2.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title)
+    _save(fig, path)
+    plt.close(fig)

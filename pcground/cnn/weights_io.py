@@ -1,0 +1,80 @@
+"""The weights file format of the ``cnn`` method.
+
+A weights file is ``torch.save`` of a plain dict (loaded with ``weights_only=True``)::
+
+    {"format": "pcground-cnn/1", "model": "L05+deconv", "state_dict": {...},
+     "meta": {"in_channels": 3, "n_rings": 64, "columns": 360, "sensor": "HDL-64E",
+              "height_norm": 3.0, "threshold": 0.5, "training": {...}, "metrics": {...}}}
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+FORMAT = "pcground-cnn/1"
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+__all__ = ["FORMAT", "WEIGHTS_DIR", "shipped_weights", "load_weights", "save_weights"]
+
+
+def shipped_weights(model: str) -> Path:
+    """Path of the weights shipped for ``model`` (``weights/<model>.pt``)."""
+    return WEIGHTS_DIR / f"{model}.pt"
+
+
+def load_weights(path: str | os.PathLike) -> dict[str, Any]:
+    """Load and check a weights file.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such file.
+    ValueError
+        Not a pcground CNN weights file, a corrupt file, or missing fields; the message names
+        the file.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no CNN weights file at {path}")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for corrupt archives
+        raise ValueError(f"{path} ({path.stat().st_size} bytes) is not a readable torch "
+                         f"weights file: {type(err).__name__}: {err}") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a pcground CNN weights file (format {FORMAT!r})")
+    for key in ("model", "state_dict", "meta"):
+        if key not in blob:
+            raise ValueError(f"{path}: weights file lacks {key!r}")
+    meta = blob["meta"]
+    for key in ("in_channels", "n_rings", "columns", "sensor"):
+        if key not in meta:
+            raise ValueError(f"{path}: weights meta lacks {key!r}")
+    return blob
+
+
+def save_weights(path: str | os.PathLike, model_name: str, state_dict: dict,
+                 meta: dict[str, Any], *, half_above: int = 1_000_000) -> Path:
+    """Write a weights file atomically.
+
+    Nets with more than ``half_above`` parameters are stored in float16 (``meta
+    ["stored_dtype"]``) to keep the shipped files small; loading casts back to float32.
+    """
+    import io
+
+    import torch
+
+    from ..io import atomic_write_bytes
+
+    n = sum(v.numel() for v in state_dict.values())
+    half = n > half_above
+    sd = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu())
+          .contiguous() for k, v in state_dict.items()}
+    meta = {**meta, "stored_dtype": "float16" if half else "float32"}
+    buf = io.BytesIO()
+    torch.save({"format": FORMAT, "model": model_name, "state_dict": sd, "meta": meta}, buf)
+    return atomic_write_bytes(path, buf.getvalue())

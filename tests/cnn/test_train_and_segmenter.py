@@ -1,0 +1,134 @@
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import pcground  # noqa: E402
+from pcground import sim  # noqa: E402
+from pcground.cli import main  # noqa: E402
+from pcground.cnn.train import (  # noqa: E402
+    IGNORE,
+    TrainConfig,
+    bin_targets,
+    simulated_frames,
+    train,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A short real training run on simulated scans (L03: fast on the CPU)."""
+    out = tmp_path_factory.mktemp("train")
+    frames = simulated_frames(4, seed=500)
+    val = simulated_frames(1, seed=900)
+    cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=80, finetune_steps=20,
+                      eval_every=20, seed=3, threads=2)
+    final = train(cfg, out, pretrain=frames[:3], finetune=frames[3:], val=val, progress=False)
+    return out, final, cfg, frames, val
+
+
+def test_training_outputs(tiny_run):
+    out, final, *_ = tiny_run
+    for f in ("weights.pt", "history.csv", "curve.png", "metrics.json", "train_config.json",
+              "checkpoint.pt"):
+        assert (out / f).stat().st_size > 0
+    rows = (out / "history.csv").read_text().splitlines()
+    assert len(rows) == 1 + 5  # 4 pre-training + 1 fine-tuning evaluations
+    # 100 steps on three simulated scans: far better than calling everything ground (~0.68)
+    assert final["mean"]["f1"] > 0.85 and final["pooled"]["ap"] > 0.95
+    meta = json.loads((out / "metrics.json").read_text())
+    assert meta["val"]["mean"]["f1"] == pytest.approx(final["mean"]["f1"])
+
+
+def test_deterministic_with_seed(tiny_run, tmp_path):
+    *_, frames, val = tiny_run
+    cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=10, finetune_steps=0,
+                      eval_every=10, seed=5, threads=2)
+    r1 = train(cfg, tmp_path / "a", pretrain=frames, val=val, progress=False)
+    r2 = train(cfg, tmp_path / "b", pretrain=frames, val=val, progress=False)
+    a = torch.load(tmp_path / "a" / "weights.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "b" / "weights.pt", weights_only=True)["state_dict"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    assert r1["mean"]["f1"] == pytest.approx(r2["mean"]["f1"])
+
+
+def test_resume_continues_from_checkpoint(tiny_run, tmp_path):
+    *_, frames, val = tiny_run
+    cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=20, finetune_steps=0,
+                      eval_every=10, seed=5, threads=2)
+    train(cfg, tmp_path, pretrain=frames, val=val, progress=False)
+    import dataclasses
+
+    longer = dataclasses.replace(cfg, pretrain_steps=30)
+    train(longer, tmp_path, pretrain=frames, val=val, resume=True, progress=False)
+    lines = (tmp_path / "history.csv").read_text().splitlines()
+    col = lines[0].split(",").index("step")
+    assert [int(r.split(",")[col]) for r in lines[1:]] == [10, 20, 30]
+
+
+def test_bin_targets():
+    index = np.array([0, 0, 0, 1, 1, 2, -1, 3])
+    labels = np.array([1, 1, 0, 0, -1, -1, 1, 1], np.int8)
+    np.testing.assert_array_equal(bin_targets(index, labels, 5), [0, 1, IGNORE, 0, IGNORE])
+
+
+def test_segmenter_from_trained_weights(tiny_run):
+    out, *_ = tiny_run
+    seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(out / "weights.pt"))
+    cloud, ground = sim.scan(sim.scenes.urban(seed=77), seed=77)
+    res = seg.segment(cloud)
+    from pcground.evaluation import evaluate
+
+    m = evaluate(res, ground)
+    assert m.f1 > 0.85 and set(res.timings) >= {"encode", "infer", "backproject", "total"}
+    batch = seg.segment_batch([cloud, cloud])
+    np.testing.assert_allclose(batch[0].score, res.score, atol=1e-5)
+
+
+def test_weight_errors(tiny_run, tmp_path):
+    out, *_ = tiny_run
+    w = str(out / "weights.pt")
+    with pytest.raises(ValueError, match="holds weights of"):
+        pcground.make_segmenter("cnn", model="L05+deconv", weights=w)
+    with pytest.raises(ValueError, match="trained for HDL-64E, not VLP-16"):
+        pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w, sensor="VLP-16")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a readable torch weights file"):
+        pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(bad))
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something"}, other)
+    with pytest.raises(ValueError, match="not a pcground CNN weights file"):
+        pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(other))
+    with pytest.raises(FileNotFoundError):
+        pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(tmp_path / "no.pt"))
+    seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w)
+    pts = np.array([[10, 0, -1.7, 0.2, 70], [12, 1, -1.7, 0.2, 3]], np.float32)
+    with pytest.raises(ValueError, match="ring ids up to 70"):
+        seg.segment(pts)
+    with pytest.raises(ValueError, match="threshold"):
+        pcground.make_segmenter("cnn", threshold=1.5)
+
+
+def test_cli_train_and_export(tiny_run, tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    out, *_ = tiny_run
+    data = tmp_path / "sim"
+    sim.write_dataset(data, 2, scene="suburban", seed=60)
+    frames = sorted(data.glob("*.bin"))
+    assert main(["train", "--model", "L03+deconv-inc", "--finetune", str(frames[0]),
+                 "--val", str(frames[1]), "--pretrain-steps", "0", "--finetune-steps", "5",
+                 "--eval-every", "5", "--out", str(tmp_path / "t"), "-q"]) == 0
+    assert "validation: F1" in capsys.readouterr().out
+    assert main(["train", "--model", "L03+deconv-inc", "--finetune", str(frames[0]),
+                 "--val", str(frames[0]), "--out", str(tmp_path / "t2"), "-q"]) == 2
+    assert "also used for training" in capsys.readouterr().err
+    onnx_path = tmp_path / "m.onnx"
+    assert main(["export-onnx", "--model", "L03+deconv-inc", "--weights",
+                 str(out / "weights.pt"), "-o", str(onnx_path)]) == 0
+    text = capsys.readouterr().out
+    diff = float(text.split("difference to torch: ")[1].split(")")[0])
+    assert onnx_path.stat().st_size > 1000 and diff < 1e-4
