@@ -42,7 +42,9 @@ def speed_row(model: str, clouds, pw: float, repeat: int) -> str:
     """Pipeline ms (batch 1, batch 4) in torch and onnxruntime, and network-only ms."""
     sample = clouds[:: max(1, len(clouds) // 6)]
     row = [model]
-    engines = [("torch", pcground.make_segmenter("cnn", model=model, device="cpu"))]
+    engines = [("torch-fp32", pcground.make_segmenter("cnn", model=model, device="cpu",
+                                                        precision="fp32")),
+               ("torch-auto", pcground.make_segmenter("cnn", model=model, device="cpu"))]
     try:
         engines.append(("onnxruntime", pcground.make_segmenter(
             "cnn", model=model, device="cpu", backend="onnxruntime", threads=2)))
@@ -57,7 +59,7 @@ def speed_row(model: str, clouds, pw: float, repeat: int) -> str:
         x = np.zeros((1, 3, seg.n_rings, seg.columns), np.float32)
         net = median_ms(lambda seg=seg, x=x: seg._infer(x), repeat)
         row += [f"{b1:.2f}", f"{b1 / pw:.2f}", f"{b4:.2f}", f"{b4 / pw:.2f}", f"{net:.2f}"]
-    if len(engines) == 1:
+    if len(engines) == 2:
         row += ["-"] * 5
     return "| " + " | ".join(row) + " |"
 
@@ -93,7 +95,11 @@ def main() -> None:
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
     per = [f"{m.f1:.4f}" for m in pw_acc.frames]
     print(f"| Patchwork++ | {pw_f1:.4f} | {' / '.join(per)} | - | - | - | - | - | - | |")
-    for m, s in segs.items():
+    rows = [(f"{m} ({s.precision})", s) for m, s in segs.items()]
+    if any(s.precision != "fp32" for s in segs.values()):
+        rows += [(f"{m} (fp32)", pcground.make_segmenter("cnn", model=m, device="cpu",
+                                                        precision="fp32")) for m in models]
+    for m, s in rows:
         acc, near = Accumulator(), Accumulator()
         for _, pts, gt in frames:
             r = s.segment(pts)
@@ -112,9 +118,12 @@ def main() -> None:
                           for c in clouds[:: max(1, len(clouds) // 6)]]))
     print(f"\nspeed: {len(clouds)} KITTI frames, CPU (2 threads), Patchwork++ {pw:.2f} ms/frame "
           "in the same run")
-    print("| model | torch: pipeline b1 ms | x PW++ | b4 ms/frame | x PW++ | network ms | "
+    auto = segs[models[0]].precision
+    print(f"(torch-auto = precision 'auto', here {auto}; onnxruntime runs fp32)")
+    print("| model | torch-fp32: pipeline b1 ms | x PW++ | b4 ms/frame | x PW++ | network ms | "
+          f"torch-auto ({auto}): pipeline b1 ms | x PW++ | b4 ms/frame | x PW++ | network ms | "
           "onnxruntime: pipeline b1 ms | x PW++ | b4 ms/frame | x PW++ | network ms |")
-    print("|---|" + "---:|" * 10)
+    print("|---|" + "---:|" * 15)
     for m in models:
         print(speed_row(m, clouds, pw, args.repeat))
     t = time.strftime("%Y-%m-%d %H:%M")

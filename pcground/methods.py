@@ -211,8 +211,8 @@ class GroundSegmenter:
         mask = np.zeros(n, dtype=bool)
         score = np.zeros(n, dtype=np.float32)
         timings: dict[str, float] = {}
-        valid = np.array(c.valid, dtype=bool)
-        n_valid = int(valid.sum())
+        valid = c.valid
+        n_valid = int(np.count_nonzero(valid))
         if n_valid:
             sub = c if n_valid == n else c.subset(valid)
             s, m = self._segment(sub, timings)
@@ -220,8 +220,14 @@ class GroundSegmenter:
             m = np.asarray(m, dtype=bool)
             if s.shape != (n_valid,) or m.shape != (n_valid,):
                 raise RuntimeError(f"method {self.name!r} returned outputs of the wrong shape")
-            score[valid] = np.clip(np.nan_to_num(s, nan=0.0), 0.0, 1.0)
-            mask[valid] = m
+            if not (s.min() >= 0.0 and s.max() <= 1.0):  # also catches NaN
+                s = np.clip(np.nan_to_num(s, nan=0.0), 0.0, 1.0)
+            if n_valid == n:
+                score, mask = s, m
+            else:
+                score[valid] = s
+                mask[valid] = m
+        valid = np.array(valid, dtype=bool)
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return GroundResult(mask, score, valid, self.name, self.params, timings)
 

@@ -39,6 +39,12 @@ class CNNConfig(MethodConfig):
     backend : {"torch", "onnxruntime"}
         Inference engine on the CPU: torch (``inference_mode``), or the network exported to
         ONNX in memory and run by onnxruntime (``pip install pcground[onnx]``).
+    precision : {"auto", "fp32", "bf16"}
+        Arithmetic of the torch backend. ``bf16`` runs the convolutions in bfloat16 (torch
+        autocast, channels-last; fast where the CPU has AMX or AVX512-BF16, e.g. Sapphire
+        Rapids, or on a GPU). Measured on a real KITTI frame with the shipped L05+deconv:
+        ground probabilities within 0.024 of fp32, masks equal on 99.9 % of the points.
+        ``auto`` picks bf16 where the hardware has it and fp32 elsewhere.
     """
 
     model: str = "L05+deconv"
@@ -48,8 +54,11 @@ class CNNConfig(MethodConfig):
     sensor: str | None = None
     threads: int | None = None
     backend: str = "torch"
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
+        self._check("precision", self.precision in ("auto", "fp32", "bf16"),
+                    "must be 'auto', 'fp32' or 'bf16'")
         self._check("backend", self.backend in ("torch", "onnxruntime"),
                     "must be 'torch' or 'onnxruntime'")
         self._check("model", self.model in MODEL_NAMES, f"must be one of {MODEL_NAMES}")
@@ -60,6 +69,25 @@ class CNNConfig(MethodConfig):
         if self.threads is not None:
             self._check("threads", isinstance(self.threads, int) and self.threads > 0,
                         "must be a positive integer")
+
+
+def _resolve_precision(precision: str, device: str) -> str:
+    """``auto`` -> bf16 on CPUs with AMX / AVX512-BF16 and on bf16-capable GPUs, else fp32."""
+    import torch
+
+    if precision != "auto":
+        return precision
+    if device == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    cpu = getattr(torch, "cpu", None)
+    fast = False
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        fn = getattr(cpu, probe, None)
+        try:
+            fast = fast or bool(fn and fn())
+        except RuntimeError:  # pragma: no cover - probe unavailable on this build
+            pass
+    return "bf16" if fast else "fp32"
 
 
 class CNNSegmenter(GroundSegmenter):
@@ -107,7 +135,11 @@ class CNNSegmenter(GroundSegmenter):
         if cfg.threads is not None:
             torch.set_num_threads(int(cfg.threads))
         self.device = torch.device(dev)
+        self.precision = _resolve_precision(cfg.precision, dev) if cfg.backend == "torch" \
+            else "fp32"
         self.net = net.to(self.device).eval()
+        if self.precision == "bf16":
+            self.net = self.net.to(memory_format=torch.channels_last)
         self.weights_path = str(path)
         self._ort = None
         if cfg.backend == "onnxruntime":
@@ -166,8 +198,14 @@ class CNNSegmenter(GroundSegmenter):
 
         with torch.inference_mode():
             x = torch.from_numpy(batch).to(self.device)
-            prob = torch.softmax(self.net(x), dim=1)[:, 0]
-            return prob.float().cpu().numpy()
+            if self.precision == "bf16":
+                x = x.contiguous(memory_format=torch.channels_last)
+                with torch.autocast(self.device.type, dtype=torch.bfloat16):
+                    logits = self.net(x)
+            else:
+                logits = self.net(x)
+            prob = torch.softmax(logits.float(), dim=1)[:, 0]
+            return prob.cpu().numpy()
 
     def _segment(self, cloud, timings):
         from ..encoding import backproject

@@ -440,7 +440,7 @@ def _plot_curve(history: list[dict], path: Path, title: str) -> None:
                  label="validation AP")
         ax2.set_ylabel("validation")
         ax2.legend(loc="lower right", fontsize=8)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper center", fontsize=8)
     ax.set_title(title)
     _save(fig, path)
     plt.close(fig)

@@ -107,7 +107,10 @@ def test_weight_errors(tiny_run, tmp_path):
         pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(tmp_path / "no.pt"))
     seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w)
     pts = np.array([[10, 0, -1.7, 0.2, 70], [12, 1, -1.7, 0.2, 3]], np.float32)
-    with pytest.raises(ValueError, match="ring ids up to 70"):
+    with pytest.raises(ValueError, match="has 71 rings but .* trained for HDL-64E"):
+        seg.segment(pts)
+    pts[0, 4] = 65  # within two of the 64 rings: passes the sensor check, ring 65 has no row
+    with pytest.raises(ValueError, match="ring ids up to 65"):
         seg.segment(pts)
     with pytest.raises(ValueError, match="threshold"):
         pcground.make_segmenter("cnn", threshold=1.5)
