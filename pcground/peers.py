@@ -15,7 +15,9 @@ ransac         ``open3d``             one plane by ``segment_plane``, seeded
 
 Patchwork(++) and LineFit return a set of ground points, no confidence: their ``score`` is the
 mask as 0/1 (the PR plots draw them as single operating points, as the paper draws Zhang et
-al.). RANSAC's score is the logistic of the distance margin to the plane.
+al.). RANSAC's score is the logistic of the distance margin to the plane; because Open3D's
+multithreaded ``segment_plane`` is not reproducible even when seeded, its plane is refined by
+least squares on its inliers to a fixed point, which makes the result deterministic.
 """
 
 from __future__ import annotations
@@ -215,8 +217,33 @@ class RansacConfig(MethodConfig):
         self._check("seed", isinstance(self.seed, int), "must be an integer")
 
 
+def _refine_plane(pts: np.ndarray, plane: np.ndarray, distance: float,
+                  iterations: int = 10) -> np.ndarray:
+    """Least-squares refinement of a RANSAC plane on its inliers, to a fixed point.
+
+    Open3D's multithreaded ``segment_plane`` is not reproducible even with a seed (its
+    hypotheses depend on thread timing); refitting the plane to its inliers until the inlier
+    set stops changing makes the result independent of which good hypothesis won.
+    """
+    n = plane[:3] / max(np.linalg.norm(plane[:3]), 1e-12)
+    off = plane[3] / max(np.linalg.norm(plane[:3]), 1e-12)
+    prev = None
+    for _ in range(iterations):
+        inl = np.abs(pts @ n + off) <= distance
+        if inl.sum() < 3 or (prev is not None and np.array_equal(inl, prev)):
+            break
+        prev = inl
+        q = pts[inl]
+        c = q.mean(axis=0)
+        _, _, vt = np.linalg.svd(q - c, full_matrices=False)
+        n = vt[-1] if vt[-1][2] >= 0 else -vt[-1]
+        off = -float(n @ c)
+    return np.array([*n, off])
+
+
 class RansacSegmenter(GroundSegmenter):
-    """One ground plane by RANSAC (Open3D); see :class:`RansacConfig`."""
+    """One ground plane by RANSAC (Open3D), refined by least squares on its inliers; see
+    :class:`RansacConfig`."""
 
     name = "ransac"
     Config = RansacConfig
@@ -235,9 +262,9 @@ class RansacSegmenter(GroundSegmenter):
         else:
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[low]))
             o3d.utility.random.seed(int(cfg.seed))
-            (a, b, c, e), _ = pc.segment_plane(float(cfg.distance), 3, int(cfg.iterations))
-            norm = np.sqrt(a * a + b * b + c * c)
-            d = np.abs(xyz @ np.array([a, b, c]) + e) / max(norm, 1e-12)
+            plane, _ = pc.segment_plane(float(cfg.distance), 3, int(cfg.iterations))
+            plane = _refine_plane(xyz[low], np.asarray(plane, np.float64), cfg.distance)
+            d = np.abs(xyz @ plane[:3] + plane[3])
         margin = cfg.distance - d
         score = 1.0 / (1.0 + np.exp(-np.clip(margin / cfg.softness, -60, 60)))
         timings["peer"] = (time.perf_counter() - t0) * 1e3

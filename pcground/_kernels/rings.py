@@ -44,14 +44,14 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def ring_mean_slope(xyz: np.ndarray, valid: np.ndarray, rings: np.ndarray, n_rings: int):
-    """Per-ring mean of z / ||(x, y)|| (tangent of the elevation) and point counts.
-
-    Rings outside [0, n_rings) are skipped.
+def ring_mean_slope(xyz: np.ndarray, valid: np.ndarray, rings: np.ndarray, n_rings: int,
+                    stride: int = 1):
+    """Per-ring mean of z / ||(x, y)|| (tangent of the elevation) and point counts, over every
+    ``stride``-th point. Rings outside [0, n_rings) are skipped.
     """
     sums = np.zeros(n_rings, dtype=np.float64)
     counts = np.zeros(n_rings, dtype=np.int64)
-    for i in range(xyz.shape[0]):
+    for i in range(0, xyz.shape[0], max(stride, 1)):
         r = rings[i]
         if not valid[i] or r < 0 or r >= n_rings:
             continue
