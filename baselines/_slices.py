@@ -21,14 +21,18 @@ class SliceConfig(LevelConfig):
     step_tol : float
         Height step between adjacent rings that always continues the ground (range noise),
         metres (default 0.05).
+    reacquire_rise : float
+        After an obstacle, ground seen behind it may lie at most this much (plus
+        ``level_tol``) above the last ground point, metres (default 0.3).
     """
 
     columns: int = 1024
     step_tol: float = 0.05
+    reacquire_rise: float = 0.3
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        self._check_positive("step_tol")
+        self._check_positive("step_tol", "reacquire_rise")
         self._check("columns", isinstance(self.columns, int) and 8 <= self.columns <= 8192,
                     "must be an integer in [8, 8192]")
 
@@ -47,7 +51,8 @@ def segment_slices(cloud, cfg: SliceConfig, timings: dict, mode: int, ratio_min:
     order = np.argsort(key, kind="stable").astype(np.int64)  # lowest beam first
     order = order[np.isfinite(key[order])]
     level = walk_slices(low_h, low_d, ring_tan, order, mode, cfg.height, cfg.max_slope,
-                        float(cfg.level_tol), ratio_min, dot_min, float(cfg.step_tol))
+                        float(cfg.level_tol), ratio_min, dot_min, float(cfg.step_tol),
+                        float(cfg.reacquire_rise))
     t2 = time.perf_counter()
     score, mask = label_by_level(bins, h, level.reshape(-1), 0.0, float(cfg.point_tol),
                                  float(cfg.softness))

@@ -173,7 +173,7 @@ def slice_bins(xyz, h, rings, n_rings, columns):
 
 @njit(cache=True, nogil=True)
 def walk_slices(low_h, low_d, ring_tan, order, mode, sensor_height, max_slope, tol,
-                ratio_min, dot_min, step_tol):
+                ratio_min, dot_min, step_tol, reacquire_rise):
     """Label the lowest point of each bin along every vertical slice, nearest ring first.
 
     ``order`` lists the rings from the lowest beam upwards. For consecutive points A, B, C of a
@@ -188,7 +188,9 @@ def walk_slices(low_h, low_d, ring_tan, order, mode, sensor_height, max_slope, t
     and, in both modes, a step of at most ``step_tol`` in height always passes (range noise on
     flat ground). C is ground when its step passes and its height is within
     ``tol + max_slope * distance`` of the last ground point; so ground seen again behind an
-    obstacle is recovered.
+    obstacle is recovered. Right after an obstacle that allowance is capped at
+    ``tol + reacquire_rise``, so flat tops of obstacles (car hoods, roofs) are not taken for
+    ground seen behind them.
 
     Returns level (R, C): the ground level for the bin's points.
     """
@@ -202,6 +204,7 @@ def walk_slices(low_h, low_d, ring_tan, order, mode, sensor_height, max_slope, t
         b_r = -1
         a_h = 0.0  # A: the point before B
         a_d = -1.0
+        after_obstacle = False
         for k in range(order.shape[0]):
             r = order[k]
             hh = low_h[r, c]
@@ -233,13 +236,18 @@ def walk_slices(low_h, low_d, ring_tan, order, mode, sensor_height, max_slope, t
                         if e > 1e-3:
                             q = sx / e
                 ok = q >= ratio_min or abs(sz) <= step_tol
-            near = abs(hh - g_h) <= tol + max_slope * max(dd - g_d, 0.0)
+            allow = tol + max_slope * max(dd - g_d, 0.0)
+            if after_obstacle and allow > tol + reacquire_rise:
+                allow = tol + reacquire_rise
+            near = abs(hh - g_h) <= allow
             if ok and near:
                 g_h = hh
                 g_d = dd
                 level[r, c] = hh
+                after_obstacle = False
             else:
                 level[r, c] = g_h
+                after_obstacle = True
             a_h = b_h
             a_d = b_d if b_r >= 0 else -1.0
             b_h = hh
