@@ -151,7 +151,7 @@ def cmd_show(args: argparse.Namespace) -> int:
             res = make_segmenter(args.method).segment(cloud)
         except ValueError as err:
             raise CLIError(str(err)) from None
-        pred, what = res.mask, f"{res.method} ({res.timings['total']:.1f} ms)"
+        pred, what = res.mask, res.method
     g = find_gt(args.file)
     gt = load_gt(g, len(cloud), xyz=cloud.xyz, protocol=args.protocol) if g else None
     rings = cloud.ring if cloud.ring is not None else estimate_rings(cloud, args.sensor)

@@ -161,7 +161,7 @@ def plot_show(xyz: np.ndarray, pred: np.ndarray, gt: np.ndarray | None, rings: n
     xyz = np.asarray(xyz)
     col = prediction_colours(pred, gt)
     fig = plt.figure(figsize=(13, 9))
-    ax = fig.add_axes([0.05, 0.32, 0.5, 0.63])
+    ax = fig.add_axes([0.05, 0.32, 0.5, 0.6])
     near = (np.abs(xyz[:, 0]) < extent) & (np.abs(xyz[:, 1]) < extent)
     ax.scatter(xyz[near, 0], xyz[near, 1], s=0.3, c=col[near], linewidths=0)
     ax.set_aspect("equal")

@@ -24,3 +24,11 @@ def test_api_reference_lists_public_names():
     for name in pcground.__all__:
         if name != "__version__":
             assert f"pcground.{name}" in api, name
+
+
+def test_registry_lookup_is_light():
+    code = ("import sys, pcground; pcground.list_methods(); pcground.default_method(); "
+            "heavy = [m for m in ('torch', 'open3d', 'sklearn', 'numba') if m in sys.modules]; "
+            "print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

@@ -270,28 +270,28 @@ def lbp_ground(unary, n_radial, n_sectors, weight, trunc, iterations):
     msg = np.zeros((n_cells, 4, n_lab))
     new = np.zeros((n_cells, 4, n_lab))
     h = np.empty(n_lab)
+    total = np.empty(n_lab)
+    nb = np.empty(4, dtype=np.int64)
+    rev = (1, 0, 3, 2)  # the direction under which c is seen from its neighbour
     for _ in range(iterations):
         for ri in range(n_radial):
             for s in range(n_sectors):
                 c = ri * n_sectors + s
-                nb = np.empty(4, dtype=np.int64)
                 nb[0] = (ri - 1) * n_sectors + s if ri > 0 else -1
                 nb[1] = (ri + 1) * n_sectors + s if ri < n_radial - 1 else -1
                 nb[2] = ri * n_sectors + (s + 1) % n_sectors
                 nb[3] = ri * n_sectors + (s - 1) % n_sectors
-                # reverse direction index: what k is c as seen from its neighbour
-                rev = (1, 0, 3, 2)
+                for li in range(n_lab):  # belief of c: unary plus every incoming message
+                    total[li] = (unary[c, li] + msg[c, 0, li] + msg[c, 1, li] + msg[c, 2, li]
+                                 + msg[c, 3, li])
                 for k in range(4):
                     t = nb[k]
                     if t < 0:
                         continue
-                    # message from c to t: min over li of unary(c,li) + msgs into c except from t
+                    # message c -> t: min over labels of the belief without t's own message,
+                    # plus the truncated-linear pairwise cost (distance transform)
                     for li in range(n_lab):
-                        v = unary[c, li]
-                        for kk in range(4):
-                            if kk != k:
-                                v += msg[c, kk, li]
-                        h[li] = v
+                        h[li] = total[li] - msg[c, k, li]
                     for li in range(1, n_lab):  # forward pass
                         if h[li - 1] + weight < h[li]:
                             h[li] = h[li - 1] + weight
@@ -305,7 +305,7 @@ def lbp_ground(unary, n_radial, n_sectors, weight, trunc, iterations):
                     cap = mn + weight * trunc
                     for li in range(n_lab):
                         new[t, rev[k], li] = min(h[li], cap) - mn
-        msg[:, :, :] = new
+        msg, new = new, msg  # synchronous update: swap the message buffers
     best = np.zeros(n_cells, dtype=np.int32)
     margin = np.zeros(n_cells)
     for c in range(n_cells):
