@@ -29,6 +29,29 @@ def _save(fig, path: str | os.PathLike) -> Path:
     return path
 
 
+_COLOURS = {"ground": (0.2, 0.65, 0.25), "not ground": (0.55, 0.55, 0.55),
+            "false ground": (0.9, 0.1, 0.1), "missed ground": (0.1, 0.3, 0.95)}
+
+
+def _legend_handles(with_errors: bool) -> list:
+    from matplotlib.lines import Line2D
+
+    names = list(_COLOURS) if with_errors else ["ground", "not ground"]
+    return [Line2D([], [], marker="o", ls="", color=_COLOURS[n], label=n) for n in names]
+
+
+def _draw_bev(ax, xyz: np.ndarray, colours: np.ndarray, extent: float, title: str) -> None:
+    """Scatter the points within ``extent`` metres, top-down, x forward."""
+    near = (np.abs(xyz[:, 0]) < extent) & (np.abs(xyz[:, 1]) < extent)
+    ax.scatter(xyz[near, 0], xyz[near, 1], s=0.3, c=colours[near], linewidths=0)
+    ax.set_aspect("equal")
+    ax.set_xlim(-extent, extent)
+    ax.set_ylim(-extent, extent)
+    ax.set_xlabel("x [m] (forward)")
+    ax.set_ylabel("y [m] (left)")
+    ax.set_title(title)
+
+
 def plot_bev(
     xyz: np.ndarray,
     pred: np.ndarray,
@@ -44,34 +67,10 @@ def plot_bev(
     ground (FN). Without ``gt``: green predicted ground, grey the rest.
     """
     plt = _plt()
-    xyz = np.asarray(xyz)
-    pred = np.asarray(pred, dtype=bool)
-    near = (np.abs(xyz[:, 0]) < extent) & (np.abs(xyz[:, 1]) < extent)
-    colours = np.empty((xyz.shape[0], 3))
-    if gt is None:
-        colours[:] = (0.55, 0.55, 0.55)
-        colours[pred] = (0.2, 0.65, 0.25)
-    else:
-        g = np.asarray(gt, dtype=bool)
-        colours[pred & g] = (0.2, 0.65, 0.25)
-        colours[~pred & ~g] = (0.55, 0.55, 0.55)
-        colours[pred & ~g] = (0.9, 0.1, 0.1)
-        colours[~pred & g] = (0.1, 0.3, 0.95)
     fig, ax = plt.subplots(figsize=(7, 7))
-    ax.scatter(xyz[near, 0], xyz[near, 1], s=0.3, c=colours[near], linewidths=0)
-    ax.set_aspect("equal")
-    ax.set_xlim(-extent, extent)
-    ax.set_ylim(-extent, extent)
-    ax.set_xlabel("x [m] (forward)")
-    ax.set_ylabel("y [m] (left)")
-    ax.set_title(title)
+    _draw_bev(ax, np.asarray(xyz), prediction_colours(pred, gt), extent, title)
     if gt is not None:
-        from matplotlib.lines import Line2D
-
-        handles = [Line2D([], [], marker="o", ls="", color=c, label=lab) for c, lab in (
-            ((0.2, 0.65, 0.25), "ground (correct)"), ((0.55, 0.55, 0.55), "not ground"),
-            ((0.9, 0.1, 0.1), "false ground"), ((0.1, 0.3, 0.95), "missed ground"))]
-        ax.legend(handles=handles, loc="upper right", fontsize=8)
+        ax.legend(handles=_legend_handles(True), loc="upper right", fontsize=8)
     out = _save(fig, path)
     plt.close(fig)
     return out
@@ -142,13 +141,13 @@ def prediction_colours(pred: np.ndarray, gt: np.ndarray | None) -> np.ndarray:
     missed ground (points whose ground truth is ignored, ``gt < 0``, are drawn light grey)."""
     pred = np.asarray(pred, dtype=bool)
     col = np.empty((pred.shape[0], 3))
-    col[:] = (0.55, 0.55, 0.55)
-    col[pred] = (0.2, 0.65, 0.25)
+    col[:] = _COLOURS["not ground"]
+    col[pred] = _COLOURS["ground"]
     if gt is not None:
         gt = np.asarray(gt)
         g = gt > 0
-        col[pred & ~g] = (0.9, 0.1, 0.1)
-        col[~pred & g] = (0.1, 0.3, 0.95)
+        col[pred & ~g] = _COLOURS["false ground"]
+        col[~pred & g] = _COLOURS["missed ground"]
         if gt.dtype != bool:
             col[gt < 0] = (0.85, 0.85, 0.85)
     return col
@@ -161,22 +160,8 @@ def plot_show(xyz: np.ndarray, pred: np.ndarray, gt: np.ndarray | None, rings: n
     xyz = np.asarray(xyz)
     col = prediction_colours(pred, gt)
     fig = plt.figure(figsize=(13, 9))
-    ax = fig.add_axes([0.05, 0.32, 0.5, 0.6])
-    near = (np.abs(xyz[:, 0]) < extent) & (np.abs(xyz[:, 1]) < extent)
-    ax.scatter(xyz[near, 0], xyz[near, 1], s=0.3, c=col[near], linewidths=0)
-    ax.set_aspect("equal")
-    ax.set_xlim(-extent, extent)
-    ax.set_ylim(-extent, extent)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title("bird's-eye view")
-    from matplotlib.lines import Line2D
-
-    labels = [((0.2, 0.65, 0.25), "ground"), ((0.55, 0.55, 0.55), "not ground")]
-    if gt is not None:
-        labels += [((0.9, 0.1, 0.1), "false ground"), ((0.1, 0.3, 0.95), "missed ground")]
-    fig.legend(handles=[Line2D([], [], marker="o", ls="", color=c, label=t) for c, t in labels],
-               loc="upper right", fontsize=9)
+    _draw_bev(fig.add_axes([0.05, 0.32, 0.5, 0.6]), xyz, col, extent, "bird's-eye view")
+    fig.legend(handles=_legend_handles(gt is not None), loc="upper right", fontsize=9)
     ax2 = fig.add_axes([0.05, 0.05, 0.9, 0.22])
     az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
     ax2.scatter(az, rings, s=0.4, c=col, linewidths=0, marker="s")

@@ -11,6 +11,17 @@ from numba import njit
 from .encoding import _azimuth_positions
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _column(pos, columns):
+    """Integer column of a fractional azimuth position, clamped to [0, columns - 1]."""
+    c = int(pos)
+    if c < 0:
+        return 0
+    if c >= columns:
+        return columns - 1
+    return c
+
+
 @njit(cache=True, nogil=True)
 def polar_cells(xyz, r_step, n_radial, n_sectors, clamp=False):
     """Polar cell ``ri * n_sectors + si`` of each point (-1 beyond ``n_radial * r_step``, or
@@ -32,12 +43,7 @@ def polar_cells(xyz, r_step, n_radial, n_sectors, clamp=False):
             if not clamp:
                 continue
             ri = n_radial - 1
-        si = int(pos[i])
-        if si < 0:
-            si = 0
-        if si >= n_sectors:
-            si = n_sectors - 1
-        cell[i] = ri * n_sectors + si
+        cell[i] = ri * n_sectors + _column(pos[i], n_sectors)
     return cell, rng
 
 
@@ -153,11 +159,7 @@ def slice_bins(xyz, h, rings, n_rings, columns):
         d = rng[i]
         if r < 0 or r >= n_rings or not math.isfinite(d) or d < 1e-3:
             continue
-        c = int(pos[i])
-        if c < 0:
-            c = 0
-        if c >= columns:
-            c = columns - 1
+        c = _column(pos[i], columns)
         bins[i] = r * columns + c
         v = np.float64(h[i])
         if v < low_h[r, c]:
