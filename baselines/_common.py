@@ -6,7 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcground.geometry import rotation_rpy
 from pcground.methods import MethodConfig
+from pcground.rings import rings_of as _rings_of
 from pcground.sensors import SensorProfile, get_sensor
 
 
@@ -53,10 +55,7 @@ class MountConfig(MethodConfig):
 
 def mount_rotation(roll_deg: float, pitch_deg: float) -> np.ndarray:
     """(3, 3) float64 rotation taking sensor coordinates to the levelled frame."""
-    r, p = np.radians(roll_deg), np.radians(pitch_deg)
-    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-    return ry @ rx
+    return rotation_rpy(roll_deg, pitch_deg)
 
 
 def levelled_xyz(xyz: np.ndarray, cfg: MountConfig) -> np.ndarray:
@@ -111,13 +110,5 @@ def heights(cloud, cfg: MountConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def rings_of(cloud, cfg: MountConfig) -> np.ndarray:
-    """Ring ids, top beam 0: the cloud's own (native numbering converted) or recovered."""
-    prof = cfg.profile
-    r = cloud.ring
-    if r is not None:
-        if cloud.meta.get("ring_numbering") == "native":
-            r = prof.from_native_rings(r)
-        return np.ascontiguousarray(r, dtype=np.int32)
-    from pcground.rings import estimate_rings
-
-    return estimate_rings(cloud, prof)
+    """Top-down ring ids of the cloud for this config's sensor (:func:`pcground.rings.rings_of`)."""
+    return _rings_of(cloud, cfg.profile)

@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from pcground import io, sim
-from pcground.autolabel import AutoLabelConfig, label_dataset, read_labels
-from pcground.cli import frame_stem
-from pcground.evaluation import find_gt, load_gt
+from pcground.autolabel import AutoLabelConfig, label_dataset
+from pcground.datasets import Dataset
 
 
 def main(argv=None) -> int:
@@ -31,22 +30,18 @@ def main(argv=None) -> int:
         src = Path(args.frames) if args.frames else Path(tmp)
         if not args.frames:
             sim.write_dataset(src, 3, scene="suburban", seed=50)
-        frames = io.find_frames(src)
-        stats = label_dataset(frames, Path(args.out), AutoLabelConfig(), workers=args.workers,
-                              progress=False)
+        ds = Dataset(src)
+        out = Path(args.out)
+        stats = label_dataset(ds, out, AutoLabelConfig(), workers=args.workers, progress=False)
         print(f"labelled {stats['done']} frames: {stats['ground'] / stats['points']:.1%} "
               f"ground, {stats['abstain'] / stats['points']:.1%} abstained")
-        for f in frames:
-            g = find_gt(f)
-            if g is None:
-                continue
-            cloud = io.read_cloud(f)
-            gt = load_gt(g, len(cloud), xyz=cloud.xyz)
-            lab = read_labels(Path(args.out) / (frame_stem(f) + ".npy"), len(cloud))
+        for smp in ds.with_ground_truth():
+            gt = smp.gt
+            lab = io.read_labels(out / (smp.ref.stem + ".npy"), len(smp.cloud))
             k = gt >= 0
             gp = ((lab == 1) & (gt == 1)).sum() / max(1, ((lab == 1) & k).sum())
             npr = ((lab == 0) & (gt == 0)).sum() / max(1, ((lab == 0) & k).sum())
-            print(f"{f.name}: ground precision {gp:.4f}, not-ground precision {npr:.4f}, "
+            print(f"{smp.name}: ground precision {gp:.4f}, not-ground precision {npr:.4f}, "
                   f"coverage {np.mean(lab[k] >= 0):.3f}")
     return 0
 

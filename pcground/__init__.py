@@ -14,6 +14,7 @@ from .cloud import Cloud, as_cloud
 from .methods import (
     GroundResult,
     GroundSegmenter,
+    clear_segmenter_cache,
     default_method,
     get_method,
     list_methods,
@@ -26,5 +27,5 @@ from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
 __all__ = [
     "__version__", "Cloud", "as_cloud", "GroundResult", "GroundSegmenter", "segment_ground",
     "make_segmenter", "list_methods", "get_method", "register_method", "default_method",
-    "SensorProfile", "get_sensor", "custom_sensor", "list_sensors",
+    "SensorProfile", "get_sensor", "custom_sensor", "list_sensors", "clear_segmenter_cache",
 ]

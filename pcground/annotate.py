@@ -35,17 +35,10 @@ class FloodIndex:
 
     def __init__(self, cloud, sensor: str = "HDL-64E") -> None:
         from ._kernels.flood import ring_order
-        from .rings import estimate_rings
-        from .sensors import get_sensor
+        from .rings import rings_of
 
         c = as_cloud(cloud)
-        prof = get_sensor(sensor)
-        if c.ring is not None:
-            rings = c.ring
-            if c.meta.get("ring_numbering") == "native":
-                rings = prof.from_native_rings(rings)
-        else:
-            rings = estimate_rings(c, prof)
+        rings = rings_of(c, sensor)
         self.cloud: Cloud = c
         self.rings = np.ascontiguousarray(rings, dtype=np.int64)
         self.n_rings = int(self.rings.max()) + 1 if self.rings.size else 0

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import io
 from .annotate import FloodIndex, flood
 
 log = logging.getLogger(__name__)
@@ -43,8 +44,6 @@ class AnnotationSession:
 
     def __init__(self, cloud_path, out, *, labels=None, sensor="HDL-64E", xyz_only=False,
                  t1=0.03, t2=0.07, max_gap=1.0) -> None:
-        from . import io
-
         self.cloud_path = Path(cloud_path)
         self.out = Path(out)
         self.labels_path = Path(labels) if labels else None
@@ -56,9 +55,7 @@ class AnnotationSession:
         self.index = FloodIndex(self.cloud, sensor)
         n = len(self.cloud)
         if self.labels_path:
-            from .autolabel import read_labels
-
-            lab = read_labels(self.labels_path, n)
+            lab = io.read_labels(self.labels_path, n)
         else:
             lab = np.zeros(n, dtype=np.int8)
         self.labels = lab.astype(np.int8)
@@ -97,11 +94,8 @@ class AnnotationSession:
             return self.labels
 
     def save(self) -> dict:
-        from .io import atomic_open
-
         with self.lock:
-            with atomic_open(self.out, protect=(self.cloud_path, self.labels_path)) as f:
-                np.save(f, self.labels, allow_pickle=False)
+            io.write_labels(self.out, self.labels, protect=(self.cloud_path, self.labels_path))
             return {"path": str(self.out), "ground": int((self.labels == 1).sum()),
                     "n": int(self.labels.size)}
 

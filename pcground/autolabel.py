@@ -14,10 +14,8 @@ CNN training code reads (:func:`read_labels`).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
-import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,14 +24,16 @@ from typing import Any
 import numpy as np
 
 from .cloud import as_cloud
+from .datasets import Dataset, Outputs
+from .geometry import within_range
+from .io import read_labels
+from .labels import ABSTAIN, GROUND, NOT_GROUND
 
 __all__ = ["AutoLabelConfig", "AutoLabeler", "ABSTAIN", "read_labels", "label_dataset",
            "DEFAULT_METHODS"]
 
 log = logging.getLogger(__name__)
 
-#: Label value of abstained points.
-ABSTAIN = -1
 #: The baselines combined by default.
 DEFAULT_METHODS = ("polar_grid", "ring_breakpoint", "range_diff", "mrf")
 _MOUNT_FIELDS = ("sensor", "sensor_height", "roll_deg", "pitch_deg")
@@ -95,15 +95,14 @@ class AutoLabeler:
         if config is not None and kwargs:
             raise ValueError("pass either a config or keyword arguments")
         self.config = config or AutoLabelConfig(**kwargs)
-        from .methods import get_method, make_segmenter
+        from .methods import make_segmenter
+        from .registry import applicable_params
 
-        self.segmenters = []
-        for name in self.config.methods:
-            cls = get_method(name)
-            fields = {f.name for f in dataclasses.fields(cls.Config)}
-            mount = {k: getattr(self.config, k) for k in _MOUNT_FIELDS if k in fields}
-            self.segmenters.append(make_segmenter(name, **mount,
-                                                  **self.config.params.get(name, {})))
+        mount = {k: getattr(self.config, k) for k in _MOUNT_FIELDS}
+        self.segmenters = [
+            make_segmenter(name, **{**applicable_params(name, mount),
+                                    **self.config.params.get(name, {})})
+            for name in self.config.methods]
 
     def label(self, cloud) -> np.ndarray:
         """Labels of one frame: int8 (N,), 1 ground, 0 not ground, -1 abstain."""
@@ -115,44 +114,21 @@ class AutoLabeler:
         scores = np.stack([s.segment(c).score for s in self.segmenters])
         ground = (scores >= cfg.ground_min).all(axis=0)
         nonground = (scores < cfg.nonground_max).all(axis=0)
-        keep = c.valid.copy()
-        if cfg.max_range is not None:
-            keep &= np.hypot(c.xyz[:, 0], c.xyz[:, 1]) <= cfg.max_range
-        out[ground & keep] = 1
-        out[nonground & keep] = 0
+        keep = c.valid & within_range(c.xyz, cfg.max_range)
+        out[ground & keep] = GROUND
+        out[nonground & keep] = NOT_GROUND
         return out
-
-
-def read_labels(path: str | os.PathLike, n_points: int | None = None) -> np.ndarray:
-    """Read a heuristic label file (int8 ``.npy``: 1 / 0 / -1), checking its length."""
-    from .io import FormatError
-
-    path = Path(path)
-    try:
-        lab = np.load(path, allow_pickle=False)
-    except ValueError as err:
-        raise FormatError(f"{path}: not a label .npy file: {err}") from None
-    if lab.ndim != 1 or lab.dtype.kind not in "iub":
-        raise FormatError(f"{path}: labels of shape {lab.shape} / dtype {lab.dtype}, "
-                          "expected (N,) integers")
-    if n_points is not None and lab.shape[0] != n_points:
-        raise FormatError(f"{path}: {lab.shape[0]} labels for a {n_points}-point frame")
-    bad = set(np.unique(lab).tolist()) - {-1, 0, 1}
-    if bad:
-        raise FormatError(f"{path}: label values must be -1, 0 or 1, found {sorted(bad)[:5]}")
-    return lab.astype(np.int8)
 
 
 def _label_one(job: tuple) -> tuple[str, int, int, int]:
     """Worker: label one frame and write it atomically; returns (name, n, ground, abstain)."""
-    src, dst, cfg_dict, xyz_only = job
+    src, dst, cfg_dict, xyz_only, protect = job
     from . import io
 
     labeler = _worker_labeler(cfg_dict)
     cloud = io.read_cloud(src, xyz_only=xyz_only)
     lab = labeler.label(cloud)
-    with io.atomic_open(dst, protect=(src,)) as f:
-        np.save(f, lab, allow_pickle=False)
+    io.write_labels(dst, lab, protect=protect)
     return (Path(src).name, int(lab.size), int((lab == 1).sum()), int((lab == ABSTAIN).sum()))
 
 
@@ -168,7 +144,7 @@ def _worker_labeler(cfg_dict: dict) -> AutoLabeler:
 
 
 def label_dataset(
-    frames: Sequence[Path],
+    frames: Dataset | str | Path | Sequence[Path],
     out: Path,
     config: AutoLabelConfig,
     *,
@@ -179,25 +155,23 @@ def label_dataset(
 ) -> dict[str, int]:
     """Label many frames into ``out/<stem>.npy``; returns counts of done / skipped frames.
 
-    Frames whose label file exists are skipped with ``resume``. ``workers > 1`` uses a process
-    pool. Every file is written atomically, and never over an input.
+    ``frames`` is a :class:`~pcground.datasets.Dataset`, a path, or a list of frame files.
+    Frames whose label file exists are skipped with ``resume`` (the output rule of
+    :class:`~pcground.datasets.Outputs`). ``workers > 1`` uses a process pool. Every file is
+    written atomically, and never over an input.
     """
     from tqdm import tqdm
 
-    from .cli import frame_stem
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    inputs = {Path(f).resolve() for f in frames}
+    ds = _as_dataset(frames, xyz_only)
+    plan = Outputs(ds, out, (".npy",), resume=resume, config_name="label_config.json")
+    plan.prepare({})
     jobs, skipped = [], 0
-    for f in frames:
-        dst = out / (frame_stem(Path(f)) + ".npy")
-        if dst.resolve() in inputs:
-            raise ValueError(f"label file {dst} would overwrite an input frame")
-        if resume and dst.exists():
+    for ref in ds.frames:
+        if plan.done(ref):
             skipped += 1
             continue
-        jobs.append((str(f), str(dst), config.to_dict(), xyz_only))
+        jobs.append((str(ref.path), str(plan.path(ref, ".npy")), config.to_dict(),
+                     ref.xyz_only, plan.protect(ref)))
     stats = {"done": 0, "skipped": skipped, "points": 0, "ground": 0, "abstain": 0}
     bar = tqdm(total=len(jobs), desc="label", unit="frame", disable=not progress)
     if workers > 1 and len(jobs) > 1:
@@ -213,6 +187,20 @@ def label_dataset(
             bar.update()
     bar.close()
     return stats
+
+
+def _as_dataset(frames, xyz_only: bool) -> Dataset:
+    if isinstance(frames, Dataset):
+        return frames
+    if isinstance(frames, (str, Path)):
+        return Dataset(frames, xyz_only=xyz_only)
+    frames = list(frames)
+    if not frames:
+        raise ValueError("no frames to label")
+    parts = [Dataset(f, xyz_only=xyz_only) for f in frames]
+    ds = parts[0][:]
+    ds.frames = [r for p in parts for r in p.frames]
+    return ds
 
 
 def _add(stats: dict, res: tuple) -> None:

@@ -85,8 +85,9 @@ class Cloud:
     def ring(self) -> np.ndarray | None:
         """(N,) int32 laser (ring) index, or None when unknown.
 
-        Rings recovered by :func:`pcground.rings.estimate_rings` number the top (highest
-        elevation) beam 0; rings read from a file keep the sensor's own numbering.
+        As given: pcground numbers the top (highest elevation) beam 0, except where
+        ``meta["ring_numbering"] == "native"`` (the nuScenes reader sets it: the sensor's own
+        numbering). :func:`pcground.rings.rings_of` gives top-down rings for any cloud.
         """
         return self.attrs.get("ring")
 

@@ -1,7 +1,7 @@
 """Method comparison over a dataset: the paper's Tables I-II and PR plot for any data.
 
-:func:`compare` runs every method over the frames that have ground truth (see
-:func:`pcground.evaluation.find_gt`) and writes into ``out``:
+:func:`compare` runs every method over the frames of a :class:`~pcground.datasets.Dataset`
+that have ground truth and writes into ``out``:
 
 * ``results.md`` / ``results.csv`` -- per method: per-frame mean precision, recall, F1, IoU;
   pooled AP and best F; the paper's precision at recall 0.992 and recall at precision 0.924;
@@ -19,6 +19,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .datasets import Dataset
+from .io import atomic_write_text
+from .reporting import METRIC_COLUMNS, Column, format_table, write_config, write_table
 
 log = logging.getLogger(__name__)
 
@@ -46,17 +50,8 @@ class MethodSummary:
         return float(np.percentile(self.ms, 90)) if self.ms else float("nan")
 
 
-def _params_for(name: str, sensor: str | None) -> dict:
-    import dataclasses
-
-    from .methods import get_method
-
-    fields = {f.name for f in dataclasses.fields(get_method(name).Config)}
-    return {"sensor": sensor} if sensor and "sensor" in fields else {}
-
-
 def compare(
-    frames: Sequence[Path],
+    frames: Dataset | str | Path | Sequence[Path],
     methods: Sequence[str],
     out: Path,
     *,
@@ -64,53 +59,67 @@ def compare(
     max_range: float | None = None,
     xyz_only: bool = False,
     sensor: str | None = None,
+    params: dict[str, dict] | None = None,
     ref_recall: float = 0.992,
     ref_precision: float = 0.924,
     progress: bool = True,
     write: bool = True,
 ) -> list[MethodSummary]:
-    """Run ``methods`` over ``frames`` and write the comparison into ``out``.
+    """Run ``methods`` over the labelled frames and write the comparison into ``out``.
+
+    Parameters
+    ----------
+    frames : Dataset, path, or sequence of frame paths
+        The frames; those without ground truth are skipped with a warning.
+    methods : sequence of str
+        Registered method names.
+    sensor : str, optional
+        Passed to every method that takes a ``sensor``.
+    params : dict, optional
+        Per-method parameters, ``{"mrf": {"iterations": 8}}``.
 
     Raises
     ------
     ValueError
-        No frame has ground truth, or an unknown method.
+        No frame has ground truth, or an unknown method or parameter.
     """
     from tqdm import tqdm
 
-    from . import io
-    from .evaluation import Accumulator, find_gt, load_gt
+    from .evaluation import Accumulator
     from .methods import make_segmenter
+    from .registry import applicable_params
 
-    pairs = [(f, find_gt(f)) for f in frames]
-    missing = [f.name for f, g in pairs if g is None]
-    pairs = [(f, g) for f, g in pairs if g is not None]
+    datasets = _as_datasets(frames, xyz_only=xyz_only, protocol=protocol)
+    refs = [(ds, i) for ds in datasets for i in range(len(ds))]
+    missing = [ds.frames[i].name for ds, i in refs if ds.frames[i].gt_path is None]
+    refs = [(ds, i) for ds, i in refs if ds.frames[i].gt_path is not None]
     if missing:
         log.warning("%d frame(s) without ground truth skipped: %s", len(missing),
                     ", ".join(missing[:5]))
-    if not pairs:
+    if not refs:
         raise ValueError("no frame has ground truth (<stem>.label, <file>.ann or <stem>.gt.npy)")
-    segs = [make_segmenter(m, **_params_for(m, sensor)) for m in methods]
-    data = []
-    for f, g in pairs:
-        cloud = io.read_cloud(f, xyz_only=xyz_only)
-        gt = load_gt(g, len(cloud), xyz=cloud.xyz, protocol=protocol)
-        data.append((f, cloud, gt))
+    params = params or {}
+    unknown = sorted(set(params) - set(methods))
+    if unknown:
+        raise ValueError(f"parameters given for methods not compared: {', '.join(unknown)}")
+    segs = [make_segmenter(m, **{**applicable_params(m, {"sensor": sensor}),
+                                 **params.get(m, {})}) for m in methods]
+    data = [ds.sample(i) for ds, i in refs]
     summaries = []
     total = len(segs) * len(data)
     bar = tqdm(total=total, desc="compare", unit="run", disable=not progress)
     for seg in segs:
         acc = Accumulator()
         ms, per = [], []
-        seg.segment(data[0][1])  # warm-up: compilation, weights
+        seg.segment(data[0].cloud)  # warm-up: compilation, weights
         has_score = True
-        for f, cloud, gt in data:
-            res = seg.segment(cloud)
+        for smp in data:
+            res = seg.segment(smp.cloud)
             ms.append(res.timings["total"])
             if len(np.unique(res.score[res.valid])) <= 2:
                 has_score = False
-            m = acc.add(res, gt, valid=res.valid, xyz=cloud.xyz, max_range=max_range)
-            per.append((f.name, m))
+            m = acc.add(res, smp.gt, valid=res.valid, xyz=smp.cloud.xyz, max_range=max_range)
+            per.append((smp.name, m))
             bar.update()
         pooled = acc.pooled(ref_recall, ref_precision)
         if not has_score:
@@ -126,49 +135,56 @@ def compare(
     return summaries
 
 
-def _fmt(v: float) -> str:
-    return "-" if v is None or not np.isfinite(v) else f"{v:.4f}"
+def _as_datasets(frames, *, xyz_only: bool, protocol: str) -> list[Dataset]:
+    if isinstance(frames, Dataset):
+        return [frames]
+    if isinstance(frames, (str, Path)):
+        return [Dataset(frames, xyz_only=xyz_only, protocol=protocol)]
+    return [Dataset(f, xyz_only=xyz_only, protocol=protocol) for f in frames]
+
+
+#: Columns of ``results.md`` / ``results.csv``.
+SUMMARY_COLUMNS = (
+    Column("method", "method", "", ""), *METRIC_COLUMNS, Column("ap", "AP"),
+    Column("best_f", "best F"), Column("precision_at_recall", "P@R"),
+    Column("recall_at_precision", "R@P"), Column("ms_median", "ms median", ".2f", ".3f"),
+    Column("ms_p90", "ms p90", ".2f", ".3f"), Column("frames", "frames", "d", "d"),
+)
+#: Columns of ``per_frame.csv``.
+FRAME_COLUMNS = (
+    Column("method", "method", "", ""), Column("frame", "frame", "", ""), *METRIC_COLUMNS,
+    Column("accuracy", "accuracy"), Column("ap", "AP"), Column("ms", "ms", ".2f", ".3f"),
+)
 
 
 def _write(summaries, out, data, protocol, max_range, ref_recall, ref_precision, params):
-    from .cli import write_config
-    from .io import atomic_write_text
     from .viz import plot_pr
 
     out.mkdir(parents=True, exist_ok=True)
     rng = "all points" if max_range is None else f"points within {max_range:g} m"
-    lines = [
+    preamble = [
         f"# Method comparison: {len(data)} frames, protocol `{protocol}`, {rng}", "",
         "Precision, recall, F1 and IoU are per-frame means; AP, best F and the reference points "
         f"are pooled over all points (P@R = precision at recall {ref_recall}, R@P = recall at "
-        f"precision {ref_precision}); '-' = the method gives no score.", "",
-        "| method | precision | recall | F1 | IoU | AP | best F | P@R | R@P | ms median | ms p90 "
-        "| frames |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"precision {ref_precision}); '-' = the method gives no score.",
     ]
-    csv = ["method,precision,recall,f1,iou,ap,best_f,precision_at_recall,recall_at_precision,"
-           "ms_median,ms_p90,frames"]
+    rows = []
     for s in summaries:
-        m, p = s.mean, s.pooled
-        vals = [m["precision"], m["recall"], m["f1"], m["iou"], p["ap"], p["best_f"],
-                p["precision_at_recall"], p["recall_at_precision"]]
-        lines.append(f"| {s.name} | " + " | ".join(_fmt(v) for v in vals)
-                     + f" | {s.ms_median:.2f} | {s.ms_p90:.2f} | {len(s.ms)} |")
-        csv.append(",".join([s.name] + [f"{v:.6f}" for v in vals]
-                            + [f"{s.ms_median:.3f}", f"{s.ms_p90:.3f}", str(len(s.ms))]))
-    atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
-    atomic_write_text(out / "results.csv", "\n".join(csv) + "\n")
-    rows = ["method,frame,precision,recall,f1,iou,accuracy,ap,ms"]
-    for s in summaries:
-        for (name, m), t in zip(s.per_frame, s.ms):
-            rows.append(f"{s.name},{name},{m.precision:.6f},{m.recall:.6f},{m.f1:.6f},"
-                        f"{m.iou:.6f},{m.accuracy:.6f},{m.ap:.6f},{t:.3f}")
-    atomic_write_text(out / "per_frame.csv", "\n".join(rows) + "\n")
+        rows.append({"method": s.name, **{k: s.mean[k] for k in ("precision", "recall", "f1",
+                                                                  "iou")},
+                     **{k: s.pooled[k] for k in ("ap", "best_f", "precision_at_recall",
+                                                 "recall_at_precision")},
+                     "ms_median": s.ms_median, "ms_p90": s.ms_p90, "frames": len(s.ms)})
+    write_table(out, rows, SUMMARY_COLUMNS, preamble=preamble)
+    per = [{"method": s.name, "frame": name, **m.to_dict(), "ms": t}
+           for s in summaries for (name, m), t in zip(s.per_frame, s.ms)]
+    _, per_csv = format_table(per, FRAME_COLUMNS)
+    atomic_write_text(out / "per_frame.csv", per_csv)
     curves = {s.name: (*s.curve, s.pooled["ap"]) for s in summaries if s.curve is not None}
     points = {s.name: (s.pooled["precision"], s.pooled["recall"]) for s in summaries
               if s.curve is None}
     plot_pr(curves, out / "pr.png", points=points,
             title=f"{len(data)} frames, {protocol}, {rng}")
-    write_config(out, {"command": "compare", "frames": [str(f) for f, _, _ in data],
+    write_config(out, {"command": "compare", "frames": [str(smp.ref.path) for smp in data],
                        "protocol": protocol, "max_range": max_range, "ref_recall": ref_recall,
                        "ref_precision": ref_precision, "methods": params})

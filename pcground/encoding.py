@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cloud import Cloud, as_cloud
+from .cloud import as_cloud
+from .rings import rings_of
 from .sensors import SensorProfile, get_sensor
 
 __all__ = ["RangeImage", "encode", "encode_batch", "backproject", "CHANNELS", "HEIGHT_NORM"]
@@ -75,23 +76,6 @@ class RangeImage:
         return int(self.valid.shape[1])
 
 
-def _rings_for(cloud: Cloud, rings, prof: SensorProfile) -> np.ndarray:
-    if rings is None:
-        rings = cloud.ring
-        if rings is not None and cloud.meta.get("ring_numbering") == "native":
-            rings = prof.from_native_rings(rings)
-    if rings is None:
-        from .rings import estimate_rings
-
-        rings = estimate_rings(cloud, prof)
-    rings = np.asarray(rings)
-    if rings.shape != (len(cloud),):
-        raise ValueError(f"rings has shape {rings.shape}, expected ({len(cloud)},)")
-    if rings.dtype.kind not in "iu":
-        raise ValueError(f"rings must be integers, got {rings.dtype}")
-    return np.ascontiguousarray(rings, dtype=np.int32)
-
-
 def encode(
     cloud,
     columns: int = 360,
@@ -135,7 +119,7 @@ def encode(
     r_count = prof.n_beams if n_rings is None else int(n_rings)
     if r_count < 1:
         raise ValueError(f"n_rings must be >= 1, got {n_rings!r}")
-    rg = _rings_for(c, rings, prof) if len(c) else np.zeros(0, np.int32)
+    rg = rings_of(c, prof, rings) if len(c) else np.zeros(0, np.int32)
     xyz = c.xyz
     if height_offset:
         xyz = np.ascontiguousarray(xyz + np.float32([0.0, 0.0, height_offset]))

@@ -14,20 +14,21 @@ from typing import Any
 
 import numpy as np
 
+from .datasets import find_gt
+from .geometry import within_range
+from .io import read_ground_truth as load_gt
+from .labels import (
+    PROTOCOLS,
+    SEMANTICKITTI_GROUND,
+    SEMANTICKITTI_IGNORE,
+    VEGETATION,
+    semantickitti_gt,
+)
+
 __all__ = ["Metrics", "evaluate", "confusion", "semantickitti_gt", "PROTOCOLS", "pr_curve",
            "precision_at_recall", "recall_at_precision", "best_f", "Accumulator", "find_gt",
            "load_gt",
            "SEMANTICKITTI_GROUND", "SEMANTICKITTI_IGNORE", "VEGETATION"]
-
-#: SemanticKITTI ground classes: road, parking, sidewalk, other-ground, lane-marking, terrain.
-SEMANTICKITTI_GROUND = frozenset({40, 44, 48, 49, 60, 72})
-#: Never scored: unlabeled, outlier.
-SEMANTICKITTI_IGNORE = frozenset({0, 1})
-#: Vegetation, treated per protocol.
-VEGETATION = 70
-#: Ground-truth protocols of :func:`semantickitti_gt`.
-PROTOCOLS = ("patchworkpp", "patchwork", "strict")
-
 
 @dataclass(frozen=True)
 class Metrics:
@@ -66,60 +67,6 @@ class Metrics:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def semantickitti_gt(
-    labels: np.ndarray,
-    xyz: np.ndarray | None = None,
-    *,
-    protocol: str = "patchworkpp",
-    sensor_height: float = 1.73,
-    class_map: dict[int, int] | None = None,
-) -> np.ndarray:
-    """Per-point binary ground truth from SemanticKITTI labels.
-
-    Parameters
-    ----------
-    labels : uint32 (N,)
-        Raw ``.label`` values (the semantic class is ``& 0xFFFF``) or semantic ids.
-    xyz : (N, 3), optional
-        Needed by the ``patchwork`` protocol.
-    protocol : {"patchworkpp", "patchwork", "strict"}
-        ``patchworkpp``: ground = {40, 44, 48, 49, 60, 72}, vegetation (70) and {0, 1} ignored
-        (Patchwork++ paper). ``patchwork``: as above but vegetation counts as ground where
-        ``z < -0.75 * sensor_height`` and as not ground elsewhere (Patchwork paper).
-        ``strict``: vegetation is not ground.
-    sensor_height : float
-        Metres, for ``patchwork``.
-    class_map : dict, optional
-        Custom map from semantic id to 1 (ground), 0 (not ground) or -1 (ignored); ids not in
-        the map fall back to the protocol.
-
-    Returns
-    -------
-    int8 (N,)
-        1 ground, 0 not ground, -1 ignored.
-    """
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; valid: {', '.join(PROTOCOLS)}")
-    sem = np.asarray(labels).astype(np.int64) & 0xFFFF
-    gt = np.zeros(sem.shape, dtype=np.int8)
-    gt[np.isin(sem, list(SEMANTICKITTI_GROUND))] = 1
-    gt[np.isin(sem, list(SEMANTICKITTI_IGNORE))] = -1
-    veg = sem == VEGETATION
-    if protocol == "patchworkpp":
-        gt[veg] = -1
-    elif protocol == "patchwork":
-        if xyz is None:
-            raise ValueError("the 'patchwork' protocol needs xyz (vegetation height test)")
-        z = np.asarray(xyz)[:, 2]
-        gt[veg & (z < -0.75 * sensor_height)] = 1
-    if class_map:
-        for cid, v in class_map.items():
-            if v not in (-1, 0, 1):
-                raise ValueError(f"class_map values must be -1, 0 or 1, got {v!r} for {cid}")
-            gt[sem == int(cid)] = v
-    return gt
 
 
 def _ratio(a: float, b: float) -> float:
@@ -236,7 +183,7 @@ def evaluate(
         xyz = np.asarray(xyz)
         if xyz.shape != (n, 3):
             raise ValueError(f"xyz has shape {xyz.shape}, expected ({n}, 3)")
-        keep &= np.hypot(xyz[:, 0], xyz[:, 1]) <= max_range
+        keep &= within_range(xyz, max_range)
     g = gt[keep].astype(bool) if gt.dtype != bool else gt[keep]
     m = mask[keep]
     tp, fp, fn, tn = confusion(m, g)
@@ -277,7 +224,7 @@ class Accumulator:
             if valid is not None:
                 keep &= np.asarray(valid, bool)
             if max_range is not None:
-                keep &= np.hypot(np.asarray(xyz)[:, 0], np.asarray(xyz)[:, 1]) <= max_range
+                keep &= within_range(xyz, max_range)
             self._scores.append(np.asarray(s, np.float32)[keep])
             self._gts.append(np.asarray(gt)[keep].astype(bool))
         return m
@@ -323,41 +270,3 @@ class Accumulator:
             return None
         p, r, _ = pr_curve(np.concatenate(self._scores), g)
         return p, r
-
-
-def find_gt(frame):
-    """Ground-truth file of a frame: ``<stem>.label`` (SemanticKITTI), ``<file>.ann`` /
-    ``<stem>.bin.ann`` (the paper's binary labels) or ``<stem>.gt.npy`` (int8 1/0/-1); a
-    ``pathlib.Path`` or None."""
-    from pathlib import Path
-
-    from .cli import frame_stem
-
-    frame = Path(frame)
-    stem = frame_stem(frame)
-    for cand in (frame.with_name(stem + ".label"), frame.with_name(frame.name + ".ann"),
-                 frame.with_name(stem + ".bin.ann"), frame.with_name(stem + ".gt.npy")):
-        if cand.is_file():
-            return cand
-    return None
-
-
-def load_gt(path, n_points: int, *, xyz=None, protocol: str = "patchworkpp",
-            sensor_height: float = 1.73) -> np.ndarray:
-    """Read a ground-truth file (see :func:`find_gt`) as int8 (N,): 1 / 0 / -1 ignored."""
-    from pathlib import Path
-
-    from . import io
-
-    path = Path(path)
-    name = path.name.lower()
-    if name.endswith(".label"):
-        return semantickitti_gt(io.read_label(path, n_points), xyz, protocol=protocol,
-                                sensor_height=sensor_height)
-    if name.endswith(".ann"):
-        return io.read_ann(path, n_points)
-    if name.endswith(".npy"):
-        from .autolabel import read_labels
-
-        return read_labels(path, n_points)
-    raise ValueError(f"{path}: unknown ground-truth file type (.label, .ann or .gt.npy)")

@@ -1,55 +1,45 @@
-"""The method registry, the segmenter base class, the result type and the top-level API.
+"""The segmenter base class, the result type and the top-level API.
 
-Methods are registered under the ``pcground.methods`` entry-point group (see ``setup.cfg``);
-an entry point names a :class:`GroundSegmenter` subclass. Third-party packages plug in the same
-way. :func:`register_method` adds one at run time (e.g. in a test or a notebook).
-
-``segment_ground(cloud, method, **params)`` is exactly
-``make_segmenter(method, **params).segment(cloud)``; keep the segmenter when you process a
-stream of frames (weights, compiled kernels and adaptive state live in it).
+``segment_ground(cloud, method, **params)`` is ``make_segmenter(method, **params).segment(
+cloud)``, with the segmenters it builds kept in a small cache (keyed by method and
+parameters, thread-safe), so a loop of ``segment_ground`` calls loads the CNN's weights once.
+Keep the segmenter yourself when you process a stream of frames (weights, compiled kernels
+and adaptive state live in it). The method table is :mod:`pcground.registry`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import threading
 import time
-from collections.abc import Callable
+from collections import OrderedDict
 from dataclasses import dataclass, field
-from importlib import metadata
 from typing import Any, ClassVar
 
 import numpy as np
 
 from .cloud import Cloud, as_cloud, input_kind
+from .registry import (
+    DEFAULT_METHOD_PREFERENCE,
+    ENTRY_POINT_GROUP,
+    default_method,
+    get_method,
+    list_methods,
+    register_method,
+)
 
 __all__ = [
     "GroundResult", "GroundSegmenter", "MethodConfig", "segment_ground", "make_segmenter",
     "list_methods", "register_method", "get_method", "DEFAULT_METHOD_PREFERENCE",
-    "default_method",
+    "default_method", "ENTRY_POINT_GROUP", "clear_segmenter_cache", "SEGMENTER_CACHE_SIZE",
 ]
 
 log = logging.getLogger(__name__)
 
-ENTRY_POINT_GROUP = "pcground.methods"
-
-#: ``segment_ground``'s default is the first of these that is registered: the paper's CNN
-#: once its weights ship, else the strongest classical baseline available.
-DEFAULT_METHOD_PREFERENCE = ("cnn", "polar_grid", "mrf", "ring_breakpoint", "range_diff", "height")
-
-#: Built-in methods by import path: used when the package runs from a source tree whose
-#: entry points are not installed. Entry points of installed distributions take precedence.
-_BUILTIN_METHODS = {
-    "cnn": "pcground.cnn.segmenter:CNNSegmenter",
-    "height": "baselines.height:HeightSegmenter",
-    "polar_grid": "baselines.polar_grid:PolarGridSegmenter",
-    "ring_breakpoint": "baselines.ring_breakpoint:RingBreakpointSegmenter",
-    "range_diff": "baselines.range_diff:RangeDiffSegmenter",
-    "mrf": "baselines.mrf:MRFSegmenter",
-}
-
-_registry: dict[str, Any] = {}
-_loaded = False
+#: Segmenters ``segment_ground`` keeps (least recently used dropped first).
+SEGMENTER_CACHE_SIZE = 8
 
 
 @dataclass(frozen=True)
@@ -183,6 +173,9 @@ class GroundSegmenter:
     Config: ClassVar[type[MethodConfig]] = MethodConfig
     #: Whether the method reads intensity (otherwise (N, 3) and (N, 4) input give one mask).
     uses_intensity: ClassVar[bool] = False
+    #: Whether two runs on the same input give the same result bit for bit (False only for
+    #: wrapped peers with a known race; their notes say why).
+    deterministic: ClassVar[bool] = True
 
     def __init__(self, config: MethodConfig | None = None, **params: Any) -> None:
         if config is not None and params:
@@ -234,9 +227,24 @@ class GroundSegmenter:
     def _segment(self, cloud: Cloud, timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
+    @property
+    def cacheable(self) -> bool:
+        """Whether ``segment_ground`` may keep this segmenter for later calls: True unless it
+        carries state from frame to frame (e.g. Patchwork++ with ``sequence=True``)."""
+        return True
+
+    def __reduce__(self):
+        # Pickle the configuration, not the loaded state (weights, sessions, compiled
+        # kernels): a worker process rebuilds the segmenter from it.
+        return (_rebuild_segmenter, (type(self), self.config))
+
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.params.items())
         return f"{type(self).__name__}({args})"
+
+
+def _rebuild_segmenter(cls: type[GroundSegmenter], config: MethodConfig) -> GroundSegmenter:
+    return cls(config)
 
 
 def make_config(cls: type[MethodConfig], params: dict[str, Any], method: str = "") -> MethodConfig:
@@ -249,72 +257,6 @@ def make_config(cls: type[MethodConfig], params: dict[str, Any], method: str = "
             f"valid parameters: {', '.join(names) or 'none'}"
         )
     return cls(**params)
-
-
-def _load_entry_points() -> None:
-    global _loaded
-    if _loaded:
-        return
-    _loaded = True
-    for name, target in _BUILTIN_METHODS.items():
-        _registry.setdefault(name, target)
-    from .peers import available_peers
-
-    for name, target in available_peers().items():  # only those whose package is installed
-        _registry.setdefault(name, target)
-    try:
-        eps = metadata.entry_points(group=ENTRY_POINT_GROUP)
-    except TypeError:  # pragma: no cover - Python < 3.10
-        eps = metadata.entry_points().get(ENTRY_POINT_GROUP, [])
-    for ep in eps:
-        _registry[ep.name] = ep
-
-
-def register_method(name: str, factory: type[GroundSegmenter] | str | Callable) -> None:
-    """Register a method under ``name`` (a segmenter class or ``"module:attr"``)."""
-    if not isinstance(name, str) or not name:
-        raise ValueError("method name must be a non-empty string")
-    _load_entry_points()
-    _registry[name] = factory
-
-
-def list_methods() -> list[str]:
-    """Names of the registered methods, sorted. Loads no method module."""
-    _load_entry_points()
-    return sorted(_registry)
-
-
-def get_method(name: str) -> type[GroundSegmenter]:
-    """Return the segmenter class registered under ``name``.
-
-    Raises
-    ------
-    ValueError
-        Unknown name; the message lists the registered methods.
-    """
-    _load_entry_points()
-    if name not in _registry:
-        raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(list_methods())}")
-    target = _registry[name]
-    if isinstance(target, str):
-        import importlib
-
-        module, _, attr = target.partition(":")
-        target = getattr(importlib.import_module(module), attr)
-    elif isinstance(target, metadata.EntryPoint):
-        target = target.load()
-    _registry[name] = target
-    return target
-
-
-def default_method() -> str:
-    """The method ``segment_ground`` uses when none is named (see
-    :data:`DEFAULT_METHOD_PREFERENCE`)."""
-    names = set(list_methods())
-    for m in DEFAULT_METHOD_PREFERENCE:
-        if m in names:
-            return m
-    return sorted(names)[0]
 
 
 def make_segmenter(method: str | None = None, **params: Any) -> GroundSegmenter:
@@ -336,6 +278,72 @@ def make_segmenter(method: str | None = None, **params: Any) -> GroundSegmenter:
     return cls(**params)
 
 
+
+
+class _SegmenterCache:
+    """A bounded LRU of segmenters keyed by method and parameters, safe across threads.
+
+    A segmenter in use by one thread is never handed to another at the same time: a second
+    thread asking for the same key meanwhile gets a fresh, uncached segmenter.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: OrderedDict[str, tuple[GroundSegmenter, threading.Lock]] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    @staticmethod
+    def key(method: str, params: dict[str, Any]) -> str | None:
+        try:
+            return json.dumps([method, params], sort_keys=True, allow_nan=True)
+        except (TypeError, ValueError):
+            return None  # parameters that are not plain values: do not cache
+
+    def segment(self, method: str, params: dict[str, Any], cloud: Any) -> GroundResult:
+        key = self.key(method, params)
+        if key is None or self.size <= 0:
+            return make_segmenter(method, **params).segment(cloud)
+        with self._lock:
+            entry = self._items.get(key)
+            if entry is not None:
+                self._items.move_to_end(key)
+                self.hits += 1
+            else:
+                self.misses += 1
+        if entry is None:
+            seg = make_segmenter(method, **params)
+            if not seg.cacheable:
+                return seg.segment(cloud)
+            entry = (seg, threading.Lock())
+            with self._lock:
+                entry = self._items.setdefault(key, entry)
+                self._items.move_to_end(key)
+                while len(self._items) > self.size:
+                    self._items.popitem(last=False)
+        seg, busy = entry
+        if not busy.acquire(blocking=False):  # in use by another thread right now
+            return make_segmenter(method, **params).segment(cloud)
+        try:
+            return seg.segment(cloud)
+        finally:
+            busy.release()
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+            self.hits = self.misses = 0
+
+
+_cache = _SegmenterCache(SEGMENTER_CACHE_SIZE)
+
+
+def clear_segmenter_cache() -> None:
+    """Forget the segmenters :func:`segment_ground` keeps (e.g. after replacing a weights
+    file on disk)."""
+    _cache.clear()
+
+
 def segment_ground(cloud: Any, method: str | None = None, **params: Any) -> GroundResult:
     """Label every point of ``cloud`` ground / not ground.
 
@@ -344,7 +352,7 @@ def segment_ground(cloud: Any, method: str | None = None, **params: Any) -> Grou
     cloud : array_like, structured array, open3d PointCloud (legacy or tensor) or Cloud
         See :func:`pcground.as_cloud`.
     method : str, optional
-        Registered method; default :func:`default_method` (the CNN once it ships).
+        Registered method; default :func:`default_method` (the CNN).
     **params
         Method configuration, e.g. ``sensor_height=1.73``.
 
@@ -352,5 +360,12 @@ def segment_ground(cloud: Any, method: str | None = None, **params: Any) -> Grou
     -------
     GroundResult
         ``mask``/``score``/``valid`` in input order.
+
+    Notes
+    -----
+    The same as ``make_segmenter(method, **params).segment(cloud)``, except that the
+    segmenter is kept for the next call with the same method and parameters (at most
+    :data:`SEGMENTER_CACHE_SIZE` of them; :func:`clear_segmenter_cache` forgets them).
+    Segmenters with frame-to-frame state (``cacheable`` False) are never kept.
     """
-    return make_segmenter(method, **params).segment(cloud)
+    return _cache.segment(method or default_method(), params, cloud)

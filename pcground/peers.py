@@ -23,7 +23,6 @@ least squares on its inliers to a fixed point, which makes the result determinis
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import os
 import time
 from dataclasses import dataclass
@@ -36,21 +35,13 @@ from .methods import GroundSegmenter, MethodConfig
 __all__ = ["available_peers", "PatchworkppSegmenter", "PatchworkSegmenter", "RansacSegmenter",
            "LinefitSegmenter"]
 
-_PEERS = {
-    "patchworkpp": ("pypatchworkpp", "pcground.peers:PatchworkppSegmenter"),
-    "patchwork": ("pypatchworkpp", "pcground.peers:PatchworkSegmenter"),
-    "linefit": ("linefit", "pcground.peers:LinefitSegmenter"),
-    "ransac": ("open3d", "pcground.peers:RansacSegmenter"),
-}
-
-
 def available_peers() -> dict[str, str]:
-    """Peer method name -> import path, for the peers whose package is installed."""
-    out = {}
-    for name, (module, target) in _PEERS.items():
-        if importlib.util.find_spec(module) is not None:
-            out[name] = target
-    return out
+    """Peer method name -> import path, for the peers whose package is installed (from the
+    one method table, :data:`pcground.registry.BUILTIN_METHODS`)."""
+    from .registry import BUILTIN_METHODS, _available
+
+    return {name: b.target for name, b in BUILTIN_METHODS.items()
+            if b.requires is not None and _available(b.requires)}
 
 
 @contextlib.contextmanager
@@ -100,6 +91,10 @@ class _PatchworkBase(GroundSegmenter):
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)
         self._instance = None
+
+    @property
+    def cacheable(self) -> bool:
+        return not self.config.sequence
 
     def _new(self):
         import pypatchworkpp
@@ -161,10 +156,17 @@ class LinefitConfig(MethodConfig):
 
 
 class LinefitSegmenter(GroundSegmenter):
-    """LineFit (``linefit.ground_seg``)."""
+    """LineFit (``linefit.ground_seg``).
+
+    Not bit-for-bit deterministic: linefit 1.1 labels points from several threads into one
+    shared ``std::vector<bool>`` (bit-packed, so neighbouring labels share a word), and a few
+    labels (about 1e-4 of the points, measured on a simulated HDL-64E scan) differ from run
+    to run. Its thread count is not reachable without replacing every other default.
+    """
 
     name = "linefit"
     Config = LinefitConfig
+    deterministic = False
 
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)

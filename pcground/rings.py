@@ -34,7 +34,7 @@ import numpy as np
 from .cloud import Cloud, as_cloud
 from .sensors import SensorProfile, get_sensor
 
-__all__ = ["estimate_rings", "elevation_deg", "RING_METHODS"]
+__all__ = ["rings_of", "with_rings", "estimate_rings", "elevation_deg", "RING_METHODS"]
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +208,7 @@ def estimate_rings(
         PCD reader).
     sensor : str or SensorProfile
         The sensor profile: beam count and nominal elevations.
-    method : {"auto", "organized", "scan_order", "elevation"}
+    method : {"auto", "organized", "scan_order", "firing_order", "elevation"}
         Strategy; ``"auto"`` tries organised, scan order, firing order, then elevation.
     numbering : {"top_down", "native"}
         ``"top_down"``: ring 0 is the top beam (pcground's convention). ``"native"``: the
@@ -283,3 +283,41 @@ def estimate_rings(
     if numbering == "native":
         rings = prof.to_native_rings(rings).astype(np.int32)
     return np.ascontiguousarray(rings, dtype=np.int32)
+
+
+def rings_of(cloud, sensor: str | SensorProfile = "HDL-64E", rings=None) -> np.ndarray:
+    """The one ring rule: top-down ring ids (top beam 0) of every point.
+
+    ``rings`` when given, else the cloud's own ring attribute (converted from the sensor's
+    native numbering where ``cloud.meta["ring_numbering"] == "native"``), else recovered by
+    :func:`estimate_rings` with ``sensor``.
+
+    Returns
+    -------
+    ndarray, int32, (N,), C-contiguous
+
+    Raises
+    ------
+    ValueError
+        ``rings`` of the wrong shape or not integers.
+    """
+    cloud = as_cloud(cloud)
+    prof = get_sensor(sensor)
+    if rings is None:
+        rings = cloud.ring
+        if rings is not None and cloud.meta.get("ring_numbering") == "native":
+            rings = prof.from_native_rings(rings)
+    if rings is None:
+        return estimate_rings(cloud, prof)
+    rings = np.asarray(rings)
+    if rings.shape != (len(cloud),):
+        raise ValueError(f"rings has shape {rings.shape}, expected ({len(cloud)},)")
+    if rings.dtype.kind not in "iu":
+        raise ValueError(f"rings must be integers, got {rings.dtype}")
+    return np.ascontiguousarray(rings, dtype=np.int32)
+
+
+def with_rings(cloud, sensor: str | SensorProfile = "HDL-64E"):
+    """The cloud with top-down rings attached (``meta["ring_numbering"] = "top_down"``)."""
+    cloud = as_cloud(cloud)
+    return as_cloud(cloud, ring=rings_of(cloud, sensor), meta={"ring_numbering": "top_down"})

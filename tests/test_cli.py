@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from pcground import io
-from pcground.cli import LABEL_GROUND, LABEL_INVALID, main
+from pcground.cli import main
+from pcground.labels import LABEL_GROUND, LABEL_INVALID
 
 
 def _frames(tmp_path, n=2):
@@ -41,8 +42,13 @@ def test_segment_folder_and_resume(tmp_path, capsys):
     assert np.load(out / "000001.score.npy").dtype == np.float32
     capsys.readouterr()
     assert main(["segment", str(d), "--out", str(out), "-q", "--resume", "-m", "height",
-                 "--format", "both", "--scores"]) == 0
+                 "--format", "both", "--scores", "-p", "max_height=0.3"]) == 0
     assert "skipped 2 finished" in capsys.readouterr().out
+    # resuming with other parameters would mix two configurations in one folder
+    assert main(["segment", str(d), "--out", str(out), "-q", "--resume", "-m", "height",
+                 "--format", "both", "--scores"]) == 2
+    assert "records params" in capsys.readouterr().err
+    assert json.loads((out / "config.json").read_text())["params"]["max_height"] == 0.3
 
 
 def test_segment_errors(tmp_path, capsys):

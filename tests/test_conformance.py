@@ -25,6 +25,15 @@ def _seg(method):
     return pcground.make_segmenter(method)
 
 
+def _assert_same_mask(seg, a, b):
+    """Equal masks; for a method documented as racy (``deterministic = False``) at least
+    99.9 % equal."""
+    if seg.deterministic:
+        np.testing.assert_array_equal(a, b)
+    else:
+        assert np.mean(a == b) >= 0.999
+
+
 def _check_result(res, n):
     assert res.mask.shape == (n,) and res.mask.dtype == bool
     assert res.score.shape == (n,) and res.score.dtype == np.float32
@@ -71,8 +80,8 @@ def test_xyz_vs_xyzi_and_float64(method, scan):
     b = s.segment(pts[:, :3].copy())
     c = s.segment(pts.astype(np.float64))
     if not s.uses_intensity:
-        np.testing.assert_array_equal(a.mask, b.mask)
-    np.testing.assert_array_equal(a.mask, c.mask)
+        _assert_same_mask(s, a.mask, b.mask)
+    _assert_same_mask(s, a.mask, c.mask)
 
 
 def test_numpy_vs_open3d_inputs(method, scan):
@@ -81,10 +90,10 @@ def test_numpy_vs_open3d_inputs(method, scan):
     s = _seg(method)
     ref = s.segment(pts[:, :3].copy())
     leg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[:, :3].astype(np.float64)))
-    np.testing.assert_array_equal(s.segment(leg).mask, ref.mask)
+    _assert_same_mask(s, s.segment(leg).mask, ref.mask)
     t = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts[:, :3].copy()))
     t.point.intensity = o3d.core.Tensor(pts[:, 3:4].copy())
-    np.testing.assert_array_equal(s.segment(t).mask, s.segment(pts).mask)
+    _assert_same_mask(s, s.segment(t).mask, s.segment(pts).mask)
 
 
 def test_input_not_mutated_and_deterministic(method, scan):
@@ -94,8 +103,9 @@ def test_input_not_mutated_and_deterministic(method, scan):
     r1 = s.segment(pts)
     r2 = _seg(method).segment(pts)
     np.testing.assert_array_equal(pts, before)
-    np.testing.assert_array_equal(r1.mask, r2.mask)
-    np.testing.assert_array_equal(r1.score, r2.score)
+    _assert_same_mask(s, r1.mask, r2.mask)
+    if s.deterministic:
+        np.testing.assert_array_equal(r1.score, r2.score)
 
 
 def test_mask_follows_input_order(method, scan):
@@ -112,3 +122,49 @@ def test_params_are_recorded(method):
     s = _seg(method)
     res = s.segment(np.array([[10.0, 0.0, -1.73]], np.float32))
     assert res.method == method and res.params == s.params
+
+
+def test_config_builds_from_defaults(method):
+    cls = pcground.get_method(method)
+    cfg = cls.Config()
+    assert cls(cfg).params == cfg.to_dict()
+
+
+def test_params_round_trip(method):
+    s = _seg(method)
+    again = type(s)(**s.params)
+    assert again.params == s.params
+    # the recorded parameters rebuild the segmenter through the public factory too
+    assert pcground.make_segmenter(method, **s.params).params == s.params
+
+
+def test_segmenter_pickles_for_worker_processes(method, scan):
+    import pickle
+
+    pts, _ = scan
+    s = _seg(method)
+    clone = pickle.loads(pickle.dumps(s))
+    assert type(clone) is type(s) and clone.params == s.params
+    _assert_same_mask(s, clone.segment(pts).mask, s.segment(pts).mask)
+
+
+def test_segment_ground_reuses_a_cached_segmenter(method, scan, monkeypatch):
+    from pcground import methods
+
+    pts, _ = scan
+    methods.clear_segmenter_cache()
+    built = []
+    real = methods.make_segmenter
+
+    def counting(name, **params):
+        built.append(name)
+        return real(name, **params)
+
+    monkeypatch.setattr(methods, "make_segmenter", counting)
+    a = pcground.segment_ground(pts[:500], method=method)
+    b = pcground.segment_ground(pts[:500], method=method)
+    seg = real(method)
+    expected = 1 if seg.cacheable else 2
+    assert len(built) == expected
+    _assert_same_mask(seg, a.mask, b.mask)
+    _assert_same_mask(seg, a.mask, seg.segment(pts[:500]).mask)

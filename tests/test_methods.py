@@ -7,11 +7,56 @@ import pcground
 from pcground.methods import GroundSegmenter, MethodConfig, get_method
 
 
-def test_registry_lists_height_via_entry_point():
+def test_registry_lists_height_from_its_table():
     assert "height" in pcground.list_methods()
+    # built-ins come from the registry table, not from (possibly stale) entry points
     eps = {ep.name: ep.value for ep in md.entry_points(group="pcground.methods")}
-    assert eps.get("height") == "baselines.height:HeightSegmenter"
+    assert "height" not in eps
     assert get_method("height").name == "height"
+
+
+def test_segment_ground_cache_is_bounded_and_keyed_by_params(small_cloud):
+    from pcground import methods
+
+    methods.clear_segmenter_cache()
+    cache = methods._cache
+    for k in range(methods.SEGMENTER_CACHE_SIZE + 3):
+        pcground.segment_ground(small_cloud, method="height", max_height=round(0.2 + 0.01 * k, 2))
+    assert len(cache._items) == methods.SEGMENTER_CACHE_SIZE
+    assert cache.misses == methods.SEGMENTER_CACHE_SIZE + 3 and cache.hits == 0
+    a = pcground.segment_ground(small_cloud, method="height", max_height=0.3)
+    b = pcground.segment_ground(small_cloud, method="height", max_height=0.21)
+    assert a.params["max_height"] == 0.3 and b.params["max_height"] == 0.21
+    assert cache.hits == 1  # max_height=0.3 was still cached, 0.21 had been evicted
+    methods.clear_segmenter_cache()
+    assert len(cache._items) == 0
+
+
+def test_segment_ground_cache_across_threads(small_cloud):
+    import threading
+
+    from pcground import methods
+
+    methods.clear_segmenter_cache()
+    ref = pcground.make_segmenter("polar_grid").segment(small_cloud).mask
+    errors, results = [], []
+
+    def work():
+        try:
+            for _ in range(5):
+                results.append(pcground.segment_ground(small_cloud, method="polar_grid").mask)
+        except Exception as err:  # pragma: no cover - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(results) == 20
+    for m in results:
+        np.testing.assert_array_equal(m, ref)
+    assert len(methods._cache._items) == 1
 
 
 def test_unknown_method_and_parameter():

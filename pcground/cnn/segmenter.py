@@ -1,4 +1,5 @@
-"""``method="cnn"``: encode -> network -> back-project (the paper's pipeline).
+"""``method="cnn"``: encode -> network -> back-project (the paper's pipeline, run by
+:mod:`pcground.cnn.inference`).
 
 The score of a point is the network's ground probability (softmax) of its bin; points without
 a bin (invalid, or ring ids the weights do not cover) score 0. ``mask = score >= threshold``.
@@ -13,6 +14,7 @@ import numpy as np
 
 from ..methods import GroundSegmenter, MethodConfig
 from . import MODEL_NAMES
+from .inference import Engine, ground_scores, resolve_precision
 
 __all__ = ["CNNConfig", "CNNSegmenter"]
 
@@ -71,23 +73,8 @@ class CNNConfig(MethodConfig):
                         "must be a positive integer")
 
 
-def _resolve_precision(precision: str, device: str) -> str:
-    """``auto`` -> bf16 on CPUs with AMX / AVX512-BF16 and on bf16-capable GPUs, else fp32."""
-    import torch
-
-    if precision != "auto":
-        return precision
-    if device == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    cpu = getattr(torch, "cpu", None)
-    fast = False
-    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-        fn = getattr(cpu, probe, None)
-        try:
-            fast = fast or bool(fn and fn())
-        except RuntimeError:  # pragma: no cover - probe unavailable on this build
-            pass
-    return "bf16" if fast else "fp32"
+#: Deprecated alias of :func:`pcground.cnn.inference.resolve_precision`.
+_resolve_precision = resolve_precision
 
 
 class CNNSegmenter(GroundSegmenter):
@@ -134,110 +121,44 @@ class CNNSegmenter(GroundSegmenter):
                 raise ValueError("device='cuda' but torch sees no CUDA device")
         if cfg.threads is not None:
             torch.set_num_threads(int(cfg.threads))
-        self.device = torch.device(dev)
-        self.precision = _resolve_precision(cfg.precision, dev) if cfg.backend == "torch" \
-            else "fp32"
-        self.net = net.to(self.device).eval()
-        if self.precision == "bf16":
-            self.net = self.net.to(memory_format=torch.channels_last)
+        precision = resolve_precision(cfg.precision, dev) if cfg.backend == "torch" else "fp32"
+        self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
+                             threads=cfg.threads,
+                             shape=(int(meta["in_channels"]), self.n_rings, self.columns))
+        self.device, self.precision, self.net = self.engine.device, self.engine.precision, \
+            self.engine.net
         self.weights_path = str(path)
-        self._ort = None
-        if cfg.backend == "onnxruntime":
-            if dev != "cpu":
-                raise ValueError("backend='onnxruntime' runs on the CPU: use device='cpu'")
-            self._ort = self._onnx_session(int(meta["in_channels"]))
-
-    def _onnx_session(self, in_channels: int):
-        import io
-
-        import torch
-
-        try:
-            import onnxruntime as ort
-        except ImportError:
-            raise ValueError("backend='onnxruntime' needs onnxruntime: "
-                             "pip install 'pcground[onnx]'") from None
-        import warnings
-
-        buf = io.BytesIO()
-        x = torch.zeros(1, in_channels, self.n_rings, self.columns)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # tracer notes on the output crop's size checks
-            torch.onnx.export(self.net, x, buf, input_names=["x"], output_names=["logits"],
-                              opset_version=17, dynamo=False,
-                              dynamic_axes={"x": {0: "batch"}, "logits": {0: "batch"}})
-        so = ort.SessionOptions()
-        if self.config.threads:
-            so.intra_op_num_threads = int(self.config.threads)
-        return ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
-
-    def _encode(self, cloud):
-        from ..encoding import encode
-
-        if cloud.ring is not None and len(cloud):
-            n_own = int(cloud.ring.max()) + 1
-            if abs(n_own - self.n_rings) > 2:
-                raise ValueError(
-                    f"the cloud has {n_own} rings but the {self.config.model} weights were "
-                    f"trained for {self.sensor.name} ({self.n_rings} rings); use a classical "
-                    "method (e.g. method='polar_grid', sensor=...) or weights for this sensor")
-        img = encode(cloud, self.columns, sensor=self.sensor, n_rings=self.n_rings,
-                     height_norm=float(self.meta.get("height_norm", 3.0)))
-        if img.rings.size and int(img.rings.max()) >= self.n_rings:
-            raise ValueError(f"cloud has ring ids up to {int(img.rings.max())} but the weights "
-                             f"take {self.n_rings} rings ({self.sensor.name})")
-        return img
 
     def _infer(self, batch: np.ndarray) -> np.ndarray:
-        if self._ort is not None:
-            logits = self._ort.run(None, {"x": np.ascontiguousarray(batch, np.float32)})[0]
-            # two-class softmax: p(ground) = 1 / (1 + exp(l1 - l0))
-            d = np.clip(logits[:, 1] - logits[:, 0], -60.0, 60.0)
-            return (1.0 / (1.0 + np.exp(d))).astype(np.float32)
-        import torch
+        """(B, C, R, W) range images -> (B, R, W) ground probabilities."""
+        return self.engine(batch)
 
-        with torch.inference_mode():
-            x = torch.from_numpy(batch).to(self.device)
-            if self.precision == "bf16":
-                x = x.contiguous(memory_format=torch.channels_last)
-                with torch.autocast(self.device.type, dtype=torch.bfloat16):
-                    logits = self.net(x)
-            else:
-                logits = self.net(x)
-            prob = torch.softmax(logits.float(), dim=1)[:, 0]
-            return prob.cpu().numpy()
+    def _scores(self, clouds, timings=None) -> list[np.ndarray]:
+        return ground_scores(self.engine, clouds, columns=self.columns, n_rings=self.n_rings,
+                             sensor=self.sensor, height_norm=float(self.meta.get("height_norm",
+                                                                                3.0)),
+                             what=f"the {self.config.model} weights", timings=timings)
 
     def _segment(self, cloud, timings):
-        from ..encoding import backproject
-
-        t0 = time.perf_counter()
-        img = self._encode(cloud)
-        t1 = time.perf_counter()
-        prob = self._infer(img.data[None])[0]
-        t2 = time.perf_counter()
-        score = backproject(prob, img, fill=0.0)
-        timings.update(encode=(t1 - t0) * 1e3, infer=(t2 - t1) * 1e3,
-                       backproject=(time.perf_counter() - t2) * 1e3)
+        score = self._scores([cloud], timings)[0]
         return score, score >= self.threshold
 
     def segment_batch(self, clouds) -> list:
         """Segment several frames in one network pass (the paper's batch of 4)."""
         from ..cloud import as_cloud
-        from ..encoding import backproject
         from ..methods import GroundResult
 
         t0 = time.perf_counter()
         cs = [as_cloud(c) for c in clouds]
-        subs = [c if c.all_valid else c.subset(c.valid) for c in cs]
-        imgs = [self._encode(c) for c in subs]
-        if not imgs:
+        if not cs:
             return []
-        probs = self._infer(np.stack([im.data for im in imgs]))
+        subs = [c if c.all_valid else c.subset(c.valid) for c in cs]
+        scores = self._scores(subs)
         total = (time.perf_counter() - t0) * 1e3
         out = []
-        for c, im, p in zip(cs, imgs, probs):
+        for c, sub_score in zip(cs, scores):
             s = np.zeros(len(c), np.float32)
-            s[c.valid] = backproject(p, im, fill=0.0)
+            s[c.valid] = sub_score
             out.append(GroundResult(s >= self.threshold, s, np.array(c.valid), self.name,
                                     self.params, {"total": total / len(cs)}))
         return out

@@ -25,9 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import io
 from ..cloud import Cloud, as_cloud
+from ..datasets import Dataset
 from ..encoding import encode
+from ..geometry import rotation_rpy
+from ..rings import with_rings
 from ..sensors import get_sensor
 
 log = logging.getLogger(__name__)
@@ -121,58 +123,24 @@ class TrainConfig:
 
 # --- data -------------------------------------------------------------------------------------
 
-def _with_rings(cloud: Cloud, sensor) -> Cloud:
-    from ..rings import estimate_rings
-
-    prof = get_sensor(sensor)
-    if cloud.ring is not None:
-        r = cloud.ring
-        if cloud.meta.get("ring_numbering") == "native":
-            r = prof.from_native_rings(r)
-        return as_cloud(cloud, ring=r, meta={"ring_numbering": "top_down"})
-    return as_cloud(cloud, ring=estimate_rings(cloud, prof))
-
-
 def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "patchworkpp",
                 xyz_only: bool = False) -> list[Frame]:
     """Frames with labels from files, folders or ``pcground label`` output folders.
 
-    * a folder written by ``pcground label`` (it has ``label_config.json``): its ``<stem>.npy``
-      heuristic labels with the frames of the folder the labels were made from;
-    * a frame file or a folder of frames: the ground truth beside each frame
-      (:func:`pcground.evaluation.find_gt`); frames without one are skipped.
+    Each path is opened as a :class:`~pcground.datasets.Dataset`: a ``pcground label`` folder
+    gives its heuristic labels with the frames they were made from (source ``"heuristic"``);
+    a frame, a folder or a SemanticKITTI tree gives the human ground truth of its frames
+    (source ``"human"``). Frames without labels are skipped.
     """
-    from ..cli import frame_stem
-    from ..evaluation import find_gt, load_gt
-
     out: list[Frame] = []
     for p in paths:
-        p = Path(p)
-        cfg_file = p / "label_config.json"
-        if p.is_dir() and cfg_file.is_file():
-            info = json.loads(cfg_file.read_text())
-            src = Path(info["input"])
-            src_xyz_only = bool(info.get("xyz_only", xyz_only))
-            if not src.is_absolute() and not src.exists():
-                src = (p / src).resolve()
-            from ..autolabel import read_labels
-
-            for f in io.find_frames(src):
-                lab_file = p / (frame_stem(f) + ".npy")
-                if not lab_file.is_file():
-                    continue
-                cloud = io.read_cloud(f, xyz_only=src_xyz_only)
-                out.append(Frame(f.name, _with_rings(cloud, sensor),
-                                 read_labels(lab_file, len(cloud)), "heuristic"))
-            continue
-        for f in io.find_frames(p):
-            g = find_gt(f)
-            if g is None:
-                log.warning("no ground truth beside %s: skipped", f)
-                continue
-            cloud = io.read_cloud(f, xyz_only=xyz_only)
-            gt = load_gt(g, len(cloud), xyz=cloud.xyz, protocol=protocol)
-            out.append(Frame(f.name, _with_rings(cloud, sensor), gt.astype(np.int8), "human"))
+        ds = Dataset(p, xyz_only=xyz_only, protocol=protocol)
+        for ref in ds.frames:
+            if ref.gt_path is None:
+                log.warning("no ground truth for %s: skipped", ref.path)
+        for smp in ds.with_ground_truth():
+            out.append(Frame(smp.name, with_rings(smp.cloud, sensor), smp.gt.astype(np.int8),
+                             "human" if ds.has_human_labels else "heuristic"))
     return out
 
 
@@ -211,15 +179,11 @@ def _augment(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, subsample
     labels = frame.labels
     inten = frame.cloud.intensity
     if cfg.augment:
-        a = rng.uniform(-np.pi, np.pi)
-        ca, sa = np.cos(a), np.sin(a)
-        rot = np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1.0]])
+        rot = rotation_rpy(yaw_deg=np.degrees(rng.uniform(-np.pi, np.pi)))
         if rng.random() < 0.5:
             rot = rot @ np.diag([1.0, -1.0, 1.0])  # left-right mirror
-        r, p = np.radians(rng.uniform(-cfg.tilt_deg, cfg.tilt_deg, 2))
-        rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-        ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-        xyz = xyz @ (ry @ rx @ rot).T
+        roll, pitch = rng.uniform(-cfg.tilt_deg, cfg.tilt_deg, 2)
+        xyz = xyz @ (rotation_rpy(roll, pitch) @ rot).T
         xyz[:, 2] -= rng.uniform(-cfg.height_jitter, cfg.height_jitter)
     if subsample > 1:
         keep = (rings % subsample) == int(rng.integers(0, subsample))
@@ -243,25 +207,23 @@ def _sample(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, n_rings: i
 
 def evaluate_model(net, frames: Sequence[Frame], cfg: TrainConfig, device,
                    max_range: float | None = None) -> dict:
-    """Point-level metrics of ``net`` on ``frames`` (the ``cnn`` segmenter's pipeline)."""
-    import torch
-
-    from ..encoding import backproject
+    """Point-level metrics of ``net`` on ``frames`` (the ``cnn`` segmenter's pipeline,
+    :func:`pcground.cnn.inference.ground_scores`, in fp32)."""
     from ..evaluation import Accumulator
+    from .inference import Engine, ground_scores
 
     n_rings = get_sensor(cfg.sensor).n_beams
+    engine = Engine(net, device=device, precision="fp32")
     acc = Accumulator()
-    net.eval()
-    with torch.inference_mode():
-        for fr in frames:
-            img = encode(fr.cloud, cfg.columns, sensor=cfg.sensor, n_rings=n_rings)
-            prob = torch.softmax(net(torch.from_numpy(img.data[None]).to(device)), 1)[0, 0]
-            score = backproject(prob.cpu().numpy(), img, fill=0.0)
-            acc.add(score >= 0.5, fr.labels, valid=fr.cloud.valid, score=score,
-                    xyz=fr.cloud.xyz, max_range=max_range)
-    res = {"mean": acc.mean(), "pooled": acc.pooled(),
-           "per_frame": {fr.name: m.f1 for fr, m in zip(frames, acc.frames)}}
-    return res
+    for fr in frames:
+        sub = fr.cloud if fr.cloud.all_valid else fr.cloud.subset(fr.cloud.valid)
+        score = np.zeros(len(fr.cloud), np.float32)
+        score[fr.cloud.valid] = ground_scores(engine, [sub], columns=cfg.columns,
+                                              n_rings=n_rings, sensor=cfg.sensor)[0]
+        acc.add(score >= 0.5, fr.labels, valid=fr.cloud.valid, score=score,
+                xyz=fr.cloud.xyz, max_range=max_range)
+    return {"mean": acc.mean(), "pooled": acc.pooled(),
+            "per_frame": {fr.name: m.f1 for fr, m in zip(frames, acc.frames)}}
 
 
 # --- training ---------------------------------------------------------------------------------

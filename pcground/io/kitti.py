@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..labels import SEMANTIC_MASK
 from ._atomic import atomic_write_bytes, atomic_write_text
 from .errors import FormatError
 
@@ -15,9 +16,6 @@ __all__ = [
     "read_kitti_bin", "write_kitti_bin", "read_label", "write_label", "read_ann", "write_ann",
     "read_nuscenes_bin", "SEMANTIC_MASK",
 ]
-
-#: ``label & SEMANTIC_MASK`` is the SemanticKITTI semantic class, ``label >> 16`` the instance.
-SEMANTIC_MASK = 0xFFFF
 
 
 def _read_floats(path: Path, columns: int, what: str) -> np.ndarray:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..cloud import Cloud, as_cloud
+from ..geometry import rotation_rpy
 from ..sensors import SensorProfile, get_sensor
 from .scenes import CLASSES, GROUND_CLASSES, Scene
 
@@ -35,11 +36,7 @@ class Mount:
 
     def rotation(self) -> np.ndarray:
         """(3, 3) float64 sensor-to-world rotation."""
-        r, p, y = np.radians([self.roll_deg, self.pitch_deg, self.yaw_deg])
-        rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-        ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-        rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
-        return rz @ ry @ rx
+        return rotation_rpy(self.roll_deg, self.pitch_deg, self.yaw_deg)
 
 
 def _azimuth_bins(prims: np.ndarray, origin: np.ndarray, n_bins: int):

@@ -135,3 +135,33 @@ def test_cli_train_and_export(tiny_run, tmp_path, capsys):
     text = capsys.readouterr().out
     diff = float(text.split("difference to torch: ")[1].split(")")[0])
     assert onnx_path.stat().st_size > 1000 and diff < 1e-4
+
+
+def test_one_inference_path(tiny_run):
+    """Segmenter, batch segmentation, training-time evaluation and ONNX all agree."""
+    pytest.importorskip("onnxruntime")
+    from pcground.cnn.train import evaluate_model
+    from pcground.evaluation import evaluate
+
+    out, _, cfg, _, val = tiny_run
+    w = str(out / "weights.pt")
+    seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w, precision="fp32")
+    fr = val[0]
+    res = seg.segment(fr.cloud)
+    ev = evaluate_model(seg.net, [fr], cfg, seg.device)
+    assert ev["per_frame"][fr.name] == pytest.approx(evaluate(res, fr.labels).f1, abs=1e-9)
+    ort = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w,
+                                  backend="onnxruntime")
+    np.testing.assert_allclose(ort.segment(fr.cloud).score, res.score, atol=1e-4)
+
+
+def test_export_onnx_never_replaces_its_input(tiny_run, tmp_path, capsys):
+    out, *_ = tiny_run
+    w = tmp_path / "w.pt"
+    w.write_bytes((out / "weights.pt").read_bytes())
+    before = w.read_bytes()
+    assert main(["export-onnx", "--model", "L03+deconv-inc", "--weights", str(w),
+                 "-o", str(w)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert w.read_bytes() == before
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]

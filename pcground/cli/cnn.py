@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._common import CLIError, user_errors
 
-def add_cnn_parsers(sub) -> None:
-    from .cnn import MODEL_NAMES
+
+def add_parsers(sub) -> None:
+    from ..cnn import MODEL_NAMES
 
     s = sub.add_parser("train", help="train one of the paper's CNNs (pre-train, fine-tune)")
     s.add_argument("--model", required=True, choices=MODEL_NAMES)
@@ -47,10 +49,9 @@ def add_cnn_parsers(sub) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .cli import CLIError
-    from .cnn.train import TrainConfig, load_frames, simulated_frames, train
+    from ..cnn.train import TrainConfig, load_frames, simulated_frames, train
 
-    try:
+    with user_errors():
         cfg = TrainConfig(model=args.model, columns=args.columns, sensor=args.sensor,
                           schedule=args.schedule, pretrain_steps=args.pretrain_steps,
                           finetune_steps=args.finetune_steps, batch=args.batch, lr=args.lr,
@@ -72,8 +73,6 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"validation frames")
         final = train(cfg, Path(args.out), pretrain=pre, finetune=fine, val=val,
                       resume=args.resume, progress=not args.quiet, device=args.device)
-    except (ValueError, FileNotFoundError) as err:
-        raise CLIError(str(err)) from None
     if final:
         m, p = final["mean"], final["pooled"]
         print(f"validation: F1 {m['f1']:.4f} (per-frame mean), AP {p['ap']:.4f}, "
@@ -84,28 +83,25 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_export_onnx(args: argparse.Namespace) -> int:
+    import io as _io
+
     import numpy as np
     import torch
 
-    from .cli import CLIError
-    from .cnn.segmenter import CNNSegmenter
+    from ..cnn.inference import ONNX_INPUT, export_onnx
+    from ..cnn.segmenter import CNNSegmenter
+    from ..io import atomic_open
 
-    try:
-        seg = CNNSegmenter(model=args.model, weights=args.weights, device="cpu")
-    except (ValueError, FileNotFoundError) as err:
-        raise CLIError(str(err)) from None
-    x = torch.zeros(args.batch, int(seg.meta["in_channels"]), seg.n_rings, seg.columns)
+    with user_errors():
+        seg = CNNSegmenter(model=args.model, weights=args.weights, device="cpu", backend="torch",
+                           precision="fp32")
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer notes
-        torch.onnx.export(seg.net, x, str(tmp), input_names=["range_image"],
-                          output_names=["logits"], opset_version=17, dynamo=False,
-                          dynamic_axes={"range_image": {0: "batch"}, "logits": {0: "batch"}})
-    tmp.replace(out)
+    protect = (seg.weights_path,)
+    with user_errors(), atomic_open(out, protect=protect) as fh:
+        buf = _io.BytesIO()
+        export_onnx(seg.net, buf, in_channels=int(seg.meta["in_channels"]),
+                    n_rings=seg.n_rings, columns=seg.columns, batch=args.batch)
+        fh.write(buf.getvalue())
     msg = f"wrote {out}"
     try:
         import onnxruntime as ort
@@ -114,9 +110,11 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
         return 0
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
-    xin = rng.normal(size=tuple(x.shape)).astype(np.float32)
-    ref = seg.net(torch.from_numpy(xin)).detach().numpy()
-    got = sess.run(None, {"range_image": xin})[0]
+    shape = (args.batch, int(seg.meta["in_channels"]), seg.n_rings, seg.columns)
+    xin = rng.normal(size=shape).astype(np.float32)
+    with torch.inference_mode():
+        ref = seg.net(torch.from_numpy(xin)).numpy()
+    got = sess.run(None, {ONNX_INPUT: xin})[0]
     err = float(np.abs(ref - got).max())
     print(msg + f" (onnxruntime max abs difference to torch: {err:.2e})")
     return 0

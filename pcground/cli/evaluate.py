@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._common import CLIError, add_param_option, parse_params, user_errors
 
-def add_eval_parsers(sub) -> None:
+
+def add_parsers(sub) -> None:
     s = sub.add_parser("compare", help="run methods over a labelled dataset; tables and PR plot")
     s.add_argument("data", help="a folder of frames with ground truth beside them")
     s.add_argument("--methods", default="all", help="comma-separated methods, or 'all'")
@@ -15,6 +17,9 @@ def add_eval_parsers(sub) -> None:
     s.add_argument("--max-range", type=float, default=None,
                    help="score only points within this range, metres (paper: 60)")
     s.add_argument("--sensor", default=None, help="sensor profile passed to the methods")
+    s.add_argument("--param", "-p", action="append", metavar="METHOD.NAME=VALUE",
+                   help="parameter of one method (JSON value), repeatable, e.g. "
+                        "-p mrf.iterations=8")
     s.add_argument("--ref-recall", type=float, default=0.992)
     s.add_argument("--ref-precision", type=float, default=0.924)
     s.add_argument("--xyz-only", action="store_true", help=".bin files hold float32 x 3")
@@ -36,8 +41,11 @@ def add_eval_parsers(sub) -> None:
     s = sub.add_parser("show", help="picture of a frame coloured by prediction / error")
     s.add_argument("file", help="a point-cloud file")
     s.add_argument("--method", "-m", default=None, help="method (default: best available)")
+    add_param_option(s)
     s.add_argument("--labels", default=None, help="show these predictions instead (.npy 1/0)")
-    s.add_argument("--sensor", default="HDL-64E")
+    s.add_argument("--sensor", default=None,
+                   help="sensor profile, passed to the method when it takes one (and used for "
+                        "the range image; default HDL-64E)")
     s.add_argument("--protocol", default="patchworkpp")
     s.add_argument("--xyz-only", action="store_true")
     s.add_argument("--no-3d", action="store_true", help="skip the Open3D render")
@@ -47,53 +55,67 @@ def add_eval_parsers(sub) -> None:
 
 
 def _methods(spec: str) -> list[str]:
-    from .methods import list_methods
+    from ..registry import list_methods
 
     if spec == "all":
         return list_methods()
     return [m.strip() for m in spec.split(",") if m.strip()]
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
-    from . import io
-    from .cli import CLIError
-    from .compare import compare
+def _per_method_params(items: list[str] | None, methods: list[str]) -> dict[str, dict]:
+    out: dict[str, dict] = {}
+    for key, value in parse_params(items).items():
+        method, dot, name = key.partition(".")
+        if not dot or not name:
+            raise CLIError(f"compare -p expects METHOD.NAME=VALUE, got {key!r}")
+        if method not in methods:
+            raise CLIError(f"-p {key}: method {method!r} is not compared")
+        out.setdefault(method, {})[name] = value
+    return out
 
-    try:
-        frames = io.find_frames(args.data)
-        summaries = compare(frames, _methods(args.methods), Path(args.out),
-                            protocol=args.protocol, max_range=args.max_range,
-                            xyz_only=args.xyz_only, sensor=args.sensor,
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from ..compare import compare
+    from ..datasets import Dataset
+
+    with user_errors():
+        methods = _methods(args.methods)
+        ds = Dataset(args.data, xyz_only=args.xyz_only, protocol=args.protocol)
+        summaries = compare(ds, methods, Path(args.out), protocol=args.protocol,
+                            max_range=args.max_range, sensor=args.sensor,
+                            params=_per_method_params(args.param, methods),
                             ref_recall=args.ref_recall, ref_precision=args.ref_precision,
                             progress=not args.quiet)
-    except (ValueError, FileNotFoundError) as err:
-        raise CLIError(str(err)) from None
     print((Path(args.out) / "results.md").read_text())
     print(f"wrote {args.out}/results.md, results.csv, per_frame.csv, pr.png, config.json "
           f"({len(summaries)} methods)")
     return 0
 
 
+def _eval_columns():
+    """Columns of the table ``eval`` prints."""
+    from ..reporting import METRIC_COLUMNS, Column
+
+    return (Column("average", "average", "", ""), *METRIC_COLUMNS,
+            Column("accuracy", "accuracy"), Column("ap", "AP"))
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from . import io
-    from .cli import CLIError, frame_stem
-    from .evaluation import Accumulator, load_gt
+    from .. import io
+    from ..datasets import Dataset, gt_files
+    from ..evaluation import Accumulator
+    from ..reporting import format_table
 
     pred_dir, gt_dir = Path(args.pred), Path(args.gt)
     if not pred_dir.is_dir() or not gt_dir.is_dir():
         raise CLIError("pred and gt must be folders")
-    gts = {}
-    for p in sorted(gt_dir.iterdir()):
-        n = p.name
-        for suf in (".bin.ann", ".gt.npy", ".label", ".ann"):
-            if n.endswith(suf):
-                gts[n[: -len(suf)]] = p
-                break
+    gts = gt_files(gt_dir)
     clouds = {}
     if args.clouds:
-        clouds = {frame_stem(f): f for f in io.find_frames(args.clouds)}
+        with user_errors():
+            clouds = Dataset(args.clouds, xyz_only=args.xyz_only).by_stem()
     acc = Accumulator()
     used = 0
     coverage = []
@@ -104,10 +126,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         pred = np.load(pf, allow_pickle=False)
         xyz = None
         if stem in clouds:
-            xyz = io.read_cloud(clouds[stem], xyz_only=args.xyz_only).xyz
+            xyz = io.read_cloud(clouds[stem].path, xyz_only=clouds[stem].xyz_only).xyz
         elif args.max_range is not None or args.protocol == "patchwork":
             raise CLIError(f"--max-range / patchwork protocol need the frame of {stem}: --clouds")
-        gt = load_gt(g, len(pred), xyz=xyz, protocol=args.protocol)
+        gt = io.read_ground_truth(g, len(pred), xyz=xyz, protocol=args.protocol)
         valid = pred >= 0
         coverage.append(float(valid[gt >= 0].mean()) if (gt >= 0).any() else 1.0)
         sf = pred_dir / (stem + ".score.npy")
@@ -116,30 +138,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
         used += 1
     if not used:
         raise CLIError(f"no prediction in {pred_dir} matches a ground-truth file in {gt_dir}")
-    mean, pooled = acc.mean(), acc.pooled()
+    rows = [{"average": "per-frame mean", **acc.mean()}, {"average": "pooled", **acc.pooled()}]
+    md, _ = format_table(rows, _eval_columns())
     print(f"{used} frames; predictions cover {np.mean(coverage):.1%} of the scored points")
-    print("| average | precision | recall | F1 | IoU | accuracy | AP |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for name, m in (("per-frame mean", mean), ("pooled", pooled)):
-        print(f"| {name} | {m['precision']:.4f} | {m['recall']:.4f} | {m['f1']:.4f} | "
-              f"{m['iou']:.4f} | {m['accuracy']:.4f} | {m['ap']:.4f} |")
+    print(md, end="")
     return 0
 
 
 def cmd_show(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from . import io
-    from .cli import CLIError
-    from .evaluation import find_gt, load_gt
-    from .methods import make_segmenter
-    from .rings import estimate_rings
-    from .viz import plot_show, prediction_colours, render_open3d
+    from .. import io
+    from ..datasets import find_gt
+    from ..methods import make_segmenter
+    from ..registry import applicable_params, default_method
+    from ..rings import rings_of
+    from ..viz import plot_show, prediction_colours, render_open3d
 
-    try:
+    sensor = args.sensor or "HDL-64E"
+    with user_errors():
         cloud = io.read_cloud(args.file, xyz_only=args.xyz_only)
-    except (ValueError, FileNotFoundError) as err:
-        raise CLIError(str(err)) from None
     if args.labels:
         pred = np.load(args.labels, allow_pickle=False)
         if pred.shape != (len(cloud),):
@@ -147,14 +165,16 @@ def cmd_show(args: argparse.Namespace) -> int:
         pred = pred > 0
         what = Path(args.labels).name
     else:
-        try:
-            res = make_segmenter(args.method).segment(cloud)
-        except ValueError as err:
-            raise CLIError(str(err)) from None
+        with user_errors():
+            method = args.method or default_method()
+            params = {**applicable_params(method, {"sensor": args.sensor}),
+                      **parse_params(args.param)}
+            res = make_segmenter(method, **params).segment(cloud)
         pred, what = res.mask, res.method
     g = find_gt(args.file)
-    gt = load_gt(g, len(cloud), xyz=cloud.xyz, protocol=args.protocol) if g else None
-    rings = cloud.ring if cloud.ring is not None else estimate_rings(cloud, args.sensor)
+    gt = io.read_ground_truth(g, len(cloud), xyz=cloud.xyz, protocol=args.protocol) \
+        if g else None
+    rings = rings_of(cloud, sensor)
     out = Path(args.out)
     title = f"{Path(args.file).name}: {what}" + (" vs ground truth" if gt is not None else "")
     plot_show(cloud.xyz, pred, gt, rings, out, title=title)
