@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # Open3D bundles an old TBB: keep numba off it.
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup browser demo test lint bench results weights clean
+.PHONY: setup browser demo test lint fuzz bench results weights clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -19,7 +19,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# the CPU wheel first: an open torch requirement would pull a multi-GB CUDA build
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test,peers,onnx]'
+	$(PY) -m pip install -q -e '.[test,peers,onnx,io]'
 	touch $@
 
 setup: $(VENV)/.installed
@@ -40,6 +40,12 @@ browser:
 
 test: setup browser
 	$(PY) -m pytest -q -p no:cacheprovider
+
+# The property-based suite with many more examples than the test run (docs/reliability.md)
+FUZZ_EXAMPLES ?= 2000
+fuzz: setup
+	HYPOTHESIS_PROFILE=fuzz PCGROUND_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(PY) -m pytest -q \
+	  -p no:cacheprovider tests/test_fuzz.py --hypothesis-show-statistics
 
 lint: setup
 	$(VENV)/bin/ruff check pcground baselines tests benchmarks examples

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcground import limits
+
 from ._common import LevelConfig, heights, rings_of
 
 
@@ -46,6 +48,8 @@ def segment_slices(cloud, cfg: SliceConfig, timings: dict, mode: int, ratio_min:
     t1 = time.perf_counter()
     xyz, h = heights(cloud, cfg)
     n_rings = max(cfg.profile.n_beams, int(rings.max()) + 1 if rings.size else 1)
+    limits.check("MAX_GRID_CELLS", n_rings * int(cfg.columns),
+                 f"rings x columns ({n_rings} x {cfg.columns})")
     bins, low_h, low_d, ring_tan = slice_bins(xyz, h, rings, n_rings, int(cfg.columns))
     key = np.where(np.isfinite(ring_tan), ring_tan, np.inf)
     order = np.argsort(key, kind="stable").astype(np.int64)  # lowest beam first

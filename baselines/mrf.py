@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcground import limits
 from pcground.methods import GroundSegmenter
 
 from ._common import LevelConfig, heights
@@ -82,6 +83,11 @@ class MRFConfig(LevelConfig):
                     "must be an integer in [1, 200]")
         n_lab = (self.label_max - self.label_min) / self.label_step
         self._check("label_step", n_lab <= 400, "gives more than 400 height labels")
+        n_cells = np.ceil(self.max_range / self.r_step) * self.n_sectors
+        limits.check("MAX_GRID_CELLS", n_cells,
+                     f"MRFConfig max_range / r_step x n_sectors ({self.max_range:g} / "
+                     f"{self.r_step:g} x {self.n_sectors})")
+        limits.check("MAX_MRF_STATES", n_cells * (n_lab + 1), "MRF cells x height labels")
 
 
 class MRFSegmenter(GroundSegmenter):

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcground import limits
 from pcground.methods import GroundSegmenter
 
 from ._common import LevelConfig, heights
@@ -66,6 +67,11 @@ class PolarGridConfig(LevelConfig):
                              "range_max")
         self._check("n_sectors", isinstance(self.n_sectors, int) and 4 <= self.n_sectors <= 4096,
                     "must be an integer in [4, 4096]")
+        limits.check("MAX_GRID_CELLS", np.ceil(self.max_range / self.r_step) * self.n_sectors,
+                     "PolarGridConfig polar cells (max_range / r_step x n_sectors)")
+        if self.variant == "asvadi":
+            limits.check("MAX_GRID_CELLS", np.ceil(2 * self.max_range / self.cell_size) ** 2,
+                         "PolarGridConfig square cells ((2 max_range / cell_size)^2)")
 
 
 class PolarGridSegmenter(GroundSegmenter):

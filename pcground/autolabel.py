@@ -120,16 +120,20 @@ class AutoLabeler:
         return out
 
 
-def _label_one(job: tuple) -> tuple[str, int, int, int]:
-    """Worker: label one frame and write it atomically; returns (name, n, ground, abstain)."""
+def _label_one(job: tuple) -> tuple:
+    """Worker: label one frame and write it atomically; returns (name, n, ground, abstain,
+    error or None). A frame that cannot be read or labelled is reported, not raised."""
     src, dst, cfg_dict, xyz_only, protect = job
     from . import io
 
     labeler = _worker_labeler(cfg_dict)
-    cloud = io.read_cloud(src, xyz_only=xyz_only)
-    lab = labeler.label(cloud)
+    try:
+        cloud = io.read_cloud(src, xyz_only=xyz_only)
+        lab = labeler.label(cloud)
+    except (ValueError, OSError) as err:
+        return (str(src), 0, 0, 0, str(err))
     io.write_labels(dst, lab, protect=protect)
-    return (Path(src).name, int(lab.size), int((lab == 1).sum()), int((lab == ABSTAIN).sum()))
+    return (str(src), int(lab.size), int((lab == 1).sum()), int((lab == ABSTAIN).sum()), None)
 
 
 _WORKER: dict = {}
@@ -150,15 +154,23 @@ def label_dataset(
     *,
     workers: int = 1,
     resume: bool = False,
-    xyz_only: bool = False,
+    xyz_only: bool | None = None,
     progress: bool = True,
+    scheduler: str | None = None,
 ) -> dict[str, int]:
-    """Label many frames into ``out/<stem>.npy``; returns counts of done / skipped frames.
+    """Label many frames into ``out/<stem>.npy``; returns counts of done / skipped frames,
+    and ``failed``: (file, reason) of the frames that could not be read or labelled (the others
+    are labelled all the same).
 
     ``frames`` is a :class:`~pcground.datasets.Dataset`, a path, or a list of frame files.
     Frames whose label file exists are skipped with ``resume`` (the output rule of
-    :class:`~pcground.datasets.Outputs`). ``workers > 1`` uses a process pool. Every file is
-    written atomically, and never over an input.
+    :class:`~pcground.datasets.Outputs`). ``workers > 1`` uses a local process pool;
+    ``scheduler`` (a Dask distributed address such as ``tcp://10.0.0.5:8786``, or a
+    ``distributed.Client``) runs the frames on that cluster instead (``pip install
+    'pcground[dask]'``): every worker must see the input and output folders at the same paths
+    (a shared file system) and have pcground installed. Frames of a bag or a pcap are labelled
+    in this process, in one pass over the recording. Every file is written atomically, and
+    never over an input.
     """
     from tqdm import tqdm
 
@@ -166,15 +178,37 @@ def label_dataset(
     plan = Outputs(ds, out, (".npy",), resume=resume, config_name="label_config.json")
     plan.prepare({})
     jobs, skipped = [], 0
+    todo = []
     for ref in ds.frames:
         if plan.done(ref):
             skipped += 1
             continue
+        todo.append(ref)
         jobs.append((str(ref.path), str(plan.path(ref, ".npy")), config.to_dict(),
                      ref.xyz_only, plan.protect(ref)))
-    stats = {"done": 0, "skipped": skipped, "points": 0, "ground": 0, "abstain": 0}
+    stats = {"done": 0, "skipped": skipped, "points": 0, "ground": 0, "abstain": 0,
+             "failed": []}
     bar = tqdm(total=len(jobs), desc="label", unit="frame", disable=not progress)
-    if workers > 1 and len(jobs) > 1:
+    if ds.source is not None:  # a recording: one pass over it, here
+        sub = ds[:]
+        sub.frames = todo
+        labeler = AutoLabeler(config)
+        for _, ref, cloud in sub.stream():
+            if isinstance(cloud, Exception):
+                _add(stats, (ref.name, 0, 0, 0, str(cloud)))
+            else:
+                lab = labeler.label(cloud)
+                from .io import write_labels
+
+                write_labels(plan.path(ref, ".npy"), lab, protect=plan.protect(ref))
+                _add(stats, (ref.name, int(lab.size), int((lab == 1).sum()),
+                             int((lab == ABSTAIN).sum()), None))
+            bar.update()
+    elif scheduler is not None and jobs:
+        for res in _on_dask(scheduler, jobs):
+            _add(stats, res)
+            bar.update()
+    elif workers > 1 and len(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -189,7 +223,28 @@ def label_dataset(
     return stats
 
 
-def _as_dataset(frames, xyz_only: bool) -> Dataset:
+def _on_dask(scheduler, jobs: list[tuple]):
+    """Results of ``_label_one`` over ``jobs`` on a Dask distributed cluster, as they finish."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise ValueError("labelling on a cluster needs dask distributed: "
+                         "pip install 'pcground[dask]'") from None
+    own = not isinstance(scheduler, Client)
+    try:
+        client = Client(scheduler, timeout="30s") if own else scheduler
+    except OSError as err:
+        raise ValueError(f"cannot reach the Dask scheduler at {scheduler!r}: {err}") from None
+    try:
+        futures = client.map(_label_one, jobs, pure=False)
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        if own:
+            client.close()
+
+
+def _as_dataset(frames, xyz_only: bool | None) -> Dataset:
     if isinstance(frames, Dataset):
         return frames
     if isinstance(frames, (str, Path)):
@@ -204,7 +259,10 @@ def _as_dataset(frames, xyz_only: bool) -> Dataset:
 
 
 def _add(stats: dict, res: tuple) -> None:
-    _, n, g, a = res
+    src, n, g, a, err = res
+    if err is not None:
+        stats["failed"].append((src, err))
+        return
     stats["done"] += 1
     stats["points"] += n
     stats["ground"] += g

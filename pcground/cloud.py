@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Cloud", "as_cloud", "FIELD_ALIASES", "input_kind"]
+__all__ = ["Cloud", "as_cloud", "FIELD_ALIASES", "input_kind", "intensity_scale",
+           "INTENSITY_SCALES"]
 
 #: Accepted field names (lower case) for each canonical attribute.
 FIELD_ALIASES: dict[str, tuple[str, ...]] = {
@@ -66,7 +67,7 @@ class Cloud:
 
     def __post_init__(self) -> None:
         if self.valid is None:
-            object.__setattr__(self, "valid", _valid_rows(self.xyz))
+            object.__setattr__(self, "valid", _valid_rows(self.xyz, self.attrs.get("intensity")))
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
@@ -106,7 +107,8 @@ class Cloud:
         new = dict(self.attrs)
         for name, value in attrs.items():
             new[name] = _attr_array(name, value, len(self))
-        return Cloud(self.xyz, new, self.valid, dict(self.meta))
+        valid = None if "intensity" in attrs else self.valid  # recomputed from the new values
+        return Cloud(self.xyz, new, valid, dict(self.meta))
 
     def subset(self, index: np.ndarray) -> Cloud:
         """Return the points selected by a bool mask or an integer index array (copies)."""
@@ -143,10 +145,34 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return v
 
 
-def _valid_rows(xyz: np.ndarray) -> np.ndarray:
-    finite = np.isfinite(xyz).all(axis=1)
-    nonzero = (xyz != 0).any(axis=1)
-    return _readonly(finite & nonzero)
+def _valid_rows(xyz: np.ndarray, intensity: np.ndarray | None = None) -> np.ndarray:
+    ok = np.isfinite(xyz).all(axis=1) & (xyz != 0).any(axis=1)
+    if intensity is not None:
+        ok &= np.isfinite(intensity)  # a point with a NaN / inf intensity is not trusted
+    return _readonly(ok)
+
+
+#: Intensity scales recognised by :func:`intensity_scale`, in order.
+INTENSITY_SCALES = (1.0, 255.0, 65535.0)
+
+
+def intensity_scale(intensity: np.ndarray) -> float:
+    """The divisor that brings ``intensity`` to [0, 1], by the documented rule.
+
+    The largest finite value decides: up to 1 the values are already normalised (divisor 1);
+    up to 255 they are 8-bit (255, KITTI-style readers and Velodyne/Ouster drivers); up to
+    65535 16-bit (65535); beyond that the maximum itself. NaN / inf values do not count (their
+    points are invalid).
+    """
+    a = np.asarray(intensity)
+    fin = a[np.isfinite(a)] if a.dtype.kind == "f" else a
+    if fin.size == 0:
+        return 1.0
+    top = float(fin.max())
+    for scale in INTENSITY_SCALES:
+        if top <= scale:
+            return scale
+    return top
 
 
 def _attr_array(name: str, value: Any, n: int) -> np.ndarray:
@@ -163,9 +189,12 @@ def _attr_array(name: str, value: Any, n: int) -> np.ndarray:
                 raise ValueError("attribute 'ring' must hold whole numbers (laser indices)")
         elif a.dtype.kind not in "iub":
             raise ValueError(f"attribute 'ring' has dtype {a.dtype}, expected an integer type")
-        if a.size and (a.min() < 0 or a.max() > 65535):
+        from . import limits
+
+        if a.size and (a.min() < 0 or a.max() >= limits.MAX_RINGS):
             raise ValueError(
-                f"attribute 'ring' has values in [{a.min()}, {a.max()}], expected 0..65535"
+                f"attribute 'ring' has values in [{a.min()}, {a.max()}], expected 0.."
+                f"{limits.MAX_RINGS - 1} (pcground.limits.MAX_RINGS)"
             )
         return _readonly(np.ascontiguousarray(a, dtype=np.int32))
     if name == "time":
@@ -266,6 +295,7 @@ def as_cloud(
     time: Any = None,
     attrs: Mapping[str, Any] | None = None,
     meta: Mapping[str, Any] | None = None,
+    normalize_intensity: bool = True,
 ) -> Cloud:
     """Convert any supported point-cloud object into a validated :class:`Cloud`.
 
@@ -286,6 +316,10 @@ def as_cloud(
         Further per-point attributes.
     meta : mapping, optional
         Information about the source to keep in ``Cloud.meta``.
+    normalize_intensity : bool
+        Bring intensity to [0, 1] by :func:`intensity_scale`'s rule (8-bit and 16-bit scales
+        divided out); the divisor goes to ``meta["intensity_scale"]``. Default True, so an
+        array, a structured array, an Open3D cloud and a file reader all give one scale.
 
     Returns
     -------
@@ -314,7 +348,7 @@ def as_cloud(
         cloud = obj.with_attrs(**extra) if extra else obj
         if meta:
             cloud = Cloud(cloud.xyz, cloud.attrs, cloud.valid, {**cloud.meta, **dict(meta)})
-        return cloud
+        return _normalised(cloud) if normalize_intensity and "intensity" in extra else cloud
 
     found: dict[str, np.ndarray] = {}
     if kind == "o3d_legacy":
@@ -357,4 +391,18 @@ def as_cloud(
     out_attrs: dict[str, np.ndarray] = {}
     for name, value in found.items():
         out_attrs[name] = _attr_array(name, value, n)
-    return Cloud(xyz, out_attrs, None, dict(meta or {}))
+    cloud = Cloud(xyz, out_attrs, None, dict(meta or {}))
+    return _normalised(cloud) if normalize_intensity else cloud
+
+
+def _normalised(cloud: Cloud) -> Cloud:
+    inten = cloud.intensity
+    if inten is None or inten.size == 0:
+        return cloud
+    scale = intensity_scale(inten)
+    if scale == 1.0:
+        return cloud
+    with np.errstate(invalid="ignore", over="ignore"):  # inf / NaN stay (their points invalid)
+        attrs = {**cloud.attrs, "intensity": _readonly(inten / np.float32(scale))}
+    return Cloud(cloud.xyz, attrs, cloud.valid,
+                 {**cloud.meta, "intensity_scale": cloud.meta.get("intensity_scale", 1.0) * scale})

@@ -57,7 +57,7 @@ def compare(
     *,
     protocol: str = "patchworkpp",
     max_range: float | None = None,
-    xyz_only: bool = False,
+    xyz_only: bool | None = None,
     sensor: str | None = None,
     params: dict[str, dict] | None = None,
     ref_recall: float = 0.992,
@@ -135,7 +135,7 @@ def compare(
     return summaries
 
 
-def _as_datasets(frames, *, xyz_only: bool, protocol: str) -> list[Dataset]:
+def _as_datasets(frames, *, xyz_only: bool | None, protocol: str) -> list[Dataset]:
     if isinstance(frames, Dataset):
         return [frames]
     if isinstance(frames, (str, Path)):

@@ -41,7 +41,7 @@ __all__ = ["Dataset", "FrameRef", "Sample", "Outputs", "find_gt", "gt_files", "L
 
 log = logging.getLogger(__name__)
 
-LAYOUTS = ("file", "folder", "semantickitti", "labels")
+LAYOUTS = ("file", "folder", "semantickitti", "labels", "bag", "velodyne_pcap", "ouster_pcap")
 #: The file ``pcground label`` writes into its output folder.
 LABEL_CONFIG = "label_config.json"
 
@@ -60,23 +60,33 @@ class FrameRef:
         Its ground-truth file.
     sequence : str or None
         SemanticKITTI sequence id (``"00"``), None for other layouts.
-    xyz_only : bool
-        A ``.bin`` file with float32 x 3 per point.
+    xyz_only : bool or None
+        A ``.bin`` file with float32 x 3 per point (None: detected, see
+        :func:`pcground.io.kitti.kitti_bin_layout`).
     gt_format : str or None
         The ground-truth file's kind in :data:`pcground.io.FORMATS` where its name does not
         say it (``"gt_npy"`` for the ``<stem>.npy`` files of a ``pcground label`` folder).
+    index : int or None
+        Position of the frame inside a multi-frame source (a bag message, a pcap rotation).
+    topic : str or None
+        The bag topic of the frame.
     """
 
     path: Path
     stem: str
     gt_path: Path | None = None
     sequence: str | None = None
-    xyz_only: bool = False
+    xyz_only: bool | None = None
     gt_format: str | None = None
+    index: int | None = None
+    topic: str | None = None
 
     @property
     def name(self) -> str:
-        """The file name (``sequences/XX/`` prefixed for SemanticKITTI)."""
+        """The file name (``sequences/XX/`` prefixed for SemanticKITTI, ``#index`` appended
+        for a frame inside a bag or a pcap)."""
+        if self.index is not None:
+            return f"{self.path.name}#{self.index}"
         return f"{self.sequence}/{self.path.name}" if self.sequence else self.path.name
 
 
@@ -125,7 +135,7 @@ def _is_sequence_dir(p: Path) -> bool:
     return (p / "velodyne").is_dir()
 
 
-def _semantickitti_frames(path: Path, xyz_only: bool) -> list[FrameRef] | None:
+def _semantickitti_frames(path: Path, xyz_only: bool | None) -> list[FrameRef] | None:
     if path.name == "velodyne" and path.is_dir():
         seqs = [path.parent]
     elif _is_sequence_dir(path):
@@ -150,7 +160,7 @@ def _label_folder_frames(path: Path) -> list[FrameRef]:
     src = Path(info["input"])
     if not src.is_absolute() and not src.exists():
         src = (path / src).resolve()
-    xyz_only = bool(info.get("xyz_only", False))
+    xyz_only = info.get("xyz_only")
     out = []
     for ref in Dataset(src, xyz_only=xyz_only).frames:
         lab = path / (ref.stem + ".npy")
@@ -167,8 +177,9 @@ class Dataset(Sequence):
     path : path-like
         A point-cloud file, a folder of them, a SemanticKITTI ``sequences`` tree (or one
         sequence), or a ``pcground label`` output folder.
-    xyz_only : bool
-        ``.bin`` files hold float32 x 3 per point.
+    xyz_only : bool or None
+        ``.bin`` files hold float32 x 3 per point (True), x 4 (False), or either, detected
+        per file (None, the default).
     protocol : str
         SemanticKITTI ground-truth protocol (:data:`pcground.labels.PROTOCOLS`).
     sensor_height : float
@@ -182,16 +193,27 @@ class Dataset(Sequence):
         No such file or folder.
     """
 
-    def __init__(self, path: str | os.PathLike, *, xyz_only: bool = False,
+    def __init__(self, path: str | os.PathLike, *, xyz_only: bool | None = None,
                  protocol: str = "patchworkpp", sensor_height: float = 1.73,
-                 gt_dir: str | os.PathLike | None = None) -> None:
+                 gt_dir: str | os.PathLike | None = None, topic: str | None = None) -> None:
         self.path = Path(path)
-        self.xyz_only = bool(xyz_only)
+        self.xyz_only = None if xyz_only is None else bool(xyz_only)
         self.protocol = protocol
         self.sensor_height = float(sensor_height)
+        self.source = None
         if not self.path.exists():
             raise FileNotFoundError(f"no such file or folder: {self.path}")
-        if self.path.is_file():
+        from .io import sources
+
+        multi = sources.open_source(self.path, topic=topic)
+        if multi is not None:
+            self.layout = multi.layout
+            self.source = multi
+            self.frames = [FrameRef(self.path, multi.stem(f), None, None, None, None,
+                                    f.index, getattr(f, "topic", None)) for f in multi.frames]
+        elif topic is not None:
+            raise ValueError(f"--topic / topic= applies to bags; {self.path} is not one")
+        elif self.path.is_file():
             self.layout = "file"
             f = self.path
             self.frames = [FrameRef(f, io.frame_stem(f), find_gt(f), None, self.xyz_only)]
@@ -246,7 +268,25 @@ class Dataset(Sequence):
     def read_cloud(self, i: int) -> Cloud:
         """The cloud of frame ``i``."""
         ref = self.frames[i]
+        if self.source is not None:
+            return self.source.read(ref.index)
         return io.read_cloud(ref.path, xyz_only=ref.xyz_only)
+
+    def stream(self) -> Iterator[tuple[int, FrameRef, Cloud | Exception]]:
+        """(i, frame, cloud) for every frame in order, reading each source once; a frame that
+        cannot be read gives the exception in place of its cloud (folder runs list those and
+        go on)."""
+        if self.source is not None:
+            pos = {r.index: k for k, r in enumerate(self.frames)}
+            for index, got in self.source.iter_clouds([r.index for r in self.frames]):
+                k = pos[index]
+                yield k, self.frames[k], got
+            return
+        for k, ref in enumerate(self.frames):
+            try:
+                yield k, ref, io.read_cloud(ref.path, xyz_only=ref.xyz_only)
+            except (ValueError, OSError) as err:
+                yield k, ref, err
 
     def ground_truth(self, i: int, cloud: Cloud | None = None) -> np.ndarray | None:
         """Ground truth of frame ``i`` as int8 (N,) 1 / 0 / -1, or None without a file."""
@@ -314,6 +354,9 @@ class Outputs:
         self.suffixes = tuple(suffixes)
         self.resume = bool(resume)
         self.config_name = config_name
+        if dataset.path.is_dir() and self.out.resolve() == dataset.path.resolve():
+            raise ValueError(f"the output folder {self.out} is the input folder: its outputs "
+                             "would be read as frames next time; choose another output folder")
         inputs = {r.path.resolve() for r in dataset.frames}
         inputs |= {r.gt_path.resolve() for r in dataset.frames if r.gt_path is not None}
         seen: dict[Path, Path] = {}

@@ -119,6 +119,10 @@ def encode(
     r_count = prof.n_beams if n_rings is None else int(n_rings)
     if r_count < 1:
         raise ValueError(f"n_rings must be >= 1, got {n_rings!r}")
+    from . import limits
+
+    limits.check("MAX_RINGS", r_count, "n_rings")
+    limits.check("MAX_GRID_CELLS", r_count * int(columns), "range image rings x columns")
     rg = rings_of(c, prof, rings) if len(c) else np.zeros(0, np.int32)
     xyz = c.xyz
     if height_offset:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -192,13 +193,18 @@ class GroundSegmenter:
 
         Parameters
         ----------
-        cloud : anything :func:`pcground.as_cloud` accepts
+        cloud : anything :func:`pcground.as_cloud` accepts, or a file path
+            A path is read with :func:`pcground.io.read_cloud` (any supported format).
 
         Returns
         -------
         GroundResult
         """
         t0 = time.perf_counter()
+        if isinstance(cloud, (str, os.PathLike)):  # a file: read it (any format of pcground.io)
+            from .io import read_cloud
+
+            cloud = read_cloud(cloud)
         c = as_cloud(cloud)
         n = len(c)
         mask = np.zeros(n, dtype=bool)

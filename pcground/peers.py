@@ -10,19 +10,24 @@ patchworkpp    ``pypatchworkpp``      Patchwork++; a fresh instance per frame un
 patchwork      ``pypatchworkpp``      Patchwork (the original); same
 linefit        ``linefit``            Himmelsbach et al.'s line fit; KITTI default config or
                                       ``config_path`` to its TOML file
-ransac         ``open3d``             one plane by ``segment_plane``, seeded
+ransac         (none)                 one plane by seeded RANSAC (Open3D ``segment_plane``'s
+                                      algorithm, run sequentially so it is reproducible)
 =============  =====================  ==========================================================
 
 Patchwork(++) and LineFit return a set of ground points, no confidence: their ``score`` is the
 mask as 0/1 (the PR plots draw them as single operating points, as the paper draws Zhang et
-al.). RANSAC's score is the logistic of the distance margin to the plane; because Open3D's
-multithreaded ``segment_plane`` is not reproducible even when seeded, its plane is refined by
-least squares on its inliers to a fixed point, which makes the result deterministic.
+al.). RANSAC's score is the logistic of the distance margin to the plane. Open3D's
+``segment_plane`` is multithreaded and not reproducible even when seeded (its hypotheses
+depend on thread timing; on a degenerate 54-point cloud under CPU load two different masks
+came out of 1000 calls), so the hypotheses here are drawn and scored sequentially from the
+seed -- Open3D's algorithm (3-point planes, most inliers wins) -- and the winner is refined by
+least squares on its inliers to a fixed point.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -41,7 +46,7 @@ def available_peers() -> dict[str, str]:
     from .registry import BUILTIN_METHODS, _available
 
     return {name: b.target for name, b in BUILTIN_METHODS.items()
-            if b.requires is not None and _available(b.requires)}
+            if b.target.startswith(__name__ + ":") and _available(b.requires)}
 
 
 @contextlib.contextmanager
@@ -61,29 +66,177 @@ def _quiet_stdout():
         os.close(fd)
 
 
+class _PeerConfig(MethodConfig):
+    """Shared checks of the peer configs: tuples for list fields, types of the rest."""
+
+    _tuples: tuple[str, ...] = ()
+
+    def _normalise(self) -> None:
+        for name in self._tuples:
+            v = getattr(self, name)
+            if not isinstance(v, (list, tuple)) or not v:
+                raise ValueError(f"{type(self).__name__}.{name} = {v!r}: must be a non-empty "
+                                 "list of numbers")
+            object.__setattr__(self, name, tuple(v))
+            for x in v:
+                if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
+                    raise ValueError(f"{type(self).__name__}.{name} = {v!r}: must hold finite "
+                                     "numbers")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in self._tuples:
+                continue
+            if isinstance(f.default, bool):
+                self._check(f.name, isinstance(v, bool), "must be True or False")
+            elif isinstance(f.default, int):
+                self._check(f.name, isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+                            "must be a non-negative integer")
+            elif isinstance(f.default, float):
+                self._check_finite(f.name)
+
+
 @dataclass(frozen=True)
-class PatchworkConfig(MethodConfig):
-    """Configuration of the Patchwork / Patchwork++ wrappers.
+class PatchworkppConfig(_PeerConfig):
+    """Configuration of the Patchwork++ wrapper: every parameter of ``pypatchworkpp.Parameters``
+    with the package's own defaults (units: metres, degrees where named so).
 
     Attributes
     ----------
     sensor_height : float
-        Sensor height above the ground, metres (default 1.723, the packages' KITTI value).
+        Sensor height above the ground, metres (1.723, KITTI).
     sequence : bool
         Keep one instance across ``segment`` calls (adaptive thresholds of a sequence);
         default False: a fresh instance per frame, as for unrelated frames.
+    num_iter, num_lpr, num_min_pts : int
+        Plane-fit iterations, lowest points for the seeds, minimum points of a patch.
+    th_seeds, th_dist : float
+        Seed and plane-distance thresholds, metres.
+    th_seeds_v, th_dist_v : float
+        The same for vertical structures (RVPF), metres.
+    max_range, min_range : float
+        Range of the concentric zone model, metres.
+    uprightness_thr : float
+        Smallest normal z component of a ground patch.
+    adaptive_seed_selection_margin : float
+        Seed-selection margin, in units of the sensor height.
+    RNR_ver_angle_thr, RNR_intensity_thr : float
+        Reflected-noise removal: vertical angle (degrees) and intensity thresholds.
+    max_flatness_storage, max_elevation_storage : int
+        Adaptive-threshold history lengths.
+    elevation_thr, flatness_thr : list of float
+        Initial adaptive thresholds per ring of interest.
+    num_zones, num_rings_of_interest : int
+    num_sectors_each_zone, num_rings_each_zone : list of int
+        The concentric zone model.
+    enable_RNR, enable_RVPF, enable_TGR : bool
+        Reflected-noise removal, region-wise vertical plane fitting, temporal ground revert.
     """
+
+    _tuples = ("elevation_thr", "flatness_thr", "num_sectors_each_zone", "num_rings_each_zone")
 
     sensor_height: float = 1.723
     sequence: bool = False
+    num_iter: int = 3
+    num_lpr: int = 20
+    num_min_pts: int = 10
+    th_seeds: float = 0.125
+    th_dist: float = 0.125
+    th_seeds_v: float = 0.25
+    th_dist_v: float = 0.1
+    max_range: float = 80.0
+    min_range: float = 2.7
+    uprightness_thr: float = 0.707
+    adaptive_seed_selection_margin: float = -1.2
+    RNR_ver_angle_thr: float = -15.0  # noqa: N815 - the binding's name
+    RNR_intensity_thr: float = 0.2  # noqa: N815
+    max_flatness_storage: int = 1000
+    max_elevation_storage: int = 1000
+    elevation_thr: tuple = (0.0, 0.0, 0.0, 0.0)
+    flatness_thr: tuple = (0.0, 0.0, 0.0, 0.0)
+    num_zones: int = 4
+    num_rings_of_interest: int = 4
+    num_sectors_each_zone: tuple = (16, 32, 54, 32)
+    num_rings_each_zone: tuple = (2, 4, 4, 4)
+    enable_RNR: bool = True  # noqa: N815
+    enable_RVPF: bool = True  # noqa: N815
+    enable_TGR: bool = True  # noqa: N815
 
     def __post_init__(self) -> None:
-        self._check_positive("sensor_height")
-        self._check("sequence", isinstance(self.sequence, bool), "must be True or False")
+        self._normalise()
+        self._check_positive("sensor_height", "max_range", "th_dist", "num_iter", "num_lpr",
+                             "num_zones")
+        self._check("min_range", 0 <= self.min_range < self.max_range, "must be in [0, max_range)")
+        self._check("num_sectors_each_zone", len(self.num_sectors_each_zone) == self.num_zones,
+                    "needs one entry per zone")
+        self._check("num_rings_each_zone", len(self.num_rings_each_zone) == self.num_zones,
+                    "needs one entry per zone")
+
+
+@dataclass(frozen=True)
+class PatchworkOriginalConfig(_PeerConfig):
+    """Configuration of the Patchwork (original) wrapper: every parameter of
+    ``pypatchworkpp.PatchworkParams`` with the package's own defaults (metres).
+
+    Attributes
+    ----------
+    sensor_height : float
+        Sensor height above the ground, metres (1.723, KITTI).
+    sequence : bool
+        Keep one instance across ``segment`` calls (see :class:`PatchworkppConfig`).
+    ATAT_ON, max_h_for_ATAT, num_sectors_for_ATAT, noise_bound : see Patchwork's paper
+        All-terrain automatic thresholding.
+    using_global_thr, global_elevation_thr : bool, float
+    num_iter, num_lpr, num_min_pts, th_seeds, th_dist, max_range, min_range,
+    uprightness_thr, adaptive_seed_selection_margin
+        As in :class:`PatchworkppConfig`.
+    elevation_thr, flatness_thr, min_ranges : list of float
+    num_zones : int
+    num_sectors_each_zone, num_rings_each_zone : list of int
+    """
+
+    _tuples = ("elevation_thr", "flatness_thr", "min_ranges", "num_sectors_each_zone",
+               "num_rings_each_zone")
+
+    sensor_height: float = 1.723
+    sequence: bool = False
+    ATAT_ON: bool = True  # noqa: N815 - the binding's name
+    max_h_for_ATAT: float = 0.3  # noqa: N815
+    num_sectors_for_ATAT: int = 20  # noqa: N815
+    noise_bound: float = 0.2
+    using_global_thr: bool = True
+    global_elevation_thr: float = 0.0
+    num_iter: int = 3
+    num_lpr: int = 20
+    num_min_pts: int = 10
+    th_seeds: float = 0.5
+    th_dist: float = 0.125
+    max_range: float = 80.0
+    min_range: float = 2.7
+    uprightness_thr: float = 0.5
+    adaptive_seed_selection_margin: float = -1.1
+    elevation_thr: tuple = (0.523, 0.746, 0.879, 1.125)
+    flatness_thr: tuple = (0.0005, 0.000725, 0.001, 0.001)
+    min_ranges: tuple = (2.7, 12.3625, 22.025, 41.35)
+    num_zones: int = 4
+    num_sectors_each_zone: tuple = (16, 32, 54, 32)
+    num_rings_each_zone: tuple = (2, 4, 4, 4)
+
+    def __post_init__(self) -> None:
+        self._normalise()
+        self._check_positive("sensor_height", "max_range", "th_dist", "num_iter", "num_lpr",
+                             "num_zones")
+        self._check("min_range", 0 <= self.min_range < self.max_range, "must be in [0, max_range)")
+        for name in ("num_sectors_each_zone", "num_rings_each_zone", "min_ranges"):
+            self._check(name, len(getattr(self, name)) == self.num_zones,
+                        "needs one entry per zone")
+
+
+#: Deprecated name of :class:`PatchworkppConfig`.
+PatchworkConfig = PatchworkppConfig
 
 
 class _PatchworkBase(GroundSegmenter):
-    Config = PatchworkConfig
+    Config: type = PatchworkppConfig
     uses_intensity = True  # Patchwork++'s reflected-noise removal reads intensity
     _cls = ""
     _params = ""
@@ -101,7 +254,10 @@ class _PatchworkBase(GroundSegmenter):
 
         p = getattr(pypatchworkpp, self._params)()
         p.verbose = False
-        p.sensor_height = float(self.config.sensor_height)
+        for f in dataclasses.fields(self.config):
+            if f.name != "sequence":
+                v = getattr(self.config, f.name)
+                setattr(p, f.name, list(v) if isinstance(v, tuple) else v)
         with _quiet_stdout():
             return getattr(pypatchworkpp, self._cls)(p)
 
@@ -123,36 +279,129 @@ class _PatchworkBase(GroundSegmenter):
 
 
 class PatchworkppSegmenter(_PatchworkBase):
-    """Patchwork++ (``pypatchworkpp.patchworkpp``)."""
+    """Patchwork++ (``pypatchworkpp.patchworkpp``); see :class:`PatchworkppConfig`."""
 
     name = "patchworkpp"
+    Config = PatchworkppConfig
     _cls = "patchworkpp"
     _params = "Parameters"
 
 
 class PatchworkSegmenter(_PatchworkBase):
-    """Patchwork (``pypatchworkpp.patchwork``)."""
+    """Patchwork (``pypatchworkpp.patchwork``); see :class:`PatchworkOriginalConfig`."""
 
     name = "patchwork"
+    Config = PatchworkOriginalConfig
     _cls = "patchwork"
     _params = "PatchworkParams"
 
 
 @dataclass(frozen=True)
 class LinefitConfig(MethodConfig):
-    """Configuration of :class:`LinefitSegmenter`.
+    """Configuration of :class:`LinefitSegmenter`: every key of linefit's TOML file.
+
+    With every field None (the default) linefit runs its built-in configuration (the
+    package's KITTI defaults, compiled in). Any field set -- or ``config_path`` -- makes
+    linefit read a TOML file; keys a file leaves out take linefit's *file* defaults, which
+    differ from the built-in ones (e.g. a sensor height of 0.4 m), so give ``sensor_height``
+    with the others. Fields given here override the same keys of ``config_path``.
 
     Attributes
     ----------
     config_path : str or None
-        linefit's TOML configuration (``sensor_height`` etc.); None uses its KITTI defaults.
+        linefit's TOML configuration file.
+    sensor_height : float or None
+        Sensor height above the ground, metres (TOML ``[important] height``).
+    r_min, r_max : float or None
+        Range of the segmentation, metres (``[segments]``).
+    n_bins, n_segments : int or None
+        Radial bins and angular segments (``[segments]``).
+    min_slope, max_slope : float or None
+        Slope range of a ground line (``[ground]``).
+    max_fit_error : float or None
+        Largest error of a point in a line fit, metres (``[ground]``).
+    long_threshold, max_long_height, max_start_height : float or None
+        Metres (``[ground]``).
+    max_dist_to_line : float or None
+        Largest vertical distance of a ground point to its line, metres (``[ground]``).
+    line_search_angle : float or None
+        Angular search range for a line, radians (``[ground]``).
+    n_threads : int or None
+        Threads (``[general]``); 1 makes linefit deterministic.
     """
 
     config_path: str | None = None
+    sensor_height: float | None = None
+    r_min: float | None = None
+    r_max: float | None = None
+    n_bins: int | None = None
+    n_segments: int | None = None
+    min_slope: float | None = None
+    max_slope: float | None = None
+    max_fit_error: float | None = None
+    long_threshold: float | None = None
+    max_long_height: float | None = None
+    max_start_height: float | None = None
+    max_dist_to_line: float | None = None
+    line_search_angle: float | None = None
+    n_threads: int | None = None
+
+    #: field -> (TOML section, key)
+    TOML_KEYS = {
+        "sensor_height": ("important", "height"), "r_min": ("segments", "r_min"),
+        "r_max": ("segments", "r_max"), "n_bins": ("segments", "n_bins"),
+        "n_segments": ("segments", "n_segments"), "min_slope": ("ground", "min_slope"),
+        "max_slope": ("ground", "max_slope"), "max_fit_error": ("ground", "max_fit_error"),
+        "long_threshold": ("ground", "long_threshold"),
+        "max_long_height": ("ground", "max_long_height"),
+        "max_start_height": ("ground", "max_start_height"),
+        "max_dist_to_line": ("ground", "max_dist_to_line"),
+        "line_search_angle": ("ground", "line_search_angle"),
+        "n_threads": ("general", "n_threads"),
+    }
 
     def __post_init__(self) -> None:
         if self.config_path is not None and not os.path.isfile(self.config_path):
             raise ValueError(f"LinefitConfig.config_path: no such file {self.config_path!r}")
+        for name in self.TOML_KEYS:
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if name in ("n_bins", "n_segments", "n_threads"):
+                self._check(name, isinstance(v, int) and not isinstance(v, bool) and
+                            1 <= v <= 100_000, "must be an integer in [1, 100000]")
+            else:
+                self._check_finite(name)
+
+    def toml(self) -> str | None:
+        """The TOML text linefit reads, or None for its built-in configuration."""
+        given = {k: getattr(self, k) for k in self.TOML_KEYS if getattr(self, k) is not None}
+        if not given and self.config_path is None:
+            return None
+        sections: dict[str, dict[str, object]] = {}
+        if self.config_path is not None:
+            try:
+                import tomllib
+            except ImportError:  # pragma: no cover - Python 3.10
+                import tomli as tomllib
+
+            with open(self.config_path, "rb") as f:
+                try:
+                    for sec, vals in tomllib.load(f).items():
+                        if isinstance(vals, dict):
+                            sections.setdefault(sec, {}).update(vals)
+                except tomllib.TOMLDecodeError as err:
+                    raise ValueError(f"{self.config_path}: not valid TOML: {err}") from None
+        for k, v in given.items():
+            sec, key = self.TOML_KEYS[k]
+            sections.setdefault(sec, {})[key] = v
+        sections.setdefault("general", {})["verbose"] = False
+        lines = []
+        for sec, vals in sections.items():
+            lines.append(f"[{sec}]")
+            for key, v in vals.items():
+                lines.append(f"{key} = {str(v).lower() if isinstance(v, bool) else repr(v)}")
+        return "\n".join(lines) + "\n"
 
 
 class LinefitSegmenter(GroundSegmenter):
@@ -161,20 +410,34 @@ class LinefitSegmenter(GroundSegmenter):
     Not bit-for-bit deterministic: linefit 1.1 labels points from several threads into one
     shared ``std::vector<bool>`` (bit-packed, so neighbouring labels share a word), and a few
     labels (about 1e-4 of the points, measured on a simulated HDL-64E scan) differ from run
-    to run. Its thread count is not reachable without replacing every other default.
+    to run. ``n_threads=1`` makes it deterministic (and then linefit reads a TOML file: see
+    :class:`LinefitConfig` for what that changes).
     """
 
     name = "linefit"
     Config = LinefitConfig
-    deterministic = False
 
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)
+        import tempfile
+
         from linefit import ground_seg
 
+        text = self.config.toml()
         with _quiet_stdout():
-            self._fn = (ground_seg(self.config.config_path) if self.config.config_path
-                        else ground_seg())
+            if text is None:
+                self._fn = ground_seg()
+            else:
+                with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+                    f.write(text)
+                try:
+                    self._fn = ground_seg(f.name)
+                finally:
+                    os.unlink(f.name)
+
+    @property
+    def deterministic(self) -> bool:  # type: ignore[override]
+        return self.config.n_threads == 1
 
     def _segment(self, cloud: Cloud, timings):
         t0 = time.perf_counter()
@@ -188,7 +451,7 @@ class LinefitSegmenter(GroundSegmenter):
 
 @dataclass(frozen=True)
 class RansacConfig(MethodConfig):
-    """Configuration of :class:`RansacSegmenter` (Open3D ``segment_plane``).
+    """Configuration of :class:`RansacSegmenter` (seeded RANSAC of one ground plane).
 
     Attributes
     ----------
@@ -197,7 +460,7 @@ class RansacConfig(MethodConfig):
     iterations : int
         RANSAC iterations (default 200).
     seed : int
-        Random seed (Open3D's global generator is seeded before each fit).
+        Random seed of the hypotheses (the same seed gives the same plane, always).
     max_height : float
         Only points lower than this (z, metres, sensor frame) take part in the fit
         (default -1.0: below the sensor).
@@ -219,14 +482,39 @@ class RansacConfig(MethodConfig):
         self._check("seed", isinstance(self.seed, int), "must be an integer")
 
 
+def _ransac_plane(pts: np.ndarray, distance: float, iterations: int, seed: int,
+                  max_score_points: int = 20000) -> np.ndarray | None:
+    """Best of ``iterations`` seeded 3-point plane hypotheses (most inliers; the first on a
+    tie), as (a, b, c, d) with unit normal, c >= 0; None when every hypothesis is degenerate.
+
+    Sequential and without BLAS reductions, so the result depends on the seed only. Inliers
+    are counted on at most ``max_score_points`` evenly spaced points."""
+    rng = np.random.default_rng(seed)
+    m = pts.shape[0]
+    trip = rng.integers(0, m, size=(iterations, 3))
+    a, b, c = pts[trip[:, 0]], pts[trip[:, 1]], pts[trip[:, 2]]
+    nrm = np.cross(b - a, c - a)
+    length = np.sqrt((nrm * nrm).sum(axis=1))
+    ok = length > 1e-9
+    if not ok.any():
+        return None
+    nrm = np.where(ok[:, None], nrm / np.maximum(length, 1e-12)[:, None], 0.0)
+    off = -(nrm * a).sum(axis=1)
+    q = pts[:: max(1, m // max_score_points)]
+    best, best_count = -1, -1
+    for k in np.flatnonzero(ok):
+        d = np.abs(q[:, 0] * nrm[k, 0] + q[:, 1] * nrm[k, 1] + q[:, 2] * nrm[k, 2] + off[k])
+        count = int(np.count_nonzero(d <= distance))
+        if count > best_count:
+            best, best_count = int(k), count
+    plane = np.array([*nrm[best], off[best]])
+    return plane if plane[2] >= 0 else -plane
+
+
 def _refine_plane(pts: np.ndarray, plane: np.ndarray, distance: float,
                   iterations: int = 10) -> np.ndarray:
-    """Least-squares refinement of a RANSAC plane on its inliers, to a fixed point.
-
-    Open3D's multithreaded ``segment_plane`` is not reproducible even with a seed (its
-    hypotheses depend on thread timing); refitting the plane to its inliers until the inlier
-    set stops changing makes the result independent of which good hypothesis won.
-    """
+    """Least-squares refinement of a RANSAC plane on its inliers, to a fixed point (the
+    inlier set stops changing)."""
     n = plane[:3] / max(np.linalg.norm(plane[:3]), 1e-12)
     off = plane[3] / max(np.linalg.norm(plane[:3]), 1e-12)
     prev = None
@@ -244,28 +532,27 @@ def _refine_plane(pts: np.ndarray, plane: np.ndarray, distance: float,
 
 
 class RansacSegmenter(GroundSegmenter):
-    """One ground plane by RANSAC (Open3D), refined by least squares on its inliers; see
+    """One ground plane by seeded RANSAC, refined by least squares on its inliers; see
     :class:`RansacConfig`."""
 
     name = "ransac"
     Config = RansacConfig
 
     def _segment(self, cloud: Cloud, timings):
-        import open3d as o3d
-
         cfg: RansacConfig = self.config
         t0 = time.perf_counter()
         xyz = cloud.xyz.astype(np.float64)
         low = np.flatnonzero(xyz[:, 2] < cfg.max_height)
         if low.size < 3:
             low = np.arange(len(xyz))
-        if low.size < 3:
+        plane = None
+        if low.size >= 3:
+            plane = _ransac_plane(xyz[low], float(cfg.distance), int(cfg.iterations),
+                                  int(cfg.seed))
+        if plane is None:
             d = np.full(len(xyz), np.inf)
         else:
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[low]))
-            o3d.utility.random.seed(int(cfg.seed))
-            plane, _ = pc.segment_plane(float(cfg.distance), 3, int(cfg.iterations))
-            plane = _refine_plane(xyz[low], np.asarray(plane, np.float64), cfg.distance)
+            plane = _refine_plane(xyz[low], plane, cfg.distance)
             d = np.abs(xyz @ plane[:3] + plane[3])
         margin = cfg.distance - d
         score = 1.0 / (1.0 + np.exp(-np.clip(margin / cfg.softness, -60, 60)))

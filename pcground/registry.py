@@ -52,7 +52,7 @@ BUILTIN_METHODS: dict[str, Builtin] = {
     "patchworkpp": Builtin("pcground.peers:PatchworkppSegmenter", "pypatchworkpp"),
     "patchwork": Builtin("pcground.peers:PatchworkSegmenter", "pypatchworkpp"),
     "linefit": Builtin("pcground.peers:LinefitSegmenter", "linefit"),
-    "ransac": Builtin("pcground.peers:RansacSegmenter", "open3d"),
+    "ransac": Builtin("pcground.peers:RansacSegmenter"),
 }
 
 #: ``segment_ground``'s default is the first of these that is registered: the paper's CNN,

@@ -82,6 +82,8 @@ def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
     valid = np.ascontiguousarray(cloud.valid)
     rings = front_crossing_rings(cloud.xyz, valid)
     n = int(rings.max()) + 1 if rings.size else 0
+    if n > sensor.n_beams:
+        rings, n = _merge_splinters(rings, valid, n)
     if n > sensor.n_beams or n < sensor.n_beams - 2:
         log.debug("scan order gives %d rings for a %d-beam sensor: rejected", n, sensor.n_beams)
         return None
@@ -93,6 +95,27 @@ def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
         log.debug("scan-order rings do not fall in elevation: rejected")
         return None
     return rings
+
+
+def _merge_splinters(rings: np.ndarray, valid: np.ndarray, n: int, share: float = 0.02):
+    """Fold "rings" of a handful of points into their neighbour in scan order.
+
+    A stray point appended to (or inserted into) a scan-ordered cloud makes one more front
+    crossing and so one more ring of a point or two; without this the whole frame would fall
+    back to elevation rings. Rings with fewer valid points than ``share`` of the median ring
+    join the ring before them (the first one: the ring after it).
+    """
+    counts = np.bincount(rings[valid], minlength=n)
+    big = counts >= max(3.0, share * float(np.median(counts)))
+    if big.all() or not big.any():
+        return rings, n
+    keep = np.flatnonzero(big)
+    # each ring -> the nearest big ring at or before it, else the first big ring
+    pos = np.searchsorted(keep, np.arange(n), side="right") - 1
+    target = keep[np.maximum(pos, 0)]
+    new_id = np.searchsorted(keep, target).astype(np.int32)
+    log.debug("scan order: %d splinter ring(s) merged", int((~big).sum()))
+    return new_id[rings], int(keep.size)
 
 
 def _organized(cloud: Cloud, sensor: SensorProfile, elev) -> np.ndarray | None:

@@ -95,9 +95,16 @@ def served_flat(tmp_path):
         yield s
 
 
+def _token(base):
+    page = urllib.request.urlopen(base).read().decode()
+    return page.split('name="pcground-token" content="', 1)[1].split('"', 1)[0]
+
+
 def _post(url, body):
+    base = url.split("api/", 1)[0]
     req = urllib.request.Request(url, data=json.dumps(body).encode(),
-                                 headers={"Content-Type": "application/json"})
+                                 headers={"Content-Type": "application/json",
+                                          "X-Pcground-Token": _token(base)})
     return urllib.request.urlopen(req).read()
 
 

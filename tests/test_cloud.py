@@ -10,7 +10,11 @@ def test_shapes_and_columns():
     a[:, 4] = [0, 1, 2, 63]
     c = as_cloud(a)
     assert c.xyz.dtype == np.float32 and c.xyz.shape == (4, 3) and c.xyz.flags.c_contiguous
-    np.testing.assert_array_equal(c.intensity, a[:, 3].astype(np.float32))
+    # intensities up to 255 are 8-bit: brought to [0, 1] at the input boundary
+    np.testing.assert_allclose(c.intensity, a[:, 3].astype(np.float32) / 255, rtol=1e-6)
+    assert c.meta["intensity_scale"] == 255.0
+    raw = as_cloud(a, normalize_intensity=False)
+    np.testing.assert_array_equal(raw.intensity, a[:, 3].astype(np.float32))
     np.testing.assert_array_equal(c.ring, [0, 1, 2, 63])
     assert as_cloud(a[:, :3]).intensity is None
     assert as_cloud(a[:, :4]).ring is None

@@ -13,9 +13,13 @@ const bev = $("bev"), ri = $("ri");
 
 function status(msg) { $("status").textContent = msg; }
 
+const tokenTag = document.querySelector('meta[name="pcground-token"]');
+const token = tokenTag ? tokenTag.content : "";
+
 async function api(path, body) {
   const opts = body === undefined ? {} :
-    { method: "POST", headers: { "Content-Type": "application/json" },
+    { method: "POST",
+      headers: { "Content-Type": "application/json", "X-Pcground-Token": token },
       body: JSON.stringify(body) };
   const r = await fetch(path, opts);
   if (!r.ok) { const t = await r.text(); throw new Error(`${path}: ${r.status} ${t}`); }

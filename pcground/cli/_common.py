@@ -15,7 +15,8 @@ from collections.abc import Iterator
 from typing import Any
 
 __all__ = ["CLIError", "EXIT_CODES", "exit_code", "user_errors", "parse_params",
-           "add_param_option", "add_sensor_option"]
+           "add_param_option", "add_sensor_option", "report_failures", "load_config",
+           "add_config_option"]
 
 
 class CLIError(Exception):
@@ -49,6 +50,19 @@ def user_errors() -> Iterator[None]:
         raise CLIError(str(err)) from None
 
 
+def report_failures(failed: list[tuple[str, str]]) -> int:
+    """The rule for folder runs: every frame that could be processed was; the ones that could
+    not are listed (file and reason) on stderr and the exit code is 1."""
+    import sys
+
+    if not failed:
+        return 0
+    print(f"pcground: error: {len(failed)} frame(s) could not be processed:", file=sys.stderr)
+    for path, reason in failed:
+        print(f"  {path}: {reason}", file=sys.stderr)
+    return 1
+
+
 def parse_params(items: list[str] | None) -> dict[str, Any]:
     """``["a=1", "b=x"]`` -> ``{"a": 1, "b": "x"}``: values are JSON where they parse."""
     params: dict[str, Any] = {}
@@ -67,6 +81,58 @@ def add_param_option(s: argparse.ArgumentParser) -> None:
     """``-p / --param NAME=VALUE`` (repeatable)."""
     s.add_argument("--param", "-p", action="append", metavar="NAME=VALUE",
                    help="method parameter (JSON value), repeatable")
+
+
+def add_config_option(s: argparse.ArgumentParser) -> None:
+    """``--config FILE``: repeat a run from the config file it wrote."""
+    s.add_argument("--config", "-c", default=None, metavar="FILE",
+                   help="JSON or YAML run configuration (the config.json a run writes); "
+                        "options given on the command line and -p win over it")
+
+
+def load_config(path: str | None) -> dict[str, Any]:
+    """A run configuration from JSON or YAML (``{}`` without a path).
+
+    Raises
+    ------
+    CLIError
+        Missing or unreadable file, not a mapping, YAML without PyYAML.
+    """
+    if not path:
+        return {}
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise CLIError(f"--config {path}: no such file")
+    text = p.read_text(encoding="utf-8", errors="replace")
+    try:
+        if p.suffix.lower() in (".yaml", ".yml"):
+            try:
+                import yaml
+            except ImportError:
+                raise CLIError(f"--config {path}: YAML needs PyYAML (pip install pyyaml); "
+                               "or give the JSON file") from None
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except CLIError:
+        raise
+    except Exception as err:  # json / yaml parse errors
+        raise CLIError(f"--config {path}: not valid {p.suffix.lstrip('.') or 'JSON'}: "
+                       f"{err}") from None
+    if not isinstance(data, dict):
+        raise CLIError(f"--config {path}: expected a mapping at the top, got "
+                       f"{type(data).__name__}")
+    return data
+
+
+def merged_params(config: dict[str, Any], items: list[str] | None) -> dict[str, Any]:
+    """A run's method parameters: the config file's ``params``, then ``-p`` on top."""
+    base = config.get("params") or {}
+    if not isinstance(base, dict):
+        raise CLIError("--config: 'params' must be a mapping of parameter names to values")
+    return {**base, **parse_params(items)}
 
 
 def add_sensor_option(s: argparse.ArgumentParser, default: str | None = None) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import user_errors
+from ._common import CLIError, user_errors
 
 
 def add_parsers(sub) -> None:
@@ -18,7 +18,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--t1", type=float, default=0.03, help="height step to the previous point, m")
     s.add_argument("--t2", type=float, default=0.07, help="height difference to the seed, m")
     s.add_argument("--max-gap", type=float, default=1.0, help="3-D gap along the ring, m")
-    s.add_argument("--xyz-only", action="store_true")
+    s.add_argument("--xyz-only", action="store_const", const=True, default=None)
     s.add_argument("--open", action="store_true", help="open the page in the default browser")
     s.set_defaults(func=cmd_annotate)
 
@@ -26,6 +26,8 @@ def add_parsers(sub) -> None:
 def cmd_annotate(args: argparse.Namespace) -> int:
     from ..annotate_server import AnnotationSession, make_server
 
+    if not 0 <= args.port <= 65535:
+        raise CLIError(f"--port {args.port}: a port is 0 (any free one) to 65535")
     with user_errors():
         session = AnnotationSession(args.file, args.out, labels=args.labels, sensor=args.sensor,
                                     xyz_only=args.xyz_only, t1=args.t1, t2=args.t2,

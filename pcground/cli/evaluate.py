@@ -5,15 +5,25 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._common import CLIError, add_param_option, parse_params, user_errors
+from ._common import (
+    CLIError,
+    add_config_option,
+    add_param_option,
+    load_config,
+    merged_params,
+    parse_params,
+    user_errors,
+)
 
 
 def add_parsers(sub) -> None:
     s = sub.add_parser("compare", help="run methods over a labelled dataset; tables and PR plot")
     s.add_argument("data", help="a folder of frames with ground truth beside them")
-    s.add_argument("--methods", default="all", help="comma-separated methods, or 'all'")
-    s.add_argument("--protocol", default="patchworkpp",
-                   help="SemanticKITTI protocol: patchworkpp, patchwork or strict")
+    s.add_argument("--methods", default=None,
+                   help="comma-separated methods, or 'all' (default: all, or the config's)")
+    add_config_option(s)
+    s.add_argument("--protocol", default=None,
+                   help="SemanticKITTI protocol: patchworkpp (default), patchwork or strict")
     s.add_argument("--max-range", type=float, default=None,
                    help="score only points within this range, metres (paper: 60)")
     s.add_argument("--sensor", default=None, help="sensor profile passed to the methods")
@@ -22,32 +32,34 @@ def add_parsers(sub) -> None:
                         "-p mrf.iterations=8")
     s.add_argument("--ref-recall", type=float, default=0.992)
     s.add_argument("--ref-precision", type=float, default=0.924)
-    s.add_argument("--xyz-only", action="store_true", help=".bin files hold float32 x 3")
+    s.add_argument("--xyz-only", action="store_const", const=True, default=None,
+                   help=".bin files hold float32 x 3 (default: detected per file)")
     s.add_argument("--out", "-o", required=True, help="output folder")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_compare)
 
     s = sub.add_parser("eval", help="score label files produced elsewhere")
-    s.add_argument("pred", help="folder of <stem>.npy predictions (1/0; -1 = no prediction), "
-                                "optional <stem>.score.npy")
+    s.add_argument("pred", help="folder of <stem>.npy predictions (1/0; -1 = no prediction) or "
+                                "<stem>.label (SemanticKITTI), optional <stem>.score.npy")
     s.add_argument("gt", help="folder of ground truth (.label, .ann or .gt.npy)")
     s.add_argument("--clouds", default=None,
                    help="folder of the frames (needed for --max-range and --protocol patchwork)")
     s.add_argument("--protocol", default="patchworkpp")
     s.add_argument("--max-range", type=float, default=None)
-    s.add_argument("--xyz-only", action="store_true")
+    s.add_argument("--xyz-only", action="store_const", const=True, default=None)
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("show", help="picture of a frame coloured by prediction / error")
     s.add_argument("file", help="a point-cloud file")
     s.add_argument("--method", "-m", default=None, help="method (default: best available)")
     add_param_option(s)
+    add_config_option(s)
     s.add_argument("--labels", default=None, help="show these predictions instead (.npy 1/0)")
     s.add_argument("--sensor", default=None,
                    help="sensor profile, passed to the method when it takes one (and used for "
                         "the range image; default HDL-64E)")
     s.add_argument("--protocol", default="patchworkpp")
-    s.add_argument("--xyz-only", action="store_true")
+    s.add_argument("--xyz-only", action="store_const", const=True, default=None)
     s.add_argument("--no-3d", action="store_true", help="skip the Open3D render")
     s.add_argument("-o", "--out", required=True, help="PNG to write (the 3-D render goes to "
                                                       "<out>_3d.png)")
@@ -62,8 +74,9 @@ def _methods(spec: str) -> list[str]:
     return [m.strip() for m in spec.split(",") if m.strip()]
 
 
-def _per_method_params(items: list[str] | None, methods: list[str]) -> dict[str, dict]:
-    out: dict[str, dict] = {}
+def _per_method_params(items: list[str] | None, methods: list[str],
+                       base: dict | None = None) -> dict[str, dict]:
+    out: dict[str, dict] = {m: dict(p) for m, p in (base or {}).items() if m in methods}
     for key, value in parse_params(items).items():
         method, dot, name = key.partition(".")
         if not dot or not name:
@@ -78,12 +91,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from ..compare import compare
     from ..datasets import Dataset
 
+    conf = load_config(args.config)
+    conf_methods = conf.get("methods") if isinstance(conf.get("methods"), dict) else {}
+    protocol = args.protocol or conf.get("protocol") or "patchworkpp"
+    max_range = args.max_range if args.max_range is not None else conf.get("max_range")
     with user_errors():
-        methods = _methods(args.methods)
-        ds = Dataset(args.data, xyz_only=args.xyz_only, protocol=args.protocol)
-        summaries = compare(ds, methods, Path(args.out), protocol=args.protocol,
-                            max_range=args.max_range, sensor=args.sensor,
-                            params=_per_method_params(args.param, methods),
+        methods = _methods(args.methods) if args.methods else (list(conf_methods) or
+                                                               _methods("all"))
+        ds = Dataset(args.data, xyz_only=args.xyz_only, protocol=protocol)
+        summaries = compare(ds, methods, Path(args.out), protocol=protocol,
+                            max_range=max_range, sensor=args.sensor,
+                            params=_per_method_params(args.param, methods, conf_methods),
                             ref_recall=args.ref_recall, ref_precision=args.ref_precision,
                             progress=not args.quiet)
     print((Path(args.out) / "results.md").read_text())
@@ -120,10 +138,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     used = 0
     coverage = []
     for stem, g in gts.items():
-        pf = pred_dir / (stem + ".npy")
-        if not pf.is_file():
+        pred = _read_prediction(pred_dir, stem)
+        if pred is None:
             continue
-        pred = np.load(pf, allow_pickle=False)
         xyz = None
         if stem in clouds:
             xyz = io.read_cloud(clouds[stem].path, xyz_only=clouds[stem].xyz_only).xyz
@@ -133,7 +150,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         valid = pred >= 0
         coverage.append(float(valid[gt >= 0].mean()) if (gt >= 0).any() else 1.0)
         sf = pred_dir / (stem + ".score.npy")
-        score = np.load(sf) if sf.is_file() else None
+        score = _read_scores(sf, len(pred)) if sf.is_file() else None
         acc.add(pred > 0, gt, valid=valid, score=score, xyz=xyz, max_range=args.max_range)
         used += 1
     if not used:
@@ -143,6 +160,37 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(f"{used} frames; predictions cover {np.mean(coverage):.1%} of the scored points")
     print(md, end="")
     return 0
+
+
+def _read_prediction(folder: Path, stem: str):
+    """``<stem>.npy`` (1 / 0 / -1) or ``<stem>.label`` (SemanticKITTI classes: ground classes
+    1, unlabelled -1, others 0 -- what ``segment --format label`` writes), or None."""
+    from .. import io
+    from ..labels import semantickitti_gt
+
+    npy, lab = folder / (stem + ".npy"), folder / (stem + ".label")
+    try:
+        if npy.is_file():
+            return io.read_labels(npy)
+        if lab.is_file():
+            return semantickitti_gt(io.read_label(lab), protocol="strict")
+    except io.FormatError as err:
+        raise CLIError(f"{err} (predictions are (N,) integers: 1 ground, 0 not ground, -1 no "
+                       "prediction, or SemanticKITTI .label; 'pcground segment' writes both)"
+                       ) from None
+    return None
+
+
+def _read_scores(path: Path, n: int):
+    import numpy as np
+
+    try:
+        s = np.load(path, allow_pickle=False)
+    except ValueError as err:
+        raise CLIError(f"{path}: not a score .npy: {err}") from None
+    if s.shape != (n,) or s.dtype.kind not in "fiub" or not np.isfinite(s).all():
+        raise CLIError(f"{path}: scores must be ({n},) finite numbers, got {s.shape} {s.dtype}")
+    return s.astype(np.float32)
 
 
 def cmd_show(args: argparse.Namespace) -> int:
@@ -165,10 +213,11 @@ def cmd_show(args: argparse.Namespace) -> int:
         pred = pred > 0
         what = Path(args.labels).name
     else:
+        conf = load_config(args.config)
         with user_errors():
-            method = args.method or default_method()
+            method = args.method or conf.get("method") or default_method()
             params = {**applicable_params(method, {"sensor": args.sensor}),
-                      **parse_params(args.param)}
+                      **merged_params(conf, args.param)}
             res = make_segmenter(method, **params).segment(cloud)
         pred, what = res.mask, res.method
     g = find_gt(args.file)

@@ -7,7 +7,15 @@ import dataclasses
 from pathlib import Path
 
 from ..labels import LABEL_GROUND, LABEL_INVALID, LABEL_NONGROUND
-from ._common import CLIError, add_param_option, parse_params, user_errors
+from ._common import (
+    CLIError,
+    add_config_option,
+    add_param_option,
+    load_config,
+    merged_params,
+    report_failures,
+    user_errors,
+)
 
 
 def add_parsers(sub) -> None:
@@ -19,13 +27,19 @@ def add_parsers(sub) -> None:
                                  "sequences folder")
     s.add_argument("--method", "-m", default=None, help="method name (default: best available)")
     add_param_option(s)
+    add_config_option(s)
     s.add_argument("--out", "-o", required=True, help="output folder")
-    s.add_argument("--format", choices=("npy", "label", "both"), default="npy",
+    s.add_argument("--format", choices=("npy", "label", "both"), default=None,
                    help="npy: uint8 0/1 per point; label: SemanticKITTI uint32 "
                         f"({LABEL_GROUND} ground, {LABEL_NONGROUND} not ground, "
-                        f"{LABEL_INVALID} invalid)")
-    s.add_argument("--scores", action="store_true", help="also write float32 <stem>.score.npy")
-    s.add_argument("--xyz-only", action="store_true", help=".bin files hold float32 x 3")
+                        f"{LABEL_INVALID} invalid); default npy")
+    s.add_argument("--scores", action="store_const", const=True, default=None,
+                   help="also write float32 <stem>.score.npy")
+    s.add_argument("--topic", default=None,
+                   help="the PointCloud2 topic of a bag with several (the output bag splits it "
+                        "into <topic>/ground and <topic>/nonground)")
+    s.add_argument("--xyz-only", action="store_const", const=True, default=None,
+                   help=".bin files hold float32 x 3 (default: detected per file)")
     s.add_argument("--resume", action="store_true",
                    help="skip frames whose outputs exist (same method and parameters only)")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
@@ -44,9 +58,14 @@ def add_parsers(sub) -> None:
     s.add_argument("--sensor", default="HDL-64E", help="sensor profile")
     s.add_argument("--sensor-height", type=float, default=None, help="metres")
     s.add_argument("--workers", type=int, default=1, help="processes")
+    s.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on a Dask distributed cluster (e.g. tcp://10.0.0.5:8786); the "
+                        "workers must see the same input and output paths")
+    s.add_argument("--topic", default=None, help="the PointCloud2 topic of a bag")
     s.add_argument("--shard", default=None, metavar="I/N", help="label every N-th frame from I")
     s.add_argument("--resume", action="store_true", help="skip frames already labelled")
-    s.add_argument("--xyz-only", action="store_true", help=".bin files hold float32 x 3")
+    s.add_argument("--xyz-only", action="store_const", const=True, default=None,
+                   help=".bin files hold float32 x 3 (default: detected per file)")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_label)
 
@@ -74,14 +93,22 @@ def cmd_segment(args: argparse.Namespace) -> int:
     from ..methods import make_segmenter
     from ..reporting import write_config
 
-    suffix = {"npy": [".npy"], "label": [".label"], "both": [".npy", ".label"]}[args.format]
-    if args.scores:
+    conf = load_config(args.config)
+    fmt = args.format or conf.get("format") or "npy"
+    if fmt not in ("npy", "label", "both"):
+        raise CLIError(f"format {fmt!r}: use npy, label or both")
+    scores = bool(args.scores if args.scores is not None else conf.get("scores", False))
+    xyz_only = args.xyz_only if args.xyz_only is not None else conf.get("xyz_only")
+    args.format, args.scores, args.xyz_only = fmt, scores, xyz_only
+    suffix = {"npy": [".npy"], "label": [".label"], "both": [".npy", ".label"]}[fmt]
+    if scores:
         suffix.append(".score.npy")
     with user_errors():
-        ds = Dataset(args.input, xyz_only=args.xyz_only)
+        ds = Dataset(args.input, xyz_only=xyz_only, topic=args.topic)
         if not len(ds):
             raise CLIError(f"no point-cloud files in {args.input}")
-        seg = make_segmenter(args.method, **parse_params(args.param))
+        seg = make_segmenter(args.method or conf.get("method"),
+                             **merged_params(conf, args.param))
         plan = Outputs(ds, args.out, suffix, resume=args.resume)
         config = {"command": "segment", "method": seg.name, "params": seg.params,
                   "input": str(args.input), "layout": ds.layout, "frames": len(ds),
@@ -91,15 +118,38 @@ def cmd_segment(args: argparse.Namespace) -> int:
                                              "not_ground": LABEL_NONGROUND,
                                              "invalid": LABEL_INVALID}}}
         plan.prepare(config, config_keys=("method", "params", "format", "scores", "xyz_only"))
+    split_bag = None
+    if ds.layout == "bag":
+        split_bag = plan.out / (ds.path.name.removesuffix(".bag").removesuffix(".mcap")
+                                + "_ground_split")
+        config["output_bag"] = str(split_bag)
+        if split_bag.exists() and not args.resume:
+            raise CLIError(f"{split_bag} exists: a bag is never overwritten; choose another "
+                           "--out")
     write_config(plan.out, config)
     done = skipped = 0
     times = []
-    for ref in tqdm(ds.frames, desc=f"segment[{seg.name}]", unit="frame", disable=args.quiet):
-        if plan.done(ref):
-            skipped += 1
+    failed: list[tuple[str, str]] = []
+    masks: dict[int, np.ndarray] = {}
+    todo = [r for r in ds.frames if not plan.done(r)]
+    skipped = len(ds.frames) - len(todo)
+    if split_bag is not None and split_bag.exists():
+        todo = []  # resuming a finished bag run
+    sub = ds[:]
+    sub.frames = todo
+    bar = tqdm(total=len(todo), desc=f"segment[{seg.name}]", unit="frame", disable=args.quiet)
+    for _, ref, cloud in sub.stream():
+        bar.update()
+        if isinstance(cloud, Exception):  # this frame only: finish the others
+            failed.append((ref.name if ref.index is not None else str(ref.path), str(cloud)))
             continue
-        cloud = io.read_cloud(ref.path, xyz_only=ref.xyz_only)
-        res = seg.segment(cloud)
+        try:
+            res = seg.segment(cloud)
+        except (ValueError, OSError) as err:
+            failed.append((ref.name if ref.index is not None else str(ref.path), str(err)))
+            continue
+        if split_bag is not None:
+            masks[ref.index] = res.mask
         times.append(res.timings["total"])
         protect = plan.protect(ref)
         if ".npy" in suffix:
@@ -112,10 +162,17 @@ def cmd_segment(args: argparse.Namespace) -> int:
             with io.atomic_open(plan.path(ref, ".score.npy"), protect=protect) as fh:
                 np.save(fh, res.score, allow_pickle=False)
         done += 1
+    bar.close()
+    if split_bag is not None and masks:
+        from ..io.bags import write_split_bag
+
+        write_split_bag(split_bag, ds.source, masks)
+        print(f"wrote {split_bag} ({ds.source.topic}/ground and /nonground, "
+              f"{len(masks)} message(s))")
     med = float(np.median(times)) if times else float("nan")
     print(f"segmented {done} frame(s) with {seg.name} into {plan.out} "
           f"(skipped {skipped} finished; median {med:.1f} ms/frame)")
-    return 0
+    return report_failures(failed)
 
 
 def cmd_label(args: argparse.Namespace) -> int:
@@ -124,7 +181,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     from ..reporting import write_config
 
     with user_errors():
-        ds = Dataset(args.data, xyz_only=args.xyz_only)
+        ds = Dataset(args.data, xyz_only=args.xyz_only, topic=args.topic)
     if args.shard:
         try:
             i, n = (int(v) for v in args.shard.split("/"))
@@ -150,8 +207,8 @@ def cmd_label(args: argparse.Namespace) -> int:
                        "label_values": "int8 .npy: 1 ground, 0 not ground, -1 abstain"},
                  name="label_config.json")
     st = label_dataset(ds, out, cfg, workers=max(1, args.workers), resume=args.resume,
-                       progress=not args.quiet)
+                       progress=not args.quiet, scheduler=args.scheduler)
     pts = max(1, st["points"])
     print(f"labelled {st['done']} frame(s) into {out} (skipped {st['skipped']} finished): "
           f"{st['ground'] / pts:.1%} ground, {st['abstain'] / pts:.1%} abstained")
-    return 0
+    return report_failures(st["failed"])

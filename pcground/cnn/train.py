@@ -124,7 +124,7 @@ class TrainConfig:
 # --- data -------------------------------------------------------------------------------------
 
 def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "patchworkpp",
-                xyz_only: bool = False) -> list[Frame]:
+                xyz_only: bool | None = None) -> list[Frame]:
     """Frames with labels from files, folders or ``pcground label`` output folders.
 
     Each path is opened as a :class:`~pcground.datasets.Dataset`: a ``pcground label`` folder
@@ -260,7 +260,7 @@ def train(
     import torch
     from tqdm import tqdm
 
-    from ..io import atomic_write_text
+    from ..io import atomic_open, atomic_write_text
     from .models import build_model
     from .weights_io import save_weights
 
@@ -284,8 +284,16 @@ def train(
     ckpt_path = out / "checkpoint.pt"
     state = None
     if resume and ckpt_path.is_file():
-        state = torch.load(ckpt_path, map_location=dev, weights_only=True)
-        net.load_state_dict(state["model"])
+        try:
+            state = torch.load(ckpt_path, map_location=dev, weights_only=True)
+            net.load_state_dict(state["model"])
+            for key in ("history", "phase", "step", "optimizer", "scheduler", "rng",
+                        "torch_rng"):
+                state[key]  # noqa: B018 - every key a resume needs
+        except Exception as err:  # torch raises several types for corrupt archives
+            raise ValueError(f"--resume: {ckpt_path} ({ckpt_path.stat().st_size} bytes) is not "
+                             f"a usable checkpoint ({type(err).__name__}: {err}); delete it to "
+                             "start over") from None
         history = state["history"]
         start_phase, start_step = state["phase"], state["step"]
         log.info("resuming at phase %d step %d", start_phase, start_step)
@@ -342,12 +350,12 @@ def train(
                     log.info("%s step %d: loss %.4f val F1 %.4f AP %.4f", pname, done,
                              run_loss, row["val_f1"], row["val_ap"])
                 history.append(row)
-                torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
-                            "scheduler": sched.state_dict(), "phase": pi, "step": done,
-                            "phase_steps": steps,
-                            "history": history, "rng": rng.bit_generator.state,
-                            "torch_rng": torch.get_rng_state()}, str(ckpt_path) + ".tmp")
-                Path(str(ckpt_path) + ".tmp").replace(ckpt_path)
+                with atomic_open(ckpt_path) as fh:
+                    torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
+                                "scheduler": sched.state_dict(), "phase": pi, "step": done,
+                                "phase_steps": steps,
+                                "history": history, "rng": rng.bit_generator.state,
+                                "torch_rng": torch.get_rng_state()}, fh)
         bar.close()
         state = None
     final = evaluate_model(net, val, cfg, dev) if val else {}

@@ -51,10 +51,38 @@ def load_weights(path: str | os.PathLike) -> dict[str, Any]:
         if key not in blob:
             raise ValueError(f"{path}: weights file lacks {key!r}")
     meta = blob["meta"]
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: weights meta is a {type(meta).__name__}, not a dict")
     for key in ("in_channels", "n_rings", "columns", "sensor"):
         if key not in meta:
             raise ValueError(f"{path}: weights meta lacks {key!r}")
+    _check_meta(path, meta)
     return blob
+
+
+def _check_meta(path: Path, meta: dict) -> None:
+    """Refuse metadata that would allocate without bound or decide nothing sensible."""
+    from .. import limits
+
+    def whole(key: str, lo: int, hi: int) -> int:
+        v = meta[key]
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise ValueError(f"{path}: weights meta {key} = {v!r}, expected an integer in "
+                             f"[{lo}, {hi}]")
+        return v
+
+    whole("in_channels", 1, 64)
+    rows = whole("n_rings", 1, limits.MAX_RINGS)
+    cols = whole("columns", 8, limits.MAX_COLUMNS)
+    limits.check("MAX_GRID_CELLS", rows * cols, f"{path}: weights meta n_rings x columns")
+    for key, ok, what in (("threshold", lambda v: 0.0 < v < 1.0, "in (0, 1)"),
+                          ("height_norm", lambda v: 0.0 < v < 1e3, "a positive number")):
+        if key in meta:
+            v = meta[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(float(v)):
+                raise ValueError(f"{path}: weights meta {key} = {v!r}, expected {what}")
+    if not isinstance(meta["sensor"], str):
+        raise ValueError(f"{path}: weights meta sensor = {meta['sensor']!r}, expected a name")
 
 
 def save_weights(path: str | os.PathLike, model_name: str, state_dict: dict,

@@ -4,15 +4,41 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where the system allows."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    old = os.umask(0o022)  # pragma: no cover - not Linux
+    os.umask(old)
+    return old
+
+
+def _final_mode(path: Path) -> int:
+    """The mode a replaced file keeps, or the one a plain ``open()`` would give a new one."""
+    try:
+        return stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        return 0o666 & ~_umask()
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, *, protect: tuple = ()) -> Iterator[BinaryIO]:
     """Open ``path`` for binary writing so that it appears whole or not at all.
+
+    The file gets the mode a plain ``open()`` would give it (``0o666 & ~umask``), or keeps the
+    mode of the file it replaces. An interrupted write leaves at most a hidden
+    ``.<name>.<random>.tmp`` beside the target (``--resume`` removes those).
 
     Parameters
     ----------
@@ -27,11 +53,13 @@ def atomic_open(path: str | os.PathLike, *, protect: tuple = ()) -> Iterator[Bin
         if p is not None and Path(p).exists() and path.exists() and path.samefile(p):
             raise ValueError(f"refusing to overwrite input file {p}")
     path.parent.mkdir(parents=True, exist_ok=True)
+    mode = _final_mode(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
+            os.fchmod(f.fileno(), mode)
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

@@ -10,6 +10,7 @@ with the same stem; ``output`` files are what ``pcground segment`` writes (never
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,10 +22,13 @@ import numpy as np
 from ..cloud import Cloud, as_cloud
 from ..labels import semantickitti_gt
 from ._atomic import atomic_open
+from .errors import FormatError
 from .kitti import read_ann, read_kitti_bin, read_label, read_nuscenes_bin, write_kitti_bin
+from .las import read_las
 from .npy import read_labels, read_npy
 from .pcd import read_pcd, write_pcd
 from .ply import read_ply, write_ply
+from .text import looks_like_points, read_text
 
 __all__ = ["Format", "FORMATS", "detect", "cloud_format", "frame_stem", "find_frames",
            "read_cloud", "write_cloud", "read_ground_truth", "ground_truth_names",
@@ -45,8 +49,9 @@ class Format:
     role : {"cloud", "labels", "output"}
     description : str
     read : callable or None
-        ``cloud``: ``read(path, xyz_only=...) -> Cloud``; ``labels``: ``read(path, n_points,
-        xyz, protocol, sensor_height) -> int8 (N,)`` (1 / 0 / -1).
+        ``cloud``: ``read(path, xyz_only=..., normalize_intensity=...) -> Cloud``;
+        ``labels``: ``read(path, n_points, xyz, protocol, sensor_height) -> int8 (N,)``
+        (1 / 0 / -1).
     write : callable or None
         ``cloud``: ``write(path, cloud, protect) -> Path``.
     """
@@ -61,26 +66,42 @@ class Format:
 
 # --- cloud readers and writers ------------------------------------------------------------------
 
-def _read_kitti(path: Path, *, xyz_only: bool = False) -> Cloud:
-    return as_cloud(read_kitti_bin(path, xyz_only=xyz_only))
+def _read_kitti(path: Path, *, xyz_only: bool | None = None,
+                normalize_intensity: bool = True) -> Cloud:
+    return as_cloud(read_kitti_bin(path, xyz_only=xyz_only),
+                    normalize_intensity=normalize_intensity)
 
 
-def _read_nuscenes(path: Path, **_: Any) -> Cloud:
+def _read_nuscenes(path: Path, normalize_intensity: bool = True, **_: Any) -> Cloud:
     a = read_nuscenes_bin(path)
-    return as_cloud(a[:, :4], ring=a[:, 4], meta={"ring_numbering": "native"})
+    return as_cloud(a[:, :4], ring=a[:, 4], meta={"ring_numbering": "native"},
+                    normalize_intensity=normalize_intensity)
 
 
-def _read_pcd(path: Path, **_: Any) -> Cloud:
+def _read_pcd(path: Path, normalize_intensity: bool = True, **_: Any) -> Cloud:
     pts, info = read_pcd(path)
-    return as_cloud(pts, meta={"width": info["width"], "height": info["height"]})
+    return as_cloud(pts, meta={"width": info["width"], "height": info["height"]},
+                    normalize_intensity=normalize_intensity)
 
 
-def _read_ply(path: Path, **_: Any) -> Cloud:
-    return as_cloud(read_ply(path))
+def _read_ply(path: Path, normalize_intensity: bool = True, **_: Any) -> Cloud:
+    return as_cloud(read_ply(path), normalize_intensity=normalize_intensity)
 
 
-def _read_npy(path: Path, **_: Any) -> Cloud:
-    return as_cloud(read_npy(path))
+def _read_npy(path: Path, normalize_intensity: bool = True, **_: Any) -> Cloud:
+    return as_cloud(read_npy(path), normalize_intensity=normalize_intensity)
+
+
+def _read_las(path: Path, normalize_intensity: bool = True, **_: Any) -> Cloud:
+    pts, info = read_las(path)
+    # LAS stores 16-bit intensity, but many writers use only 8 bits of it: the one rule of
+    # pcground.cloud.intensity_scale decides, as for every other source
+    return as_cloud(pts, normalize_intensity=normalize_intensity,
+                    meta={"las_point_format": info["point_format"]})
+
+
+def _read_text(path: Path, normalize_intensity: bool = True, **_: Any) -> Cloud:
+    return as_cloud(read_text(path), normalize_intensity=normalize_intensity)
 
 
 def _structured(c: Cloud) -> np.ndarray:
@@ -147,6 +168,12 @@ FORMATS: tuple[Format, ...] = (
            _write_ply),
     Format("npy", ".npy", "cloud", "(N, 3..5) numbers or a structured array", _read_npy,
            _write_npy),
+    Format("las", ".las", "cloud", "LAS 1.0-1.4 through laspy", _read_las),
+    Format("las", ".laz", "cloud", "LAZ through laspy + lazrs", _read_las),
+    Format("text", ".xyz", "cloud", "text: x y z [intensity [ring]] or named columns",
+           _read_text),
+    Format("text", ".txt", "cloud", "text: x y z [intensity [ring]] or named columns",
+           _read_text),
     Format("label", ".label", "labels", "SemanticKITTI uint32 (class & 0xFFFF)", _gt_label),
     Format("ann", ".ann", "labels", "the paper's 0/1 per line annotation", _gt_ann),
 )
@@ -212,35 +239,30 @@ def ground_truth_names(path: str | os.PathLike) -> list[Path]:
 def find_frames(path: str | os.PathLike) -> list[Path]:
     """List the point-cloud files of a folder (sorted, not recursive), or ``[path]`` for a file.
 
-    Ground-truth, score and hidden files are not frames and are skipped.
+    Ground-truth, score and hidden files are not frames and are skipped, and so are text
+    files that do not start like a point cloud (``calib.txt``, ``times.txt``).
     """
     path = Path(path)
     if path.is_file():
         return [path]
     if not path.is_dir():
         raise FileNotFoundError(f"no such file or folder: {path}")
-    return [p for p in sorted(path.iterdir())
-            if p.is_file() and not p.name.startswith(".") and detect(p, "cloud") is not None]
-
-
-def _normalise_intensity(cloud: Cloud) -> Cloud:
-    """Rescale intensity to [0, 1]: 8-bit (<= 255) and 16-bit scales are divided out."""
-    inten = cloud.intensity
-    if inten is None or inten.size == 0:
-        return cloud
-    top = float(np.nanmax(inten)) if np.isfinite(inten).any() else 0.0
-    if top <= 1.0:
-        return cloud
-    scale = 255.0 if top <= 255.0 else (65535.0 if top <= 65535.0 else top)
-    meta = {**cloud.meta, "intensity_scale": scale}
-    return as_cloud(cloud.with_attrs(intensity=inten / np.float32(scale)), meta=meta)
+    out = []
+    for p in sorted(path.iterdir()):
+        if not p.is_file() or p.name.startswith("."):
+            continue
+        fmt = detect(p, "cloud")
+        if fmt is None or (fmt.kind == "text" and not looks_like_points(p)):
+            continue  # calib.txt, times.txt, notes: not frames
+        out.append(p)
+    return out
 
 
 def read_cloud(
     path: str | os.PathLike,
     *,
     format: str | None = None,
-    xyz_only: bool = False,
+    xyz_only: bool | None = None,
     normalize_intensity: bool = True,
 ) -> Cloud:
     """Read a point-cloud file into a :class:`~pcground.Cloud`.
@@ -251,11 +273,14 @@ def read_cloud(
     format : str, optional
         A ``cloud`` kind of :data:`FORMATS` (``kitti``, ``nuscenes``, ``pcd``, ``ply``,
         ``npy``), overriding the one inferred from the file name.
-    xyz_only : bool
-        KITTI ``.bin`` holding float32 x 3 per point.
+    xyz_only : bool or None
+        KITTI ``.bin`` holding float32 x 3 per point (True), x 4 (False), or detected from
+        its size and values (None, the default; an undecidable file is refused with a message
+        naming ``xyz_only`` / ``--xyz-only``).
     normalize_intensity : bool
-        Rescale 0-255 (or 16-bit) intensities to [0, 1]; the divisor is kept in
-        ``cloud.meta["intensity_scale"]``.
+        Rescale 0-255 (or 16-bit) intensities to [0, 1] by the rule of
+        :func:`pcground.cloud.intensity_scale` (the same one :func:`~pcground.as_cloud`
+        applies); the divisor is kept in ``cloud.meta["intensity_scale"]``.
 
     Returns
     -------
@@ -264,14 +289,19 @@ def read_cloud(
         ``meta["height"]`` for organised PCD.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such point-cloud file: {path}")
+    from .bags import is_bag
+
+    if is_bag(path) or path.name.lower().endswith(".pcap"):
+        raise ValueError(f"{path} is a recording of many frames: iterate "
+                         f"pcground.datasets.Dataset({str(path)!r}), or run 'pcground segment' "
+                         "on it")
+    _check_file(path, "point-cloud file")
     fmt = _by_kind(format, "cloud") if format else detect(path, "cloud")
     if fmt is None:
         cloud_format(path)  # raises with the list of suffixes
-    cloud = fmt.read(path, xyz_only=xyz_only)
-    cloud = as_cloud(cloud, meta={**cloud.meta, "path": str(path), "format": fmt.kind})
-    return _normalise_intensity(cloud) if normalize_intensity else cloud
+    with _naming(path):
+        cloud = fmt.read(path, xyz_only=xyz_only, normalize_intensity=normalize_intensity)
+        return as_cloud(cloud, meta={**cloud.meta, "path": str(path), "format": fmt.kind})
 
 
 def write_cloud(path: str | os.PathLike, cloud, *, protect: tuple = ()) -> Path:
@@ -301,5 +331,33 @@ def read_ground_truth(path: str | os.PathLike, n_points: int, *, xyz=None,
     if fmt is None:
         raise ValueError(f"{path}: unknown ground-truth file type "
                          f"({', '.join(LABEL_SUFFIXES)})")
-    return fmt.read(Path(path), n_points, xyz, protocol, sensor_height)
+    path = Path(path)
+    _check_file(path, "ground-truth file")
+    with _naming(path):
+        return fmt.read(path, n_points, xyz, protocol, sensor_height)
+
+
+def _check_file(path: Path, what: str) -> None:
+    if not path.exists():
+        raise FileNotFoundError(f"no such {what}: {path}")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder, not a {what} (give a file, or a folder "
+                                "to the commands that take one)")
+    if not path.is_file():
+        raise ValueError(f"{path} is not a regular file (a FIFO, socket or device); "
+                         f"pcground reads a {what} only from a regular file")
+
+
+@contextlib.contextmanager
+def _naming(path: Path):
+    """Every error from a reader names the file: ValueErrors (and the IndexError /
+    OverflowError a hostile header can provoke) become :class:`FormatError`."""
+    try:
+        yield
+    except FormatError:
+        raise
+    except (ValueError, IndexError, KeyError, TypeError, OverflowError) as err:
+        if str(path) in str(err):
+            raise FormatError(str(err)) from None
+        raise FormatError(f"{path}: {err}") from None
 

@@ -14,7 +14,7 @@ from .errors import FormatError
 
 __all__ = [
     "read_kitti_bin", "write_kitti_bin", "read_label", "write_label", "read_ann", "write_ann",
-    "read_nuscenes_bin", "SEMANTIC_MASK",
+    "read_nuscenes_bin", "kitti_bin_layout", "SEMANTIC_MASK",
 ]
 
 
@@ -24,7 +24,10 @@ def _read_floats(path: Path, columns: int, what: str) -> np.ndarray:
     if size % rec:
         hint = ""
         if columns == 4 and size % 12 == 0:
-            hint = "; if the file holds x y z only, read it with xyz_only=True"
+            hint = ("; if the file holds x y z only, read it with xyz_only=True "
+                    "(command line: --xyz-only)")
+        elif columns == 3 and size % 16 == 0:
+            hint = "; it may hold x y z intensity: drop xyz_only / --xyz-only"
         raise FormatError(
             f"{path}: {size} bytes is not a whole number of {what} records of {rec} bytes "
             f"(float32 x {columns}); truncated or wrong format{hint}"
@@ -32,20 +35,71 @@ def _read_floats(path: Path, columns: int, what: str) -> np.ndarray:
     return np.fromfile(path, dtype="<f4").reshape(-1, columns)
 
 
-def read_kitti_bin(path: str | os.PathLike, *, xyz_only: bool = False) -> np.ndarray:
+def _intensity_like(col: np.ndarray) -> bool:
+    """Whether a column reads as intensity: finite, in [0, 1], or 8-bit whole numbers."""
+    fin = np.isfinite(col)
+    if fin.mean() < 0.999:
+        return False
+    c = col[fin]
+    if c.size == 0:
+        return True
+    if c.min() >= 0 and c.max() <= 1.0:
+        return True
+    return bool(c.min() >= 0 and c.max() <= 255 and np.all(c == np.round(c)))
+
+
+def kitti_bin_layout(path: str | os.PathLike) -> int:
+    """Columns of a ``.bin`` of float32 records: 4 (x y z intensity) or 3 (x y z).
+
+    The file size decides when it divides by only one of 16 and 12 bytes. When it divides
+    by both, 4 columns are taken when the fourth reads as intensity (finite, in [0, 1] or
+    8-bit whole numbers), 3 when it holds negative or non-finite values (coordinates), and the
+    file is refused otherwise.
+
+    Raises
+    ------
+    FormatError
+        The size fits neither, or both layouts are plausible (the message names
+        ``xyz_only`` and ``--xyz-only``).
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    four, three = size % 16 == 0, size % 12 == 0
+    if four != three:
+        return 4 if four else 3
+    if not four:
+        raise FormatError(f"{path}: {size} bytes is neither whole float32 x 4 (x y z "
+                          "intensity) nor float32 x 3 (x y z) records; truncated or not a "
+                          "KITTI .bin")
+    a = np.fromfile(path, dtype="<f4")
+    col = a.reshape(-1, 4)[:, 3]
+    if a.size == 0 or _intensity_like(col):
+        return 4
+    fin = col[np.isfinite(col)]
+    if fin.size < col.size or (fin.size and fin.min() < 0):
+        return 3  # the 4th column of a x y z file cycles through coordinates, signs included
+    raise FormatError(f"{path}: {size} bytes fit both float32 x 4 and x 3 records and the "
+                      "values do not tell; say which: xyz_only=True / --xyz-only for x y z, "
+                      "xyz_only=False for x y z intensity")
+
+
+def read_kitti_bin(path: str | os.PathLike, *, xyz_only: bool | None = False) -> np.ndarray:
     """Read a KITTI velodyne scan.
 
     Parameters
     ----------
     path : path-like
-    xyz_only : bool
-        The file holds float32 x 3 (x, y, z) per point instead of float32 x 4.
+    xyz_only : bool or None
+        True: the file holds float32 x 3 (x, y, z) per point; False: float32 x 4 (with
+        remission); None: detect from the size and the values (:func:`kitti_bin_layout`).
 
     Returns
     -------
     ndarray, float32, (N, 4) or (N, 3)
         x, y, z in metres and remission in [0, 1].
     """
+    if xyz_only is None:
+        xyz_only = kitti_bin_layout(path) == 3
     return _read_floats(Path(path), 3 if xyz_only else 4, "point")
 
 

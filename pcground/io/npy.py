@@ -13,9 +13,38 @@ from .errors import FormatError
 __all__ = ["read_npy", "read_labels", "write_labels"]
 
 
+def _check_header(path: Path) -> None:
+    """Refuse an ``.npy`` whose header claims more data than the file holds (or than the
+    decoding cap), before numpy allocates it."""
+    from .. import limits
+
+    size = path.stat().st_size
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+            else:
+                shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+            body = size - f.tell()
+    except Exception as err:  # numpy's header parser raises many types on garbage
+        raise FormatError(f"{path} ({size} bytes): not a valid .npy header: "
+                          f"{type(err).__name__}: {err}") from None
+    if dtype.hasobject:
+        raise FormatError(f"{path}: .npy of Python objects is not read (no pickles)")
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if need > body:
+        raise FormatError(f"{path}: .npy header claims {shape} of {dtype} ({need} bytes) but the "
+                          f"file holds {body} bytes of data (truncated or corrupt)")
+    if need > limits.MAX_DECODED_BYTES:
+        raise FormatError(f"{path}: {need} bytes of data exceed the cap "
+                          f"pcground.limits.MAX_DECODED_BYTES = {limits.MAX_DECODED_BYTES}")
+
+
 def read_npy(path: str | os.PathLike) -> np.ndarray:
     """Read an ``.npy`` cloud: (N, 3..5) numbers or a structured array (no pickles)."""
     path = Path(path)
+    _check_header(path)
     try:
         a = np.load(path, allow_pickle=False)
     except ValueError as err:
@@ -37,6 +66,7 @@ def read_labels(path: str | os.PathLike, n_points: int | None = None) -> np.ndar
         Not an integer (N,) array, the wrong length, or values other than -1, 0, 1.
     """
     path = Path(path)
+    _check_header(path)
     try:
         lab = np.load(path, allow_pickle=False)
     except ValueError as err:

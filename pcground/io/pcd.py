@@ -33,9 +33,27 @@ def _parse_header(path: Path, raw: bytes) -> tuple[dict, int]:
             return header, pos
 
 
+def _int(path: Path, h: dict, key: str, default: int | None = None, lo: int = 0) -> int:
+    """An integer header value, checked (``lo`` is the smallest one allowed)."""
+    vals = h.get(key)
+    if vals is None:
+        if default is None:
+            raise FormatError(f"{path}: PCD header lacks {key}")
+        return default
+    if len(vals) != 1:
+        raise FormatError(f"{path}: PCD header {key} needs one value, got {' '.join(vals)!r}")
+    try:
+        v = int(vals[0])
+    except ValueError:
+        raise FormatError(f"{path}: PCD header {key} {vals[0]!r} is not an integer") from None
+    if v < lo:
+        raise FormatError(f"{path}: PCD header {key} {v} must be >= {lo}")
+    return v
+
+
 def _dtype(path: Path, h: dict) -> np.dtype:
     for key in ("FIELDS", "SIZE", "TYPE"):
-        if key not in h:
+        if not h.get(key):
             raise FormatError(f"{path}: PCD header lacks {key}")
     fields, sizes, types = h["FIELDS"], h["SIZE"], h["TYPE"]
     counts = h.get("COUNT", ["1"] * len(fields))
@@ -44,9 +62,16 @@ def _dtype(path: Path, h: dict) -> np.dtype:
     desc = []
     seen: dict[str, int] = {}
     for name, size, typ, count in zip(fields, sizes, types, counts):
-        key = (typ.upper(), int(size))
+        try:
+            size_i, c = int(size), int(count)
+        except ValueError:
+            raise FormatError(f"{path}: PCD SIZE {size!r} / COUNT {count!r} of field {name!r} "
+                              "is not an integer") from None
+        key = (typ.upper(), size_i)
         if key not in _TYPES:
             raise FormatError(f"{path}: unsupported PCD field type {typ}{size} for {name!r}")
+        if not 1 <= c <= 4096:
+            raise FormatError(f"{path}: PCD COUNT {c} of field {name!r} must be in [1, 4096]")
         if name == "_":  # PCL padding
             name = f"_pad{len(desc)}"
         if name in seen:
@@ -54,9 +79,39 @@ def _dtype(path: Path, h: dict) -> np.dtype:
             name = f"{name}_{seen[name]}"
         else:
             seen[name] = 0
-        c = int(count)
         desc.append((name, "<" + _TYPES[key]) if c == 1 else (name, "<" + _TYPES[key], (c,)))
     return np.dtype(desc)
+
+
+def _ascii_values(path: Path, text: list[str], dt: np.dtype, n: int, ncols: int) -> np.ndarray:
+    try:
+        vals = np.array(text[: n * ncols], dtype=np.float64).reshape(n, ncols)
+    except ValueError:
+        bad = next((t for t in text[: n * ncols] if not _is_number(t)), "?")
+        raise FormatError(f"{path}: ascii PCD value {bad!r} is not a number") from None
+    pts = np.empty(n, dtype=dt)
+    col = 0
+    for f in dt.names:
+        c = int(np.prod(dt[f].shape or (1,)))
+        v = vals[:, col] if c == 1 else vals[:, col:col + c]
+        base = dt[f].base
+        if base.kind in "iu":
+            info = np.iinfo(base)
+            if not np.isfinite(v).all() or (v != np.round(v)).any() or \
+                    (v < info.min).any() or (v > info.max).any():
+                raise FormatError(f"{path}: ascii PCD field {f!r} ({base}) holds values that "
+                                  f"are not whole numbers in [{info.min}, {info.max}]")
+        pts[f] = v
+        col += c
+    return pts
+
+
+def _is_number(t: str) -> bool:
+    try:
+        float(t)
+    except ValueError:
+        return False
+    return True
 
 
 def read_pcd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
@@ -80,15 +135,20 @@ def read_pcd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
         Malformed header, truncated data or a corrupt compressed block; the message names the
         file, its size and what was expected.
     """
+    from .. import limits
+
     path = Path(path)
     raw = path.read_bytes()
     h, pos = _parse_header(path, raw)
     dt = _dtype(path, h)
-    width = int(h.get("WIDTH", ["0"])[0])
-    height = int(h.get("HEIGHT", ["1"])[0])
-    n = int(h.get("POINTS", [str(width * height)])[0])
+    width = _int(path, h, "WIDTH", lo=0)
+    height = _int(path, h, "HEIGHT", default=1, lo=0)
+    n = _int(path, h, "POINTS", default=width * height, lo=0)
     if width * height != n:
         raise FormatError(f"{path}: WIDTH*HEIGHT = {width * height} but POINTS = {n}")
+    if n * dt.itemsize > limits.MAX_DECODED_BYTES:
+        raise FormatError(f"{path}: {n} points of {dt.itemsize} bytes exceed the cap "
+                          f"pcground.limits.MAX_DECODED_BYTES = {limits.MAX_DECODED_BYTES}")
     kind = h["DATA"][0].lower() if h["DATA"] else ""
     body = memoryview(raw)[pos:]
     if kind == "ascii":
@@ -99,13 +159,7 @@ def read_pcd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
                 f"{path}: ascii PCD ({len(raw)} bytes) holds {len(text)} values, expected "
                 f"{n} points x {ncols} values"
             )
-        vals = np.array(text[: n * ncols], dtype=np.float64).reshape(n, ncols)
-        pts = np.empty(n, dtype=dt)
-        col = 0
-        for f in dt.names:
-            c = int(np.prod(dt[f].shape or (1,)))
-            pts[f] = vals[:, col] if c == 1 else vals[:, col:col + c]
-            col += c
+        pts = _ascii_values(path, text, dt, n, ncols)
     elif kind == "binary":
         need = n * dt.itemsize
         if len(body) < need:
@@ -145,7 +199,13 @@ def read_pcd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             off += nbytes
     else:
         raise FormatError(f"{path}: unsupported PCD DATA kind {kind!r}")
-    vp = [float(v) for v in h.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
+    try:
+        vp = [float(v) for v in h.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
+    except ValueError:
+        raise FormatError(f"{path}: PCD VIEWPOINT {' '.join(h['VIEWPOINT'])!r} is not numbers") \
+            from None
+    if len(vp) != 7:
+        raise FormatError(f"{path}: PCD VIEWPOINT needs 7 numbers, got {len(vp)}")
     return pts, {"width": width, "height": height, "viewpoint": vp, "data": kind}
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import limits
 from ._atomic import atomic_write_bytes
 from .errors import FormatError
 
@@ -43,14 +44,25 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
     lines = raw[:end].decode("ascii", errors="replace").splitlines()
     fmt = None
     elements: list[tuple[str, int, list]] = []
-    for line in lines:
+    for no, line in enumerate(lines, 1):
         parts = line.split()
         if not parts:
             continue
+        need = {"format": 3, "element": 3, "property": 3}.get(parts[0], 0)
+        if len(parts) < need or (parts[0] == "property" and parts[1] == "list"
+                                 and len(parts) < 5):
+            raise FormatError(f"{path}: PLY header line {no} {line.strip()!r} is incomplete")
         if parts[0] == "format":
             fmt = parts[1]
         elif parts[0] == "element":
-            elements.append((parts[1], int(parts[2]), []))
+            try:
+                count = int(parts[2])
+            except ValueError:
+                raise FormatError(f"{path}: PLY element {parts[1]!r} count {parts[2]!r} is not "
+                                  "an integer") from None
+            if count < 0:
+                raise FormatError(f"{path}: PLY element {parts[1]!r} count {count} is negative")
+            elements.append((parts[1], count, []))
         elif parts[0] == "property":
             if not elements:
                 raise FormatError(f"{path}: property before any element")
@@ -59,6 +71,8 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
             else:
                 if parts[1] not in _PLY_TYPES:
                     raise FormatError(f"{path}: unknown PLY type {parts[1]!r}")
+                if parts[2] in {p for p, _ in elements[-1][2]}:
+                    raise FormatError(f"{path}: PLY property {parts[2]!r} appears twice")
                 elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise FormatError(f"{path}: unsupported PLY format {fmt!r}")
@@ -70,7 +84,13 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
             if name == "vertex":
                 raise FormatError(f"{path}: list properties in 'vertex' are not supported")
             raise FormatError(f"{path}: element {name!r} with list properties precedes 'vertex'")
+        if not props:
+            raise FormatError(f"{path}: PLY element {name!r} has no properties")
         dt = np.dtype([(p, order + t) for p, t in props])
+        if count * dt.itemsize > limits.MAX_DECODED_BYTES:
+            raise FormatError(f"{path}: {count} {name} records of {dt.itemsize} bytes exceed "
+                              "the cap pcground.limits.MAX_DECODED_BYTES = "
+                              f"{limits.MAX_DECODED_BYTES}")
         if name == "vertex":
             if text is not None:
                 need = count * len(props)
@@ -78,11 +98,23 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
                     raise FormatError(
                         f"{path}: ascii PLY has {len(text) - offset} values, expected {need}"
                     )
-                vals = np.array(text[offset:offset + need], dtype=np.float64)
+                try:
+                    vals = np.array(text[offset:offset + need], dtype=np.float64)
+                except ValueError:
+                    raise FormatError(f"{path}: ascii PLY vertex values are not all numbers") \
+                        from None
                 vals = vals.reshape(count, len(props))
                 out = np.empty(count, dtype=dt.newbyteorder("="))
-                for j, (p, _) in enumerate(props):
-                    out[p] = vals[:, j]
+                for j, (p, t) in enumerate(props):
+                    v = vals[:, j]
+                    if t[0] in "iu":
+                        info = np.iinfo(np.dtype(t))
+                        if not np.isfinite(v).all() or (v != np.round(v)).any() or \
+                                (v < info.min).any() or (v > info.max).any():
+                            raise FormatError(f"{path}: ascii PLY property {p!r} ({t}) holds "
+                                              "values that are not whole numbers in "
+                                              f"[{info.min}, {info.max}]")
+                    out[p] = v
                 return out
             need = count * dt.itemsize
             if len(body) - offset < need:

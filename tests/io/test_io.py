@@ -135,7 +135,7 @@ def test_find_frames_and_format(tmp_path):
     assert [p.name for p in io.find_frames(tmp_path)] == ["a.pcd", "b.bin", "e.pcd.bin"]
     assert io.cloud_format("x.pcd.bin") == "nuscenes"
     with pytest.raises(ValueError, match="unknown point-cloud file type"):
-        io.cloud_format("x.las")
+        io.cloud_format("x.e57")
     with pytest.raises(FileNotFoundError):
         io.read_cloud(tmp_path / "missing.bin")
 

@@ -1,0 +1,285 @@
+"""Frame sources: bags (written here with rosbags), Velodyne / Ouster pcap, LAS, text."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import pcground
+from pcground import io, sim
+from pcground.cli import main
+from pcground.datasets import Dataset
+
+from conftest import data_path
+
+rosbags = pytest.importorskip("rosbags")
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from pcground.io.bags import (  # noqa: E402
+    POINTCLOUD2,
+    BagSource,
+    array_to_pointcloud2,
+    pointcloud2_to_array,
+)
+
+TS = get_typestore(Stores.ROS2_HUMBLE)
+
+
+@pytest.fixture(scope="module")
+def scans():
+    out = []
+    for seed in (1, 2, 3):
+        cloud, ground = sim.scan(sim.scenes.suburban(seed=seed), sensor="VLP-16", seed=seed)
+        out.append((cloud, ground))
+    return out
+
+
+def _header(k):
+    Header = TS.types["std_msgs/msg/Header"]  # noqa: N806
+    Time = TS.types["builtin_interfaces/msg/Time"]  # noqa: N806
+    return Header(stamp=Time(sec=1000 + k, nanosec=5), frame_id="lidar")
+
+
+LAYOUTS = {
+    # name: (fields [(name, numpy type)], big endian, padding bytes after each point)
+    "xyzi_f32": ([("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4")], False, 0),
+    "ouster_like": ([("x", "f4"), ("y", "f4"), ("z", "f4"), ("_", "f4"), ("intensity", "f4"),
+                     ("t", "u4"), ("reflectivity", "u2"), ("ring", "u2")], False, 6),
+    "velodyne_be": ([("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"),
+                     ("ring", "u2"), ("time", "f4")], True, 2),
+    "f64_ring_first": ([("ring", "u1"), ("x", "f8"), ("y", "f8"), ("z", "f8"),
+                        ("remission", "u1")], False, 1),
+}
+
+
+def _message(cloud, layout, k):
+    fields, big, pad = LAYOUTS[layout]
+    order = ">" if big else "<"
+    names, formats, offsets, off = [], [], [], 0
+    for name, code in fields:
+        names.append(name)
+        formats.append(order + code)
+        offsets.append(off)
+        off += np.dtype(code).itemsize
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                   "itemsize": off + pad})
+    arr = np.zeros(len(cloud), dtype=dt)
+    for j, c in enumerate("xyz"):
+        arr[c] = cloud.xyz[:, j]
+    for name, _ in fields:
+        if name in ("intensity", "remission", "reflectivity"):
+            scale = 1.0 if np.dtype(dt[name]).kind == "f" else 255.0
+            arr[name] = cloud.intensity * scale
+        elif name == "ring":
+            arr[name] = 15 - cloud.ring  # ROS drivers count from the lowest beam
+        elif name in ("t", "time"):
+            arr[name] = np.arange(len(cloud)) % 1000
+    PointField = TS.types["sensor_msgs/msg/PointField"]  # noqa: N806
+    codes = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
+    pfs = [PointField(name=n, offset=o, datatype=codes[c], count=1)
+           for (n, c), o in zip(fields, offsets)]
+    data = np.frombuffer(arr.tobytes(), np.uint8).copy()
+    return TS.types[POINTCLOUD2](header=_header(k), height=1, width=len(cloud), fields=pfs,
+                                 is_bigendian=big, point_step=dt.itemsize,
+                                 row_step=dt.itemsize * len(cloud), data=data, is_dense=True)
+
+
+def _write_bag(path, scans, layout, version=2, extra_topic=False):
+    if version == 2:
+        from pcground.io.bags import _rosbag2_writer
+
+        writer = _rosbag2_writer(path)
+    else:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(path)
+    with writer:
+        conn = writer.add_connection("/lidar/points", POINTCLOUD2, typestore=TS)
+        other = writer.add_connection("/other/points", POINTCLOUD2, typestore=TS) \
+            if extra_topic else None
+        for k, (cloud, _) in enumerate(scans):
+            raw = _message(cloud, layout, k)
+            blob = TS.serialize_cdr(raw, POINTCLOUD2) if version == 2 else \
+                TS.serialize_ros1(raw, POINTCLOUD2)
+            writer.write(conn, 10**9 * (k + 1), blob)
+            if other is not None:
+                writer.write(other, 10**9 * (k + 1), blob)
+    return path
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_pointcloud2_layouts_round_trip(tmp_path, scans, layout):
+    bag = _write_bag(tmp_path / "bag", scans, layout)
+    src = BagSource(bag)
+    assert len(src) == 3 and src.topic == "/lidar/points"
+    ds = Dataset(bag)
+    assert ds.layout == "bag" and len(ds) == 3
+    assert [r.stem for r in ds.frames] == [f"lidar_points_{k:06d}" for k in range(3)]
+    for k, _ref, cloud in ds.stream():
+        want = scans[k][0]
+        np.testing.assert_allclose(cloud.xyz, want.xyz, atol=1e-5)
+        assert cloud.meta["stamp_ns"] == (1000 + k) * 10**9 + 5
+        if cloud.intensity is not None:
+            np.testing.assert_allclose(cloud.intensity, want.intensity, atol=1 / 255 + 1e-6)
+        if cloud.ring is not None:
+            np.testing.assert_array_equal(cloud.ring, 15 - want.ring)
+
+
+def test_ros1_bag_and_topic_choice(tmp_path, scans):
+    bag = _write_bag(tmp_path / "x.bag", scans[:2], "xyzi_f32", version=1, extra_topic=True)
+    with pytest.raises(ValueError, match="several point-cloud topics.*--topic"):
+        Dataset(bag)
+    with pytest.raises(ValueError, match="is not a PointCloud2 or VelodyneScan topic"):
+        Dataset(bag, topic="/nope")
+    ds = Dataset(bag, topic="/other/points")
+    assert len(ds) == 2 and ds.frames[0].topic == "/other/points"
+    np.testing.assert_allclose(ds.read_cloud(1).xyz, scans[1][0].xyz, atol=1e-6)
+
+
+def test_codec_padded_rows():
+    arr = np.zeros(6, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    arr["x"] = np.arange(6)
+    msg = array_to_pointcloud2(arr, _header(0), TS, height=2)
+    assert (msg.height, msg.width, msg.point_step) == (2, 3, 12)
+    # pad each row by 4 bytes
+    data = np.asarray(msg.data).reshape(2, 36)
+    padded = np.concatenate([data, np.zeros((2, 4), np.uint8)], axis=1).reshape(-1)
+    msg2 = TS.types[POINTCLOUD2](header=msg.header, height=2, width=3, fields=msg.fields,
+                                 is_bigendian=False, point_step=12, row_step=40, data=padded,
+                                 is_dense=True)
+    np.testing.assert_array_equal(pointcloud2_to_array(msg2)["x"], np.arange(6))
+    bad = TS.types[POINTCLOUD2](header=msg.header, height=2, width=3, fields=msg.fields,
+                                is_bigendian=False, point_step=12, row_step=40,
+                                data=padded[:50], is_dense=True)
+    with pytest.raises(ValueError, match="needs more than"):
+        pointcloud2_to_array(bad)
+
+
+def test_segment_a_bag_writes_a_split_bag(tmp_path, scans, capsys):
+    bag = _write_bag(tmp_path / "rec", scans, "ouster_like")
+    out = tmp_path / "out"
+    assert main(["segment", str(bag), "-o", str(out), "-m", "height", "-p",
+                 "sensor=VLP-16", "-q"]) == 0
+    split = out / "rec_ground_split"
+    assert "wrote" in capsys.readouterr().out and split.is_dir()
+    g = BagSource(split, "/lidar/points/ground")
+    n = BagSource(split, "/lidar/points/nonground")
+    assert len(g) == len(n) == 3
+    for k, cloud in g.iter_clouds():
+        ref = pcground.segment_ground(scans[k][0], method="height", sensor="VLP-16")
+        assert len(cloud) == ref.n_ground
+        rest = n.read(k)
+        assert len(cloud) + len(rest) == len(scans[k][0])
+        assert set(cloud.meta["fields"]) >= {"x", "y", "z", "t", "ring", "reflectivity"}
+    assert sorted(p.name for p in out.glob("*.npy")) == [f"lidar_points_{k:06d}.npy"
+                                                         for k in range(3)]
+    # never over an existing bag
+    assert main(["segment", str(bag), "-o", str(out), "-m", "height", "-q"]) == 2
+    assert "never overwritten" in capsys.readouterr().err
+
+
+def test_segment_ground_takes_a_path(tmp_path, scans):
+    cloud = scans[0][0]
+    f = io.write_kitti_bin(tmp_path / "f.bin", cloud.to_numpy(("intensity",)))
+    a = pcground.segment_ground(str(f), method="height")
+    b = pcground.segment_ground(cloud.to_numpy(("intensity",)), method="height")
+    np.testing.assert_array_equal(a.mask, b.mask)
+    bag = _write_bag(tmp_path / "b", scans[:1], "xyzi_f32")
+    with pytest.raises(ValueError, match="recording of many frames"):
+        pcground.segment_ground(bag, method="height")
+
+
+# --- pcap and other recordings (../shared/data/recordings) ------------------------------------
+
+def test_velodyne_pcaps():
+    pytest.importorskip("velodyne_decoder")
+    for name, beams, n_full in (("velodyne_hdl32e_rlu_a.pcap", 32, 5),
+                                ("velodyne_vlp16_rlu.pcap", 16, 1)):
+        ds = Dataset(data_path("recordings", name))
+        assert ds.layout == "velodyne_pcap" and len(ds) == n_full  # partial rotation dropped
+        k, ref, cloud = next(ds.stream())
+        assert cloud.meta["n_rings"] == beams and not cloud.meta["partial"]
+        assert cloud.ring.max() == beams - 1 and cloud.time is not None
+        el = np.degrees(np.arctan2(cloud.xyz[:, 2], np.hypot(cloud.xyz[:, 0], cloud.xyz[:, 1])))
+        top, bottom = np.median(el[cloud.ring == 0]), np.median(el[cloud.ring == beams - 1])
+        assert top > bottom  # ring 0 is the top beam
+        res = pcground.segment_ground(cloud, method="height", sensor="VLP-16"
+                                      if beams == 16 else "HDL-32E")
+        assert 0 < res.n_ground < len(cloud)
+    from pcground.io.sources import VelodynePcapSource
+
+    every = VelodynePcapSource(data_path("recordings", "velodyne_hdl32e_rlu_a.pcap"),
+                               include_partial=True)
+    assert len(every) == 6 and every.frames[-1].partial
+
+
+def test_ouster_pcaps():
+    pytest.importorskip("ouster.sdk")
+    for stem, beams in (("OS-1-128_v2.3.0_1024x10_lb_n3", 128), ("OS-0-32-U1_v2.2.0_1024x10", 32),
+                        ("OS-1-32-G_v2.1.1_1024x10", 32)):
+        ds = Dataset(data_path("recordings", "ouster", stem + ".pcap"))
+        assert ds.layout == "ouster_pcap" and len(ds) >= 1
+        _, _, cloud = next(ds.stream())
+        assert cloud.meta["height"] == beams and cloud.meta["width"] == 1024
+        assert len(cloud) == beams * 1024 and 0.3 < cloud.valid.mean() < 1.0
+        assert cloud.ring.max() == beams - 1 and cloud.time is not None
+        v = cloud.valid
+        el = np.degrees(np.arctan2(cloud.xyz[v, 2], np.hypot(cloud.xyz[v, 0], cloud.xyz[v, 1])))
+        r = cloud.ring[v]
+        assert np.median(el[r == 0]) > np.median(el[r == beams - 1])
+
+
+def test_ros2_bag_of_velodyne_packets(tmp_path):
+    pytest.importorskip("velodyne_decoder")
+    bag = data_path("recordings", "nebula_vlp32c")
+    ds = Dataset(bag)
+    assert ds.layout == "bag" and len(ds) == 5
+    assert ds.source.msgtype == "velodyne_msgs/msg/VelodyneScan"
+    clouds = [c for _, _, c in ds.stream()]
+    assert all(not isinstance(c, Exception) for c in clouds)
+    assert all(25_000 < len(c) < 28_000 for c in clouds)  # ~26.3k points a scan
+    c = clouds[0]
+    assert c.ring.max() == 31
+    el = np.degrees(np.arctan2(c.xyz[:, 2], np.hypot(c.xyz[:, 0], c.xyz[:, 1])))
+    assert np.median(el[c.ring == 0]) > np.median(el[c.ring == 31])
+    out = tmp_path / "o"
+    assert main(["segment", str(bag), "-o", str(out), "-m", "height", "-p", "sensor=VLP-32C",
+                 "-q"]) == 0
+    g = BagSource(out / "nebula_vlp32c_ground_split",
+                  "/sensing/lidar/front/velodyne_packets/ground")
+    assert len(g) == 5
+
+
+def test_las_and_text(tmp_path):
+    pytest.importorskip("laspy")
+    for name in ("laspy_simple.las", "laspy_simple.laz", "laspy_test1_4.las"):
+        c = io.read_cloud(data_path("recordings", "las", name))
+        assert len(c) in (1065, 1000) and c.intensity is not None and c.time is not None
+        assert 0 < c.intensity.max() <= 1
+    (tmp_path / "a.xyz").write_text("# x y z i\n1 2 -1.7 30\n3 4 -1.7 200\n")
+    (tmp_path / "calib.txt").write_text("P0: 7.1 0 6.0\nTr: 1 0 0\n")
+    (tmp_path / "b.txt").write_text("X,Y,Z,reflectivity,laser_id\n1,2,-1.7,0.5,3\n")
+    ds = Dataset(tmp_path)
+    assert [r.path.name for r in ds.frames] == ["a.xyz", "b.txt"]  # calib.txt is no frame
+    a, b = ds.read_cloud(0), ds.read_cloud(1)
+    np.testing.assert_allclose(a.intensity, [30 / 255, 200 / 255], rtol=1e-6)
+    assert b.ring.tolist() == [3] and b.intensity.tolist() == [0.5]
+
+
+def test_ambiguous_bin_layouts(tmp_path, scans, capsys):
+    cloud = scans[0][0]
+    n = (len(cloud) // 12) * 12  # sizes that divide by 16 and 12 both
+    m = (len(cloud) // 4) * 4
+    x4 = io.write_kitti_bin(tmp_path / "four.bin", cloud.to_numpy(("intensity",))[:n])
+    x3 = io.write_kitti_bin(tmp_path / "three.bin", cloud.xyz[:m])
+    assert (tmp_path / "four.bin").stat().st_size % 48 == 0
+    assert (tmp_path / "three.bin").stat().st_size % 48 == 0
+    assert io.read_cloud(x4).intensity is not None and len(io.read_cloud(x4)) == n
+    assert io.read_cloud(x3).intensity is None and len(io.read_cloud(x3)) == m
+    odd = np.abs(cloud.xyz[:48]).astype(np.float32) * 0 + 1e3  # positive, not intensity-like
+    io.write_kitti_bin(tmp_path / "odd.bin", odd)
+    with pytest.raises(io.FormatError, match="--xyz-only"):
+        io.read_cloud(tmp_path / "odd.bin")
+    out = tmp_path / "o"
+    assert main(["segment", str(x3), "-o", str(out), "-m", "height", "-q"]) == 0
+    assert len(np.load(out / "three.npy")) == m
