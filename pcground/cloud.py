@@ -237,8 +237,9 @@ def _from_structured(a: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         )
     a = a.reshape(-1)
     xyz = np.empty((a.shape[0], 3), dtype=np.float32)
-    for j, c in enumerate(_XYZ_NAMES):
-        xyz[:, j] = a[names[c]]
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32: inf, an invalid row
+        for j, c in enumerate(_XYZ_NAMES):
+            xyz[:, j] = a[names[c]]
     attrs: dict[str, np.ndarray] = {}
     used = {names[c] for c in _XYZ_NAMES}
     for canon, aliases in FIELD_ALIASES.items():

@@ -128,3 +128,16 @@ def test_linefit_parameters_reach_the_peer(tmp_path):
     np.testing.assert_array_equal(from_file.segment(cloud).mask, masks[0])
     with pytest.raises(ValueError, match="n_bins"):
         pcground.make_segmenter("linefit", n_bins=0)
+
+
+def test_label_config_repeats_the_labeller_settings(frames, tmp_path):
+    a = tmp_path / "a"
+    assert main(["label", str(frames), "-o", str(a), "--methods", "height,polar_grid",
+                 "--ground-min", "0.9", "-q"]) == 0
+    b = tmp_path / "b"
+    assert main(["label", str(frames), "-o", str(b), "-c", str(a / "label_config.json"),
+                 "-q"]) == 0
+    cfg = json.loads((b / "label_config.json").read_text())["autolabel"]
+    assert cfg["methods"] == ["height", "polar_grid"] and cfg["ground_min"] == 0.9
+    for f in sorted(a.glob("*.npy")):
+        np.testing.assert_array_equal(np.load(f), np.load(b / f.name))

@@ -34,6 +34,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--ref-precision", type=float, default=0.924)
     s.add_argument("--xyz-only", action="store_const", const=True, default=None,
                    help=".bin files hold float32 x 3 (default: detected per file)")
+    s.add_argument("--topic", default=None, help="the point-cloud topic of a bag")
     s.add_argument("--out", "-o", required=True, help="output folder")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_compare)
@@ -98,7 +99,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     with user_errors():
         methods = _methods(args.methods) if args.methods else (list(conf_methods) or
                                                                _methods("all"))
-        ds = Dataset(args.data, xyz_only=args.xyz_only, protocol=protocol)
+        ds = Dataset(args.data, xyz_only=args.xyz_only, protocol=protocol, topic=args.topic)
         summaries = compare(ds, methods, Path(args.out), protocol=protocol,
                             max_range=max_range, sensor=args.sensor,
                             params=_per_method_params(args.param, methods, conf_methods),

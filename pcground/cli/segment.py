@@ -51,11 +51,12 @@ def add_parsers(sub) -> None:
     s.add_argument("--methods", default=None,
                    help="comma-separated baselines to combine (default: polar_grid,"
                         "ring_breakpoint,range_diff,mrf)")
-    s.add_argument("--ground-min", type=float, default=0.8, help="score for a ground label")
-    s.add_argument("--nonground-max", type=float, default=0.2,
-                   help="score below which a point is labelled not ground")
+    s.add_argument("--ground-min", type=float, default=None,
+                   help="score for a ground label (default 0.8)")
+    s.add_argument("--nonground-max", type=float, default=None,
+                   help="score below which a point is labelled not ground (default 0.2)")
     s.add_argument("--max-range", type=float, default=None, help="abstain beyond, metres")
-    s.add_argument("--sensor", default="HDL-64E", help="sensor profile")
+    s.add_argument("--sensor", default=None, help="sensor profile (default HDL-64E)")
     s.add_argument("--sensor-height", type=float, default=None, help="metres")
     s.add_argument("--workers", type=int, default=1, help="processes")
     s.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -64,6 +65,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--topic", default=None, help="the PointCloud2 topic of a bag")
     s.add_argument("--shard", default=None, metavar="I/N", help="label every N-th frame from I")
     s.add_argument("--resume", action="store_true", help="skip frames already labelled")
+    add_config_option(s)
     s.add_argument("--xyz-only", action="store_const", const=True, default=None,
                    help=".bin files hold float32 x 3 (default: detected per file)")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
@@ -192,12 +194,25 @@ def cmd_label(args: argparse.Namespace) -> int:
         ds = ds.shard(i, n)
     if not len(ds):
         raise CLIError(f"no point-cloud files to label in {args.data}")
-    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else \
-        DEFAULT_METHODS
+    conf = load_config(args.config).get("autolabel") or {}
+    if not isinstance(conf, dict):
+        raise CLIError("--config: 'autolabel' must be a mapping (a label_config.json)")
+    given = {"ground_min": args.ground_min, "nonground_max": args.nonground_max,
+             "max_range": args.max_range, "sensor": args.sensor,
+             "sensor_height": args.sensor_height}
+    if args.methods:
+        given["methods"] = tuple(m.strip() for m in args.methods.split(","))
+    import dataclasses
+
+    known = {f.name for f in dataclasses.fields(AutoLabelConfig)}
+    unknown = sorted(set(conf) - known)
+    if unknown:
+        raise CLIError(f"--config: unknown autolabel setting(s) {', '.join(unknown)}; valid: "
+                       f"{', '.join(sorted(known))}")
+    fields = {**conf, **{k: v for k, v in given.items() if v is not None}}
+    fields.setdefault("methods", DEFAULT_METHODS)
     with user_errors():
-        cfg = AutoLabelConfig(methods=methods, ground_min=args.ground_min,
-                              nonground_max=args.nonground_max, max_range=args.max_range,
-                              sensor=args.sensor, sensor_height=args.sensor_height)
+        cfg = AutoLabelConfig(**fields)
         AutoLabeler(cfg)  # validates methods and parameters before any work
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

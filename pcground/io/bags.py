@@ -30,12 +30,15 @@ __all__ = ["BagSource", "BagFrame", "is_bag", "pointcloud2_to_array", "array_to_
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
+#: ouster-ros lidar packets (``uint8[] buf``), batched into scans with the sensor metadata.
+OUSTER_PACKETS = ("ouster_sensor_msgs/msg/PacketMsg", "ouster_ros/msg/PacketMsg")
 #: Message types a bag frame can come from.
-FRAME_TYPES = (POINTCLOUD2, VELODYNE_SCAN)
-#: The velodyne_msgs definitions (bags often do not store them).
+FRAME_TYPES = (POINTCLOUD2, VELODYNE_SCAN, *OUSTER_PACKETS)
+#: Message definitions bags often do not store.
 _VELODYNE_MSGS = {
     "velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
     VELODYNE_SCAN: "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
+    **{name: "uint8[] buf\n" for name in OUSTER_PACKETS},
 }
 #: Velodyne product id (byte 1205 of a data packet) -> velodyne-decoder model name.
 _VELODYNE_PRODUCTS = {0x21: "HDL32E", 0x22: "VLP16", 0x23: "PuckLite", 0x24: "PuckHiRes",
@@ -79,6 +82,50 @@ def _bag_paths(path: Path) -> list[Path]:
             (path.parent / "metadata.yaml").is_file():
         return [path.parent]
     return [path]
+
+
+@dataclass(frozen=True)
+class _McapConnection:
+    topic: str
+    msgtype: str
+    channel_id: int
+
+
+class _McapReader:
+    """The part of rosbags' ``AnyReader`` that :class:`BagSource` uses, over a bare ``.mcap``
+    file of CDR messages (``pip install mcap``; ROS 2 bag folders go through rosbags)."""
+
+    def __init__(self, path: Path, typestore) -> None:
+        try:
+            from mcap.reader import make_reader
+        except ImportError:
+            raise ValueError(f"{path}: a bare .mcap file (no metadata.yaml) needs the mcap "
+                             "package: pip install 'pcground[ros]'") from None
+        self.path, self.typestore, self._make = path, typestore, make_reader
+
+    def __enter__(self):
+        self._f = open(self.path, "rb")
+        summary = self._make(self._f).get_summary()
+        if summary is None:
+            raise FormatError(f"{self.path}: an MCAP file without a summary section")
+        self.connections = [
+            _McapConnection(ch.topic, summary.schemas[ch.schema_id].name, ch.id)
+            for ch in summary.channels.values() if ch.schema_id in summary.schemas]
+        return self
+
+    def __exit__(self, *exc):
+        self._f.close()
+
+    def messages(self, connections=None):
+        wanted = {c.channel_id: c for c in (connections or self.connections)}
+        self._f.seek(0)
+        for _, channel, message in self._make(self._f).iter_messages():
+            conn = wanted.get(channel.id)
+            if conn is not None:
+                yield conn, int(message.log_time), message.data
+
+    def deserialize(self, raw: bytes, msgtype: str):
+        return self.typestore.deserialize_cdr(raw, msgtype)
 
 
 def pointcloud2_to_array(msg) -> np.ndarray:
@@ -200,9 +247,14 @@ class BagSource:
                 self.topic = topic
                 self.msgtype = self.all_topics[topic]
                 conns = [c for c in reader.connections if c.topic == topic]
-                self.frames: list[BagFrame] = [
-                    BagFrame(i, topic, 0, int(t))
-                    for i, (_, t, _) in enumerate(reader.messages(connections=conns))]
+                if self.msgtype in OUSTER_PACKETS:
+                    self._ouster_info = self._ouster_metadata(reader)
+                    self.frames = [BagFrame(i, topic, stamp, t)
+                                   for i, (stamp, t, _) in enumerate(self._ouster_scans(reader))]
+                else:
+                    self.frames: list[BagFrame] = [
+                        BagFrame(i, topic, 0, int(t))
+                        for i, (_, t, _) in enumerate(reader.messages(connections=conns))]
         except ValueError:
             raise
         except Exception as err:  # rosbags raises its own types for unreadable bags
@@ -210,7 +262,10 @@ class BagSource:
                               f"{err}") from None
 
     def _open(self):
-        return self._reader_cls(_bag_paths(self.path), default_typestore=self.typestore)
+        paths = _bag_paths(self.path)
+        if paths[0].is_file() and paths[0].name.lower().endswith(".mcap"):
+            return _McapReader(paths[0], self.typestore)  # a bare MCAP file, no metadata.yaml
+        return self._reader_cls(paths, default_typestore=self.typestore)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -225,6 +280,9 @@ class BagSource:
         from ..cloud import as_cloud
 
         want = None if indices is None else set(int(i) for i in indices)
+        if self.msgtype in OUSTER_PACKETS:
+            yield from self._iter_ouster(want)
+            return
         with self._open() as reader:
             conns = [c for c in reader.connections if c.topic == self.topic]
             for i, (conn, t, raw) in enumerate(reader.messages(connections=conns)):
@@ -259,14 +317,107 @@ class BagSource:
             return arr, msg.header, extra
         return _decode_velodyne_scan(msg) + ({"ring_numbering": "top_down"},)
 
+    # --- ouster-ros packet topics ---------------------------------------------------------------
+    def _ouster_metadata(self, reader):
+        """The sensor info: a ``std_msgs/String`` topic named ``.../metadata`` in the bag, or a
+        ``<bag>.json`` / ``metadata.json`` beside it."""
+        try:
+            from ouster.sdk import core
+        except ImportError:
+            raise ValueError("decoding Ouster packets needs ouster-sdk: "
+                             "pip install 'pcground[ouster]'") from None
+        text = None
+        meta_conns = [c for c in reader.connections if c.msgtype == "std_msgs/msg/String"
+                      and c.topic.rstrip("/").endswith("metadata")]
+        for conn, _, raw in reader.messages(connections=meta_conns):
+            text = reader.deserialize(raw, conn.msgtype).data
+            break
+        if text is None:
+            for cand in (self.path.with_suffix(".json"), self.path / "metadata.json",
+                         self.path.parent / "metadata.json"):
+                if cand.is_file():
+                    text = cand.read_text()
+                    break
+        if text is None:
+            raise ValueError(f"{self.path}: Ouster packets need the sensor metadata: a "
+                             "std_msgs/String '.../metadata' topic or a .json beside the bag")
+        try:
+            return core.SensorInfo(text)
+        except Exception as err:  # the sdk's own parse errors
+            raise FormatError(f"{self.path}: unreadable Ouster metadata: {err}") from None
+
+    def _ouster_scans(self, reader):
+        """(stamp_ns, log_time_ns of the scan's last packet, scan) of every complete scan."""
+        import warnings
+
+        from ouster.sdk import core
+
+        info = self._ouster_info
+        conns = [c for c in reader.connections if c.topic == self.topic]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            batcher = core.FrameBatcher(info)
+            frame = core.LidarFrame(info)
+            last_t = 0
+            for conn, t, raw in reader.messages(connections=conns):
+                buf = np.asarray(reader.deserialize(raw, conn.msgtype).buf, dtype=np.uint8)
+                packet = core.LidarPacket(int(buf.size))
+                np.asarray(packet.buf)[:] = buf
+                if batcher(packet, frame):
+                    if frame.complete():
+                        yield int(frame.timestamp[0]), int(last_t), frame
+                    frame = core.LidarFrame(info)
+                last_t = t
+            if frame.complete():
+                yield int(frame.timestamp[0]), int(last_t), frame
+
+    def _iter_ouster(self, want):
+        from ouster.sdk import core
+
+        from ..cloud import as_cloud
+        from .ouster import ouster_cloud
+
+        lut = core.XYZLut(self._ouster_info)
+        with self._open() as reader:
+            for i, (_, t, scan) in enumerate(self._ouster_scans(reader)):
+                if want is not None and i not in want:
+                    continue
+                try:
+                    cloud = ouster_cloud(scan, self._ouster_info, lut, i, "bag")
+                    yield i, as_cloud(cloud, meta={"topic": self.topic, "log_time_ns": t,
+                                                   "msgtype": self.msgtype})
+                except Exception as err:
+                    yield i, ValueError(f"{self.path} scan {i} on {self.topic}: {err}")
+
     def arrays(self):
-        """(index, structured points, header) of the topic's messages, in order (for writing
+        """(index, structured points, header) of the topic's frames, in order (for writing
         outputs)."""
+        if self.msgtype in OUSTER_PACKETS:
+            yield from self._ouster_arrays()
+            return
         with self._open() as reader:
             conns = [c for c in reader.connections if c.topic == self.topic]
             for i, (conn, _, raw) in enumerate(reader.messages(connections=conns)):
                 arr, header, _ = self._decode(reader.deserialize(raw, conn.msgtype))
                 yield i, arr, header
+
+
+    def _ouster_arrays(self):
+        header_cls = self.typestore.types["std_msgs/msg/Header"]
+        time_cls = self.typestore.types["builtin_interfaces/msg/Time"]
+        for i, cloud in self._iter_ouster(None):
+            if isinstance(cloud, Exception):
+                raise cloud
+            arr = np.zeros(len(cloud), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                              ("intensity", "<f4"), ("ring", "<u2"),
+                                              ("t", "<f8")])
+            for j, f in enumerate("xyz"):
+                arr[f] = cloud.xyz[:, j]
+            arr["intensity"], arr["ring"], arr["t"] = cloud.intensity, cloud.ring, cloud.time
+            stamp = int(cloud.meta["stamp_ns"])
+            header = header_cls(stamp=time_cls(sec=stamp // 10**9, nanosec=stamp % 10**9),
+                                frame_id="os_sensor")
+            yield i, arr, header
 
 
 def _decode_velodyne_scan(msg):

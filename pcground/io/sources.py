@@ -38,9 +38,10 @@ import numpy as np
 
 from ..cloud import as_cloud
 from .errors import FormatError
+from .ouster import ouster_cloud
 
 __all__ = ["open_source", "VelodynePcapSource", "OusterPcapSource", "PcapFrame",
-           "SOURCE_SUFFIXES"]
+           "SOURCE_SUFFIXES", "ouster_cloud"]
 
 #: File endings of multi-frame sources (bags also come as folders).
 SOURCE_SUFFIXES = (".bag", ".mcap", ".db3", ".pcap")
@@ -214,24 +215,8 @@ class OusterPcapSource(_PcapBase):
                 continue
             if lut is None:
                 lut = core.XYZLut(self._info)
-            rng = scan.field(core.ChanField.RANGE)
-            xyz = lut(rng).astype(np.float32)  # (rows, cols, 3), metres
-            h, w = rng.shape
-            valid = rng > 0
-            xyz[~valid] = 0.0  # the all-zero "no return" placeholder
-            fields = set(scan.fields)
-            inten = scan.field(core.ChanField.REFLECTIVITY) if "REFLECTIVITY" in fields else \
-                scan.field(core.ChanField.SIGNAL)
-            times = np.broadcast_to(np.asarray(scan.timestamp, np.float64)[None, :], (h, w))
-            meta = {"source": "ouster_pcap", "index": index, "width": w, "height": h,
-                    "n_rings": h, "stamp_ns": int(scan.timestamp[0]),
-                    "product": str(self._info.prod_line), "partial": False,
-                    "dual_return": "RANGE2" in fields, "ring_numbering": "top_down",
-                    "native_intensity": "REFLECTIVITY" if "REFLECTIVITY" in fields else "SIGNAL"}
-            ring = np.repeat(np.arange(h, dtype=np.int32), w)
             try:
-                yield index, as_cloud(xyz.reshape(-1, 3), intensity=inten.reshape(-1),
-                                      ring=ring, time=times.reshape(-1), meta=meta)
+                yield index, ouster_cloud(scan, self._info, lut, index, "ouster_pcap")
             except ValueError as err:
                 yield index, ValueError(f"{self.path} scan {index}: {err}")
 

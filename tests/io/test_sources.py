@@ -283,3 +283,84 @@ def test_ambiguous_bin_layouts(tmp_path, scans, capsys):
     out = tmp_path / "o"
     assert main(["segment", str(x3), "-o", str(out), "-m", "height", "-q"]) == 0
     assert len(np.load(out / "three.npy")) == m
+
+
+def test_ros2_bag_of_ouster_packets(tmp_path):
+    pytest.importorskip("ouster.sdk")
+    from ouster.sdk import core
+    from ouster.sdk.pcap import PcapPacketSource
+
+    from pcground.io.bags import _rosbag2_writer
+
+    stem = data_path("recordings", "ouster", "OS-1-128_v2.3.0_1024x10_lb_n3.pcap")
+    meta = stem.with_suffix(".json")
+    from pcground.io.bags import _rosbags
+
+    _, ts = _rosbags()  # the project's typestore, with the packet type registered
+    packet_cls = ts.types["ouster_sensor_msgs/msg/PacketMsg"]
+    string_cls = ts.types["std_msgs/msg/String"]
+    bag = tmp_path / "ouster_bag"
+    with _rosbag2_writer(bag) as w:
+        c_meta = w.add_connection("/ouster/metadata", "std_msgs/msg/String", typestore=ts)
+        c_pk = w.add_connection("/ouster/lidar_packets", "ouster_sensor_msgs/msg/PacketMsg",
+                                typestore=ts)
+        w.write(c_meta, 1, ts.serialize_cdr(string_cls(data=meta.read_text()),
+                                            "std_msgs/msg/String"))
+        for k, (_, pk) in enumerate(PcapPacketSource(str(stem), meta=[str(meta)])):
+            if isinstance(pk, core.LidarPacket):
+                msg = packet_cls(buf=np.frombuffer(bytes(pk.buf), np.uint8).copy())
+                w.write(c_pk, 10 + k, ts.serialize_cdr(msg, "ouster_sensor_msgs/msg/PacketMsg"))
+    ds = Dataset(bag)
+    ref = Dataset(stem)
+    assert len(ds) == len(ref) == 3
+    for (_, _, a), (_, _, b) in zip(ds.stream(), ref.stream()):
+        np.testing.assert_array_equal(a.xyz, b.xyz)
+        np.testing.assert_array_equal(a.valid, b.valid)
+        assert a.meta["height"] == 128
+    out = tmp_path / "o"
+    assert main(["segment", str(bag), "-o", str(out), "-m", "height", "-q"]) == 0
+    assert len(BagSource(out / "ouster_bag_ground_split",
+                         "/ouster/lidar_packets/ground")) == 3
+
+
+def _write_mcap(path, scans, layout):
+    """A ROS 2 MCAP file of PointCloud2 messages (the mcap package's writer)."""
+    mcap_writer = pytest.importorskip("mcap.writer")
+    msgdef = TS.generate_msgdef(POINTCLOUD2)
+    msgdef = msgdef[0] if isinstance(msgdef, tuple) else msgdef
+    with open(path, "wb") as f:
+        w = mcap_writer.Writer(f)
+        w.start(profile="ros2", library="pcground-test")
+        sid = w.register_schema(name=POINTCLOUD2, encoding="ros2msg", data=msgdef.encode())
+        cid = w.register_channel(topic="/lidar/points", message_encoding="cdr", schema_id=sid)
+        for k, (cloud, _) in enumerate(scans):
+            raw = bytes(TS.serialize_cdr(_message(cloud, layout, k), POINTCLOUD2))
+            w.add_message(channel_id=cid, log_time=10**9 * (k + 1),
+                          publish_time=10**9 * (k + 1), data=raw)
+        w.finish()
+    return path
+
+
+def test_mcap_bare_and_in_a_ros2_bag_folder(tmp_path, scans):
+    bare = _write_mcap(tmp_path / "drive.mcap", scans, "velodyne_be")
+    ds = Dataset(bare)
+    assert ds.layout == "bag" and len(ds) == 3
+    np.testing.assert_allclose(ds.read_cloud(2).xyz, scans[2][0].xyz, atol=1e-5)
+    folder = tmp_path / "bag"
+    folder.mkdir()
+    _write_mcap(folder / "bag_0.mcap", scans, "xyzi_f32")
+    (folder / "metadata.yaml").write_text(
+        "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n"
+        "  duration:\n    nanoseconds: 2000000000\n  starting_time:\n"
+        "    nanoseconds_since_epoch: 1000000000\n  message_count: 3\n"
+        "  topics_with_message_count:\n    - topic_metadata:\n        name: /lidar/points\n"
+        "        type: sensor_msgs/msg/PointCloud2\n        serialization_format: cdr\n"
+        "        offered_qos_profiles: \"\"\n      message_count: 3\n"
+        "  compression_format: \"\"\n  compression_mode: \"\"\n"
+        "  relative_file_paths:\n    - bag_0.mcap\n  files:\n    - path: bag_0.mcap\n"
+        "      starting_time:\n        nanoseconds_since_epoch: 1000000000\n"
+        "      duration:\n        nanoseconds: 2000000000\n      message_count: 3\n")
+    for path in (folder, folder / "bag_0.mcap"):
+        ds = Dataset(path)
+        assert len(ds) == 3
+        np.testing.assert_allclose(ds.read_cloud(1).xyz, scans[1][0].xyz, atol=1e-6)
