@@ -56,6 +56,9 @@ def add_parsers(sub) -> None:
     add_param_option(s)
     add_config_option(s)
     s.add_argument("--labels", default=None, help="show these predictions instead (.npy 1/0)")
+    s.add_argument("--frame", type=int, default=0,
+                   help="which frame of a recording (bag, pcap) to show (default 0)")
+    s.add_argument("--topic", default=None, help="the point-cloud topic of a bag")
     s.add_argument("--sensor", default=None,
                    help="sensor profile, passed to the method when it takes one (and used for "
                         "the range image; default HDL-64E)")
@@ -198,7 +201,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .. import io
-    from ..datasets import find_gt
+    from ..datasets import Dataset, find_gt
     from ..methods import make_segmenter
     from ..registry import applicable_params, default_method
     from ..rings import rings_of
@@ -206,7 +209,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     sensor = args.sensor or "HDL-64E"
     with user_errors():
-        cloud = io.read_cloud(args.file, xyz_only=args.xyz_only)
+        from ..io.sources import open_source
+
+        if open_source(args.file, topic=args.topic) is not None:
+            ds = Dataset(args.file, topic=args.topic)
+            if not 0 <= args.frame < len(ds):
+                raise CLIError(f"--frame {args.frame}: {args.file} has {len(ds)} frame(s)")
+            cloud = ds.read_cloud(args.frame)
+        else:
+            cloud = io.read_cloud(args.file, xyz_only=args.xyz_only)
     if args.labels:
         pred = np.load(args.labels, allow_pickle=False)
         if pred.shape != (len(cloud),):

@@ -364,3 +364,16 @@ def test_mcap_bare_and_in_a_ros2_bag_folder(tmp_path, scans):
         ds = Dataset(path)
         assert len(ds) == 3
         np.testing.assert_allclose(ds.read_cloud(1).xyz, scans[1][0].xyz, atol=1e-6)
+
+
+def test_show_a_frame_of_a_pcap(tmp_path, capsys):
+    pytest.importorskip("velodyne_decoder")
+    pytest.importorskip("matplotlib")
+    pcap = data_path("recordings", "velodyne_vlp16_rlu.pcap")
+    out = tmp_path / "f.png"
+    assert main(["show", str(pcap), "--frame", "0", "-m", "height", "--sensor", "VLP-16",
+                 "--no-3d", "-o", str(out)]) == 0
+    assert out.stat().st_size > 10_000
+    assert main(["show", str(pcap), "--frame", "9", "-m", "height", "--no-3d",
+                 "-o", str(out)]) == 2
+    assert "has 1 frame(s)" in capsys.readouterr().err
