@@ -500,13 +500,19 @@ def _ransac_plane(pts: np.ndarray, distance: float, iterations: int, seed: int,
         return None
     nrm = np.where(ok[:, None], nrm / np.maximum(length, 1e-12)[:, None], 0.0)
     off = -(nrm * a).sum(axis=1)
-    q = pts[:: max(1, m // max_score_points)]
-    best, best_count = -1, -1
-    for k in np.flatnonzero(ok):
-        d = np.abs(q[:, 0] * nrm[k, 0] + q[:, 1] * nrm[k, 1] + q[:, 2] * nrm[k, 2] + off[k])
-        count = int(np.count_nonzero(d <= distance))
-        if count > best_count:
-            best, best_count = int(k), count
+    q = np.ascontiguousarray(pts[:: max(1, m // max_score_points)].T, dtype=np.float32)
+    counts = np.full(iterations, -1, dtype=np.int64)
+    buf = np.empty(q.shape[1], dtype=np.float32)
+    tmp = np.empty_like(buf)
+    dist = np.float32(distance)
+    for k in np.flatnonzero(ok):  # elementwise, in place (no BLAS reduction): reproducible
+        np.multiply(q[0], np.float32(nrm[k, 0]), out=buf)
+        buf += np.multiply(q[1], np.float32(nrm[k, 1]), out=tmp)
+        buf += np.multiply(q[2], np.float32(nrm[k, 2]), out=tmp)
+        buf += np.float32(off[k])
+        np.abs(buf, out=buf)
+        counts[k] = np.count_nonzero(buf <= dist)
+    best = int(np.argmax(counts))  # the first of the best on a tie
     plane = np.array([*nrm[best], off[best]])
     return plane if plane[2] >= 0 else -plane
 
@@ -525,8 +531,15 @@ def _refine_plane(pts: np.ndarray, plane: np.ndarray, distance: float,
         prev = inl
         q = pts[inl]
         c = q.mean(axis=0)
-        _, _, vt = np.linalg.svd(q - c, full_matrices=False)
-        n = vt[-1] if vt[-1][2] >= 0 else -vt[-1]
+        d = q - c
+        # the 3 x 3 scatter by pairwise sums (no threaded BLAS): the normal is its smallest
+        # eigenvector
+        cov = np.empty((3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                cov[i, j] = cov[j, i] = np.sum(d[:, i] * d[:, j])
+        _, vec = np.linalg.eigh(cov)
+        n = vec[:, 0] if vec[2, 0] >= 0 else -vec[:, 0]
         off = -float(n @ c)
     return np.array([*n, off])
 
