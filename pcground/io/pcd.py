@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_write_bytes
+from ._values import check_integers, is_number
 from .errors import FormatError
 
 __all__ = ["read_pcd", "write_pcd"]
@@ -87,31 +88,19 @@ def _ascii_values(path: Path, text: list[str], dt: np.dtype, n: int, ncols: int)
     try:
         vals = np.array(text[: n * ncols], dtype=np.float64).reshape(n, ncols)
     except ValueError:
-        bad = next((t for t in text[: n * ncols] if not _is_number(t)), "?")
+        bad = next((t for t in text[: n * ncols] if not is_number(t)), "?")
         raise FormatError(f"{path}: ascii PCD value {bad!r} is not a number") from None
     pts = np.empty(n, dtype=dt)
     col = 0
     for f in dt.names:
         c = int(np.prod(dt[f].shape or (1,)))
         v = vals[:, col] if c == 1 else vals[:, col:col + c]
-        base = dt[f].base
-        if base.kind in "iu":
-            info = np.iinfo(base)
-            if not np.isfinite(v).all() or (v != np.round(v)).any() or \
-                    (v < info.min).any() or (v > info.max).any():
-                raise FormatError(f"{path}: ascii PCD field {f!r} ({base}) holds values that "
-                                  f"are not whole numbers in [{info.min}, {info.max}]")
+        if dt[f].base.kind in "iu":
+            check_integers(path, f"ascii PCD field {f!r}", v, dt[f].base)
         pts[f] = v
         col += c
     return pts
 
-
-def _is_number(t: str) -> bool:
-    try:
-        float(t)
-    except ValueError:
-        return False
-    return True
 
 
 def read_pcd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:

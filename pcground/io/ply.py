@@ -9,6 +9,7 @@ import numpy as np
 
 from .. import limits
 from ._atomic import atomic_write_bytes
+from ._values import check_integers
 from .errors import FormatError
 
 __all__ = ["read_ply", "write_ply"]
@@ -108,12 +109,7 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
                 for j, (p, t) in enumerate(props):
                     v = vals[:, j]
                     if t[0] in "iu":
-                        info = np.iinfo(np.dtype(t))
-                        if not np.isfinite(v).all() or (v != np.round(v)).any() or \
-                                (v < info.min).any() or (v > info.max).any():
-                            raise FormatError(f"{path}: ascii PLY property {p!r} ({t}) holds "
-                                              "values that are not whole numbers in "
-                                              f"[{info.min}, {info.max}]")
+                        check_integers(path, f"ascii PLY property {p!r}", v, np.dtype(t))
                     out[p] = v
                 return out
             need = count * dt.itemsize

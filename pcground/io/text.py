@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._values import is_number
 from .errors import FormatError
 
 __all__ = ["read_text"]
@@ -40,7 +41,7 @@ def read_text(path: str | os.PathLike) -> np.ndarray:
     lines = [ln.strip() for ln in path.read_text(encoding="utf-8", errors="replace").splitlines()]
     lines = [ln for ln in lines if ln and not ln.startswith(("#", "//"))]
     names = None
-    if lines and not _is_number(_SPLIT.split(lines[0])[0]):
+    if lines and not is_number(_SPLIT.split(lines[0])[0]):
         names = [n.strip().strip('"').lower() for n in _SPLIT.split(lines[0]) if n.strip()]
         lines = lines[1:]
     rows = [[t for t in _SPLIT.split(ln) if t] for ln in lines]
@@ -53,7 +54,7 @@ def read_text(path: str | os.PathLike) -> np.ndarray:
     try:
         a = np.array(rows, dtype=np.float64).reshape(len(rows), width)
     except ValueError:
-        bad = next((t for r in rows for t in r if not _is_number(t)), "?")
+        bad = next((t for r in rows for t in r if not is_number(t)), "?")
         raise FormatError(f"{path}: value {bad!r} is not a number") from None
     if names is None:
         if width > 5:
@@ -67,13 +68,6 @@ def read_text(path: str | os.PathLike) -> np.ndarray:
         out[n] = a[:, j]
     return out
 
-
-def _is_number(t: str) -> bool:
-    try:
-        float(t)
-    except ValueError:
-        return False
-    return True
 
 
 def looks_like_points(path: str | os.PathLike) -> bool:
@@ -90,7 +84,7 @@ def looks_like_points(path: str | os.PathLike) -> bool:
         if not ln or ln.startswith(("#", "//")):
             continue
         toks = [t for t in _SPLIT.split(ln) if t]
-        if len(toks) >= 3 and all(_is_number(t) for t in toks):
+        if len(toks) >= 3 and all(is_number(t) for t in toks):
             return True
         names = {t.strip('"').lower() for t in toks}
         return {"x", "y", "z"} <= names
