@@ -155,18 +155,24 @@ def _semantickitti_frames(path: Path, xyz_only: bool | None) -> list[FrameRef] |
     return out
 
 
-def _label_folder_frames(path: Path) -> list[FrameRef]:
-    info = json.loads((path / LABEL_CONFIG).read_text())
-    src = Path(info["input"])
+def _label_folder_frames(path: Path):
+    """The frames a ``pcground label`` folder was made from, with its labels as ground truth;
+    and the multi-frame source they come from (None for files)."""
+    try:
+        info = json.loads((path / LABEL_CONFIG).read_text())
+        src = Path(info["input"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path / LABEL_CONFIG}: not a pcground label configuration "
+                         f"({type(err).__name__}: {err})") from None
     if not src.is_absolute() and not src.exists():
         src = (path / src).resolve()
-    xyz_only = info.get("xyz_only")
+    inner = Dataset(src, xyz_only=info.get("xyz_only"), topic=info.get("topic"))
     out = []
-    for ref in Dataset(src, xyz_only=xyz_only).frames:
+    for ref in inner.frames:
         lab = path / (ref.stem + ".npy")
         out.append(replace(ref, gt_path=lab if lab.is_file() else None,
                            gt_format="gt_npy"))
-    return out
+    return out, inner.source
 
 
 class Dataset(Sequence):
@@ -219,7 +225,7 @@ class Dataset(Sequence):
             self.frames = [FrameRef(f, io.frame_stem(f), find_gt(f), None, self.xyz_only)]
         elif (self.path / LABEL_CONFIG).is_file():
             self.layout = "labels"
-            self.frames = _label_folder_frames(self.path)
+            self.frames, self.source = _label_folder_frames(self.path)
         else:
             sk = _semantickitti_frames(self.path, self.xyz_only)
             if sk is not None:

@@ -217,7 +217,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"command": "label", "input": str(args.data), "frames": len(ds),
-                       "shard": args.shard, "xyz_only": args.xyz_only,
+                       "shard": args.shard, "xyz_only": args.xyz_only, "topic": args.topic,
                        "autolabel": cfg.to_dict(),
                        "label_values": "int8 .npy: 1 ground, 0 not ground, -1 abstain"},
                  name="label_config.json")

@@ -377,3 +377,18 @@ def test_show_a_frame_of_a_pcap(tmp_path, capsys):
     assert main(["show", str(pcap), "--frame", "9", "-m", "height", "--no-3d",
                  "-o", str(out)]) == 2
     assert "has 1 frame(s)" in capsys.readouterr().err
+
+
+def test_label_a_bag_then_train_from_the_label_folder(tmp_path, scans):
+    from pcground.cnn.train import load_frames
+
+    bag = _write_bag(tmp_path / "rec", scans, "xyzi_f32")
+    labels = tmp_path / "labels"
+    assert main(["label", str(bag), "-o", str(labels), "--methods", "height,polar_grid",
+                 "--sensor", "VLP-16", "-q"]) == 0
+    ds = Dataset(labels)
+    assert ds.layout == "labels" and len(ds.with_ground_truth()) == 3
+    cloud, gt = ds[1]
+    assert len(cloud) == len(scans[1][0]) and gt.shape == (len(cloud),)
+    frames = load_frames([labels], sensor="VLP-16")
+    assert len(frames) == 3 and frames[0].source == "heuristic"
