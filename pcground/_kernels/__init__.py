@@ -5,3 +5,19 @@ calling a kernel, so every kernel compiles once per signature and is cached on d
 (``NUMBA_CACHE_DIR``). Kernels never index out of bounds: every index they write through is
 range-checked inside the kernel.
 """
+
+import os as _os
+import sys as _sys
+
+if "numba" not in _sys.modules and not _os.environ.get("NUMBA_CACHE_DIR"):
+    # Compiled kernels are cached per user (an installed package's folder is often read-only,
+    # and then every process would compile again): $XDG_CACHE_HOME/pcground/numba, else
+    # ~/.cache/pcground/numba. Set NUMBA_CACHE_DIR to choose another folder.
+    _base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
+    _dir = _os.path.join(_base, "pcground", "numba")
+    try:
+        _os.makedirs(_dir, exist_ok=True)
+        if _os.access(_dir, _os.W_OK):
+            _os.environ["NUMBA_CACHE_DIR"] = _dir
+    except OSError:  # pragma: no cover - no writable home: numba's own default
+        pass
