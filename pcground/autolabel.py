@@ -190,10 +190,8 @@ def label_dataset(
              "failed": []}
     bar = tqdm(total=len(jobs), desc="label", unit="frame", disable=not progress)
     if ds.source is not None:  # a recording: one pass over it, here
-        sub = ds[:]
-        sub.frames = todo
         labeler = AutoLabeler(config)
-        for _, ref, cloud in sub.stream():
+        for _, ref, cloud in ds.select(todo).stream():
             if isinstance(cloud, Exception):
                 _add(stats, (ref.name, 0, 0, 0, str(cloud)))
             else:
@@ -253,9 +251,7 @@ def _as_dataset(frames, xyz_only: bool | None) -> Dataset:
     if not frames:
         raise ValueError("no frames to label")
     parts = [Dataset(f, xyz_only=xyz_only) for f in frames]
-    ds = parts[0][:]
-    ds.frames = [r for p in parts for r in p.frames]
-    return ds
+    return parts[0].select([r for p in parts for r in p.frames])
 
 
 def _add(stats: dict, res: tuple) -> None:

@@ -240,11 +240,11 @@ class Dataset(Sequence):
             self.frames = [replace(r, gt_path=gts.get(r.stem), gt_format=None)
                            for r in self.frames]
 
-    @classmethod
-    def _from_frames(cls, parent: Dataset, frames: list[FrameRef]) -> Dataset:
-        ds = cls.__new__(cls)
-        ds.__dict__.update(parent.__dict__)
-        ds.frames = frames
+    def select(self, frames: Sequence[FrameRef]) -> Dataset:
+        """The same dataset (layout, source, settings) restricted to ``frames``."""
+        ds = type(self).__new__(type(self))
+        ds.__dict__.update(self.__dict__)
+        ds.frames = list(frames)
         return ds
 
     # --- sequence protocol ----------------------------------------------------------------------
@@ -253,7 +253,7 @@ class Dataset(Sequence):
 
     def __getitem__(self, i):
         if isinstance(i, slice):
-            return self._from_frames(self, self.frames[i])
+            return self.select(self.frames[i])
         return self.sample(i)
 
     def __iter__(self) -> Iterator[Sample]:
@@ -313,13 +313,13 @@ class Dataset(Sequence):
     # --- selections -----------------------------------------------------------------------------
     def with_ground_truth(self) -> Dataset:
         """The frames that have ground truth."""
-        return self._from_frames(self, [r for r in self.frames if r.gt_path is not None])
+        return self.select([r for r in self.frames if r.gt_path is not None])
 
     def shard(self, index: int, count: int) -> Dataset:
         """Every ``count``-th frame from ``index`` (for splitting work between machines)."""
         if not (isinstance(index, int) and isinstance(count, int) and 0 <= index < count):
             raise ValueError(f"shard {index}/{count}: need integers 0 <= index < count")
-        return self._from_frames(self, self.frames[index::count])
+        return self.select(self.frames[index::count])
 
     def by_stem(self) -> dict[str, FrameRef]:
         """Frames by stem."""

@@ -209,10 +209,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     sensor = args.sensor or "HDL-64E"
     with user_errors():
-        from ..io.sources import open_source
-
-        if open_source(args.file, topic=args.topic) is not None:
-            ds = Dataset(args.file, topic=args.topic)
+        ds = Dataset(args.file, xyz_only=args.xyz_only, topic=args.topic)
+        if ds.source is not None:  # a recording: one of its frames
             if not 0 <= args.frame < len(ds):
                 raise CLIError(f"--frame {args.frame}: {args.file} has {len(ds)} frame(s)")
             cloud = ds.read_cloud(args.frame)

@@ -129,7 +129,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
             raise CLIError(f"{split_bag} exists: a bag is never overwritten; choose another "
                            "--out")
     write_config(plan.out, config)
-    done = skipped = 0
+    done = 0
     times = []
     failed: list[tuple[str, str]] = []
     masks: dict[int, np.ndarray] = {}
@@ -137,10 +137,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
     skipped = len(ds.frames) - len(todo)
     if split_bag is not None and split_bag.exists():
         todo = []  # resuming a finished bag run
-    sub = ds[:]
-    sub.frames = todo
     bar = tqdm(total=len(todo), desc=f"segment[{seg.name}]", unit="frame", disable=args.quiet)
-    for _, ref, cloud in sub.stream():
+    for _, ref, cloud in ds.select(todo).stream():
         bar.update()
         if isinstance(cloud, Exception):  # this frame only: finish the others
             failed.append((ref.name if ref.index is not None else str(ref.path), str(cloud)))
