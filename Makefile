@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # Open3D bundles an old TBB: keep numba off it.
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup browser demo test lint fuzz bench results weights clean
+.PHONY: setup browser demo test lint fuzz bench results weights onnx-weights clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -80,6 +80,15 @@ weights: setup
 	    --val $(SK)/ssc_000720.bin $(SK)/ssc_001500.bin $(SK)/p3d_000056.bin \
 	    --out $(WORK)/$$m || exit 1; \
 	  cp $(WORK)/$$m/weights.pt pcground/cnn/weights/$$m.pt; \
+	done
+	$(MAKE) onnx-weights
+
+# ONNX exports of the shipped weights (metadata included), for backend="onnxruntime" without
+# torch; the 2.9M-parameter multich net is exported in memory when asked for instead.
+ONNX_MODELS := L05+deconv L04-conv-dec L03+deconv-inc
+onnx-weights: setup
+	for m in $(ONNX_MODELS); do \
+	  $(VENV)/bin/pcground export-onnx --model $$m -o pcground/cnn/weights/$$m.onnx || exit 1; \
 	done
 
 clean:

@@ -59,21 +59,8 @@ def machine() -> str:
 
 
 def cpu_caps() -> str:
-    """The CPU's vector capabilities that decide kernel choice: AVX2, AVX-512, AMX."""
-    flags: set[str] = set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:  # pragma: no cover - not Linux
-        return "unknown (no /proc/cpuinfo)"
-    model = ""
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            model = line.split(":", 1)[1].strip()
-            break
-    caps = [name for name, flag in (("AVX2", "avx2"), ("AVX-512", "avx512f"),
-                                    ("AVX512-BF16", "avx512_bf16"), ("AMX", "amx_tile"))
-            if flag in flags]
-    return f"{model}: {', '.join(caps) or 'no AVX2'}"
+    """The CPU's vector capabilities that decide kernel choice (AVX2, AVX-512, AMX) and any
+    ISA limit set in the environment (:func:`pcground.runtime.cpu_info`)."""
+    from pcground.runtime import cpu_info
+
+    return cpu_info().describe()

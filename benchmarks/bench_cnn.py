@@ -1,29 +1,50 @@
-"""The shipped CNNs on real frames beside Patchwork++: accuracy on held-out frames and speed.
+"""The shipped CNNs on real frames beside Patchwork++: accuracy on held-out frames, speed on
+every CPU class this machine can stand in for, under load, and the first call.
 
-Run: ``python benchmarks/bench_cnn.py [--repeat 10]``.
+Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [--isa both]``.
 
-Accuracy: on the validation frames recorded in each weights file (labelled SemanticKITTI
-frames *not used in training*; the script checks that), Patchwork++-paper protocol: per-frame
-mean F1 and pooled AP beside Patchwork++'s F1 on the same frames, and the paper's metrics
-(AP, precision at recall 0.992, recall at precision 0.924, best F) for all points and within
-60 m. Speed: the whole pipeline (ring recovery + encode + network + back-projection), CPU,
-batch 1 and batch 4, per 124k-point frame, median over the real KITTI ``.bin`` frames, with
-Patchwork++ measured in the same run; plus network-only time in torch and, when installed,
-onnxruntime.
+* ``accuracy``: on the validation frames recorded in each weights file (labelled
+  SemanticKITTI frames *not used in training*; checked), Patchwork++-paper protocol: per-frame
+  mean F1 and pooled AP beside Patchwork++'s F1, and the paper's metrics for all points and
+  within 60 m. (The cross-validated figures are ``bench_cv.py``'s.)
+* ``speed``: the whole pipeline per 124k-point KITTI frame (ring recovery + encode + network +
+  back-projection), every backend x precision x threads, batch 1 (and batch 4 with adaptive
+  threads), network-only time, and the pipeline around the network, all as ratios to
+  Patchwork++ measured in the same process.
+* ``load``: the same with one busy process started beside it: the default method's slowdown
+  against Patchwork++'s slowdown (and a fixed all-cores thread count, the old behaviour).
+* ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, with
+  an empty numba cache (cold) and a filled one (warm), for each backend.
+
+``--isa both`` (default) runs the speed parts natively and, on a CPU with AVX-512 / AMX, once
+more as an AVX2-only CPU (``ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2
+NUMBA_CPU_NAME=haswell`` in a child process; the child prints the ISA torch reports, so the
+limit's effect is visible). onnxruntime has no run-time ISA limit: its AVX2 rows run with the
+CPU's full ISA and are marked so.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
-from _common import DATA, kitti_frames, machine, median_ms
+from _common import DATA, cpu_caps, kitti_frames, machine, median_ms
 
 import pcground
 from pcground import io
 from pcground.cnn import MODEL_NAMES
 from pcground.evaluation import Accumulator, semantickitti_gt
+
+AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
+            "NUMBA_CPU_NAME": "haswell"}
+DEFAULT = "L05+deconv"
 
 
 def pw_mask(pts):
@@ -38,39 +59,12 @@ def pw_mask(pts):
     return m
 
 
-def speed_row(model: str, clouds, pw: float, repeat: int) -> str:
-    """Pipeline ms (batch 1, batch 4) in torch and onnxruntime, and network-only ms."""
-    sample = clouds[:: max(1, len(clouds) // 6)]
-    row = [model]
-    engines = [("torch-fp32", pcground.make_segmenter("cnn", model=model, device="cpu",
-                                                        precision="fp32")),
-               ("torch-auto", pcground.make_segmenter("cnn", model=model, device="cpu"))]
-    try:
-        engines.append(("onnxruntime", pcground.make_segmenter(
-            "cnn", model=model, device="cpu", backend="onnxruntime", threads=2)))
-    except ValueError:
-        pass
-    for _, seg in engines:
-        b1 = float(np.median([median_ms(lambda c=c, seg=seg: seg.segment(c), repeat)
-                              for c in sample]))
-        quad = clouds[:4]
-        b4 = median_ms(lambda seg=seg, quad=quad: seg.segment_batch(quad),
-                       max(3, repeat // 2)) / 4
-        x = np.zeros((1, 3, seg.n_rings, seg.columns), np.float32)
-        net = median_ms(lambda seg=seg, x=x: seg._infer(x), repeat)
-        row += [f"{b1:.2f}", f"{b1 / pw:.2f}", f"{b4:.2f}", f"{b4 / pw:.2f}", f"{net:.2f}"]
-    if len(engines) == 2:
-        row += ["-"] * 5
-    return "| " + " | ".join(row) + " |"
+def pw_ms(clouds, repeat: int) -> float:
+    return float(np.median([median_ms(lambda c=c: pw_mask(c.to_numpy()), repeat)
+                            for c in clouds]))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeat", type=int, default=10)
-    ap.add_argument("--models", default=",".join(MODEL_NAMES))
-    args = ap.parse_args()
-    models = args.models.split(",")
-    print(f"machine: {machine()}")
+def accuracy(models: list[str]) -> None:
     segs = {m: pcground.make_segmenter("cnn", model=m, device="cpu") for m in models}
     val_names = segs[models[0]].meta["training"]["val_frames"]
     for m, s in segs.items():
@@ -111,23 +105,209 @@ def main() -> None:
               f"{pool['precision_at_recall']:.4f} | {pool['recall_at_precision']:.4f} | "
               f"{pool['best_f']:.4f} | {pn['ap']:.4f} | {pn['best_f']:.4f} | "
               f"{'yes' if mean['f1'] >= pw_f1 else 'no'} |")
-    # speed
-    paths = kitti_frames()
-    clouds = [pcground.as_cloud(io.read_kitti_bin(p)) for p in paths]
-    pw = float(np.median([median_ms(lambda c=c: pw_mask(c.to_numpy()), args.repeat)
-                          for c in clouds[:: max(1, len(clouds) // 6)]]))
-    print(f"\nspeed: {len(clouds)} KITTI frames, CPU (2 threads), Patchwork++ {pw:.2f} ms/frame "
-          "in the same run")
-    auto = segs[models[0]].precision
-    print(f"(torch-auto = precision 'auto', here {auto}; onnxruntime runs fp32)")
-    print("| model | torch-fp32: pipeline b1 ms | x PW++ | b4 ms/frame | x PW++ | network ms | "
-          f"torch-auto ({auto}): pipeline b1 ms | x PW++ | b4 ms/frame | x PW++ | network ms | "
-          "onnxruntime: pipeline b1 ms | x PW++ | b4 ms/frame | x PW++ | network ms |")
-    print("|---|" + "---:|" * 15)
+
+
+def _torch_isa() -> str:
+    try:
+        import torch
+
+        return torch.backends.cpu.get_cpu_capability()
+    except Exception:  # noqa: BLE001 - report only
+        return "?"
+
+
+def _engines(model: str, ncores: int, fast_bf16: bool):
+    """(label, params) of every backend x precision x threads to time."""
+    out = []
+    precisions = ["fp32"] + (["bf16"] if fast_bf16 else [])
+    for prec in precisions:
+        for th in (1, ncores, None):
+            out.append((f"torch {prec} threads={th or 'auto'}",
+                        dict(model=model, device="cpu", precision=prec, threads=th)))
+    try:
+        import onnxruntime  # noqa: F401
+
+        for th in (1, ncores, None):
+            out.append((f"onnxruntime fp32 threads={th or 'auto'}",
+                        dict(model=model, device="cpu", backend="onnxruntime", threads=th)))
+    except ImportError:
+        pass
+    return out
+
+
+def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
+    """Pipeline / network ms per model x engine, with Patchwork++ timed in the same process."""
+    from pcground.encoding import backproject, encode
+    from pcground.rings import rings_of
+    from pcground.runtime import available_cores, cpu_info
+    from pcground.sensors import get_sensor
+
+    info = cpu_info()
+    ncores = available_cores()
+    sample = clouds[: min(len(clouds), 4)]
+    pw = pw_ms(sample, repeat)
+    print(f"\n## speed ({tag}): {info.describe()}; torch kernels: {_torch_isa()}; "
+          f"{ncores} usable cores; Patchwork++ {pw:.2f} ms/frame (same process, "
+          f"{len(sample)} frames)")
+    # the pipeline around the network
+    prof = get_sensor("HDL-64E")
+    p = np.zeros((64, 360), np.float32)
+    ring_ms = float(np.median([median_ms(lambda c=c: rings_of(c, prof), repeat)
+                               for c in sample]))
+    around = float(np.median([median_ms(lambda c=c: backproject(p, encode(c, 360, prof)),
+                                        repeat) for c in sample]))
+    print(f"ring recovery {ring_ms:.2f} ms; ring recovery + encode + back-projection "
+          f"{around:.2f} ms = {around / pw:.3f}x Patchwork++ (target <= 0.1x)")
+    note = " (onnxruntime uses the CPU's full ISA)" if info.onednn_limit else ""
+    print("| model | engine | pipeline b1 ms | x PW++ | network ms | b4 ms/frame | x PW++ |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    res = {"pw": pw, "around": around, "rows": {}}
     for m in models:
-        print(speed_row(m, clouds, pw, args.repeat))
-    t = time.strftime("%Y-%m-%d %H:%M")
-    print(f"\n(run {t})")
+        for label, params in _engines(m, ncores, info.fast_bf16):
+            seg = pcground.make_segmenter("cnn", **params)
+            b1 = float(np.median([median_ms(lambda c=c, s=seg: s.segment(c), repeat)
+                                  for c in sample]))
+            x = np.zeros((1, 3, seg.n_rings, seg.columns), np.float32)
+            net = median_ms(lambda s=seg, x=x: s._infer(x), repeat)
+            b4 = "-"
+            b4x = "-"
+            if params.get("threads") is None:
+                v = median_ms(lambda s=seg: s.segment_batch(sample), max(3, repeat // 2)) / len(
+                    sample)
+                b4, b4x = f"{v:.2f}", f"{v / pw:.2f}"
+            lab = label + (note if "onnx" in label else "")
+            print(f"| {m} | {lab} | {b1:.2f} | {b1 / pw:.2f} | {net:.2f} | {b4} | {b4x} |",
+                  flush=True)
+            res["rows"][f"{m} | {label}"] = b1 / pw
+    return res
+
+
+def load(clouds, repeat: int, tag: str) -> None:
+    """Slowdown of the default method and of Patchwork++ with one busy process beside them."""
+    from pcground.runtime import available_cores
+
+    sample = clouds[:2]
+    ncores = available_cores()
+    segs = {"default (threads=auto)": pcground.make_segmenter("cnn", device="cpu"),
+            f"default, threads={ncores} fixed": pcground.make_segmenter(
+                "cnn", device="cpu", threads=ncores),
+            "L03+deconv-inc (threads=auto)": pcground.make_segmenter(
+                "cnn", model="L03+deconv-inc", device="cpu")}
+
+    def measure():
+        out = {"Patchwork++": pw_ms(sample, repeat)}
+        for k, s in segs.items():
+            out[k] = float(np.median([median_ms(lambda c=c, s=s: s.segment(c), repeat)
+                                      for c in sample]))
+        return out
+
+    idle = measure()
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)
+        loaded = measure()
+    finally:
+        busy.kill()
+        busy.wait()
+    pw_slow = loaded["Patchwork++"] / idle["Patchwork++"]
+    print(f"\n## under load ({tag}): one busy process beside, {ncores} usable cores")
+    print("| method | idle ms | loaded ms | slowdown | / Patchwork++'s slowdown |")
+    print("|---|---:|---:|---:|---:|")
+    for k in idle:
+        slow = loaded[k] / idle[k]
+        print(f"| {k} | {idle[k]:.2f} | {loaded[k]:.2f} | {slow:.2f} | {slow / pw_slow:.2f} |")
+    print("(target: the default's slowdown <= 1.5x Patchwork++'s)")
+
+
+_FIRST = """
+import sys, time, json
+t0 = time.perf_counter()
+import numpy as np
+import pcground
+from pcground import io
+t1 = time.perf_counter()
+pts = io.read_kitti_bin(sys.argv[1])
+t2 = time.perf_counter()
+res = pcground.segment_ground(pts, **json.loads(sys.argv[2]))
+t3 = time.perf_counter()
+res = pcground.segment_ground(pts, **json.loads(sys.argv[2]))
+t4 = time.perf_counter()
+print(json.dumps({"import": t1 - t0, "first": t3 - t2, "second": t4 - t3,
+                  "torch": "torch" in sys.modules}))
+"""
+
+
+def first_call(frame: Path, tag: str) -> None:
+    """Fresh processes: cold (empty numba cache) and warm, per backend."""
+    print(f"\n## first call ({tag}): fresh process, `import pcground` then "
+          "`segment_ground(frame)` (file read excluded)")
+    print("| backend | cache | import pcground s | first segment_ground s | import + first s | "
+          "second call ms | torch imported |")
+    print("|---|---|---:|---:|---:|---:|---|")
+    variants = [("torch (default)", {})]
+    try:
+        import onnxruntime  # noqa: F401
+
+        variants.append(("onnxruntime", {"backend": "onnxruntime"}))
+    except ImportError:
+        pass
+    for label, params in variants:
+        with tempfile.TemporaryDirectory() as cache:
+            env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+            for state in ("cold", "warm"):
+                out = subprocess.run([sys.executable, "-c", _FIRST, str(frame),
+                                      json.dumps(params)], env=env, capture_output=True,
+                                     text=True, check=True)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                print(f"| {label} | {state} | {r['import']:.2f} | {r['first']:.2f} | "
+                      f"{r['import'] + r['first']:.2f} | {1e3 * r['second']:.1f} | "
+                      f"{'yes' if r['torch'] else 'no'} |", flush=True)
+    print("(targets: <= 1.5 s warm, <= 5 s cold)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeat", type=int, default=10)
+    ap.add_argument("--models", default=",".join(MODEL_NAMES[:3]))
+    ap.add_argument("--part", default="accuracy,speed,load,first-call",
+                    help="comma-separated: accuracy, speed, load, first-call")
+    ap.add_argument("--isa", choices=("native", "avx2", "both"), default="both",
+                    help="CPU class(es) to time: this CPU, AVX2-only (ISA limits), or both")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    models = args.models.split(",")
+    parts = set(args.part.split(","))
+    if not args.child:
+        print(f"machine: {machine()}; CPU: {cpu_caps()}")
+        if "accuracy" in parts:
+            accuracy(models)
+    timed = parts & {"speed", "load", "first-call"}
+    if not timed:
+        return
+    from pcground.runtime import cpu_info
+
+    native = cpu_info()
+    run_native = args.isa in ("native", "both") or args.child
+    want_avx2 = args.isa in ("avx2", "both") and not args.child
+    if want_avx2 and native.effective_isa == "AVX2":
+        run_native, want_avx2 = True, False   # this CPU is the AVX2 class
+    if run_native:
+        tag = "this CPU" if not args.child else "AVX2-only (ISA-limited child)"
+        frames = kitti_frames()
+        clouds = [pcground.as_cloud(io.read_kitti_bin(p)) for p in frames[:4]]
+        if "speed" in parts:
+            speed(models, clouds, args.repeat, tag)
+        if "load" in parts:
+            load(clouds, args.repeat, tag)
+        if "first-call" in parts:
+            first_call(frames[0], tag)
+    if want_avx2:
+        cmd = [sys.executable, __file__, "--child", "--part", ",".join(sorted(timed)),
+               "--models", args.models, "--repeat", str(args.repeat)]
+        sys.stdout.flush()
+        subprocess.run(cmd, env=dict(os.environ, **AVX2_ENV), check=True)
+    if not args.child:
+        print(f"\n(run {time.strftime('%Y-%m-%d %H:%M')})")
 
 
 if __name__ == "__main__":

@@ -77,7 +77,7 @@ def _falls(med: np.ndarray, tolerance: float = 0.9) -> bool:
 
 
 def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
-    from ._kernels.rings import front_crossing_rings, ring_mean_slope
+    from ._kernels.rings import front_crossing_rings
 
     valid = np.ascontiguousarray(cloud.valid)
     rings = front_crossing_rings(cloud.xyz, valid)
@@ -89,12 +89,25 @@ def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
         return None
     # the elevation check needs a few hundred points per ring, not all of them
     stride = max(1, len(cloud) // (400 * max(n, 1)))
-    sums, counts = ring_mean_slope(cloud.xyz, valid, rings, n, stride)
-    mean = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    mean = _ring_mean_slope(cloud.xyz, valid, rings, n, stride)
     if not _falls(mean):
         log.debug("scan-order rings do not fall in elevation: rejected")
         return None
     return rings
+
+
+def _ring_mean_slope(xyz: np.ndarray, valid: np.ndarray, rings: np.ndarray, n: int,
+                     stride: int) -> np.ndarray:
+    """Per-ring mean of z / ||(x, y)|| (tangent of the elevation) over every ``stride``-th
+    point; NaN for rings without such a point. (numpy: a few thousand points, and one kernel
+    less to compile on a first call.)"""
+    x, y, z = (xyz[::stride, k].astype(np.float64) for k in range(3))
+    r = rings[::stride]
+    d = np.hypot(x, y)
+    ok = valid[::stride] & (r >= 0) & (r < n) & (d > 1e-3)
+    sums = np.bincount(r[ok], weights=z[ok] / d[ok], minlength=n)[:n]
+    counts = np.bincount(r[ok], minlength=n)[:n]
+    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
 
 
 def _merge_splinters(rings: np.ndarray, valid: np.ndarray, n: int, share: float = 0.02):

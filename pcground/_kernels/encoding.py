@@ -131,6 +131,34 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
     return index, sums, counts
 
 
+@njit(cache=True, nogil=True)
+def fill_columns(data, valid):
+    """Re-fill the empty bins of ``data`` (K, R, C) float32 per column, across rings only:
+    linear between the nearest valid bins above and below in the same column; bins above the
+    first or below the last valid one (and columns with none) become 0. The authors' fill
+    (their ``GroundDetectionDataGenerator``). ``valid`` is (R, C) bool; in place.
+    """
+    n_ch = data.shape[0]
+    n_rings = data.shape[1]
+    columns = data.shape[2]
+    for c in range(columns):
+        prev = -1
+        for r in range(n_rings + 1):
+            if r < n_rings and not valid[r, c]:
+                continue
+            lo = prev + 1
+            hi = r  # rows lo .. hi-1 are empty
+            for rr in range(lo, hi):
+                for ch in range(n_ch):
+                    if prev >= 0 and r < n_rings:
+                        t = (rr - prev) / (r - prev)
+                        data[ch, rr, c] = np.float32((1.0 - t) * data[ch, prev, c]
+                                                     + t * data[ch, r, c])
+                    else:
+                        data[ch, rr, c] = np.float32(0.0)
+            prev = r
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _fill_gap(out, r, a, b, gap, columns):
     """Linear interpolation between filled bins a and b = a + gap (mod C) of ring r."""

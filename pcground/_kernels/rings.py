@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
@@ -41,22 +39,3 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
             have_prev = True
         out[i] = ring
     return out
-
-
-@njit(cache=True, nogil=True)
-def ring_mean_slope(xyz: np.ndarray, valid: np.ndarray, rings: np.ndarray, n_rings: int,
-                    stride: int = 1):
-    """Per-ring mean of z / ||(x, y)|| (tangent of the elevation) and point counts, over every
-    ``stride``-th point. Rings outside [0, n_rings) are skipped.
-    """
-    sums = np.zeros(n_rings, dtype=np.float64)
-    counts = np.zeros(n_rings, dtype=np.int64)
-    for i in range(0, xyz.shape[0], max(stride, 1)):
-        r = rings[i]
-        if not valid[i] or r < 0 or r >= n_rings:
-            continue
-        d = math.sqrt(np.float64(xyz[i, 0]) ** 2 + np.float64(xyz[i, 1]) ** 2)
-        if d > 1e-3:
-            sums[r] += xyz[i, 2] / d
-            counts[r] += 1
-    return sums, counts

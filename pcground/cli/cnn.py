@@ -100,7 +100,8 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     with user_errors(), atomic_open(out, protect=protect) as fh:
         buf = _io.BytesIO()
         export_onnx(seg.net, buf, in_channels=int(seg.meta["in_channels"]),
-                    n_rings=seg.n_rings, columns=seg.columns, batch=args.batch)
+                    n_rings=seg.n_rings, columns=seg.columns, batch=args.batch,
+                    model=args.model, meta=seg.meta)
         fh.write(buf.getvalue())
     msg = f"wrote {out}"
     try:

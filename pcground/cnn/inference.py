@@ -11,6 +11,8 @@ export (input ``range_image``, output ``logits``, dynamic batch axis).
 from __future__ import annotations
 
 import io as _io
+import json
+import logging
 import os
 import warnings
 from collections.abc import Sequence
@@ -21,47 +23,152 @@ import numpy as np
 from ..encoding import RangeImage, backproject, encode
 from ..sensors import SensorProfile
 
-__all__ = ["Engine", "encode_frame", "ground_scores", "export_onnx", "resolve_precision",
-           "ONNX_INPUT", "ONNX_OUTPUT"]
+__all__ = ["Engine", "OnnxEngine", "encode_frame", "ground_scores", "export_onnx",
+           "resolve_precision", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
+ONNX_META_KEY = "pcground"
+
+log = logging.getLogger(__name__)
 
 
 def resolve_precision(precision: str, device: str) -> str:
-    """``auto`` -> bf16 on CPUs with AMX / AVX512-BF16 and on bf16-capable GPUs, else fp32."""
-    import torch
-
+    """``auto`` -> bf16 where the convolutions run bf16 natively (AMX / AVX512-BF16 CPUs, not
+    excluded by ``ONEDNN_MAX_CPU_ISA``; bf16-capable GPUs), else fp32. The choice is logged."""
     if precision != "auto":
         return precision
     if device == "cuda":
+        import torch
+
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    cpu = getattr(torch, "cpu", None)
-    fast = False
-    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-        fn = getattr(cpu, probe, None)
-        try:
-            fast = fast or bool(fn and fn())
-        except RuntimeError:  # pragma: no cover - probe unavailable on this build
-            pass
-    return "bf16" if fast else "fp32"
+    from ..runtime import cpu_info
+
+    info = cpu_info()
+    chosen = "bf16" if info.fast_bf16 else "fp32"
+    log.info("precision='auto' -> %s (%s)", chosen, info.describe())
+    return chosen
 
 
 def export_onnx(net, f: str | os.PathLike | _io.BytesIO, *, in_channels: int, n_rings: int,
-                columns: int, batch: int = 1) -> None:
+                columns: int, batch: int = 1, model: str | None = None,
+                meta: dict | None = None) -> None:
     """Export ``net`` to ONNX (opset 17) into a path or a binary buffer.
 
     The input is ``range_image`` (B, in_channels, n_rings, columns) float32, the output
-    ``logits`` (B, 2, n_rings, columns); the batch axis is dynamic.
+    ``logits`` (B, 2, n_rings, columns); the batch axis is dynamic. With ``model`` and ``meta``
+    (a weights file's metadata) the file also carries them (ONNX metadata ``pcground``, JSON),
+    so that :class:`OnnxEngine` and ``make_segmenter("cnn", backend="onnxruntime",
+    weights="m.onnx")`` run it without torch.
     """
     import torch
 
     x = torch.zeros(int(batch), int(in_channels), int(n_rings), int(columns))
-    target = f if isinstance(f, _io.BytesIO) else str(Path(f))
+    buf = _io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer notes
-        torch.onnx.export(net, x, target, input_names=[ONNX_INPUT], output_names=[ONNX_OUTPUT],
+        torch.onnx.export(net, x, buf, input_names=[ONNX_INPUT], output_names=[ONNX_OUTPUT],
                           opset_version=17, dynamo=False,
                           dynamic_axes={ONNX_INPUT: {0: "batch"}, ONNX_OUTPUT: {0: "batch"}})
+    data = buf.getvalue()
+    if model is not None or meta is not None:
+        import onnx
+
+        from .weights_io import FORMAT
+
+        proto = onnx.load_from_string(data)
+        info = {"format": FORMAT, "model": model, "meta": meta or {}}
+        proto.metadata_props.add(key=ONNX_META_KEY, value=json.dumps(info, sort_keys=True))
+        data = proto.SerializeToString()
+    if isinstance(f, _io.BytesIO):
+        f.write(data)
+    else:
+        from ..io import atomic_write_bytes
+
+        atomic_write_bytes(Path(f), data)
+
+
+class OnnxEngine:
+    """An ONNX network run by onnxruntime on the CPU; never imports torch.
+
+    Parameters
+    ----------
+    onnx : bytes
+        The serialised model (input ``range_image``, output ``logits``).
+    threads : int, optional
+        Intra-op threads per call; None sizes them before every call to the cores free at that
+        moment (:class:`pcground.runtime.ThreadPolicy`). One session is kept per thread count;
+        no session busy-waits between calls.
+    source : str
+        Names the model in error messages.
+
+    Calling the engine with a float32 (B, C, R, W) batch returns float32 (B, R, W) ground
+    probabilities. :attr:`meta` is the ``pcground`` metadata the file carries (``{}`` when
+    none).
+    """
+
+    backend = "onnxruntime"
+    precision = "fp32"
+    device = "cpu"
+
+    def __init__(self, onnx: bytes, *, threads: int | None = None,
+                 source: str = "the ONNX model") -> None:
+        from ..runtime import ThreadPolicy
+
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            raise ValueError("backend='onnxruntime' needs onnxruntime: "
+                             "pip install 'pcground[onnx]'") from None
+        self._onnx = bytes(onnx)
+        self.source = source
+        self.policy = ThreadPolicy(threads)
+        self.last_threads: int | None = None
+        self._ort: dict[int, object] = {}
+        sess = self._session(self.policy.next())
+        raw = sess.get_modelmeta().custom_metadata_map.get(ONNX_META_KEY)
+        try:
+            self.info = json.loads(raw) if raw else {}
+        except ValueError:
+            raise ValueError(f"{source}: unreadable pcground metadata in the ONNX file") from None
+        self.meta = dict(self.info.get("meta") or {})
+        names = [i.name for i in sess.get_inputs()]
+        if names != [ONNX_INPUT]:
+            raise ValueError(f"{source}: ONNX input(s) {names}, expected [{ONNX_INPUT!r}]")
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike, *, threads: int | None = None) -> OnnxEngine:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no ONNX file at {path}")
+        return cls(path.read_bytes(), threads=threads, source=str(path))
+
+    def _session(self, threads: int):
+        sess = self._ort.get(threads)
+        if sess is None:
+            import onnxruntime as ort
+
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = int(threads)
+            so.inter_op_num_threads = 1
+            # no busy-waiting between calls: spinning threads would take cores from the
+            # caller's other work
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            try:
+                sess = ort.InferenceSession(self._onnx, so, providers=["CPUExecutionProvider"])
+            except Exception as err:  # onnxruntime raises its own exception types
+                raise ValueError(f"{self.source} is not a loadable ONNX model: "
+                                 f"{type(err).__name__}: {err}") from None
+            self._ort[threads] = sess
+        return sess
+
+    def __call__(self, batch: np.ndarray) -> np.ndarray:
+        batch = np.ascontiguousarray(batch, dtype=np.float32)
+        threads = self.policy.next()
+        self.last_threads = threads
+        logits = self._session(threads).run(None, {ONNX_INPUT: batch})[0]
+        # two-class softmax: p(ground) = 1 / (1 + exp(l1 - l0))
+        d = np.clip(logits[:, 1] - logits[:, 0], -60.0, 60.0)
+        return (1.0 / (1.0 + np.exp(d))).astype(np.float32)
 
 
 class Engine:
@@ -74,20 +181,29 @@ class Engine:
     device : str or torch.device
         Where the torch backend runs.
     precision : {"fp32", "bf16"}
-        Arithmetic of the torch backend (bf16: autocast, channels-last).
+        Arithmetic of the torch backend (bf16: autocast). On the CPU the network runs in
+        channels-last memory layout in both precisions (oneDNN's fastest convolutions:
+        measured 1.5-1.9x faster than NCHW for L05+deconv in fp32, docs/speed.md).
     backend : {"torch", "onnxruntime"}
     threads : int, optional
-        onnxruntime intra-op threads (torch's are process-wide: ``torch.set_num_threads``).
+        CPU threads per inference; None sizes them before every call to the cores free at that
+        moment (:class:`pcground.runtime.ThreadPolicy`), so a busy neighbour process never
+        shares a core with one of the network's threads. For torch the count is set
+        process-wide (``torch.set_num_threads``) before each call and changed only when it
+        differs; onnxruntime keeps one session per thread count.
     shape : (in_channels, n_rings, columns)
         Input shape, for the ONNX export.
 
     Calling the engine with a float32 (B, C, R, W) batch returns float32 (B, R, W) ground
-    probabilities (softmax of the two logits).
+    probabilities (softmax of the two logits). :attr:`last_threads` is the thread count of the
+    last call.
     """
 
     def __init__(self, net, *, device="cpu", precision: str = "fp32", backend: str = "torch",
                  threads: int | None = None, shape: tuple[int, int, int] | None = None) -> None:
         import torch
+
+        from ..runtime import ThreadPolicy
 
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
@@ -97,54 +213,56 @@ class Engine:
         self.precision = precision if backend == "torch" else "fp32"
         self.backend = backend
         self.net = net.to(self.device).eval()
-        if self.precision == "bf16":
+        self._channels_last = self.device.type == "cpu" or self.precision == "bf16"
+        if self._channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
-        self._ort = None
+        self.policy = ThreadPolicy(threads)
+        self.last_threads: int | None = None
+        self._onnx: OnnxEngine | None = None
         if backend == "onnxruntime":
             if self.device.type != "cpu":
                 raise ValueError("backend='onnxruntime' runs on the CPU: use device='cpu'")
             if shape is None:
                 raise ValueError("the onnxruntime backend needs the input shape")
-            self._ort = self._onnx_session(shape, threads)
-
-    def _onnx_session(self, shape, threads):
-        try:
-            import onnxruntime as ort
-        except ImportError:
-            raise ValueError("backend='onnxruntime' needs onnxruntime: "
-                             "pip install 'pcground[onnx]'") from None
-        buf = _io.BytesIO()
-        c, r, w = shape
-        export_onnx(self.net, buf, in_channels=c, n_rings=r, columns=w)
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = int(threads)
-        return ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
+            buf = _io.BytesIO()
+            c, r, w = shape
+            export_onnx(self.net, buf, in_channels=c, n_rings=r, columns=w)
+            self._onnx = OnnxEngine(buf.getvalue(), threads=threads)
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         batch = np.ascontiguousarray(batch, dtype=np.float32)
-        if self._ort is not None:
-            logits = self._ort.run(None, {ONNX_INPUT: batch})[0]
-            # two-class softmax: p(ground) = 1 / (1 + exp(l1 - l0))
-            d = np.clip(logits[:, 1] - logits[:, 0], -60.0, 60.0)
-            return (1.0 / (1.0 + np.exp(d))).astype(np.float32)
+        if self._onnx is not None:
+            out = self._onnx(batch)
+            self.last_threads = self._onnx.last_threads
+            return out
+        threads = self.policy.next() if self.device.type == "cpu" else None
+        self.last_threads = threads
         import torch
 
+        if threads is not None and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
         with torch.inference_mode():
             x = torch.from_numpy(batch).to(self.device)
-            if self.precision == "bf16":
+            if self._channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
+            if self.precision == "bf16":
                 with torch.autocast(self.device.type, dtype=torch.bfloat16):
                     logits = self.net(x)
             else:
                 logits = self.net(x)
-            prob = torch.softmax(logits.float(), dim=1)[:, 0]
-            return prob.cpu().numpy()
+            d = (logits[:, 1] - logits[:, 0]).float()
+            prob = torch.sigmoid(-d)
+            return np.ascontiguousarray(prob.cpu().numpy())
 
 
 def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfile,
-                 height_norm: float = 3.0, what: str = "the weights") -> RangeImage:
+                 height_norm: float = 3.0, what: str = "the weights",
+                 fill: str = "ring") -> RangeImage:
     """Encode a cloud for a network taking ``n_rings`` x ``columns`` images.
+
+    ``fill="ring"`` interpolates empty bins as :func:`pcground.encoding.encode` does (along the
+    ring first); ``fill="column"`` re-fills them per column across rings only, leading and
+    trailing gaps 0 (the authors' convention, for their converted networks).
 
     Raises
     ------
@@ -162,7 +280,13 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
                 f"the cloud has {n_own} rings but {what} were trained for {prof.name} "
                 f"({n_rings} rings); use a classical method (e.g. method='polar_grid', "
                 "sensor=...) or weights for this sensor")
+    if fill not in ("ring", "column"):
+        raise ValueError(f"fill must be 'ring' or 'column', got {fill!r}")
     img = encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm)
+    if fill == "column":
+        from .._kernels.encoding import fill_columns
+
+        fill_columns(img.data, np.ascontiguousarray(img.valid))
     if img.rings.size and int(img.rings.max()) >= n_rings:
         raise ValueError(f"cloud has ring ids up to {int(img.rings.max())} but {what} take "
                          f"{n_rings} rings ({prof.name})")
@@ -171,7 +295,8 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
 
 def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
                   sensor: str | SensorProfile, height_norm: float = 3.0,
-                  what: str = "the weights", timings: dict | None = None) -> list[np.ndarray]:
+                  what: str = "the weights", timings: dict | None = None,
+                  fill: str = "ring") -> list[np.ndarray]:
     """Per-point ground probability of each cloud (valid points only): encode each, run the
     network once on the batch, back-project (points without a bin score 0).
 
@@ -190,7 +315,7 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
         return []
     t0 = time.perf_counter()
     imgs = [encode_frame(c, columns=columns, n_rings=n_rings, sensor=sensor,
-                         height_norm=height_norm, what=what) for c in clouds]
+                         height_norm=height_norm, what=what, fill=fill) for c in clouds]
     t1 = time.perf_counter()
     probs = engine(np.stack([im.data for im in imgs]))
     t2 = time.perf_counter()

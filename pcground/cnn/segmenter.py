@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -28,7 +29,10 @@ class CNNConfig(MethodConfig):
     model : str
         One of :data:`pcground.cnn.MODEL_NAMES` (default ``"L05+deconv"``).
     weights : str or None
-        Weights file; None takes the weights shipped for ``model``.
+        Weights file; None takes the weights shipped for ``model``. A ``.pt`` file of
+        ``pcground train``; an ``.onnx`` file of ``pcground export-onnx`` (with
+        ``backend="onnxruntime"``, run without torch); or one of the authors' ``.caffemodel``
+        files (converted on load, :mod:`pcground.cnn.caffe`; reference only).
     device : {"auto", "cpu", "cuda"}
         ``auto`` uses CUDA when available.
     threshold : float or None
@@ -37,7 +41,10 @@ class CNNConfig(MethodConfig):
         Sensor profile; None takes the one the weights were trained for. A different sensor
         is refused.
     threads : int or None
-        CPU threads of the backend (None: its default).
+        CPU threads per inference. None (default): before every call, the cores free at that
+        moment (:class:`pcground.runtime.ThreadPolicy`; all usable cores on an idle machine,
+        fewer beside busy processes, so threads never share a core). An int fixes the count;
+        torch's count is process-wide (``torch.set_num_threads``).
     backend : {"torch", "onnxruntime"}
         Inference engine on the CPU: torch (``inference_mode``), or the network exported to
         ONNX in memory and run by onnxruntime (``pip install pcground[onnx]``).
@@ -86,18 +93,29 @@ class CNNSegmenter(GroundSegmenter):
 
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)
-        import torch
-
-        from ..sensors import get_sensor
-        from .models import build_model
-        from .weights_io import load_weights, shipped_weights
+        from .weights_io import shipped_onnx, shipped_weights
 
         cfg: CNNConfig = self.config
-        path = cfg.weights or shipped_weights(cfg.model)
-        blob = load_weights(path)
-        if blob["model"] != cfg.model:
-            raise ValueError(f"{path} holds weights of {blob['model']!r}, not {cfg.model!r}")
-        meta = blob["meta"]
+        onnx_path = None
+        if cfg.backend == "onnxruntime" and cfg.device != "cuda":
+            if cfg.weights is not None and str(cfg.weights).lower().endswith(".onnx"):
+                onnx_path = Path(cfg.weights)
+            elif cfg.weights is None and shipped_onnx(cfg.model).is_file():
+                onnx_path = shipped_onnx(cfg.model)
+        elif cfg.weights is not None and str(cfg.weights).lower().endswith(".onnx"):
+            raise ValueError(f"{cfg.weights} is an ONNX file: run it with "
+                             "backend='onnxruntime' (device 'cpu')")
+        if onnx_path is not None:
+            self._init_onnx(onnx_path)
+        else:
+            self._init_torch(cfg.weights or shipped_weights(cfg.model))
+
+    def _adopt_meta(self, path, model: str, meta: dict) -> None:
+        from ..sensors import get_sensor
+
+        cfg: CNNConfig = self.config
+        if model != cfg.model:
+            raise ValueError(f"{path} holds weights of {model!r}, not {cfg.model!r}")
         self.meta = meta
         trained_for = get_sensor(meta["sensor"])
         if cfg.sensor is not None and get_sensor(cfg.sensor).name != trained_for.name:
@@ -108,6 +126,39 @@ class CNNSegmenter(GroundSegmenter):
         self.n_rings = int(meta["n_rings"])
         self.threshold = float(cfg.threshold if cfg.threshold is not None
                                else meta.get("threshold", 0.5))
+        self.weights_path = str(path)
+
+    def _init_onnx(self, path: Path) -> None:
+        """onnxruntime on an ONNX file that carries pcground metadata: torch is not imported."""
+        from .inference import OnnxEngine
+        from .weights_io import FORMAT, check_meta
+
+        engine = OnnxEngine.from_file(path, threads=self.config.threads)
+        info = engine.info
+        if info.get("format") != FORMAT or not isinstance(info.get("meta"), dict):
+            raise ValueError(f"{path} carries no pcground CNN metadata (format {FORMAT!r}); "
+                             "write it with `pcground export-onnx`")
+        meta = info["meta"]
+        check_meta(path, meta)
+        self._adopt_meta(path, str(info.get("model")), meta)
+        self.engine = engine
+        self.device, self.precision, self.net = "cpu", "fp32", None
+
+    def _init_torch(self, path) -> None:
+        import torch
+
+        from .models import build_model
+        from .weights_io import load_weights
+
+        cfg: CNNConfig = self.config
+        if str(path).lower().endswith(".caffemodel"):
+            from .caffe import load_caffemodel
+
+            blob = load_caffemodel(path, cfg.model)
+        else:
+            blob = load_weights(path)
+        self._adopt_meta(path, blob["model"], blob["meta"])
+        meta = self.meta
         net = build_model(cfg.model, int(meta["in_channels"]))
         try:
             net.load_state_dict(blob["state_dict"])
@@ -119,15 +170,14 @@ class CNNSegmenter(GroundSegmenter):
             dev = cfg.device
             if dev == "cuda" and not torch.cuda.is_available():
                 raise ValueError("device='cuda' but torch sees no CUDA device")
-        if cfg.threads is not None:
-            torch.set_num_threads(int(cfg.threads))
+        if cfg.backend == "onnxruntime":
+            dev = "cpu"
         precision = resolve_precision(cfg.precision, dev) if cfg.backend == "torch" else "fp32"
         self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
                              threads=cfg.threads,
                              shape=(int(meta["in_channels"]), self.n_rings, self.columns))
         self.device, self.precision, self.net = self.engine.device, self.engine.precision, \
             self.engine.net
-        self.weights_path = str(path)
 
     def _infer(self, batch: np.ndarray) -> np.ndarray:
         """(B, C, R, W) range images -> (B, R, W) ground probabilities."""
@@ -137,7 +187,8 @@ class CNNSegmenter(GroundSegmenter):
         return ground_scores(self.engine, clouds, columns=self.columns, n_rings=self.n_rings,
                              sensor=self.sensor, height_norm=float(self.meta.get("height_norm",
                                                                                 3.0)),
-                             what=f"the {self.config.model} weights", timings=timings)
+                             what=f"the {self.config.model} weights", timings=timings,
+                             fill=str(self.meta.get("fill", "ring")))
 
     def _segment(self, cloud, timings):
         score = self._scores([cloud], timings)[0]

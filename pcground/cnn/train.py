@@ -252,8 +252,16 @@ def train(
     resume: bool = False,
     progress: bool = True,
     device: str = "auto",
+    init: str | Path | None = None,
+    threshold: float = 0.5,
 ) -> dict:
     """Pre-train, fine-tune and validate; write weights, history, curve and config into ``out``.
+
+    ``init`` starts from a weights file of the same topology (e.g. a shared pre-training run,
+    whose frames are then recorded as this run's pre-training frames too); ``threshold`` is
+    the decision threshold stored with the weights. Validation frames are only recorded (the
+    history, the curve, the final metrics): nothing is chosen on them, and the weights are the
+    last step's.
 
     Returns the final validation metrics (empty without validation frames).
     """
@@ -273,10 +281,21 @@ def train(
                        ("cpu" if device == "auto" else device))
     n_rings = get_sensor(cfg.sensor).n_beams
     net = build_model(cfg.model).to(dev)
+    init_training: dict = {}
+    if init is not None:
+        from .weights_io import load_weights
+
+        blob = load_weights(init)
+        if blob["model"] != cfg.model:
+            raise ValueError(f"init weights {init} are {blob['model']!r}, not {cfg.model!r}")
+        net.load_state_dict(blob["state_dict"])
+        init_training = dict(blob["meta"].get("training") or {})
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
     phases = [(name, frames, steps) for name, frames, steps in
               (("pretrain", list(pretrain), cfg.pretrain_steps),
                ("finetune", list(finetune), cfg.finetune_steps)) if frames and steps > 0]
-    if not phases:
+    if not phases and init is None:
         raise ValueError("nothing to train: give pre-training and/or fine-tuning frames "
                          "and a positive number of steps")
     history: list[dict] = []
@@ -361,10 +380,15 @@ def train(
     final = evaluate_model(net, val, cfg, dev) if val else {}
     final_near = evaluate_model(net, val, cfg, dev, max_range=60.0) if val else {}
     meta = {"in_channels": 3, "n_rings": n_rings, "columns": cfg.columns, "sensor": cfg.sensor,
-            "height_norm": 3.0, "threshold": 0.5,
+            "height_norm": 3.0, "threshold": float(threshold),
             "training": {**{k: v for k, v in asdict(cfg).items() if k != "notes"},
                          "notes": cfg.notes,
-                         "pretrain_frames": [f.name for f in pretrain],
+                         "init": str(init) if init is not None else None,
+                         "init_steps": {k: init_training.get(k) for k in
+                                        ("pretrain_steps", "finetune_steps")} if init else None,
+                         "pretrain_frames": list(init_training.get("pretrain_frames", []))
+                         + list(init_training.get("finetune_frames", []))
+                         + [f.name for f in pretrain],
                          "finetune_frames": [f.name for f in finetune],
                          "val_frames": [f.name for f in val],
                          "seconds": time.time() - t_start},

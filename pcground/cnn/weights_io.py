@@ -16,7 +16,14 @@ from typing import Any
 FORMAT = "pcground-cnn/1"
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
-__all__ = ["FORMAT", "WEIGHTS_DIR", "shipped_weights", "load_weights", "save_weights"]
+__all__ = ["FORMAT", "WEIGHTS_DIR", "shipped_weights", "shipped_onnx", "check_meta",
+           "load_weights", "save_weights"]
+
+
+def shipped_onnx(model: str) -> Path:
+    """Path of the ONNX export shipped for ``model`` (``weights/<model>.onnx``, made from the
+    ``.pt`` by ``make weights``; runs with ``backend="onnxruntime"`` without torch)."""
+    return WEIGHTS_DIR / f"{model}.onnx"
 
 
 def shipped_weights(model: str) -> Path:
@@ -53,15 +60,16 @@ def load_weights(path: str | os.PathLike) -> dict[str, Any]:
     meta = blob["meta"]
     if not isinstance(meta, dict):
         raise ValueError(f"{path}: weights meta is a {type(meta).__name__}, not a dict")
-    for key in ("in_channels", "n_rings", "columns", "sensor"):
-        if key not in meta:
-            raise ValueError(f"{path}: weights meta lacks {key!r}")
-    _check_meta(path, meta)
+    check_meta(path, meta)
     return blob
 
 
-def _check_meta(path: Path, meta: dict) -> None:
-    """Refuse metadata that would allocate without bound or decide nothing sensible."""
+def check_meta(path, meta: dict) -> None:
+    """Refuse metadata that lacks a field, would allocate without bound or decide nothing
+    sensible; the message names ``path``."""
+    for key in ("in_channels", "n_rings", "columns", "sensor"):
+        if key not in meta:
+            raise ValueError(f"{path}: weights meta lacks {key!r}")
     from .. import limits
 
     def whole(key: str, lo: int, hi: int) -> int:
@@ -81,6 +89,9 @@ def _check_meta(path: Path, meta: dict) -> None:
             v = meta[key]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(float(v)):
                 raise ValueError(f"{path}: weights meta {key} = {v!r}, expected {what}")
+    if meta.get("fill", "ring") not in ("ring", "column"):
+        raise ValueError(f"{path}: weights meta fill = {meta['fill']!r}, expected 'ring' or "
+                         "'column'")
     if not isinstance(meta["sensor"], str):
         raise ValueError(f"{path}: weights meta sensor = {meta['sensor']!r}, expected a name")
 

@@ -165,3 +165,32 @@ def test_export_onnx_never_replaces_its_input(tiny_run, tmp_path, capsys):
     assert "refusing to overwrite" in capsys.readouterr().err
     assert w.read_bytes() == before
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_training_from_init_weights(tiny_run, tmp_path):
+    """A fine-tuning run that starts from a shared pre-training: starts where it left off,
+    records its frames, stores the threshold, and refuses another topology."""
+    from pcground.cnn.weights_io import load_weights
+
+    out, _, cfg, frames, val = tiny_run
+    init = out / "weights.pt"
+    # zero steps: the weights are the init's, exactly
+    same = TrainConfig(model="L03+deconv-inc", pretrain_steps=0, finetune_steps=0, seed=3)
+    train(same, tmp_path / "z", init=init, val=val, progress=False, threshold=0.4)
+    a, b = load_weights(init), load_weights(tmp_path / "z" / "weights.pt")
+    for k in a["state_dict"]:
+        torch.testing.assert_close(a["state_dict"][k], b["state_dict"][k])
+    assert b["meta"]["threshold"] == 0.4 and b["meta"]["training"]["init"] == str(init)
+    assert set(a["meta"]["training"]["pretrain_frames"]) <= set(
+        b["meta"]["training"]["pretrain_frames"])
+    # a few fine-tuning steps from the init beat the same steps from scratch
+    ft = TrainConfig(model="L03+deconv-inc", pretrain_steps=0, finetune_steps=5,
+                     eval_every=5, seed=3)
+    warm = train(ft, tmp_path / "w", init=init, finetune=frames[3:], val=val, progress=False)
+    cold = train(ft, tmp_path / "c", finetune=frames[3:], val=val, progress=False)
+    assert warm["mean"]["f1"] > cold["mean"]["f1"]
+    with pytest.raises(ValueError, match="not 'L05"):
+        train(TrainConfig(model="L05+deconv", pretrain_steps=0, finetune_steps=0), tmp_path / "x",
+              init=init, progress=False)
+    with pytest.raises(ValueError, match="threshold"):
+        train(same, tmp_path / "y", init=init, progress=False, threshold=1.0)

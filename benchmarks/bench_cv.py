@@ -1,0 +1,267 @@
+"""Leave-one-source-out cross-validation over the labelled HDL-64E frames in ../shared/data.
+
+Run: ``python benchmarks/bench_cv.py [--train] [--models L05+deconv,...] [--out results/cv]``.
+
+The labelled frames come from three sources (seq00: SemanticKITTI sequence 00 frames 0-2; ssc
+and p3d: two other sources, DESIGN.md §9). Each fold holds one source out; the figure of a
+fold is the mean per-frame F1 over the held-out source's frames (Patchwork++-paper protocol:
+vegetation ignored), and the table reports every fold and their mean, the pooled AP and the
+pooled recall of ground points beyond 20 m.
+
+* **Methods that learn nothing from these frames** are scored on every fold as they are, and
+  the table says which frames chose their settings: Patchwork++ and LineFit (their published
+  defaults: no frame here), the classical baselines (defaults chosen on all six frames in round
+  one: their folds are not held out), the authors' Caffe networks (trained by them on KITTI;
+  they may have seen these sequences), and the shipped CNN weights (fine-tuned on seq00 frames
+  0-2, validated on ssc / p3d, with labeller settings chosen on all six).
+* ``--train`` runs the project's training recipe per fold, every choice made without the
+  held-out source (most are made a priori and are the same in every fold):
+
+  1. heuristic labels for the unlabelled real KITTI frames from an abstaining vote of the two
+     peers at their published defaults (ground where Patchwork++ and LineFit both say ground,
+     not ground where both say not ground, else no label): no labelled frame chose it. The
+     three unlabelled seq00 frames (3-5, next to the labelled 0-2) are left out;
+  2. one pre-training per topology on those labels plus simulated scans (shared by the folds:
+     it uses no labelled frame);
+  3. per fold, fine-tuning on the human labels of the two training sources, a fixed number of
+     steps, threshold 0.5, the last step's weights (the held-out frames are only recorded);
+  4. the final weights: the same fine-tuning on all three sources. Their expected accuracy on
+     unseen sources is the CV mean.
+
+  Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import DATA, cpu_caps, machine
+
+import pcground
+from pcground import io
+from pcground.evaluation import Accumulator, semantickitti_gt
+from pcground.geometry import horizontal_range
+
+SOURCES = ("seq00", "ssc", "p3d")
+BASELINES = ("height", "polar_grid", "ring_breakpoint", "range_diff", "mrf")
+AUTHORS = (("L05+deconv", "L05-deconv_run03-fake-pretrained"),
+           ("L05+deconv", "L05-deconv_run01-true-ann-only"),
+           ("L04-conv-dec", "L04-conv-inc_run03-fake-pretrained"),
+           ("L03+deconv-inc", "L03-deconv-inc_run03-fake-pretrained"))
+CHOSE = {"peer": "published defaults (no frame here)",
+         "baseline": "defaults chosen on all six frames (round one): not held out",
+         "authors": "the authors' training (KITTI; may include these sequences)",
+         "shipped": "fine-tuned on seq00 0-2; labeller / settings chosen on all six",
+         "cv": "CV recipe: nothing chosen on the held-out source"}
+
+
+def labelled_frames():
+    out = []
+    for p in sorted((DATA / "semantickitti").glob("*.bin")):
+        pts = io.read_kitti_bin(p)
+        gt = semantickitti_gt(io.read_label(p.with_suffix(".label"), len(pts)))
+        out.append({"name": p.name, "source": p.name.split("_")[0], "pts": pts, "gt": gt,
+                    "path": p})
+    if not out:
+        raise SystemExit(f"no labelled frames under {DATA}/semantickitti")
+    return out
+
+
+def score_method(seg_factory, frames) -> dict:
+    """Per-fold metrics of a fixed method: F1 per held-out source, pooled AP, recall > 20 m."""
+    seg = seg_factory()
+    per_frame, acc = {}, Accumulator()
+    far_hit = far_n = 0
+    for fr in frames:
+        r = seg.segment(fr["pts"])
+        m = acc.add(r, fr["gt"])
+        per_frame[fr["name"]] = m.f1
+        far = (fr["gt"] == 1) & (horizontal_range(fr["pts"][:, :3]) > 20.0)
+        far_hit += int(np.count_nonzero(r.mask[far]))
+        far_n += int(np.count_nonzero(far))
+    return {"per_frame": per_frame, "ap": acc.pooled().get("ap", float("nan")),
+            "far_recall": far_hit / max(far_n, 1)}
+
+
+def fold_scores(per_frame: dict, frames) -> dict:
+    return {s: float(np.mean([per_frame[f["name"]] for f in frames if f["source"] == s]))
+            for s in SOURCES}
+
+
+# --- the training recipe ----------------------------------------------------------------------
+
+def peer_labels(out: Path):
+    """Heuristic-label frames of the unlabelled KITTI frames (Patchwork++ AND LineFit), cached
+    as int8 .npy next to a JSON of the labeller config."""
+    from pcground.autolabel import AutoLabeler
+    from pcground.cnn.train import Frame
+    from pcground.rings import with_rings
+
+    lab = AutoLabeler(methods=("patchworkpp", "linefit"))
+    folder = out / "labels"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "labeller.json").write_text(json.dumps(
+        {"methods": list(lab.config.methods), "ground_min": lab.config.ground_min,
+         "nonground_max": lab.config.nonground_max}, indent=2) + "\n")
+    ku = DATA / "kitti_unlabeled"
+    paths = [p for p in sorted(ku.glob("*.bin")) if not p.name.startswith("seq00")]
+    paths += sorted((ku / "raw_bin").glob("*.bin")) + sorted((ku / "raw_pcd").glob("*.pcd"))
+    xyz_only = sorted((ku / "xyz_only").glob("*.bin"))
+    frames = []
+    for p in paths + xyz_only:
+        cloud = io.read_cloud(p, xyz_only=True) if p in xyz_only else io.read_cloud(p)
+        cloud = with_rings(pcground.as_cloud(cloud), "HDL-64E")
+        cache = folder / f"{p.parent.name}_{p.stem}.npy"
+        if cache.is_file():
+            labels = np.load(cache)
+        else:
+            labels = lab.label(cloud)
+            tmp = cache.with_suffix(".tmp.npy")
+            np.save(tmp, labels)
+            os.replace(tmp, cache)
+        frames.append(Frame(f"{p.parent.name}/{p.name}", cloud, labels, "heuristic"))
+    return frames
+
+
+def human_frames(frames, sources):
+    from pcground.cnn.train import load_frames
+
+    return load_frames([f["path"] for f in frames if f["source"] in sources])
+
+
+def run_training(model: str, frames, out: Path, args) -> dict:
+    """Pre-train once, fine-tune per fold and on all sources; returns per-frame F1 of the
+    fold models on their held-out frames."""
+    from pcground.cnn.train import TrainConfig, simulated_frames, train
+
+    root = out / "models" / model
+    common = dict(model=model, eval_every=100, seed=0, threads=args.threads)
+    pre_dir = root / "pretrain"
+    if not (pre_dir / "weights.pt").is_file():
+        pre = peer_labels(out) + simulated_frames(args.sim)
+        t = time.time()
+        train(TrainConfig(pretrain_steps=args.pretrain_steps, finetune_steps=0, **common,
+                          notes={"recipe": "cv", "labeller": "patchworkpp AND linefit"}),
+              pre_dir, pretrain=pre, progress=not args.quiet)
+        print(f"  {model}: pre-training {time.time() - t:.0f} s", flush=True)
+    per_frame = {}
+    for held in SOURCES:
+        fold_dir = root / f"fold-{held}"
+        if not (fold_dir / "weights.pt").is_file():
+            t = time.time()
+            train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
+                              notes={"recipe": "cv", "held_out": held}),
+                  fold_dir, finetune=human_frames(frames, set(SOURCES) - {held}),
+                  val=human_frames(frames, {held}), init=pre_dir / "weights.pt",
+                  progress=not args.quiet)
+            print(f"  {model}: fold {held} fine-tuning {time.time() - t:.0f} s", flush=True)
+        seg = lambda d=fold_dir: pcground.make_segmenter(  # noqa: E731
+            "cnn", model=model, weights=str(d / "weights.pt"), precision="fp32")
+        held_frames = [f for f in frames if f["source"] == held]
+        per_frame.update(score_method(seg, held_frames)["per_frame"])
+    final_dir = root / "final"
+    if not (final_dir / "weights.pt").is_file():
+        train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
+                          notes={"recipe": "cv", "final": True}),
+              final_dir, finetune=human_frames(frames, set(SOURCES)),
+              init=pre_dir / "weights.pt", progress=not args.quiet)
+    return per_frame
+
+
+def cv_pooled(model: str, frames, out: Path) -> dict:
+    """Pooled AP and far recall of the fold models, each on its held-out source."""
+    acc = Accumulator()
+    far_hit = far_n = 0
+    for held in SOURCES:
+        seg = pcground.make_segmenter("cnn", model=model, precision="fp32", weights=str(
+            out / "models" / model / f"fold-{held}" / "weights.pt"))
+        for fr in [f for f in frames if f["source"] == held]:
+            r = seg.segment(fr["pts"])
+            acc.add(r, fr["gt"])
+            far = (fr["gt"] == 1) & (horizontal_range(fr["pts"][:, :3]) > 20.0)
+            far_hit += int(np.count_nonzero(r.mask[far]))
+            far_n += int(np.count_nonzero(far))
+    return {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--train", action="store_true", help="run the training recipe per fold")
+    ap.add_argument("--models", default="L05+deconv,L04-conv-dec,L03+deconv-inc")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results/cv"))
+    ap.add_argument("--pretrain-steps", type=int, default=800)
+    ap.add_argument("--finetune-steps", type=int, default=300)
+    ap.add_argument("--sim", type=int, default=24)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
+    ap.add_argument("--quiet", "-q", action="store_true")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    frames = labelled_frames()
+    print(f"machine: {machine()}; CPU: {cpu_caps()}")
+    print("folds: " + "; ".join(f"{s}: " + ", ".join(f["name"] for f in frames
+                                                       if f["source"] == s) for s in SOURCES))
+    rows = []   # (label, kind, per_frame, ap, far)
+
+    def add(label, kind, factory):
+        try:
+            r = score_method(factory, frames)
+        except (ValueError, ImportError) as err:
+            print(f"  {label}: skipped ({err})")
+            return
+        rows.append((label, kind, r["per_frame"], r["ap"], r["far_recall"]))
+        print(f"  {label}: done", flush=True)
+
+    if not args.skip_fixed:
+        add("Patchwork++", "peer", lambda: pcground.make_segmenter("patchworkpp"))
+        add("LineFit", "peer", lambda: pcground.make_segmenter("linefit"))
+        for b in BASELINES:
+            add(b, "baseline", lambda b=b: pcground.make_segmenter(b))
+        pw = DATA / "paper_weights"
+        for model, stem in AUTHORS:
+            if (pw / f"{stem}.caffemodel").is_file():
+                add(f"authors' {stem}", "authors", lambda m=model, s=stem: pcground.make_segmenter(
+                    "cnn", model=m, weights=str(pw / f"{s}.caffemodel"), precision="fp32"))
+        for model in args.models.split(","):
+            add(f"shipped {model}", "shipped", lambda m=model: pcground.make_segmenter(
+                "cnn", model=m, precision="fp32"))
+    if args.train:
+        for model in args.models.split(","):
+            per_frame = run_training(model, frames, out, args)
+            pooled = cv_pooled(model, frames, out)
+            rows.append((f"CV recipe {model}", "cv", per_frame, pooled["ap"],
+                         pooled["far_recall"]))
+    ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
+    lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
+             + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "
+             "settings chosen by |",
+             "|---|" + "---:|" * (len(SOURCES) + 3) + "---|---|"]
+    table = {}
+    for label, kind, per_frame, apv, far in rows:
+        fs = fold_scores(per_frame, frames)
+        mean = float(np.mean(list(fs.values())))
+        every = "-" if ref is None or label == "Patchwork++" else (
+            "yes" if all(fs[s] >= ref[s] for s in SOURCES) else "no")
+        # the peers' scores are their masks: no ranking, so no AP
+        ap_txt = f"{apv:.4f}" if np.isfinite(apv) and kind != "peer" else "-"
+        lines.append(f"| {label} | " + " | ".join(f"{fs[s]:.4f}" for s in SOURCES)
+                     + f" | {mean:.4f} | {ap_txt} | {far:.4f} | {every} | {CHOSE[kind]} |")
+        table[label] = {"folds": fs, "mean": mean, "ap": apv, "far_recall": far,
+                        "per_frame": per_frame, "chosen_by": CHOSE[kind]}
+    text = "\n".join(lines)
+    print()
+    print(text)
+    stamp = time.strftime("%Y-%m-%d %H:%M")
+    print(f"\n(run {stamp})")
+    (out / "cv.md").write_text(text + f"\n\n(run {stamp}; {machine()}; {cpu_caps()})\n")
+    (out / "cv.json").write_text(json.dumps(table, indent=2, default=float) + "\n")
+
+
+if __name__ == "__main__":
+    main()

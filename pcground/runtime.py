@@ -1,0 +1,213 @@
+"""What the machine offers the inference engines: vector ISA, usable cores, cores free now.
+
+Three questions decide how fast (and how robustly) the CNN runs on a CPU:
+
+* which vector instructions the kernels may use (:func:`cpu_info`): AVX2, AVX-512, AVX512-BF16,
+  AMX, as the CPU reports them and as the ISA limits of oneDNN / ATen
+  (``ONEDNN_MAX_CPU_ISA``, ``ATEN_CPU_CAPABILITY``) cap them;
+* how many cores this process may use (:func:`available_cores`: CPU affinity and the cgroup
+  CPU quota);
+* how many of those are free at this moment (:func:`free_cores`): a multi-threaded
+  convolution whose threads share a core with another busy process waits at every barrier
+  for the descheduled thread, so a 2-thread network beside one busy process on two cores is
+  slower than the same network on one thread. :class:`ThreadPolicy` sizes the thread count
+  to the free cores before every inference.
+
+Everything here reads ``/proc`` and ``/sys`` on Linux and degrades to ``os.cpu_count()``
+elsewhere; nothing here imports torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CpuInfo", "cpu_info", "available_cores", "free_cores", "ThreadPolicy"]
+
+# oneDNN's ISA names, weakest first (ONEDNN_MAX_CPU_ISA); the AMX / BF16 levels are the ones
+# that give bf16 convolutions their speed.
+_ONEDNN_LEVELS = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE",
+                  "AVX512_CORE_VNNI", "AVX512_CORE_BF16", "AVX10_1_512", "AVX512_CORE_FP16",
+                  "AVX10_1_512_AMX", "AVX512_CORE_AMX", "AVX10_1_512_AMX_FP16",
+                  "AVX512_CORE_AMX_FP16", "AVX10_2_512", "AVX10_2_512_AMX_2", "DEFAULT", "ALL")
+
+
+@dataclass(frozen=True)
+class CpuInfo:
+    """The CPU's vector capabilities.
+
+    Attributes
+    ----------
+    model : str
+        The CPU's model name.
+    avx2, avx512, avx512_bf16, amx : bool
+        What the CPU reports (``/proc/cpuinfo`` flags ``avx2``, ``avx512f``, ``avx512_bf16``,
+        ``amx_tile``).
+    onednn_limit : str or None
+        ``ONEDNN_MAX_CPU_ISA`` when set: oneDNN (torch's convolutions) uses no instruction
+        beyond it.
+    aten_limit : str or None
+        ``ATEN_CPU_CAPABILITY`` when set: torch's own vectorised kernels.
+    """
+
+    model: str
+    avx2: bool
+    avx512: bool
+    avx512_bf16: bool
+    amx: bool
+    onednn_limit: str | None = None
+    aten_limit: str | None = None
+
+    @property
+    def fast_bf16(self) -> bool:
+        """True when oneDNN may run bf16 convolutions natively (AMX or AVX512-BF16 present
+        and not excluded by ``ONEDNN_MAX_CPU_ISA``)."""
+        if not (self.amx or self.avx512_bf16):
+            return False
+        lim = (self.onednn_limit or "").upper()
+        if lim and lim in _ONEDNN_LEVELS:
+            return _ONEDNN_LEVELS.index(lim) >= _ONEDNN_LEVELS.index("AVX512_CORE_BF16")
+        return True
+
+    @property
+    def effective_isa(self) -> str:
+        """The widest ISA the convolutions may use: ``AMX``, ``AVX-512``, ``AVX2`` or
+        ``older``, after the oneDNN limit."""
+        lim = (self.onednn_limit or "").upper()
+        rank = _ONEDNN_LEVELS.index(lim) if lim in _ONEDNN_LEVELS else len(_ONEDNN_LEVELS)
+        if self.amx and rank >= _ONEDNN_LEVELS.index("AVX10_1_512_AMX"):
+            return "AMX"
+        if self.avx512 and rank >= _ONEDNN_LEVELS.index("AVX512_CORE"):
+            return "AVX-512"
+        if self.avx2 and rank >= _ONEDNN_LEVELS.index("AVX2"):
+            return "AVX2"
+        return "older"
+
+    def describe(self) -> str:
+        """One line: model, what the CPU has, and any limit in force."""
+        caps = [n for n, f in (("AVX2", self.avx2), ("AVX-512", self.avx512),
+                               ("AVX512-BF16", self.avx512_bf16), ("AMX", self.amx)) if f]
+        text = f"{self.model or 'unknown CPU'}: {', '.join(caps) or 'no AVX2'}"
+        lims = [f"{k}={v}" for k, v in (("ONEDNN_MAX_CPU_ISA", self.onednn_limit),
+                                        ("ATEN_CPU_CAPABILITY", self.aten_limit)) if v]
+        if lims:
+            text += f"; limited by {', '.join(lims)} -> kernels use {self.effective_isa}"
+        return text
+
+
+def cpu_info() -> CpuInfo:
+    """Read the CPU's capabilities (``/proc/cpuinfo``) and the ISA limits in the environment."""
+    flags: set[str] = set()
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if not flags and line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+            elif not model and line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            if flags and model:
+                break
+    except OSError:  # pragma: no cover - not Linux
+        import platform
+
+        model = platform.processor() or platform.machine()
+    return CpuInfo(model=model, avx2="avx2" in flags, avx512="avx512f" in flags,
+                   avx512_bf16="avx512_bf16" in flags, amx="amx_tile" in flags,
+                   onednn_limit=os.environ.get("ONEDNN_MAX_CPU_ISA") or None,
+                   aten_limit=os.environ.get("ATEN_CPU_CAPABILITY") or None)
+
+
+def _cgroup_quota() -> float | None:
+    """CPUs allowed by the cgroup (v2 ``cpu.max`` or v1 ``cfs_quota/period``), None if unset."""
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        if quota != "max":
+            return float(quota) / float(period)
+        return None
+    except (OSError, ValueError):
+        pass
+    try:
+        q = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_quota_us").read_text())
+        p = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_period_us").read_text())
+        return q / p if q > 0 and p > 0 else None
+    except (OSError, ValueError):
+        return None
+
+
+def available_cores() -> int:
+    """Cores this process may run on: its CPU affinity, capped by the cgroup CPU quota."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    quota = _cgroup_quota()
+    if quota is not None:
+        n = min(n, max(1, int(quota)))
+    return max(1, n)
+
+
+def _own_running_threads() -> int:
+    """Threads of this process in state R (running or runnable) now."""
+    n = 0
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                stat = Path(f"/proc/self/task/{tid}/stat").read_text()
+            except OSError:
+                continue
+            # state is the field after the parenthesised command name
+            if stat[stat.rfind(")") + 2: stat.rfind(")") + 3] == "R":
+                n += 1
+    except OSError:  # pragma: no cover - no procfs
+        return 1
+    return max(n, 1)
+
+
+def free_cores(cores: int | None = None) -> int:
+    """Cores not taken by other processes at this moment (at least 1).
+
+    Reads the machine's count of runnable tasks (``/proc/loadavg``), subtracts this process's
+    own runnable threads, and takes the rest from ``cores`` (default
+    :func:`available_cores`). Where ``/proc`` is missing it returns ``cores``.
+    """
+    total = available_cores() if cores is None else int(cores)
+    try:
+        running = int(Path("/proc/loadavg").read_text().split()[3].split("/")[0])
+    except (OSError, ValueError, IndexError):
+        return max(1, total)
+    others = max(0, running - _own_running_threads())
+    return max(1, min(total, total - others))
+
+
+class ThreadPolicy:
+    """Thread count for the next inference.
+
+    Parameters
+    ----------
+    threads : int or None
+        A fixed count (the user's ``threads=``), or None for adaptive: the cores free right
+        now (:func:`free_cores`), so a busy neighbour process never shares a core with one of
+        the network's threads.
+    max_threads : int, optional
+        Upper bound of the adaptive count (default :func:`available_cores`).
+    """
+
+    def __init__(self, threads: int | None = None, max_threads: int | None = None) -> None:
+        if threads is not None and (not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+        self.fixed = threads
+        self.max_threads = max(1, int(max_threads or available_cores()))
+
+    @property
+    def adaptive(self) -> bool:
+        return self.fixed is None
+
+    def next(self) -> int:
+        """Threads to use for the next call."""
+        if self.fixed is not None:
+            return self.fixed
+        return min(self.max_threads, free_cores(self.max_threads))
