@@ -173,6 +173,36 @@ def run_training(model: str, frames, out: Path, args) -> dict:
     return per_frame
 
 
+REFINE_GRID = (0, 0.15, 0.2, 0.3, 0.5)
+
+
+def refined_per_fold(factory, frames) -> tuple[dict, dict, dict]:
+    """The per-point refinement with its height chosen per fold on the training sources.
+
+    ``factory(held, h)`` makes the fold's segmenter with ``refine_height=h``. Returns the
+    held-out per-frame F1, the chosen heights, and pooled AP / far recall."""
+    per_frame, chosen = {}, {}
+    acc = Accumulator()
+    far_hit = far_n = 0
+    for held in SOURCES:
+        train_frames = [f for f in frames if f["source"] != held]
+        fits = {}
+        for h in REFINE_GRID:
+            seg = factory(held, h)
+            fits[h] = float(np.mean([Accumulator().add(seg.segment(f["pts"]), f["gt"]).f1
+                                     for f in train_frames]))
+        best = max(REFINE_GRID, key=lambda h: (fits[h], -h))
+        chosen[held] = best
+        seg = factory(held, best)
+        for fr in [f for f in frames if f["source"] == held]:
+            r = seg.segment(fr["pts"])
+            per_frame[fr["name"]] = acc.add(r, fr["gt"]).f1
+            far = (fr["gt"] == 1) & (horizontal_range(fr["pts"][:, :3]) > 20.0)
+            far_hit += int(np.count_nonzero(r.mask[far]))
+            far_n += int(np.count_nonzero(far))
+    return per_frame, chosen, {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
+
+
 def cv_pooled(model: str, frames, out: Path) -> dict:
     """Pooled AP and far recall of the fold models, each on its held-out source."""
     acc = Accumulator()
@@ -187,6 +217,10 @@ def cv_pooled(model: str, frames, out: Path) -> dict:
             far_hit += int(np.count_nonzero(r.mask[far]))
             far_n += int(np.count_nonzero(far))
     return {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
+
+
+def _fmt(chosen: dict) -> str:
+    return ", ".join(f"{k} {v if v else 'off'}" for k, v in chosen.items())
 
 
 def main() -> None:
@@ -231,12 +265,26 @@ def main() -> None:
         for model in args.models.split(","):
             add(f"shipped {model}", "shipped", lambda m=model: pcground.make_segmenter(
                 "cnn", model=m, precision="fp32"))
+        l05 = pw / "L05-deconv_run03-fake-pretrained.caffemodel"
+        if l05.is_file():
+            pf, chosen, pooled = refined_per_fold(lambda held, h: pcground.make_segmenter(
+                "cnn", model="L05+deconv", weights=str(l05), precision="fp32",
+                refine_height=h), frames)
+            rows.append((f"authors' L05 run03 + refinement (h per fold: {_fmt(chosen)})",
+                         "authors", pf, pooled["ap"], pooled["far_recall"]))
     if args.train:
         for model in args.models.split(","):
             per_frame = run_training(model, frames, out, args)
             pooled = cv_pooled(model, frames, out)
             rows.append((f"CV recipe {model}", "cv", per_frame, pooled["ap"],
                          pooled["far_recall"]))
+            root = out / "models" / model
+            pf, chosen, pooled = refined_per_fold(
+                lambda held, h, m=model, root=root: pcground.make_segmenter(
+                    "cnn", model=m, precision="fp32", refine_height=h,
+                    weights=str(root / f"fold-{held}" / "weights.pt")), frames)
+            rows.append((f"CV recipe {model} + refinement (h per fold: {_fmt(chosen)})", "cv",
+                         pf, pooled["ap"], pooled["far_recall"]))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "

@@ -24,7 +24,7 @@ from ..encoding import RangeImage, backproject, encode
 from ..sensors import SensorProfile
 
 __all__ = ["Engine", "OnnxEngine", "encode_frame", "ground_scores", "export_onnx",
-           "resolve_precision", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_META_KEY"]
+           "resolve_precision", "refine_scores", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
 ONNX_META_KEY = "pcground"
@@ -291,6 +291,55 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
         raise ValueError(f"cloud has ring ids up to {int(img.rings.max())} but {what} take "
                          f"{n_rings} rings ({prof.name})")
     return img
+
+
+#: Radial cell edges (metres) and azimuth sectors of :func:`refine_scores`' local planes.
+REFINE_R_EDGES = (0.0, 4.0, 8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0)
+REFINE_SECTORS = 36
+
+
+def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: float,
+                  band: float = 0.1) -> np.ndarray:
+    """Per-point refinement after back-projection: a point well above the locally fitted
+    ground is not ground, whatever its bin says.
+
+    A plane is fitted to the points scoring ground (``score >= threshold``) in each polar cell
+    (:data:`REFINE_R_EDGES` x :data:`REFINE_SECTORS`; least squares, then refitted four
+    times to the points from 1 m below to 0.15 m above the last plane; cells with fewer than
+    30 such points get none). A point's score
+    is multiplied by a gate that is 1 up to ``height - band / 2`` above its cell's plane,
+    falls linearly to 0 at ``height + band / 2``, and is 1 where its cell has no plane.
+
+    Parameters
+    ----------
+    xyz : float32 (N, 3)
+    score : float32 (N,)
+        Ground probabilities from the network.
+    threshold : float
+        The decision threshold that picks the fitting points.
+    height : float
+        Metres above the local ground beyond which a point is not ground.
+    band : float
+        Width of the gate's ramp, metres.
+
+    Returns
+    -------
+    float32 (N,)
+    """
+    from .._kernels.refine import height_above_ground
+
+    if not (np.isfinite(height) and height > 0) or not (np.isfinite(band) and band > 0):
+        raise ValueError(f"refine height and band must be positive, got {height!r}, {band!r}")
+    xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+    score = np.asarray(score, dtype=np.float32)
+    if not len(score):
+        return score
+    dz = height_above_ground(xyz, np.ascontiguousarray(score >= threshold),
+                             np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS, 30, 0.15,
+                             4)
+    gate = np.clip((height + 0.5 * band - dz) / band, 0.0, 1.0)
+    gate[~np.isfinite(dz)] = 1.0
+    return (score * gate).astype(np.float32)
 
 
 def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,

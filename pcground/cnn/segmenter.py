@@ -54,6 +54,11 @@ class CNNConfig(MethodConfig):
         Rapids, or on a GPU). Measured on a real KITTI frame with the shipped L05+deconv:
         ground probabilities within 0.024 of fp32, masks equal on 99.9 % of the points.
         ``auto`` picks bf16 where the hardware has it and fp32 elsewhere.
+    refine_height : float or None
+        Per-point refinement after back-projection, metres: a point more than this above the
+        ground plane fitted locally to the network's ground points is not ground, whatever its
+        bin says (:func:`pcground.cnn.inference.refine_scores`). None takes the value stored
+        with the weights (``meta["refine_height"]``; off when absent), 0 switches it off.
     """
 
     model: str = "L05+deconv"
@@ -64,6 +69,7 @@ class CNNConfig(MethodConfig):
     threads: int | None = None
     backend: str = "torch"
     precision: str = "auto"
+    refine_height: float | None = None
 
     def __post_init__(self) -> None:
         self._check("precision", self.precision in ("auto", "fp32", "bf16"),
@@ -75,6 +81,12 @@ class CNNConfig(MethodConfig):
                     "must be 'auto', 'cpu' or 'cuda'")
         if self.threshold is not None:
             self._check("threshold", 0.0 < self.threshold < 1.0, "must be in (0, 1)")
+        if self.refine_height is not None:
+            self._check("refine_height", isinstance(self.refine_height, (int, float))
+                        and not isinstance(self.refine_height, bool)
+                        and 0.0 <= float(self.refine_height) < 10.0,
+                        "must be None (the weights' value), 0 (off) or a height in (0, 10) "
+                        "metres")
         if self.threads is not None:
             self._check("threads", isinstance(self.threads, int) and self.threads > 0,
                         "must be a positive integer")
@@ -190,8 +202,24 @@ class CNNSegmenter(GroundSegmenter):
                              what=f"the {self.config.model} weights", timings=timings,
                              fill=str(self.meta.get("fill", "ring")))
 
+    @property
+    def refine_height(self) -> float | None:
+        """The refinement height in force (None: off)."""
+        h = self.config.refine_height
+        if h is None:
+            h = self.meta.get("refine_height")
+        return float(h) if h else None
+
+    def _refine(self, cloud, score):
+        h = self.refine_height
+        if h is None:
+            return score
+        from .inference import refine_scores
+
+        return refine_scores(cloud.xyz, score, self.threshold, float(h))
+
     def _segment(self, cloud, timings):
-        score = self._scores([cloud], timings)[0]
+        score = self._refine(cloud, self._scores([cloud], timings)[0])
         return score, score >= self.threshold
 
     def segment_batch(self, clouds) -> list:
@@ -204,7 +232,7 @@ class CNNSegmenter(GroundSegmenter):
         if not cs:
             return []
         subs = [c if c.all_valid else c.subset(c.valid) for c in cs]
-        scores = self._scores(subs)
+        scores = [self._refine(c, s) for c, s in zip(subs, self._scores(subs))]
         total = (time.perf_counter() - t0) * 1e3
         out = []
         for c, sub_score in zip(cs, scores):

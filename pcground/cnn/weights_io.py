@@ -89,6 +89,11 @@ def check_meta(path, meta: dict) -> None:
             v = meta[key]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(float(v)):
                 raise ValueError(f"{path}: weights meta {key} = {v!r}, expected {what}")
+    rh = meta.get("refine_height")
+    if rh is not None and (isinstance(rh, bool) or not isinstance(rh, (int, float))
+                           or not 0.0 <= float(rh) < 10.0):
+        raise ValueError(f"{path}: weights meta refine_height = {rh!r}, expected None or a "
+                         "height in [0, 10) metres")
     if meta.get("fill", "ring") not in ("ring", "column"):
         raise ValueError(f"{path}: weights meta fill = {meta['fill']!r}, expected 'ring' or "
                          "'column'")

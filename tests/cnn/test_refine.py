@@ -1,0 +1,65 @@
+"""The per-point refinement: height above a locally fitted ground, and its gate."""
+
+import numpy as np
+import pytest
+
+from pcground.cnn.inference import refine_scores
+
+
+def _scene(seed=0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-30, 30, (20000, 2))
+    ground = np.c_[xy, 0.05 * xy[:, 0] - 1.7 + rng.normal(0, 0.01, len(xy))]
+    # a car-sized box whose lower part a network might call ground: 0.1-1.5 m above the slope
+    box_xy = np.c_[rng.uniform(10, 14, 800), rng.uniform(2, 4, 800)]
+    box = np.c_[box_xy, 0.05 * box_xy[:, 0] - 1.7 + rng.uniform(0.1, 1.5, 800)]
+    xyz = np.vstack([ground, box]).astype(np.float32)
+    is_box = np.r_[np.zeros(len(ground), bool), np.ones(len(box), bool)]
+    return xyz, is_box
+
+
+def test_height_above_ground_follows_a_sloped_plane():
+    from pcground._kernels.refine import height_above_ground
+
+    xyz, is_box = _scene()
+    score_ground = np.ones(len(xyz), bool)   # the box too: the fit must reject it
+    edges = np.array([0.0, 10.0, 20.0, 45.0])
+    dz = height_above_ground(xyz, score_ground, edges, 8, 30, 0.15, 4)
+    assert dz.dtype == np.float32 and dz.shape == (len(xyz),)
+    g = dz[~is_box & np.isfinite(dz)]
+    assert np.abs(np.median(g)) < 0.01 and np.percentile(np.abs(g), 99) < 0.05
+    true_h = xyz[is_box, 2] - (0.05 * xyz[is_box, 0] - 1.7)
+    np.testing.assert_allclose(dz[is_box], true_h, atol=0.05)
+    far = np.hypot(xyz[:, 0], xyz[:, 1]) >= 45.0
+    assert np.isnan(dz[far]).all()   # outside the cells
+
+
+def test_refine_scores_removes_points_above_the_local_ground():
+    xyz, is_box = _scene(1)
+    score = np.full(len(xyz), 0.9, np.float32)
+    out = refine_scores(xyz, score, 0.5, height=0.3)
+    h = xyz[:, 2] - (0.05 * xyz[:, 0] - 1.7)
+    # where the box outnumbers the ground under it the plane settles a little above the ground
+    assert (out[is_box & (h > 0.6)] == 0).all() and (out[is_box & (h > 0.4)] == 0).mean() > 0.9
+    assert (out[is_box & (h < 0.2)] > 0.8).all()
+    assert (out[~is_box] > 0.85).mean() > 0.999
+    assert refine_scores(np.zeros((0, 3), np.float32), np.zeros(0, np.float32), 0.5, 0.3).size == 0
+    with pytest.raises(ValueError, match="positive"):
+        refine_scores(xyz, score, 0.5, height=-1)
+
+
+def test_cnn_refine_height_parameter(small_cloud):
+    pytest.importorskip("torch")
+    import pcground
+
+    off = pcground.make_segmenter("cnn", precision="fp32")
+    assert off.refine_height is None
+    on = pcground.make_segmenter("cnn", precision="fp32", refine_height=0.3)
+    assert on.refine_height == 0.3 and on.params["refine_height"] == 0.3
+    zero = pcground.make_segmenter("cnn", precision="fp32", refine_height=0)
+    assert zero.refine_height is None
+    a, b = off.segment(small_cloud), on.segment(small_cloud)
+    assert (b.score <= a.score + 1e-7).all()
+    for bad in (-0.1, 20.0, True, "0.3"):
+        with pytest.raises(ValueError, match="refine_height"):
+            pcground.make_segmenter("cnn", refine_height=bad)
