@@ -3,10 +3,9 @@ every CPU class this machine can stand in for, under load, and the first call.
 
 Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [--isa both]``.
 
-* ``accuracy``: on the validation frames recorded in each weights file (labelled
-  SemanticKITTI frames *not used in training*; checked), Patchwork++-paper protocol: per-frame
-  mean F1 and pooled AP beside Patchwork++'s F1, and the paper's metrics for all points and
-  within 60 m. (The cross-validated figures are ``bench_cv.py``'s.)
+* ``accuracy``: the leave-one-source-out CV figures recorded in each shipped weights file
+  (``bench_cv.py --train --install`` made them), beside Patchwork++'s per-source F1 measured
+  in this run.
 * ``speed``: the whole pipeline per 124k-point KITTI frame (ring recovery + encode + network +
   back-projection), every backend x precision x threads, batch 1 (and batch 4 with adaptive
   threads), network-only time, and the pipeline around the network, all as ratios to
@@ -40,7 +39,7 @@ from _common import DATA, cpu_caps, kitti_frames, machine, median_ms
 import pcground
 from pcground import io
 from pcground.cnn import MODEL_NAMES
-from pcground.evaluation import Accumulator, semantickitti_gt
+from pcground.evaluation import semantickitti_gt
 
 AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
             "NUMBA_CPU_NAME": "haswell"}
@@ -65,46 +64,32 @@ def pw_ms(clouds, repeat: int) -> float:
 
 
 def accuracy(models: list[str]) -> None:
-    segs = {m: pcground.make_segmenter("cnn", model=m, device="cpu") for m in models}
-    val_names = segs[models[0]].meta["training"]["val_frames"]
-    for m, s in segs.items():
-        tr = s.meta["training"]
-        used = set(tr["pretrain_frames"]) | set(tr["finetune_frames"])
-        assert not used & set(tr["val_frames"]), f"{m}: validation frames used in training"
-        assert tr["val_frames"] == val_names, "models validated on different frames"
-    frames = []
-    for name in val_names:
-        p = DATA / "semantickitti" / name
+    """The cross-validated accuracy recorded in each shipped weights file (by
+    ``bench_cv.py --train --install``), beside Patchwork++'s per-source F1 measured now."""
+    from pcground.evaluation import evaluate
+
+    sources = ("seq00", "ssc", "p3d")
+    pw = {s: [] for s in sources}
+    for p in sorted((DATA / "semantickitti").glob("*.bin")):
         pts = io.read_kitti_bin(p)
-        frames.append((name, pts, semantickitti_gt(io.read_label(p.with_suffix(".label"),
-                                                                  len(pts)))))
-    print(f"\nvalidation frames (not used in training): {', '.join(val_names)}; "
-          f"fine-tuned on {', '.join(segs[models[0]].meta['training']['finetune_frames'])}")
-    pw_acc = Accumulator()
-    for _, pts, gt in frames:
-        pw_acc.add(pw_mask(pts), gt)
-    pw_f1 = pw_acc.mean()["f1"]
-    print("| model | F1 (mean) | per-frame F1 | AP | P@R.992 | R@P.924 | best F | "
-          "AP <=60 m | best F <=60 m | F1 >= PW++ |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
-    per = [f"{m.f1:.4f}" for m in pw_acc.frames]
-    print(f"| Patchwork++ | {pw_f1:.4f} | {' / '.join(per)} | - | - | - | - | - | - | |")
-    rows = [(f"{m} ({s.precision})", s) for m, s in segs.items()]
-    if any(s.precision != "fp32" for s in segs.values()):
-        rows += [(f"{m} (fp32)", pcground.make_segmenter("cnn", model=m, device="cpu",
-                                                        precision="fp32")) for m in models]
-    for m, s in rows:
-        acc, near = Accumulator(), Accumulator()
-        for _, pts, gt in frames:
-            r = s.segment(pts)
-            acc.add(r, gt)
-            near.add(r, gt, xyz=pts[:, :3], max_range=60.0)
-        mean, pool, pn = acc.mean(), acc.pooled(), near.pooled()
-        per = " / ".join(f"{x.f1:.4f}" for x in acc.frames)
-        print(f"| {m} | {mean['f1']:.4f} | {per} | {pool['ap']:.4f} | "
-              f"{pool['precision_at_recall']:.4f} | {pool['recall_at_precision']:.4f} | "
-              f"{pool['best_f']:.4f} | {pn['ap']:.4f} | {pn['best_f']:.4f} | "
-              f"{'yes' if mean['f1'] >= pw_f1 else 'no'} |")
+        gt = semantickitti_gt(io.read_label(p.with_suffix(".label"), len(pts)))
+        pw[p.name.split("_")[0]].append(evaluate(pw_mask(pts), gt).f1)
+    pw_f = {s: float(np.mean(v)) for s, v in pw.items() if v}
+    print("\n## accuracy: leave-one-source-out CV recorded with the weights (bench_cv.py), "
+          "Patchwork++ measured now")
+    print("| model | " + " | ".join(f"held out {s}" for s in sources)
+          + " | mean | AP | recall > 20 m |")
+    print("|---|" + "---:|" * (len(sources) + 3))
+    print("| Patchwork++ | " + " | ".join(f"{pw_f.get(s, float('nan')):.4f}" for s in sources)
+          + f" | {np.mean(list(pw_f.values())):.4f} | - | - |")
+    for m in models:
+        seg = pcground.make_segmenter("cnn", model=m, device="cpu")
+        cv = seg.meta.get("metrics", {}).get("cv")
+        if not cv:
+            print(f"| {m} | (no CV record in its weights) |")
+            continue
+        print(f"| {m} | " + " | ".join(f"{cv['folds'][s]:.4f}" for s in sources)
+              + f" | {cv['mean']:.4f} | {cv['ap']:.4f} | {cv['far_recall']:.4f} |")
 
 
 def _torch_isa() -> str:

@@ -174,26 +174,36 @@ def run_training(model: str, frames, out: Path, args) -> dict:
 
 
 REFINE_GRID = (0, 0.15, 0.2, 0.3, 0.5)
+THRESHOLD_GRID = (0.5, 0.4, 0.3, 0.2)
 
 
-def refined_per_fold(factory, frames) -> tuple[dict, dict, dict]:
-    """The per-point refinement with its height chosen per fold on the training sources.
+def _grid(heights, thresholds):
+    return [(h, t) for t in thresholds for h in heights]
 
-    ``factory(held, h)`` makes the fold's segmenter with ``refine_height=h``. Returns the
-    held-out per-frame F1, the chosen heights, and pooled AP / far recall."""
+
+def _fit_f1(seg, frames) -> float:
+    return float(np.mean([Accumulator().add(seg.segment(f["pts"]), f["gt"]).f1
+                          for f in frames]))
+
+
+def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
+    """Settings chosen per fold on the training sources: the refinement height (and, with a
+    threshold grid, the decision threshold).
+
+    ``factory(held, h, t)`` makes the fold's segmenter with ``refine_height=h`` and
+    ``threshold=t``; ``grid`` lists the (h, t) pairs (default: every height at 0.5). Ties go
+    to the larger threshold nearer 0.5 and the smaller height. Returns the held-out per-frame
+    F1, the chosen settings, and pooled AP / far recall."""
+    grid = grid or _grid(REFINE_GRID, (0.5,))
     per_frame, chosen = {}, {}
     acc = Accumulator()
     far_hit = far_n = 0
     for held in SOURCES:
         train_frames = [f for f in frames if f["source"] != held]
-        fits = {}
-        for h in REFINE_GRID:
-            seg = factory(held, h)
-            fits[h] = float(np.mean([Accumulator().add(seg.segment(f["pts"]), f["gt"]).f1
-                                     for f in train_frames]))
-        best = max(REFINE_GRID, key=lambda h: (fits[h], -h))
+        fits = {g: _fit_f1(factory(held, *g), train_frames) for g in grid}
+        best = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
         chosen[held] = best
-        seg = factory(held, best)
+        seg = factory(held, *best)
         for fr in [f for f in frames if f["source"] == held]:
             r = seg.segment(fr["pts"])
             per_frame[fr["name"]] = acc.add(r, fr["gt"]).f1
@@ -219,8 +229,45 @@ def cv_pooled(model: str, frames, out: Path) -> dict:
     return {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
 
 
+def install(model: str, frames, out: Path, cv: dict) -> str:
+    """Ship the final weights of ``model``: the refinement height and threshold chosen on all
+    three sources (the same grid and rule as in each fold) go into the weights' metadata with
+    the CV
+    figures ``cv`` of the recipe; the .pt is written into the package and exported to ONNX.
+    Returns a one-line summary."""
+    from pcground.cnn.weights_io import WEIGHTS_DIR, load_weights, save_weights
+
+    final = out / "models" / model / "final" / "weights.pt"
+    grid = _grid(REFINE_GRID, THRESHOLD_GRID)
+    fits = {g: _fit_f1(pcground.make_segmenter("cnn", model=model, weights=str(final),
+                                               precision="fp32", refine_height=g[0],
+                                               threshold=g[1]), frames) for g in grid}
+    best = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
+    blob = load_weights(final)
+    meta = {**blob["meta"], "refine_height": float(best[0]) if best[0] else None,
+            "threshold": float(best[1])}
+    meta["training"] = {**meta["training"], "recipe": "benchmarks/bench_cv.py --train "
+                        "--install (leave-one-source-out CV; docs/cnn.md)"}
+    meta["metrics"] = {**meta.get("metrics", {}), "cv": cv,
+                       "train_f1_by_refine_height_threshold": {f"{h} {t}": v
+                                                               for (h, t), v in fits.items()}}
+    dest = WEIGHTS_DIR / f"{model}.pt"
+    save_weights(dest, model, blob["state_dict"], meta)
+    if model != "L03+deconv-inc-multich":
+        from pcground.cli import main as cli
+
+        if cli(["export-onnx", "--model", model, "-o", str(WEIGHTS_DIR / f"{model}.onnx")]):
+            raise SystemExit(f"export-onnx failed for {model}")
+    return (f"{model}: installed {dest.name}: refine_height {best[0] or 'off'}, threshold "
+            f"{best[1]} (F1 {fits[best]:.4f} on the six frames it was fine-tuned on)")
+
+
 def _fmt(chosen: dict) -> str:
-    return ", ".join(f"{k} {v if v else 'off'}" for k, v in chosen.items())
+    def one(g):
+        h, t = g
+        return f"h {h or 'off'}" + ("" if t == 0.5 else f" t {t}")
+
+    return ", ".join(f"{k}: {one(v)}" for k, v in chosen.items())
 
 
 def main() -> None:
@@ -233,6 +280,8 @@ def main() -> None:
     ap.add_argument("--sim", type=int, default=24)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
+    ap.add_argument("--install", action="store_true",
+                    help="with --train: ship the final weights into pcground/cnn/weights")
     ap.add_argument("--quiet", "-q", action="store_true")
     args = ap.parse_args()
     out = Path(args.out)
@@ -267,10 +316,10 @@ def main() -> None:
                 "cnn", model=m, precision="fp32"))
         l05 = pw / "L05-deconv_run03-fake-pretrained.caffemodel"
         if l05.is_file():
-            pf, chosen, pooled = refined_per_fold(lambda held, h: pcground.make_segmenter(
+            pf, chosen, pooled = refined_per_fold(lambda held, h, t: pcground.make_segmenter(
                 "cnn", model="L05+deconv", weights=str(l05), precision="fp32",
-                refine_height=h), frames)
-            rows.append((f"authors' L05 run03 + refinement (h per fold: {_fmt(chosen)})",
+                refine_height=h, threshold=t), frames)
+            rows.append((f"authors' L05 run03 + refinement (per fold: {_fmt(chosen)})",
                          "authors", pf, pooled["ap"], pooled["far_recall"]))
     if args.train:
         for model in args.models.split(","):
@@ -279,12 +328,18 @@ def main() -> None:
             rows.append((f"CV recipe {model}", "cv", per_frame, pooled["ap"],
                          pooled["far_recall"]))
             root = out / "models" / model
-            pf, chosen, pooled = refined_per_fold(
-                lambda held, h, m=model, root=root: pcground.make_segmenter(
-                    "cnn", model=m, precision="fp32", refine_height=h,
-                    weights=str(root / f"fold-{held}" / "weights.pt")), frames)
-            rows.append((f"CV recipe {model} + refinement (h per fold: {_fmt(chosen)})", "cv",
+            def fold_seg(held, h, t, m=model, root=root):
+                return pcground.make_segmenter(
+                    "cnn", model=m, precision="fp32", refine_height=h, threshold=t,
+                    weights=str(root / f"fold-{held}" / "weights.pt"))
+
+            pf, chosen, pooled = refined_per_fold(fold_seg, frames)
+            rows.append((f"CV recipe {model} + refinement (per fold: {_fmt(chosen)})", "cv",
                          pf, pooled["ap"], pooled["far_recall"]))
+            pf, chosen, pooled = refined_per_fold(fold_seg, frames,
+                                                  _grid(REFINE_GRID, THRESHOLD_GRID))
+            rows.append((f"CV recipe {model} + refinement + threshold (per fold: "
+                         f"{_fmt(chosen)})", "cv", pf, pooled["ap"], pooled["far_recall"]))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "
@@ -302,6 +357,14 @@ def main() -> None:
                      + f" | {mean:.4f} | {ap_txt} | {far:.4f} | {every} | {CHOSE[kind]} |")
         table[label] = {"folds": fs, "mean": mean, "ap": apv, "far_recall": far,
                         "per_frame": per_frame, "chosen_by": CHOSE[kind]}
+    if args.train and args.install:
+        for model in args.models.split(","):
+            label = next(k for k in table
+                         if k.startswith(f"CV recipe {model} + refinement + threshold"))
+            cv = {k: v for k, v in table[label].items() if k != "chosen_by"}
+            cv["protocol"] = ("leave-one-source-out over seq00 / ssc / p3d, Patchwork++-paper "
+                              "protocol; fold models fine-tuned without the held-out source")
+            print(install(model, frames, out, cv))
     text = "\n".join(lines)
     print()
     print(text)

@@ -52,12 +52,12 @@ def test_cnn_refine_height_parameter(small_cloud):
     pytest.importorskip("torch")
     import pcground
 
-    off = pcground.make_segmenter("cnn", precision="fp32")
-    assert off.refine_height is None
+    default = pcground.make_segmenter("cnn", precision="fp32")
+    assert default.refine_height == default.meta.get("refine_height")  # the weights' value
     on = pcground.make_segmenter("cnn", precision="fp32", refine_height=0.3)
     assert on.refine_height == 0.3 and on.params["refine_height"] == 0.3
-    zero = pcground.make_segmenter("cnn", precision="fp32", refine_height=0)
-    assert zero.refine_height is None
+    off = pcground.make_segmenter("cnn", precision="fp32", refine_height=0)
+    assert off.refine_height is None
     a, b = off.segment(small_cloud), on.segment(small_cloud)
     assert (b.score <= a.score + 1e-7).all()
     for bad in (-0.1, 20.0, True, "0.3"):

@@ -1,4 +1,5 @@
-"""The weights shipped in the package: present, documented, trained without the val frames."""
+"""The weights shipped in the package: present, documented, and their recorded cross-validation
+(leave-one-source-out, benchmarks/bench_cv.py) against Patchwork++ measured now."""
 
 import numpy as np
 import pytest
@@ -11,6 +12,9 @@ from pcground.cnn.weights_io import load_weights, shipped_weights  # noqa: E402
 
 from conftest import data_path, patchworkpp_mask  # noqa: E402
 
+CV_MODELS = ("L05+deconv", "L04-conv-dec", "L03+deconv-inc")
+SOURCES = ("seq00", "ssc", "p3d")
+
 
 @pytest.mark.parametrize("model", MODEL_NAMES)
 def test_shipped_weights_load_and_record_their_training(model):
@@ -22,9 +26,19 @@ def test_shipped_weights_load_and_record_their_training(model):
     assert blob["model"] == model and meta["sensor"] == "HDL-64E"
     assert (meta["n_rings"], meta["columns"], meta["in_channels"]) == (64, 360, 3)
     tr = meta["training"]
-    assert tr["model"] == model and tr["val_frames"]
-    assert not (set(tr["pretrain_frames"]) | set(tr["finetune_frames"])) & set(tr["val_frames"])
-    assert meta["metrics"]["val"]["mean"]["f1"] > 0.9
+    assert tr["model"] == model and tr["pretrain_frames"]
+    if model in CV_MODELS:
+        # trained on all three labelled sources; the honest figure is the CV record
+        assert "bench_cv.py" in tr["recipe"] and len(tr["finetune_frames"]) == 6
+        cv = meta["metrics"]["cv"]
+        assert set(cv["folds"]) == set(SOURCES) and cv["mean"] > 0.97 and cv["ap"] > 0.99
+        assert not any(f.startswith(SOURCES) for f in tr["pretrain_frames"])
+        assert 0.0 < meta["threshold"] < 1.0
+    else:
+        assert tr["val_frames"]
+        assert not (set(tr["pretrain_frames"]) | set(tr["finetune_frames"])) & set(
+            tr["val_frames"])
+        assert meta["metrics"]["val"]["mean"]["f1"] > 0.9
     seg = pcground.make_segmenter("cnn", model=model)
     res = seg.segment(np.array([[10.0, 0.0, -1.73, 0.3], [5.0, 1.0, 0.5, 0.3]], np.float32))
     assert res.score.dtype == np.float32 and len(res) == 2
@@ -35,20 +49,32 @@ def test_cnn_is_the_default():
     assert pcground.make_segmenter().name == "cnn"
 
 
-def test_shipped_l05_beats_patchworkpp_on_the_validation_frames():
+def _labelled():
     from pcground import io
-    from pcground.evaluation import evaluate, semantickitti_gt
+    from pcground.evaluation import semantickitti_gt
+
+    folder = data_path("semantickitti")
+    for p in sorted(folder.glob("*.bin")):
+        pts = io.read_kitti_bin(p)
+        yield p.name, pts, semantickitti_gt(io.read_label(p.with_suffix(".label"), len(pts)))
+
+
+def test_recorded_cv_of_the_default_beats_patchworkpp_measured_now():
+    """The CV record of the shipped L05 against Patchwork++'s per-source F1 computed now,
+    and the shipped net on the frames it was fine-tuned on (a sanity floor, not a test
+    figure)."""
+    from pcground.evaluation import evaluate
 
     seg = pcground.make_segmenter("cnn", model="L05+deconv")
-    ours, theirs, aps = [], [], []
-    for name in seg.meta["training"]["val_frames"]:
-        p = data_path("semantickitti", name)
-        pts = io.read_kitti_bin(p)
-        gt = semantickitti_gt(io.read_label(p.with_suffix(".label"), len(pts)))
-        r = seg.segment(pts)
-        m = evaluate(r, gt)
-        ours.append(m.f1)
-        aps.append(m.ap)
-        theirs.append(evaluate(patchworkpp_mask(pts), gt).f1)
-    assert np.mean(ours) >= np.mean(theirs)
-    assert min(aps) >= 0.99
+    cv = seg.meta["metrics"]["cv"]
+    pw = {s: [] for s in SOURCES}
+    fitted = []
+    for name, pts, gt in _labelled():
+        pw[name.split("_")[0]].append(evaluate(patchworkpp_mask(pts), gt).f1)
+        fitted.append(evaluate(seg.segment(pts), gt).f1)
+    pw_mean = np.mean([np.mean(v) for v in pw.values()])
+    assert cv["mean"] >= pw_mean + 0.01
+    assert cv["folds"]["p3d"] >= np.mean(pw["p3d"]) and cv["folds"]["ssc"] >= np.mean(pw["ssc"])
+    assert min(fitted) > 0.98
+    with pytest.raises(ValueError, match="threshold"):
+        pcground.make_segmenter("cnn", threshold=1.5)
