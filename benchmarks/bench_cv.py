@@ -57,6 +57,8 @@ CHOSE = {"peer": "published defaults (no frame here)",
          "baseline": "defaults chosen on all six frames (round one): not held out",
          "authors": "the authors' training (KITTI; may include these sequences)",
          "shipped": "fine-tuned on seq00 0-2; labeller / settings chosen on all six",
+         "earlier": "round one's recipe: fine-tuned on seq00 0-2; labeller / settings chosen "
+                    "on all six",
          "cv": "CV recipe: nothing chosen on the held-out source"}
 
 
@@ -280,6 +282,9 @@ def main() -> None:
     ap.add_argument("--sim", type=int, default=24)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
+    ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",
+                    help="other weights files to score as fixed methods, e.g. round one's "
+                         "(git show <commit>:pcground/cnn/weights/L05+deconv.pt > f.pt)")
     ap.add_argument("--install", action="store_true",
                     help="with --train: ship the final weights into pcground/cnn/weights")
     ap.add_argument("--quiet", "-q", action="store_true")
@@ -312,8 +317,16 @@ def main() -> None:
                 add(f"authors' {stem}", "authors", lambda m=model, s=stem: pcground.make_segmenter(
                     "cnn", model=m, weights=str(pw / f"{s}.caffemodel"), precision="fp32"))
         for model in args.models.split(","):
-            add(f"shipped {model}", "shipped", lambda m=model: pcground.make_segmenter(
-                "cnn", model=m, precision="fp32"))
+            shipped = pcground.make_segmenter("cnn", model=model, precision="fp32")
+            if shipped.meta.get("metrics", {}).get("cv"):
+                print(f"  shipped {model}: the CV recipe's final weights (fine-tuned on all six "
+                      "frames): its figures are the CV recipe rows")
+            else:
+                add(f"shipped {model}", "shipped", lambda s=shipped: s)
+        for spec in args.compare_weights:
+            model, _, path = spec.partition("=")
+            add(f"round one {model}", "earlier", lambda m=model, p=path: pcground.make_segmenter(
+                "cnn", model=m, weights=p, precision="fp32"))
         l05 = pw / "L05-deconv_run03-fake-pretrained.caffemodel"
         if l05.is_file():
             pf, chosen, pooled = refined_per_fold(lambda held, h, t: pcground.make_segmenter(

@@ -2,33 +2,31 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
 
-@njit(cache=True, nogil=True)
-def _cell_of(x, y, r_edges, n_sectors):
-    d = math.sqrt(x * x + y * y)
-    n_r = r_edges.shape[0] - 1
-    if not (d >= r_edges[0] and d < r_edges[n_r]):
+@njit(cache=True, nogil=True, inline="always")
+def _cell_of(x, y, r2_edges, n_sectors):
+    """Cell of a point: radial bin by squared range, azimuth sector by the "diamond angle"
+    (a monotonic stand-in for atan2 in [0, 4): one division, no trigonometry)."""
+    d2 = x * x + y * y
+    n_r = r2_edges.shape[0] - 1
+    if not (d2 >= r2_edges[0] and d2 < r2_edges[n_r]):
         return -1
-    lo = 0
-    hi = n_r
-    while hi - lo > 1:  # r_edges[lo] <= d < r_edges[hi]
-        mid = (lo + hi) // 2
-        if d >= r_edges[mid]:
-            lo = mid
-        else:
-            hi = mid
-    a = math.atan2(y, x) + math.pi
-    s = int(a * n_sectors / (2.0 * math.pi))
-    if s < 0:
-        s = 0
+    k = 0
+    while d2 >= r2_edges[k + 1]:
+        k += 1
+    if d2 == 0.0:
+        return k * n_sectors
+    if y >= 0.0:
+        a = y / (x + y) if x >= 0.0 else 1.0 - x / (y - x)
+    else:
+        a = 2.0 - y / (-x - y) if x < 0.0 else 3.0 + x / (x - y)
+    s = int(a * (n_sectors / 4.0))
     if s >= n_sectors:
         s = n_sectors - 1
-    return lo * n_sectors + s
+    return k * n_sectors + s
 
 
 @njit(cache=True, nogil=True)
@@ -41,7 +39,8 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
     ground : bool (N,)
         Points the plane is fitted to (e.g. the network's ground points).
     r_edges : float64 (K + 1,)
-        Radial cell edges, metres, increasing; ``n_sectors`` equal azimuth sectors.
+        Radial cell edges, metres, increasing; ``n_sectors`` azimuth sectors (of the diamond
+        angle: contiguous, each 7.6-11.3 deg wide at 36 sectors).
     min_points : int
         A cell with fewer ground points (after outlier rejection) gets no plane.
     inlier : float
@@ -56,18 +55,20 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
     """
     n = xyz.shape[0]
     n_cells = (r_edges.shape[0] - 1) * n_sectors
-    cell = np.empty(n, dtype=np.int64)
+    r2_edges = r_edges * np.abs(r_edges)
+    cell = np.empty(n, dtype=np.int32)
     for i in range(n):
-        cell[i] = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r_edges, n_sectors)
+        cell[i] = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
+    # the fitting points, gathered once: the refits loop over them only
+    idx = np.flatnonzero(ground & (cell >= 0))
     planes = np.zeros((n_cells, 3), dtype=np.float64)
     have = np.zeros(n_cells, dtype=np.bool_)
     for it in range(iterations + 1):
         # normal equations of z = a + b x + c y per cell
         s = np.zeros((n_cells, 10), dtype=np.float64)
-        for i in range(n):
+        for j in range(idx.shape[0]):
+            i = idx[j]
             k = cell[i]
-            if k < 0 or not ground[i]:
-                continue
             x = np.float64(xyz[i, 0])
             y = np.float64(xyz[i, 1])
             z = np.float64(xyz[i, 2])

@@ -304,9 +304,9 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     ground is not ground, whatever its bin says.
 
     A plane is fitted to the points scoring ground (``score >= threshold``) in each polar cell
-    (:data:`REFINE_R_EDGES` x :data:`REFINE_SECTORS`; least squares, then refitted four
-    times to the points from 1 m below to 0.15 m above the last plane; cells with fewer than
-    30 such points get none). A point's score
+    (:data:`REFINE_R_EDGES` x :data:`REFINE_SECTORS` azimuth sectors; least squares, then
+    refitted four times to the points from 1 m below to 0.15 m above the last plane; cells with
+    fewer than 30 such points get none). A point's score
     is multiplied by a gate that is 1 up to ``height - band / 2`` above its cell's plane,
     falls linearly to 0 at ``height + band / 2``, and is 1 where its cell has no plane.
 
