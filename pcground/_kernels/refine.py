@@ -57,62 +57,94 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
     n_cells = (r_edges.shape[0] - 1) * n_sectors
     r2_edges = r_edges * np.abs(r_edges)
     cell = np.empty(n, dtype=np.int32)
+    counts = np.zeros(n_cells + 1, dtype=np.int64)
     for i in range(n):
-        cell[i] = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
-    # the fitting points, gathered once: the refits loop over them only
-    idx = np.flatnonzero(ground & (cell >= 0))
+        k = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
+        cell[i] = k
+        if k >= 0 and ground[i]:
+            counts[k + 1] += 1
+    # the fitting points, sorted by cell into contiguous float64 columns (counting sort), so
+    # that every fit below is a sequential pass with its sums in registers
+    for k in range(n_cells):
+        counts[k + 1] += counts[k]
+    m_all = counts[n_cells]
+    px = np.empty(m_all, dtype=np.float64)
+    py = np.empty(m_all, dtype=np.float64)
+    pz = np.empty(m_all, dtype=np.float64)
+    fill = counts[:n_cells].copy()
+    for i in range(n):
+        k = cell[i]
+        if k >= 0 and ground[i]:
+            j = fill[k]
+            px[j] = xyz[i, 0]
+            py[j] = xyz[i, 1]
+            pz[j] = xyz[i, 2]
+            fill[k] = j + 1
     planes = np.zeros((n_cells, 3), dtype=np.float64)
     have = np.zeros(n_cells, dtype=np.bool_)
-    for it in range(iterations + 1):
-        # normal equations of z = a + b x + c y per cell
-        s = np.zeros((n_cells, 10), dtype=np.float64)
-        for j in range(idx.shape[0]):
-            i = idx[j]
-            k = cell[i]
-            x = np.float64(xyz[i, 0])
-            y = np.float64(xyz[i, 1])
-            z = np.float64(xyz[i, 2])
-            if it > 0:
-                if not have[k]:
-                    continue
-                res = z - (planes[k, 0] + planes[k, 1] * x + planes[k, 2] * y)
-                # asymmetric: what sits above the plane (objects) goes first, so a fit that
-                # an object pulled up walks down to the ground over the iterations
-                if res > inlier or res < -1.0:
-                    continue
-            s[k, 0] += 1.0
-            s[k, 1] += x
-            s[k, 2] += y
-            s[k, 3] += x * x
-            s[k, 4] += x * y
-            s[k, 5] += y * y
-            s[k, 6] += z
-            s[k, 7] += x * z
-            s[k, 8] += y * z
-        for k in range(n_cells):
-            m = s[k, 0]
+    for k in range(n_cells):
+        lo = counts[k]
+        hi = counts[k + 1]
+        if hi - lo < min_points:
+            continue
+        a0 = 0.0
+        b0 = 0.0
+        c0 = 0.0
+        ok = False
+        for it in range(iterations + 1):
+            m = 0.0
+            sx = 0.0
+            sy = 0.0
+            sz = 0.0
+            sxx = 0.0
+            sxy = 0.0
+            syy = 0.0
+            sxz = 0.0
+            syz = 0.0
+            for j in range(lo, hi):
+                x = px[j]
+                y = py[j]
+                z = pz[j]
+                if it > 0:
+                    res = z - (a0 + b0 * x + c0 * y)
+                    # asymmetric: what sits above the plane (objects) goes first, so a fit
+                    # that an object pulled up walks down to the ground over the iterations
+                    if res > inlier or res < -1.0:
+                        continue
+                m += 1.0
+                sx += x
+                sy += y
+                sz += z
+                sxx += x * x
+                sxy += x * y
+                syy += y * y
+                sxz += x * z
+                syz += y * z
             if m < min_points:
-                have[k] = False
-                continue
+                ok = False
+                break
             # centred sums: solve the 2x2 slope system, then the offset
-            mx = s[k, 1] / m
-            my = s[k, 2] / m
-            mz = s[k, 6] / m
-            sxx = s[k, 3] - m * mx * mx
-            sxy = s[k, 4] - m * mx * my
-            syy = s[k, 5] - m * my * my
-            sxz = s[k, 7] - m * mx * mz
-            syz = s[k, 8] - m * my * mz
-            det = sxx * syy - sxy * sxy
-            if det > 1e-9 * (sxx * syy + 1e-12):
-                b = (sxz * syy - syz * sxy) / det
-                c = (syz * sxx - sxz * sxy) / det
+            mx = sx / m
+            my = sy / m
+            mz = sz / m
+            cxx = sxx - m * mx * mx
+            cxy = sxy - m * mx * my
+            cyy = syy - m * my * my
+            cxz = sxz - m * mx * mz
+            cyz = syz - m * my * mz
+            det = cxx * cyy - cxy * cxy
+            if det > 1e-9 * (cxx * cyy + 1e-12):
+                b0 = (cxz * cyy - cyz * cxy) / det
+                c0 = (cyz * cxx - cxz * cxy) / det
             else:  # degenerate spread: a level plane
-                b = 0.0
-                c = 0.0
-            planes[k, 0] = mz - b * mx - c * my
-            planes[k, 1] = b
-            planes[k, 2] = c
+                b0 = 0.0
+                c0 = 0.0
+            a0 = mz - b0 * mx - c0 * my
+            ok = True
+        if ok:
+            planes[k, 0] = a0
+            planes[k, 1] = b0
+            planes[k, 2] = c0
             have[k] = True
     out = np.empty(n, dtype=np.float32)
     for i in range(n):
