@@ -30,29 +30,8 @@ def _cell_of(x, y, r2_edges, n_sectors):
 
 
 @njit(cache=True, nogil=True)
-def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations):
-    """Height of every point above the plane fitted to the ground points of its polar cell.
-
-    Parameters
-    ----------
-    xyz : float32 (N, 3)
-    ground : bool (N,)
-        Points the plane is fitted to (e.g. the network's ground points).
-    r_edges : float64 (K + 1,)
-        Radial cell edges, metres, increasing; ``n_sectors`` azimuth sectors (of the diamond
-        angle: contiguous, each 7.6-11.3 deg wide at 36 sectors).
-    min_points : int
-        A cell with fewer ground points (after outlier rejection) gets no plane.
-    inlier : float
-        After the first least-squares fit, ``iterations`` refits keep only the ground points
-        from 1 m below to ``inlier`` above the previous plane (metres, vertical).
-
-    Returns
-    -------
-    float32 (N,)
-        z minus the cell's plane at (x, y); NaN for points outside the cells or in cells
-        without a plane.
-    """
+def _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations):
+    """Cell of every point and the plane of every cell (see :func:`height_above_ground`)."""
     n = xyz.shape[0]
     n_cells = (r_edges.shape[0] - 1) * n_sectors
     r2_edges = r_edges * np.abs(r_edges)
@@ -146,6 +125,36 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
             planes[k, 1] = b0
             planes[k, 2] = c0
             have[k] = True
+    return cell, planes, have
+
+
+@njit(cache=True, nogil=True)
+def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations):
+    """Height of every point above the plane fitted to the ground points of its polar cell.
+
+    Parameters
+    ----------
+    xyz : float32 (N, 3)
+    ground : bool (N,)
+        Points the plane is fitted to (e.g. the network's ground points).
+    r_edges : float64 (K + 1,)
+        Radial cell edges, metres, increasing; ``n_sectors`` azimuth sectors (of the diamond
+        angle: contiguous, each 7.6-11.3 deg wide at 36 sectors).
+    min_points : int
+        A cell with fewer ground points (after outlier rejection) gets no plane.
+    inlier : float
+        After the first least-squares fit, ``iterations`` refits keep only the ground points
+        from 1 m below to ``inlier`` above the previous plane (metres, vertical).
+
+    Returns
+    -------
+    float32 (N,)
+        z minus the cell's plane at (x, y); NaN for points outside the cells or in cells
+        without a plane.
+    """
+    cell, planes, have = _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier,
+                                     iterations)
+    n = xyz.shape[0]
     out = np.empty(n, dtype=np.float32)
     for i in range(n):
         k = cell[i]
@@ -156,4 +165,30 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
                                                           * np.float64(xyz[i, 0])
                                                           + planes[k, 2]
                                                           * np.float64(xyz[i, 1])))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def gate_scores(xyz, score, threshold, height, band, r_edges, n_sectors, min_points, inlier,
+                iterations):
+    """``score`` times the height gate of :func:`pcground.cnn.inference.refine_scores`, with
+    the planes fitted to the points scoring at least ``threshold``; float32 (N,)."""
+    n = xyz.shape[0]
+    ground = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        ground[i] = score[i] >= threshold
+    cell, planes, have = _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier,
+                                     iterations)
+    out = np.empty(n, dtype=np.float32)
+    top = height + 0.5 * band
+    for i in range(n):
+        k = cell[i]
+        s = score[i]
+        if k >= 0 and have[k] and s > 0.0:
+            dz = np.float64(xyz[i, 2]) - (planes[k, 0] + planes[k, 1] * np.float64(xyz[i, 0])
+                                          + planes[k, 2] * np.float64(xyz[i, 1]))
+            g = (top - dz) / band
+            if g < 1.0:
+                s = s * np.float32(max(g, 0.0))
+        out[i] = s
     return out

@@ -296,6 +296,7 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
 #: Radial cell edges (metres) and azimuth sectors of :func:`refine_scores`' local planes.
 REFINE_R_EDGES = (0.0, 4.0, 8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0)
 REFINE_SECTORS = 36
+REFINE_ITERATIONS = 4
 
 
 def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: float,
@@ -305,8 +306,8 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
 
     A plane is fitted to the points scoring ground (``score >= threshold``) in each polar cell
     (:data:`REFINE_R_EDGES` x :data:`REFINE_SECTORS` azimuth sectors; least squares, then
-    refitted four times to the points from 1 m below to 0.15 m above the last plane; cells with
-    fewer than 30 such points get none). A point's score
+    refitted :data:`REFINE_ITERATIONS` times to the points from 1 m below to 0.15 m above the
+    last plane; cells with fewer than 30 such points get none). A point's score
     is multiplied by a gate that is 1 up to ``height - band / 2`` above its cell's plane,
     falls linearly to 0 at ``height + band / 2``, and is 1 where its cell has no plane.
 
@@ -326,20 +327,17 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     -------
     float32 (N,)
     """
-    from .._kernels.refine import height_above_ground
+    from .._kernels.refine import gate_scores
 
     if not (np.isfinite(height) and height > 0) or not (np.isfinite(band) and band > 0):
         raise ValueError(f"refine height and band must be positive, got {height!r}, {band!r}")
     xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-    score = np.asarray(score, dtype=np.float32)
+    score = np.ascontiguousarray(score, dtype=np.float32)
     if not len(score):
         return score
-    dz = height_above_ground(xyz, np.ascontiguousarray(score >= threshold),
-                             np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS, 30, 0.15,
-                             4)
-    gate = np.clip((height + 0.5 * band - dz) / band, 0.0, 1.0)
-    gate[~np.isfinite(dz)] = 1.0
-    return (score * gate).astype(np.float32)
+    return gate_scores(xyz, score, np.float32(threshold), float(height), float(band),
+                       np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS, 30, 0.15,
+                       REFINE_ITERATIONS)
 
 
 def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
