@@ -141,8 +141,9 @@ def run_training(model: str, frames, out: Path, args) -> dict:
     fold models on their held-out frames."""
     from pcground.cnn.train import TrainConfig, simulated_frames, train
 
-    root = out / "models" / model
-    common = dict(model=model, eval_every=100, seed=0, threads=args.threads)
+    root = out / ("models" if not args.range_weight else f"models-rw{args.range_weight:g}") / model
+    common = dict(model=model, eval_every=100, seed=0, threads=args.threads,
+                  range_weight=args.range_weight)
     pre_dir = root / "pretrain"
     if not (pre_dir / "weights.pt").is_file():
         pre = peer_labels(out) + simulated_frames(args.sim)
@@ -167,7 +168,7 @@ def run_training(model: str, frames, out: Path, args) -> dict:
         held_frames = [f for f in frames if f["source"] == held]
         per_frame.update(score_method(seg, held_frames)["per_frame"])
     final_dir = root / "final"
-    if not (final_dir / "weights.pt").is_file():
+    if not (final_dir / "weights.pt").is_file() and (args.install or not args.range_weight):
         train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
                           notes={"recipe": "cv", "final": True}),
               final_dir, finetune=human_frames(frames, set(SOURCES)),
@@ -215,13 +216,13 @@ def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
     return per_frame, chosen, {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
 
 
-def cv_pooled(model: str, frames, out: Path) -> dict:
+def cv_pooled(model: str, frames, out: Path, models_dir: str = "models") -> dict:
     """Pooled AP and far recall of the fold models, each on its held-out source."""
     acc = Accumulator()
     far_hit = far_n = 0
     for held in SOURCES:
         seg = pcground.make_segmenter("cnn", model=model, precision="fp32", weights=str(
-            out / "models" / model / f"fold-{held}" / "weights.pt"))
+            out / models_dir / model / f"fold-{held}" / "weights.pt"))
         for fr in [f for f in frames if f["source"] == held]:
             r = seg.segment(fr["pts"])
             acc.add(r, fr["gt"])
@@ -280,6 +281,8 @@ def main() -> None:
     ap.add_argument("--pretrain-steps", type=int, default=800)
     ap.add_argument("--finetune-steps", type=int, default=300)
     ap.add_argument("--sim", type=int, default=24)
+    ap.add_argument("--range-weight", type=float, default=0.0,
+                    help="train a variant with the range-aware loss (TrainConfig.range_weight)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
     ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",
@@ -337,21 +340,23 @@ def main() -> None:
     if args.train:
         for model in args.models.split(","):
             per_frame = run_training(model, frames, out, args)
-            pooled = cv_pooled(model, frames, out)
-            rows.append((f"CV recipe {model}", "cv", per_frame, pooled["ap"],
+            mdir = "models" if not args.range_weight else f"models-rw{args.range_weight:g}"
+            pooled = cv_pooled(model, frames, out, mdir)
+            tag = "" if not args.range_weight else f" range_weight {args.range_weight:g}"
+            rows.append((f"CV recipe {model}{tag}", "cv", per_frame, pooled["ap"],
                          pooled["far_recall"]))
-            root = out / "models" / model
+            root = out / mdir / model
             def fold_seg(held, h, t, m=model, root=root):
                 return pcground.make_segmenter(
                     "cnn", model=m, precision="fp32", refine_height=h, threshold=t,
                     weights=str(root / f"fold-{held}" / "weights.pt"))
 
             pf, chosen, pooled = refined_per_fold(fold_seg, frames)
-            rows.append((f"CV recipe {model} + refinement (per fold: {_fmt(chosen)})", "cv",
+            rows.append((f"CV recipe {model}{tag} + refinement (per fold: {_fmt(chosen)})", "cv",
                          pf, pooled["ap"], pooled["far_recall"]))
             pf, chosen, pooled = refined_per_fold(fold_seg, frames,
                                                   _grid(REFINE_GRID, THRESHOLD_GRID))
-            rows.append((f"CV recipe {model} + refinement + threshold (per fold: "
+            rows.append((f"CV recipe {model}{tag} + refinement + threshold (per fold: "
                          f"{_fmt(chosen)})", "cv", pf, pooled["ap"], pooled["far_recall"]))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
@@ -371,6 +376,8 @@ def main() -> None:
         table[label] = {"folds": fs, "mean": mean, "ap": apv, "far_recall": far,
                         "per_frame": per_frame, "chosen_by": CHOSE[kind]}
     if args.train and args.install:
+        if args.range_weight:
+            raise SystemExit("--install ships the default recipe: drop --range-weight")
         for model in args.models.split(","):
             label = next(k for k in table
                          if k.startswith(f"CV recipe {model} + refinement + threshold"))

@@ -78,6 +78,9 @@ class TrainConfig:
         Max roll / pitch, degrees.
     beam_subsample : int
         1: off; k: also train on every k-th ring (with probability 0.25).
+    range_weight : float
+        Range-aware loss: a bin's loss weighs ``1 + range_weight * min(d, 60 m) / 20 m`` (d its
+        horizontal range), so distant ground counts more; 0 (default): every bin alike.
     threads : int or None
         torch CPU threads.
     """
@@ -96,6 +99,7 @@ class TrainConfig:
     height_jitter: float = 0.15
     tilt_deg: float = 2.0
     beam_subsample: int = 1
+    range_weight: float = 0.0
     threads: int | None = None
     notes: dict = field(default_factory=dict, hash=False)
 
@@ -111,6 +115,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0")
         if self.batch < 1 or self.eval_every < 1 or self.columns < 8:
             raise ValueError("batch, eval_every must be >= 1 and columns >= 8")
+        if not 0.0 <= self.range_weight <= 100.0:
+            raise ValueError("range_weight must be in [0, 100]")
         if self.beam_subsample < 1:
             raise ValueError("beam_subsample must be >= 1")
         get_sensor(self.sensor)
@@ -227,6 +233,20 @@ def evaluate_model(net, frames: Sequence[Frame], cfg: TrainConfig, device,
 
 
 # --- training ---------------------------------------------------------------------------------
+
+def _loss(loss_fn, logits, target, x, range_weight: float):
+    """Cross-entropy over labelled bins; with ``range_weight`` each bin weighs
+    ``1 + range_weight * min(d, 60) / 20`` (d = exp of the encoded log-range channel)."""
+    import torch
+
+    if range_weight <= 0:
+        return loss_fn(logits, target)
+    ce = torch.nn.functional.cross_entropy(logits, target, ignore_index=IGNORE,
+                                           reduction="none")
+    d = torch.exp(x[:, 1]).clamp(max=60.0)
+    w = (1.0 + range_weight * d / 20.0) * (target != IGNORE)
+    return (ce * w).sum() / w.sum().clamp(min=1e-6)
+
 
 def _optimizer(net, cfg: TrainConfig, steps: int):
     import torch
@@ -348,7 +368,7 @@ def train(
             xs, ts = zip(*(_sample(frames[i], cfg, rng, n_rings, sub) for i in idx))
             x = torch.from_numpy(np.stack(xs)).to(dev)
             t = torch.from_numpy(np.stack(ts)).to(dev)
-            loss = loss_fn(net(x), t)
+            loss = _loss(loss_fn, net(x), t, x, cfg.range_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
