@@ -194,3 +194,25 @@ def test_training_from_init_weights(tiny_run, tmp_path):
               init=init, progress=False)
     with pytest.raises(ValueError, match="threshold"):
         train(same, tmp_path / "y", init=init, progress=False, threshold=1.0)
+
+
+def test_range_weighted_loss():
+    from pcground.cnn.train import _loss
+
+    ce = torch.nn.CrossEntropyLoss(ignore_index=IGNORE)
+    logits = torch.randn(2, 2, 4, 6, generator=torch.Generator().manual_seed(0))
+    target = torch.randint(0, 2, (2, 4, 6), generator=torch.Generator().manual_seed(1))
+    target[0, 0, :3] = IGNORE
+    x = torch.zeros(2, 3, 4, 6)
+    x[:, 1] = np.log(10.0)                      # every bin at 10 m: weights cancel
+    torch.testing.assert_close(_loss(ce, logits, target, x, 0.0), ce(logits, target))
+    torch.testing.assert_close(_loss(ce, logits, target, x, 2.0), ce(logits, target))
+    # far bins wrong, near bins right: weighting by range raises the loss
+    x[:, 1, :, 3:] = np.log(50.0)
+    good = torch.zeros(2, 2, 4, 6)
+    good[:, 0] = 5.0 * (target == 0)
+    good[:, 1] = 5.0 * (target == 1)
+    good[..., 3:] = -good[..., 3:]
+    assert _loss(ce, good, target, x, 1.0) > _loss(ce, good, target, x, 0.0)
+    with pytest.raises(ValueError, match="range_weight"):
+        TrainConfig(range_weight=-1.0)
