@@ -232,23 +232,27 @@ def cv_pooled(model: str, frames, out: Path, models_dir: str = "models") -> dict
     return {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
 
 
-def install(model: str, frames, out: Path, cv: dict) -> str:
+def install(model: str, frames, out: Path, cv: dict, member: str | None = None) -> str:
     """Ship the final weights of ``model``: the refinement height and threshold chosen on all
     three sources (the same grid and rule as in each fold) go into the weights' metadata with
     the CV
     figures ``cv`` of the recipe; the .pt is written into the package and exported to ONNX.
+    With ``member`` (a model name), the shipped net averages with that member's shipped
+    weights (``meta["ensemble"]``) and the pair is chosen with the member's final weights.
     Returns a one-line summary."""
     from pcground.cnn.weights_io import WEIGHTS_DIR, load_weights, save_weights
 
     final = out / "models" / model / "final" / "weights.pt"
     grid = _grid(REFINE_GRID, THRESHOLD_GRID)
+    ens = (f"{member}={out / 'models' / member / 'final' / 'weights.pt'}",) if member else ()
     fits = {g: _fit_f1(pcground.make_segmenter("cnn", model=model, weights=str(final),
                                                precision="fp32", refine_height=g[0],
-                                               threshold=g[1]), frames) for g in grid}
+                                               threshold=g[1], ensemble=ens), frames)
+            for g in grid}
     best = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
     blob = load_weights(final)
     meta = {**blob["meta"], "refine_height": float(best[0]) if best[0] else None,
-            "threshold": float(best[1])}
+            "threshold": float(best[1]), "ensemble": [member] if member else []}
     meta["training"] = {**meta["training"], "recipe": "benchmarks/bench_cv.py --train "
                         "--install (leave-one-source-out CV; docs/cnn.md)"}
     meta["metrics"] = {**meta.get("metrics", {}), "cv": cv,
@@ -261,7 +265,8 @@ def install(model: str, frames, out: Path, cv: dict) -> str:
 
         if cli(["export-onnx", "--model", model, "-o", str(WEIGHTS_DIR / f"{model}.onnx")]):
             raise SystemExit(f"export-onnx failed for {model}")
-    return (f"{model}: installed {dest.name}: refine_height {best[0] or 'off'}, threshold "
+    return (f"{model}: installed {dest.name}: ensemble {member or 'none'}, refine_height "
+            f"{best[0] or 'off'}, threshold "
             f"{best[1]} (F1 {fits[best]:.4f} on the six frames it was fine-tuned on)")
 
 
@@ -358,6 +363,22 @@ def main() -> None:
                                                   _grid(REFINE_GRID, THRESHOLD_GRID))
             rows.append((f"CV recipe {model}{tag} + refinement + threshold (per fold: "
                          f"{_fmt(chosen)})", "cv", pf, pooled["ap"], pooled["far_recall"]))
+    models = args.models.split(",")
+    if args.train and not args.range_weight and {"L05+deconv", "L03+deconv-inc"} <= set(models):
+        root = out / "models"
+
+        def ens_seg(held, h, t):
+            return pcground.make_segmenter(
+                "cnn", model="L05+deconv", precision="fp32", refine_height=h, threshold=t,
+                weights=str(root / "L05+deconv" / f"fold-{held}" / "weights.pt"),
+                ensemble=(f"L03+deconv-inc={root / 'L03+deconv-inc' / f'fold-{held}'}"
+                          "/weights.pt",))
+
+        pf, chosen, pooled = refined_per_fold(ens_seg, frames, _grid(REFINE_GRID,
+                                                                     THRESHOLD_GRID))
+        rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc + refinement + "
+                     f"threshold (per fold: {_fmt(chosen)})", "cv", pf, pooled["ap"],
+                     pooled["far_recall"]))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "
@@ -378,13 +399,20 @@ def main() -> None:
     if args.train and args.install:
         if args.range_weight:
             raise SystemExit("--install ships the default recipe: drop --range-weight")
-        for model in args.models.split(","):
+        # L03 first: the shipped L05 averages with the shipped L03
+        for model in sorted(models, key=lambda m: m != "L03+deconv-inc"):
+            member = None
             label = next(k for k in table
                          if k.startswith(f"CV recipe {model} + refinement + threshold"))
+            if model == "L05+deconv":
+                both = [k for k in table if k.startswith("CV recipe L05+deconv averaged")]
+                if both:
+                    label, member = both[0], "L03+deconv-inc"
             cv = {k: v for k, v in table[label].items() if k != "chosen_by"}
             cv["protocol"] = ("leave-one-source-out over seq00 / ssc / p3d, Patchwork++-paper "
                               "protocol; fold models fine-tuned without the held-out source")
-            print(install(model, frames, out, cv))
+            cv["row"] = label
+            print(install(model, frames, out, cv, member))
     text = "\n".join(lines)
     print()
     print(text)

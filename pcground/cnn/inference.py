@@ -23,7 +23,7 @@ import numpy as np
 from ..encoding import RangeImage, backproject, encode
 from ..sensors import SensorProfile
 
-__all__ = ["Engine", "OnnxEngine", "encode_frame", "ground_scores", "export_onnx",
+__all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores", "export_onnx",
            "resolve_precision", "refine_scores", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
@@ -253,6 +253,34 @@ class Engine:
             d = (logits[:, 1] - logits[:, 0]).float()
             prob = torch.sigmoid(-d)
             return np.ascontiguousarray(prob.cpu().numpy())
+
+
+class EnsembleEngine:
+    """Several engines on the same batch; returns the mean of their ground probabilities.
+
+    The first engine names the backend, precision and device; :attr:`last_threads` is its.
+    """
+
+    def __init__(self, engines) -> None:
+        if not engines:
+            raise ValueError("an ensemble needs at least one engine")
+        self.engines = list(engines)
+        first = self.engines[0]
+        self.backend = getattr(first, "backend", "torch")
+        self.precision = getattr(first, "precision", "fp32")
+        self.device = getattr(first, "device", "cpu")
+        self.net = getattr(first, "net", None)
+
+    @property
+    def last_threads(self):
+        return getattr(self.engines[0], "last_threads", None)
+
+    def __call__(self, batch: np.ndarray) -> np.ndarray:
+        out = self.engines[0](batch).astype(np.float32, copy=True)
+        for e in self.engines[1:]:
+            out += e(batch)
+        out /= np.float32(len(self.engines))
+        return out
 
 
 def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfile,

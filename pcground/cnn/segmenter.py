@@ -59,6 +59,13 @@ class CNNConfig(MethodConfig):
         ground plane fitted locally to the network's ground points is not ground, whatever its
         bin says (:func:`pcground.cnn.inference.refine_scores`). None takes the value stored
         with the weights (``meta["refine_height"]``; off when absent), 0 switches it off.
+    ensemble : sequence of str or None
+        More networks whose ground probabilities are averaged with this one's before the
+        refinement and the threshold: ``"MODEL"`` (its shipped weights) or ``"MODEL=PATH"``.
+        They run on the same range image, with the same backend, device and precision, and
+        must take the same sensor, rings, columns and fill. None takes the weights' value
+        (``meta["ensemble"]``: the shipped L05+deconv averages with L03+deconv-inc), ``()``
+        runs this network alone.
     """
 
     model: str = "L05+deconv"
@@ -70,8 +77,15 @@ class CNNConfig(MethodConfig):
     backend: str = "torch"
     precision: str = "auto"
     refine_height: float | None = None
+    ensemble: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.ensemble is not None:
+            if isinstance(self.ensemble, str) or not all(isinstance(e, str)
+                                                         for e in self.ensemble):
+                raise ValueError("CNNConfig.ensemble must be None or a sequence of 'MODEL' / "
+                                 f"'MODEL=PATH' strings, got {self.ensemble!r}")
+            object.__setattr__(self, "ensemble", tuple(self.ensemble))
         self._check("precision", self.precision in ("auto", "fp32", "bf16"),
                     "must be 'auto', 'fp32' or 'bf16'")
         self._check("backend", self.backend in ("torch", "onnxruntime"),
@@ -121,6 +135,41 @@ class CNNSegmenter(GroundSegmenter):
             self._init_onnx(onnx_path)
         else:
             self._init_torch(cfg.weights or shipped_weights(cfg.model))
+        self._init_ensemble()
+
+    @property
+    def ensemble(self) -> tuple[str, ...]:
+        """The extra members in force ("MODEL" or "MODEL=PATH"; empty: none)."""
+        e = self.config.ensemble
+        if e is None:
+            e = self.meta.get("ensemble") or ()
+        return tuple(str(x) for x in e)
+
+    def _init_ensemble(self) -> None:
+        from .inference import EnsembleEngine
+
+        members = self.ensemble
+        if not members:
+            return
+        cfg: CNNConfig = self.config
+        engines = [self.engine]
+        for spec in members:
+            model, _, path = spec.partition("=")
+            if model not in MODEL_NAMES:
+                raise ValueError(f"ensemble member {spec!r}: unknown model {model!r}; valid: "
+                                 f"{', '.join(MODEL_NAMES)}")
+            sub = CNNSegmenter(model=model, weights=path or None, device=cfg.device,
+                               backend=cfg.backend, precision=cfg.precision,
+                               threads=cfg.threads, ensemble=(), refine_height=0)
+            for key in ("n_rings", "columns", "sensor", "height_norm", "in_channels", "fill"):
+                mine, theirs = self.meta.get(key), sub.meta.get(key)
+                if key == "fill":
+                    mine, theirs = mine or "ring", theirs or "ring"
+                if mine != theirs:
+                    raise ValueError(f"ensemble member {spec!r} takes {key} = {theirs!r}, "
+                                     f"the {cfg.model} weights {mine!r}")
+            engines.append(sub.engine)
+        self.engine = EnsembleEngine(engines)
 
     def _adopt_meta(self, path, model: str, meta: dict) -> None:
         from ..sensors import get_sensor

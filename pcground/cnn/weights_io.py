@@ -94,6 +94,11 @@ def check_meta(path, meta: dict) -> None:
                            or not 0.0 <= float(rh) < 10.0):
         raise ValueError(f"{path}: weights meta refine_height = {rh!r}, expected None or a "
                          "height in [0, 10) metres")
+    ens = meta.get("ensemble")
+    if ens is not None and (not isinstance(ens, (list, tuple)) or len(ens) > 8
+                            or not all(isinstance(e, str) for e in ens)):
+        raise ValueError(f"{path}: weights meta ensemble = {ens!r}, expected a list of up to "
+                         "8 model names")
     if meta.get("fill", "ring") not in ("ring", "column"):
         raise ValueError(f"{path}: weights meta fill = {meta['fill']!r}, expected 'ring' or "
                          "'column'")
