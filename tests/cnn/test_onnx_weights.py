@@ -31,7 +31,8 @@ def test_shipped_onnx_matches_the_shipped_weights(model):
     blob = load_weights(shipped_weights(model))
     assert eng.info["model"] == model
     assert eng.meta == json.loads(json.dumps(blob["meta"]))
-    ref = pcground.make_segmenter("cnn", model=model, device="cpu", precision="fp32")
+    ref = pcground.make_segmenter("cnn", model=model, device="cpu", precision="fp32",
+                                  ensemble=())
     x = np.random.default_rng(1).normal(size=(2, 3, 64, 360)).astype(np.float32)
     with torch.inference_mode():
         want = ref.engine(x)

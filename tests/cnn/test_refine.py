@@ -63,3 +63,25 @@ def test_cnn_refine_height_parameter(small_cloud):
     for bad in (-0.1, 20.0, True, "0.3"):
         with pytest.raises(ValueError, match="refine_height"):
             pcground.make_segmenter("cnn", refine_height=bad)
+
+
+def test_cnn_ensemble_parameter(urban_scan):
+    pytest.importorskip("torch")
+    import pcground
+
+    cloud = urban_scan[0]
+    both = pcground.make_segmenter("cnn", precision="fp32", refine_height=0,
+                                   ensemble=("L03+deconv-inc",))
+    alone = pcground.make_segmenter("cnn", precision="fp32", refine_height=0, ensemble=())
+    member = pcground.make_segmenter("cnn", model="L03+deconv-inc", precision="fp32",
+                                     refine_height=0)
+    np.testing.assert_allclose(both.segment(cloud).score,
+                               (alone.segment(cloud).score + member.segment(cloud).score) / 2,
+                               atol=1e-6)
+    assert alone.ensemble == () and both.ensemble == ("L03+deconv-inc",)
+    # the default follows the weights' metadata
+    default = pcground.make_segmenter("cnn")
+    assert default.ensemble == tuple(default.meta.get("ensemble") or ())
+    for bad in ("L03+deconv-inc", ("L99",), (3,)):
+        with pytest.raises(ValueError, match="ensemble"):
+            pcground.make_segmenter("cnn", ensemble=bad)

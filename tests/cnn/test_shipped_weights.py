@@ -74,7 +74,9 @@ def test_recorded_cv_of_the_default_beats_patchworkpp_measured_now():
         fitted.append(evaluate(seg.segment(pts), gt).f1)
     pw_mean = np.mean([np.mean(v) for v in pw.values()])
     assert cv["mean"] >= pw_mean + 0.01
-    assert cv["folds"]["p3d"] >= np.mean(pw["p3d"]) and cv["folds"]["ssc"] >= np.mean(pw["ssc"])
+    for s in SOURCES:
+        assert cv["folds"][s] >= np.mean(pw[s]), s
+    assert seg.ensemble == ("L03+deconv-inc",) and "averaged" in cv["row"]
     assert min(fitted) > 0.98
     with pytest.raises(ValueError, match="threshold"):
         pcground.make_segmenter("cnn", threshold=1.5)
