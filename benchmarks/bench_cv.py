@@ -97,15 +97,28 @@ def fold_scores(per_frame: dict, frames) -> dict:
 
 # --- the training recipe ----------------------------------------------------------------------
 
-def peer_labels(out: Path):
+LABELLERS = {"vote": ("patchworkpp", "linefit"), "patchworkpp": ("patchworkpp",)}
+
+
+def _variant(args) -> str:
+    """Folder suffix and row tag of a recipe variant ('' for the default recipe)."""
+    parts = []
+    if args.range_weight:
+        parts.append(f"rw{args.range_weight:g}")
+    if args.labeller != "vote":
+        parts.append(f"lab-{args.labeller}")
+    return "-".join(parts)
+
+
+def peer_labels(out: Path, labeller: str = "vote"):
     """Heuristic-label frames of the unlabelled KITTI frames (Patchwork++ AND LineFit), cached
     as int8 .npy next to a JSON of the labeller config."""
     from pcground.autolabel import AutoLabeler
     from pcground.cnn.train import Frame
     from pcground.rings import with_rings
 
-    lab = AutoLabeler(methods=("patchworkpp", "linefit"))
-    folder = out / "labels"
+    lab = AutoLabeler(methods=LABELLERS[labeller])
+    folder = out / ("labels" if labeller == "vote" else f"labels-{labeller}")
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "labeller.json").write_text(json.dumps(
         {"methods": list(lab.config.methods), "ground_min": lab.config.ground_min,
@@ -141,12 +154,12 @@ def run_training(model: str, frames, out: Path, args) -> dict:
     fold models on their held-out frames."""
     from pcground.cnn.train import TrainConfig, simulated_frames, train
 
-    root = out / ("models" if not args.range_weight else f"models-rw{args.range_weight:g}") / model
+    root = out / ("models" + (f"-{_variant(args)}" if _variant(args) else "")) / model
     common = dict(model=model, eval_every=100, seed=0, threads=args.threads,
                   range_weight=args.range_weight)
     pre_dir = root / "pretrain"
     if not (pre_dir / "weights.pt").is_file():
-        pre = peer_labels(out) + simulated_frames(args.sim)
+        pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
         t = time.time()
         train(TrainConfig(pretrain_steps=args.pretrain_steps, finetune_steps=0, **common,
                           notes={"recipe": "cv", "labeller": "patchworkpp AND linefit"}),
@@ -168,7 +181,7 @@ def run_training(model: str, frames, out: Path, args) -> dict:
         held_frames = [f for f in frames if f["source"] == held]
         per_frame.update(score_method(seg, held_frames)["per_frame"])
     final_dir = root / "final"
-    if not (final_dir / "weights.pt").is_file() and (args.install or not args.range_weight):
+    if not (final_dir / "weights.pt").is_file() and (args.install or not _variant(args)):
         train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
                           notes={"recipe": "cv", "final": True}),
               final_dir, finetune=human_frames(frames, set(SOURCES)),
@@ -288,6 +301,9 @@ def main() -> None:
     ap.add_argument("--sim", type=int, default=24)
     ap.add_argument("--range-weight", type=float, default=0.0,
                     help="train a variant with the range-aware loss (TrainConfig.range_weight)")
+    ap.add_argument("--labeller", choices=sorted(LABELLERS), default="vote",
+                    help="pre-training labels: the Patchwork++ AND LineFit vote (default) or "
+                         "Patchwork++ alone")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
     ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",
@@ -345,9 +361,9 @@ def main() -> None:
     if args.train:
         for model in args.models.split(","):
             per_frame = run_training(model, frames, out, args)
-            mdir = "models" if not args.range_weight else f"models-rw{args.range_weight:g}"
+            mdir = "models" + (f"-{_variant(args)}" if _variant(args) else "")
             pooled = cv_pooled(model, frames, out, mdir)
-            tag = "" if not args.range_weight else f" range_weight {args.range_weight:g}"
+            tag = f" [{_variant(args)}]" if _variant(args) else ""
             rows.append((f"CV recipe {model}{tag}", "cv", per_frame, pooled["ap"],
                          pooled["far_recall"]))
             root = out / mdir / model
@@ -364,8 +380,8 @@ def main() -> None:
             rows.append((f"CV recipe {model}{tag} + refinement + threshold (per fold: "
                          f"{_fmt(chosen)})", "cv", pf, pooled["ap"], pooled["far_recall"]))
     models = args.models.split(",")
-    if args.train and not args.range_weight and {"L05+deconv", "L03+deconv-inc"} <= set(models):
-        root = out / "models"
+    if args.train and {"L05+deconv", "L03+deconv-inc"} <= set(models):
+        root = out / ("models" + (f"-{_variant(args)}" if _variant(args) else ""))
 
         def ens_seg(held, h, t):
             return pcground.make_segmenter(
@@ -376,7 +392,8 @@ def main() -> None:
 
         pf, chosen, pooled = refined_per_fold(ens_seg, frames, _grid(REFINE_GRID,
                                                                      THRESHOLD_GRID))
-        rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc + refinement + "
+        tag = f" [{_variant(args)}]" if _variant(args) else ""
+        rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag} + refinement + "
                      f"threshold (per fold: {_fmt(chosen)})", "cv", pf, pooled["ap"],
                      pooled["far_recall"]))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
@@ -397,8 +414,9 @@ def main() -> None:
         table[label] = {"folds": fs, "mean": mean, "ap": apv, "far_recall": far,
                         "per_frame": per_frame, "chosen_by": CHOSE[kind]}
     if args.train and args.install:
-        if args.range_weight:
-            raise SystemExit("--install ships the default recipe: drop --range-weight")
+        if _variant(args):
+            raise SystemExit("--install ships the default recipe: drop --range-weight / "
+                             "--labeller")
         # L03 first: the shipped L05 averages with the shipped L03
         for model in sorted(models, key=lambda m: m != "L03+deconv-inc"):
             member = None
