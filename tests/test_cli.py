@@ -84,3 +84,27 @@ def test_demo_bad_scene(tmp_path, capsys):
 @pytest.mark.parametrize("argv", [[], ["segment", "--help"]])
 def test_help(argv, capsys):
     assert main(argv) == 0
+
+
+def test_warmup_fills_an_empty_kernel_cache(tmp_path):
+    """``pcground warmup`` in a fresh process with an empty cache leaves the compiled kernels
+    of the CNN pipeline and the baselines there."""
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "numba"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    out = subprocess.run([sys.executable, "-c", "from pcground.cli import main; raise "
+                          "SystemExit(main(['warmup', '--methods', 'cnn,height']))"],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "cnn:" in out.stdout and "io:" in out.stdout and str(cache) in out.stdout
+    names = {p.name.split("-")[0] for p in cache.rglob("*.nbi")}
+    for kernel in ("encoding.bin_points", "encoding.finish_image", "encoding.backproject_1",
+                   "rings.front_crossing_rings", "refine.gate_scores", "lzf.lzf_decompress"):
+        assert kernel in names, (kernel, sorted(names))
+    bad = subprocess.run([sys.executable, "-c", "from pcground.cli import main; raise "
+                          "SystemExit(main(['warmup', '--methods', 'nope']))"],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "nope" in bad.stderr

@@ -10,6 +10,7 @@ command         module                  what
 ``label``       :mod:`.segment`         heuristic labels (baselines combined, with abstention)
 ``demo``        :mod:`.demo`            simulate a scene, run every method, print a table
 ``simulate``    :mod:`.demo`            write simulated scans with SemanticKITTI ground truth
+``warmup``      :mod:`.demo`            compile the numba kernels ahead (fill the cache)
 ``compare``     :mod:`.evaluate`        run methods over a labelled dataset: tables, PR plot
 ``eval``        :mod:`.evaluate`        score label files produced elsewhere
 ``show``        :mod:`.evaluate`        bird's-eye / range-image / 3-D pictures

@@ -25,6 +25,13 @@ def add_parsers(sub) -> None:
     s.add_argument("--repeat", type=int, default=3, help="timed runs per method (median)")
     s.set_defaults(func=run_demo)
 
+    s = sub.add_parser("warmup", help="compile the numba kernels ahead (fills the per-user "
+                                      "cache, so later first calls start warm)")
+    s.add_argument("--methods", default=None,
+                   help="comma-separated methods (default: the CNN and the baselines)")
+    s.add_argument("--backend", default=None, help="backend of the cnn method")
+    s.set_defaults(func=run_warmup)
+
     s = sub.add_parser("simulate", help="write simulated scans with SemanticKITTI labels")
     s.add_argument("--scene", default="urban", help="urban, suburban, hilly, offroad or flat")
     s.add_argument("--frames", type=int, default=5)
@@ -32,6 +39,20 @@ def add_parsers(sub) -> None:
     s.add_argument("--sensor", default="HDL-64E")
     s.add_argument("--out", "-o", required=True)
     s.set_defaults(func=run_simulate)
+
+
+def run_warmup(args: argparse.Namespace) -> int:
+    import os
+
+    from ..warmup import warmup
+
+    methods = args.methods.split(",") if args.methods else None
+    with user_errors():
+        times = warmup(methods, backend=args.backend)
+    for name, sec in times.items():
+        print(f"{name:>16}: {sec:6.2f} s")
+    print(f"kernel cache: {os.environ.get('NUMBA_CACHE_DIR', 'numba default')}")
+    return 0
 
 
 def run_simulate(args: argparse.Namespace) -> int:

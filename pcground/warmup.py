@@ -1,0 +1,75 @@
+"""Compile the numba kernels ahead of the first real call.
+
+A fresh install has an empty kernel cache (``~/.cache/pcground/numba``, or
+``NUMBA_CACHE_DIR``): the first segmentation of each method then compiles its kernels (several
+seconds). :func:`warmup` runs every built-in method whose packages are installed once on a
+small simulated scan (and the readers' kernels on small inputs), so the cache is filled and
+later processes start warm. ``pcground warmup`` runs it from the command line.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+
+log = logging.getLogger(__name__)
+
+__all__ = ["warmup", "WARMUP_METHODS"]
+
+#: The methods whose kernels :func:`warmup` compiles by default (the classical baselines and
+#: the CNN's whole pipeline: ring recovery, encoding, back-projection, refinement).
+WARMUP_METHODS = ("cnn", "height", "polar_grid", "ring_breakpoint", "range_diff", "mrf")
+
+
+def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) -> dict:
+    """Run each method once on a small simulated scan; return seconds per method.
+
+    Parameters
+    ----------
+    methods : sequence of str, optional
+        Registered method names (default :data:`WARMUP_METHODS`).
+    backend : str, optional
+        ``backend`` for the ``cnn`` method (default: its own default).
+
+    Returns
+    -------
+    dict
+        ``{name: seconds}``; the readers' kernels (PCD LZF) under ``"io"``.
+
+    Raises
+    ------
+    ValueError
+        An unknown method (the message lists the valid ones).
+    """
+    import numpy as np
+
+    from . import sim
+    from .methods import make_segmenter
+
+    names = tuple(methods) if methods is not None else WARMUP_METHODS
+    from .cloud import as_cloud
+
+    cloud, _ = sim.scan(sim.scenes.urban(seed=0), sensor="HDL-64E", seed=0)
+    # the same scan without its ring field: the ring-recovery kernels run too
+    bare = as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32))
+    out: dict[str, float] = {}
+    for name in names:
+        params = {"backend": backend} if name == "cnn" and backend else {}
+        t = time.perf_counter()
+        seg = make_segmenter(name, **params)
+        seg.segment(cloud)
+        seg.segment(bare)
+        out[name] = time.perf_counter() - t
+        log.info("warmup %s: %.2f s", name, out[name])
+    t = time.perf_counter()
+    from ._kernels.lzf import lzf_compress, lzf_decompress
+
+    raw = (np.arange(4096) % 251).astype(np.uint8)
+    packed = np.empty(len(raw) + len(raw) // 32 + 16, np.uint8)
+    n = lzf_compress(raw, packed)
+    back = np.empty(len(raw), np.uint8)
+    if lzf_decompress(packed[:n], back) != len(raw) or not np.array_equal(back, raw):
+        raise RuntimeError("LZF round trip failed during warmup")
+    out["io"] = time.perf_counter() - t
+    return out
