@@ -25,8 +25,14 @@ pooled recall of ground points beyond 20 m.
      it uses no labelled frame);
   3. per fold, fine-tuning on the human labels of the two training sources, a fixed number of
      steps, threshold 0.5, the last step's weights (the held-out frames are only recorded);
-  4. the final weights: the same fine-tuning on all three sources. Their expected accuracy on
-     unseen sources is the CV mean.
+  4. per fold, the refinement height and the decision threshold with the best mean F1 on the
+     training sources; the default averages L05+deconv with L03+deconv-inc (``ensemble``);
+  5. the final weights: the same fine-tuning on all three sources, the settings chosen the
+     same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
+
+  Variants (rows tagged in brackets, models in ``models-<variant>``): ``--range-weight W``
+  (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone).
+  ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
 """
