@@ -80,20 +80,23 @@ def labelled_frames():
     return out
 
 
+def _far_counts(mask, fr) -> tuple[int, int]:
+    """(ground points beyond 20 m labelled ground, ground points beyond 20 m) of one frame."""
+    far = (fr["gt"] == 1) & (horizontal_range(fr["pts"][:, :3]) > 20.0)
+    return int(np.count_nonzero(mask[far])), int(np.count_nonzero(far))
+
+
 def score_method(seg_factory, frames) -> dict:
     """Per-fold metrics of a fixed method: F1 per held-out source, pooled AP, recall > 20 m."""
     seg = seg_factory()
     per_frame, acc = {}, Accumulator()
-    far_hit = far_n = 0
+    far = np.zeros(2, np.int64)
     for fr in frames:
         r = seg.segment(fr["pts"])
-        m = acc.add(r, fr["gt"])
-        per_frame[fr["name"]] = m.f1
-        far = (fr["gt"] == 1) & (horizontal_range(fr["pts"][:, :3]) > 20.0)
-        far_hit += int(np.count_nonzero(r.mask[far]))
-        far_n += int(np.count_nonzero(far))
+        per_frame[fr["name"]] = acc.add(r, fr["gt"]).f1
+        far += _far_counts(r.mask, fr)
     return {"per_frame": per_frame, "ap": acc.pooled().get("ap", float("nan")),
-            "far_recall": far_hit / max(far_n, 1)}
+            "far_recall": far[0] / max(far[1], 1)}
 
 
 def fold_scores(per_frame: dict, frames) -> dict:
@@ -114,6 +117,12 @@ def _variant(args) -> str:
     if args.labeller != "vote":
         parts.append(f"lab-{args.labeller}")
     return "-".join(parts)
+
+
+def _models_dir(out: Path, args) -> Path:
+    """Where the recipe (or its variant) keeps its runs."""
+    v = _variant(args)
+    return out / ("models" + (f"-{v}" if v else ""))
 
 
 def peer_labels(out: Path, labeller: str = "vote"):
@@ -155,12 +164,12 @@ def human_frames(frames, sources):
     return load_frames([f["path"] for f in frames if f["source"] in sources])
 
 
-def run_training(model: str, frames, out: Path, args) -> dict:
-    """Pre-train once, fine-tune per fold and on all sources; returns per-frame F1 of the
-    fold models on their held-out frames."""
+def run_training(model: str, frames, out: Path, args) -> Path:
+    """Pre-train once, fine-tune per fold and on all sources (runs already done are kept);
+    returns the folder of the model's runs."""
     from pcground.cnn.train import TrainConfig, simulated_frames, train
 
-    root = out / ("models" + (f"-{_variant(args)}" if _variant(args) else "")) / model
+    root = _models_dir(out, args) / model
     common = dict(model=model, eval_every=100, seed=0, threads=args.threads,
                   range_weight=args.range_weight)
     pre_dir = root / "pretrain"
@@ -168,10 +177,10 @@ def run_training(model: str, frames, out: Path, args) -> dict:
         pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
         t = time.time()
         train(TrainConfig(pretrain_steps=args.pretrain_steps, finetune_steps=0, **common,
-                          notes={"recipe": "cv", "labeller": "patchworkpp AND linefit"}),
+                          notes={"recipe": "cv",
+                                 "labeller": " AND ".join(LABELLERS[args.labeller])}),
               pre_dir, pretrain=pre, progress=not args.quiet)
         print(f"  {model}: pre-training {time.time() - t:.0f} s", flush=True)
-    per_frame = {}
     for held in SOURCES:
         fold_dir = root / f"fold-{held}"
         if not (fold_dir / "weights.pt").is_file():
@@ -182,17 +191,13 @@ def run_training(model: str, frames, out: Path, args) -> dict:
                   val=human_frames(frames, {held}), init=pre_dir / "weights.pt",
                   progress=not args.quiet)
             print(f"  {model}: fold {held} fine-tuning {time.time() - t:.0f} s", flush=True)
-        seg = lambda d=fold_dir: pcground.make_segmenter(  # noqa: E731
-            "cnn", model=model, weights=str(d / "weights.pt"), precision="fp32")
-        held_frames = [f for f in frames if f["source"] == held]
-        per_frame.update(score_method(seg, held_frames)["per_frame"])
     final_dir = root / "final"
     if not (final_dir / "weights.pt").is_file() and (args.install or not _variant(args)):
         train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
                           notes={"recipe": "cv", "final": True}),
               final_dir, finetune=human_frames(frames, set(SOURCES)),
               init=pre_dir / "weights.pt", progress=not args.quiet)
-    return per_frame
+    return root
 
 
 REFINE_GRID = (0, 0.15, 0.2, 0.3, 0.5)
@@ -214,48 +219,32 @@ def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
 
     ``factory(held, h, t)`` makes the fold's segmenter with ``refine_height=h`` and
     ``threshold=t``; ``grid`` lists the (h, t) pairs (default: every height at 0.5). Ties go
-    to the larger threshold nearer 0.5 and the smaller height. Returns the held-out per-frame
-    F1, the chosen settings, and pooled AP / far recall."""
+    to the larger threshold nearer 0.5 and the smaller height; a one-pair grid is used as it
+    is. Returns the held-out per-frame F1, the chosen settings, and pooled AP / far recall."""
     grid = grid or _grid(REFINE_GRID, (0.5,))
     per_frame, chosen = {}, {}
     acc = Accumulator()
-    far_hit = far_n = 0
+    far = np.zeros(2, np.int64)
     for held in SOURCES:
-        train_frames = [f for f in frames if f["source"] != held]
-        fits = {g: _fit_f1(factory(held, *g), train_frames) for g in grid}
-        best = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
+        if len(grid) == 1:
+            best = grid[0]
+        else:
+            train_frames = [f for f in frames if f["source"] != held]
+            fits = {g: _fit_f1(factory(held, *g), train_frames) for g in grid}
+            best = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
         chosen[held] = best
         seg = factory(held, *best)
         for fr in [f for f in frames if f["source"] == held]:
             r = seg.segment(fr["pts"])
             per_frame[fr["name"]] = acc.add(r, fr["gt"]).f1
-            far = (fr["gt"] == 1) & (horizontal_range(fr["pts"][:, :3]) > 20.0)
-            far_hit += int(np.count_nonzero(r.mask[far]))
-            far_n += int(np.count_nonzero(far))
-    return per_frame, chosen, {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
-
-
-def cv_pooled(model: str, frames, out: Path, models_dir: str = "models") -> dict:
-    """Pooled AP and far recall of the fold models, each on its held-out source."""
-    acc = Accumulator()
-    far_hit = far_n = 0
-    for held in SOURCES:
-        seg = pcground.make_segmenter("cnn", model=model, precision="fp32", weights=str(
-            out / models_dir / model / f"fold-{held}" / "weights.pt"))
-        for fr in [f for f in frames if f["source"] == held]:
-            r = seg.segment(fr["pts"])
-            acc.add(r, fr["gt"])
-            far = (fr["gt"] == 1) & (horizontal_range(fr["pts"][:, :3]) > 20.0)
-            far_hit += int(np.count_nonzero(r.mask[far]))
-            far_n += int(np.count_nonzero(far))
-    return {"ap": acc.pooled()["ap"], "far_recall": far_hit / max(far_n, 1)}
+            far += _far_counts(r.mask, fr)
+    return per_frame, chosen, {"ap": acc.pooled()["ap"], "far_recall": far[0] / max(far[1], 1)}
 
 
 def install(model: str, frames, out: Path, cv: dict, member: str | None = None) -> str:
     """Ship the final weights of ``model``: the refinement height and threshold chosen on all
     three sources (the same grid and rule as in each fold) go into the weights' metadata with
-    the CV
-    figures ``cv`` of the recipe; the .pt is written into the package and exported to ONNX.
+    the CV figures ``cv`` of the recipe; the .pt is written into the package and exported to ONNX.
     With ``member`` (a model name), the shipped net averages with that member's shipped
     weights (``meta["ensemble"]``) and the pair is chosen with the member's final weights.
     Returns a one-line summary."""
@@ -366,18 +355,17 @@ def main() -> None:
                          "authors", pf, pooled["ap"], pooled["far_recall"]))
     if args.train:
         for model in args.models.split(","):
-            per_frame = run_training(model, frames, out, args)
-            mdir = "models" + (f"-{_variant(args)}" if _variant(args) else "")
-            pooled = cv_pooled(model, frames, out, mdir)
+            root = run_training(model, frames, out, args)
             tag = f" [{_variant(args)}]" if _variant(args) else ""
-            rows.append((f"CV recipe {model}{tag}", "cv", per_frame, pooled["ap"],
-                         pooled["far_recall"]))
-            root = out / mdir / model
+
             def fold_seg(held, h, t, m=model, root=root):
                 return pcground.make_segmenter(
                     "cnn", model=m, precision="fp32", refine_height=h, threshold=t,
                     weights=str(root / f"fold-{held}" / "weights.pt"))
 
+            pf, _, pooled = refined_per_fold(fold_seg, frames, [(0, 0.5)])
+            rows.append((f"CV recipe {model}{tag}", "cv", pf, pooled["ap"],
+                         pooled["far_recall"]))
             pf, chosen, pooled = refined_per_fold(fold_seg, frames)
             rows.append((f"CV recipe {model}{tag} + refinement (per fold: {_fmt(chosen)})", "cv",
                          pf, pooled["ap"], pooled["far_recall"]))
@@ -387,7 +375,7 @@ def main() -> None:
                          f"{_fmt(chosen)})", "cv", pf, pooled["ap"], pooled["far_recall"]))
     models = args.models.split(",")
     if args.train and {"L05+deconv", "L03+deconv-inc"} <= set(models):
-        root = out / ("models" + (f"-{_variant(args)}" if _variant(args) else ""))
+        root = _models_dir(out, args)
 
         def ens_seg(held, h, t):
             return pcground.make_segmenter(

@@ -160,7 +160,8 @@ def _own_running_threads() -> int:
             except OSError:
                 continue
             # state is the field after the parenthesised command name
-            if stat[stat.rfind(")") + 2: stat.rfind(")") + 3] == "R":
+            end = stat.rfind(")")
+            if stat[end + 2: end + 3] == "R":
                 n += 1
     except OSError:  # pragma: no cover - no procfs
         return 1

@@ -29,6 +29,13 @@ def _cell_of(x, y, r2_edges, n_sectors):
     return k * n_sectors + s
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _above(xyz, i, planes, k):
+    """Height of point ``i`` above the plane of cell ``k``, float64."""
+    return np.float64(xyz[i, 2]) - (planes[k, 0] + planes[k, 1] * np.float64(xyz[i, 0])
+                                    + planes[k, 2] * np.float64(xyz[i, 1]))
+
+
 @njit(cache=True, nogil=True)
 def _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations):
     """Cell of every point and the plane of every cell (see :func:`height_above_ground`)."""
@@ -161,10 +168,7 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
         if k < 0 or not have[k]:
             out[i] = np.float32(np.nan)
         else:
-            out[i] = np.float32(np.float64(xyz[i, 2]) - (planes[k, 0] + planes[k, 1]
-                                                          * np.float64(xyz[i, 0])
-                                                          + planes[k, 2]
-                                                          * np.float64(xyz[i, 1])))
+            out[i] = np.float32(_above(xyz, i, planes, k))
     return out
 
 
@@ -185,9 +189,7 @@ def gate_scores(xyz, score, threshold, height, band, r_edges, n_sectors, min_poi
         k = cell[i]
         s = score[i]
         if k >= 0 and have[k] and s > 0.0:
-            dz = np.float64(xyz[i, 2]) - (planes[k, 0] + planes[k, 1] * np.float64(xyz[i, 0])
-                                          + planes[k, 2] * np.float64(xyz[i, 1]))
-            g = (top - dz) / band
+            g = (top - _above(xyz, i, planes, k)) / band
             if g < 1.0:
                 s = s * np.float32(max(g, 0.0))
         out[i] = s
