@@ -6,64 +6,78 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcground.autodetect import SensorSetup, detect_setup
 from pcground.geometry import rotation_rpy
 from pcground.methods import MethodConfig
-from pcground.rings import rings_of as _rings_of
-from pcground.sensors import SensorProfile, get_sensor
+from pcground.sensors import get_sensor
 
 
 @dataclass(frozen=True)
 class MountConfig(MethodConfig):
     """Sensor and mount fields common to every baseline.
 
+    Every field defaults to detection from the scan (:func:`pcground.autodetect.detect_setup`);
+    a value given here always wins. What was used for a frame is in
+    ``GroundResult.params["detected"]``.
+
     Attributes
     ----------
     sensor : str
-        Sensor profile name (:func:`pcground.sensors.list_sensors`), default ``"HDL-64E"``.
+        Sensor profile name (:func:`pcground.sensors.list_sensors`), or ``"auto"`` (default):
+        beam count and angles detected from the ring field, the scan / firing order or the
+        elevation histogram, matched to the built-in profiles or used as a custom profile.
     sensor_height : float or None
-        Height of the sensor above the local ground, metres; ``None`` takes the profile's
-        typical mount height (1.73 m for KITTI's HDL-64E).
-    roll_deg, pitch_deg : float
-        Mount rotation of the sensor relative to level, degrees (roll about x, pitch about y,
-        right-handed). Points are levelled with ``R = Ry(pitch) @ Rx(roll)`` before any test.
+        Height of the sensor's optical centre above the local ground, metres (> 0); ``None``
+        (default) fits the near ground plane. A cloud whose ground is at z = 0 (a vehicle or
+        ground frame) needs nothing: the optical centre is detected.
+    roll_deg, pitch_deg : float or None
+        Mount rotation of the sensor relative to the ground, degrees (roll about x, pitch
+        about y, right-handed); points are levelled with ``R = Ry(pitch) @ Rx(roll)`` before
+        any test. ``None`` (default) takes them from the fitted ground plane; 0 keeps the
+        sensor's own frame.
     """
 
-    sensor: str = "HDL-64E"
+    sensor: str = "auto"
     sensor_height: float | None = None
-    roll_deg: float = 0.0
-    pitch_deg: float = 0.0
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
 
     def __post_init__(self) -> None:
-        get_sensor(self.sensor)  # raises ValueError naming the valid profiles
+        if not (isinstance(self.sensor, str) and self.sensor.lower() == "auto"):
+            get_sensor(self.sensor)  # raises ValueError naming the valid profiles
         if self.sensor_height is not None:
-            self._check_positive("sensor_height")
-        self._check_finite("roll_deg", "pitch_deg")
-        self._check("roll_deg", abs(self.roll_deg) < 45, "must be within +-45 degrees")
-        self._check("pitch_deg", abs(self.pitch_deg) < 45, "must be within +-45 degrees")
+            v = self.sensor_height
+            self._check("sensor_height", isinstance(v, (int, float)) and not isinstance(v, bool)
+                        and np.isfinite(v) and v > 0,
+                        "must be a height above the ground > 0 metres, or None to detect it "
+                        "(a cloud whose ground is at z = 0 needs None: the optical centre is "
+                        "detected)")
+        for name in ("roll_deg", "pitch_deg"):
+            if getattr(self, name) is not None:
+                self._check_finite(name)
+                self._check(name, abs(getattr(self, name)) < 45, "must be within +-45 degrees")
 
-    @property
-    def profile(self) -> SensorProfile:
-        """The sensor profile."""
-        return get_sensor(self.sensor)
 
-    @property
-    def height(self) -> float:
-        """Effective sensor height, metres."""
-        return float(self.sensor_height if self.sensor_height is not None
-                     else self.profile.mount_height)
+def resolve_mount(cloud, cfg: MountConfig, timings: dict | None = None,
+                  need_rings: bool = False) -> SensorSetup:
+    """The frame's sensor, optical centre and mounting: the config's values, the rest
+    detected (:func:`pcground.autodetect.detect_setup`)."""
+    import time
+
+    known = cloud.meta.get("_setup")
+    if isinstance(known, SensorSetup) and (known.rings is not None or not need_rings):
+        return known  # resolved by GroundSegmenter.segment on the whole cloud
+    t0 = time.perf_counter()
+    setup = detect_setup(cloud, cfg.sensor, sensor_height=cfg.sensor_height,
+                         roll_deg=cfg.roll_deg, pitch_deg=cfg.pitch_deg, need_rings=need_rings)
+    if timings is not None:
+        timings["detect"] = (time.perf_counter() - t0) * 1e3
+    return setup
 
 
 def mount_rotation(roll_deg: float, pitch_deg: float) -> np.ndarray:
     """(3, 3) float64 rotation taking sensor coordinates to the levelled frame."""
     return rotation_rpy(roll_deg, pitch_deg)
-
-
-def levelled_xyz(xyz: np.ndarray, cfg: MountConfig) -> np.ndarray:
-    """Points in the levelled sensor frame (float32, C-contiguous); no copy when level."""
-    if cfg.roll_deg == 0 and cfg.pitch_deg == 0:
-        return xyz
-    rot = mount_rotation(cfg.roll_deg, cfg.pitch_deg).astype(np.float32)
-    return np.ascontiguousarray(xyz @ rot.T)
 
 
 @dataclass(frozen=True)
@@ -102,13 +116,9 @@ class LevelConfig(MountConfig):
         return float(np.tan(np.radians(self.max_slope_deg)))
 
 
-def heights(cloud, cfg: MountConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Levelled xyz (float32) and height above the assumed ground plane (float32)."""
-    xyz = levelled_xyz(cloud.xyz, cfg)
-    h = np.ascontiguousarray(xyz[:, 2] + np.float32(cfg.height))
+def heights(cloud, setup: SensorSetup) -> tuple[np.ndarray, np.ndarray]:
+    """Levelled xyz (float32, optical centre at the origin) and height above the fitted
+    ground plane (float32)."""
+    xyz = setup.levelled_xyz(cloud.xyz)
+    h = np.ascontiguousarray(xyz[:, 2] + np.float32(setup.height))
     return xyz, h
-
-
-def rings_of(cloud, cfg: MountConfig) -> np.ndarray:
-    """Top-down ring ids of the cloud for this config's sensor (:func:`pcground.rings.rings_of`)."""
-    return _rings_of(cloud, cfg.profile)

@@ -9,7 +9,7 @@ import numpy as np
 
 from pcground import limits
 
-from ._common import LevelConfig, heights, rings_of
+from ._common import LevelConfig, heights, resolve_mount
 
 
 @dataclass(frozen=True)
@@ -44,22 +44,23 @@ def segment_slices(cloud, cfg: SliceConfig, timings: dict, mode: int, ratio_min:
     from pcground._kernels.grid import label_by_level, slice_bins, walk_slices
 
     t0 = time.perf_counter()
-    rings = rings_of(cloud, cfg)
+    setup = resolve_mount(cloud, cfg, None, need_rings=True)
+    rings = setup.rings
     t1 = time.perf_counter()
-    xyz, h = heights(cloud, cfg)
-    n_rings = max(cfg.profile.n_beams, int(rings.max()) + 1 if rings.size else 1)
+    xyz, h = heights(cloud, setup)
+    n_rings = max(setup.sensor.n_beams, int(rings.max()) + 1 if rings.size else 1)
     limits.check("MAX_GRID_CELLS", n_rings * int(cfg.columns),
                  f"rings x columns ({n_rings} x {cfg.columns})")
     bins, low_h, low_d, ring_tan = slice_bins(xyz, h, rings, n_rings, int(cfg.columns))
     key = np.where(np.isfinite(ring_tan), ring_tan, np.inf)
     order = np.argsort(key, kind="stable").astype(np.int64)  # lowest beam first
     order = order[np.isfinite(key[order])]
-    level = walk_slices(low_h, low_d, ring_tan, order, mode, cfg.height, cfg.max_slope,
+    level = walk_slices(low_h, low_d, ring_tan, order, mode, setup.height, cfg.max_slope,
                         float(cfg.level_tol), ratio_min, dot_min, float(cfg.step_tol),
                         float(cfg.reacquire_rise))
     t2 = time.perf_counter()
     score, mask = label_by_level(bins, h, level.reshape(-1), 0.0, float(cfg.point_tol),
                                  float(cfg.softness))
-    timings.update(rings=(t1 - t0) * 1e3, slices=(t2 - t1) * 1e3,
+    timings.update(detect=(t1 - t0) * 1e3, slices=(t2 - t1) * 1e3,
                    label=(time.perf_counter() - t2) * 1e3)
-    return score, mask
+    return score, mask, {"detected": setup.to_dict()}

@@ -16,7 +16,7 @@ import numpy as np
 from pcground.cloud import Cloud
 from pcground.methods import GroundSegmenter
 
-from ._common import MountConfig, levelled_xyz
+from ._common import MountConfig, resolve_mount
 
 
 @dataclass(frozen=True)
@@ -49,12 +49,14 @@ class HeightSegmenter(GroundSegmenter):
 
     name = "height"
     Config = HeightConfig
+    detects_sensor = True
 
     def _segment(self, cloud: Cloud, timings: dict[str, float]):
         cfg: HeightConfig = self.config
+        setup = resolve_mount(cloud, cfg, timings)
         t0 = time.perf_counter()
-        z = levelled_xyz(cloud.xyz, cfg)[:, 2].astype(np.float64) + cfg.height
+        z = setup.levelled_xyz(cloud.xyz)[:, 2].astype(np.float64) + setup.height
         margin = np.minimum(cfg.max_height - z, z - cfg.min_height)
         score = 1.0 / (1.0 + np.exp(-np.clip(margin / cfg.softness, -60, 60)))
         timings["threshold"] = (time.perf_counter() - t0) * 1e3
-        return score.astype(np.float32), margin >= 0
+        return score.astype(np.float32), margin >= 0, {"detected": setup.to_dict()}

@@ -25,7 +25,7 @@ import numpy as np
 from pcground import limits
 from pcground.methods import GroundSegmenter
 
-from ._common import LevelConfig, heights
+from ._common import LevelConfig, heights, resolve_mount
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,7 @@ class MRFSegmenter(GroundSegmenter):
 
     name = "mrf"
     Config = MRFConfig
+    detects_sensor = True
 
     def _segment(self, cloud, timings):
         from pcground._kernels.grid import (
@@ -107,7 +108,9 @@ class MRFSegmenter(GroundSegmenter):
 
         cfg: MRFConfig = self.config
         t0 = time.perf_counter()
-        xyz, h = heights(cloud, cfg)
+        setup = resolve_mount(cloud, cfg, timings)
+        t0 = time.perf_counter()
+        xyz, h = heights(cloud, setup)
         n_rad = int(np.ceil(cfg.max_range / cfg.r_step))
         cells, _ = polar_cells(xyz, float(cfg.r_step), n_rad, int(cfg.n_sectors), True)
         n_cells = n_rad * cfg.n_sectors
@@ -125,4 +128,4 @@ class MRFSegmenter(GroundSegmenter):
                                      float(cfg.softness))
         timings.update(grid=(t1 - t0) * 1e3, bp=(t2 - t1) * 1e3,
                        label=(time.perf_counter() - t2) * 1e3)
-        return score, mask
+        return score, mask, {"detected": setup.to_dict()}

@@ -24,7 +24,7 @@ import numpy as np
 from pcground import limits
 from pcground.methods import GroundSegmenter
 
-from ._common import LevelConfig, heights
+from ._common import LevelConfig, heights, resolve_mount
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,7 @@ class PolarGridSegmenter(GroundSegmenter):
 
     name = "polar_grid"
     Config = PolarGridConfig
+    detects_sensor = True
 
     def _segment(self, cloud, timings):
         from pcground._kernels.grid import (
@@ -91,7 +92,9 @@ class PolarGridSegmenter(GroundSegmenter):
 
         cfg: PolarGridConfig = self.config
         t0 = time.perf_counter()
-        xyz, h = heights(cloud, cfg)
+        setup = resolve_mount(cloud, cfg, timings)
+        t0 = time.perf_counter()
+        xyz, h = heights(cloud, setup)
         n_rad = int(np.ceil(cfg.max_range / cfg.r_step))
         pcell, _ = polar_cells(xyz, float(cfg.r_step), n_rad, int(cfg.n_sectors))
         n_polar = n_rad * cfg.n_sectors
@@ -131,4 +134,4 @@ class PolarGridSegmenter(GroundSegmenter):
                                      float(cfg.softness))
         timings.update(cells=(t1 - t0) * 1e3, levels=(t2 - t1) * 1e3,
                        label=(time.perf_counter() - t2) * 1e3)
-        return score, mask
+        return score, mask, {"detected": setup.to_dict()}

@@ -41,6 +41,8 @@ class RangeDiffSegmenter(GroundSegmenter):
 
     name = "range_diff"
     Config = RangeDiffConfig
+    detects_sensor = True
+    needs_rings = True
 
     def _segment(self, cloud, timings):
         cfg: RangeDiffConfig = self.config

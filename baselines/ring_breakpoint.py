@@ -45,6 +45,8 @@ class RingBreakpointSegmenter(GroundSegmenter):
 
     name = "ring_breakpoint"
     Config = RingBreakpointConfig
+    detects_sensor = True
+    needs_rings = True
 
     def _segment(self, cloud, timings):
         cfg: RingBreakpointConfig = self.config

@@ -28,17 +28,17 @@ class FloodIndex:
     Parameters
     ----------
     cloud : anything :func:`pcground.as_cloud` accepts
-        Needs rings: the cloud's own, or recovered with ``sensor``.
+        Needs rings: the cloud's own, or recovered (:func:`pcground.autodetect.detected_rings`).
     sensor : str
-        Sensor profile for ring recovery.
+        Sensor profile for ring recovery, or ``"auto"`` (default: detected).
     """
 
-    def __init__(self, cloud, sensor: str = "HDL-64E") -> None:
+    def __init__(self, cloud, sensor: str = "auto") -> None:
         from ._kernels.flood import ring_order
-        from .rings import rings_of
+        from .autodetect import detected_rings
 
         c = as_cloud(cloud)
-        rings = rings_of(c, sensor)
+        rings = detected_rings(c, sensor)
         self.cloud: Cloud = c
         self.rings = np.ascontiguousarray(rings, dtype=np.int64)
         self.n_rings = int(self.rings.max()) + 1 if self.rings.size else 0

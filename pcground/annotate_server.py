@@ -49,7 +49,7 @@ MAX_UNDO = 50
 class AnnotationSession:
     """State of one annotation: the cloud, its flood index, labels, undo stack, output."""
 
-    def __init__(self, cloud_path, out, *, labels=None, sensor="HDL-64E", xyz_only=None,
+    def __init__(self, cloud_path, out, *, labels=None, sensor="auto", xyz_only=None,
                  t1=0.03, t2=0.07, max_gap=1.0) -> None:
         self.cloud_path = Path(cloud_path)
         self.out = Path(out)

@@ -54,7 +54,8 @@ class AutoLabelConfig:
     max_range : float or None
         Abstain beyond this horizontal range, metres (default None: no limit).
     sensor, sensor_height, roll_deg, pitch_deg
-        Passed to every method (see the baselines' ``MountConfig``).
+        Passed to every method that takes them (see the baselines' ``MountConfig``); the
+        defaults (``"auto"``, None) detect them per frame.
     params : dict
         Per-method extra parameters, e.g. ``{"mrf": {"iterations": 8}}``.
     """
@@ -63,10 +64,10 @@ class AutoLabelConfig:
     ground_min: float = 0.8
     nonground_max: float = 0.2
     max_range: float | None = None
-    sensor: str = "HDL-64E"
+    sensor: str = "auto"
     sensor_height: float | None = None
-    roll_deg: float = 0.0
-    pitch_deg: float = 0.0
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
     params: dict = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:

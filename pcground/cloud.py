@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Cloud", "as_cloud", "FIELD_ALIASES", "input_kind", "intensity_scale",
-           "INTENSITY_SCALES"]
+           "INTENSITY_SCALES", "TINY_INTENSITY"]
 
 #: Accepted field names (lower case) for each canonical attribute.
 FIELD_ALIASES: dict[str, tuple[str, ...]] = {
@@ -162,15 +162,19 @@ def _valid_rows(xyz: np.ndarray, intensity: np.ndarray | None = None) -> np.ndar
 
 #: Intensity scales recognised by :func:`intensity_scale`, in order.
 INTENSITY_SCALES = (1.0, 255.0, 65535.0)
+#: A largest intensity below this is a "tiny float" scale (divided by the largest value).
+TINY_INTENSITY = 1.0 / 16.0
 
 
 def intensity_scale(intensity: np.ndarray) -> float:
     """The divisor that brings ``intensity`` to [0, 1], by the documented rule.
 
-    The largest finite value decides: up to 1 the values are already normalised (divisor 1);
-    up to 255 they are 8-bit (255, KITTI-style readers and Velodyne/Ouster drivers); up to
-    65535 16-bit (65535); beyond that the maximum itself. NaN / inf values do not count (their
-    points are invalid).
+    The largest finite value decides: below :data:`TINY_INTENSITY` the values are "tiny
+    floats" (e.g. RELLIS-3D's Ouster frames, 0.00015-0.012: a 16-bit count divided twice) and
+    the largest value itself is the divisor; up to 1 the values are already normalised
+    (divisor 1); up to 255 they are 8-bit (255, KITTI-style readers and Velodyne/Ouster
+    drivers); up to 65535 16-bit (65535); beyond that the maximum itself. NaN / inf values do
+    not count (their points are invalid). An all-zero intensity stays as it is.
     """
     a = np.asarray(intensity)
     if a.size == 0:
@@ -181,6 +185,8 @@ def intensity_scale(intensity: np.ndarray) -> float:
         if fin.size == 0:
             return 1.0
         top = float(fin.max())
+    if 0.0 < top < TINY_INTENSITY:
+        return top
     for scale in INTENSITY_SCALES:
         if top <= scale:
             return scale

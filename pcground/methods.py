@@ -93,7 +93,9 @@ class GroundResult:
     method : str
         Registered method name.
     params : dict
-        Effective configuration.
+        Effective configuration; methods that detect the sensor add ``"detected"``: what was
+        used for this frame (profile, optical centre, sensor height, roll, pitch, intensity
+        scale) and where each came from (``"given"`` or how it was detected).
     timings : dict of str to float
         Milliseconds per stage; ``"total"`` always present.
     """
@@ -177,6 +179,12 @@ class GroundSegmenter:
     #: Whether two runs on the same input give the same result bit for bit (False only for
     #: wrapped peers with a known race; their notes say why).
     deterministic: ClassVar[bool] = True
+    #: Whether :meth:`segment` resolves the sensor (:func:`pcground.autodetect.detect_setup`,
+    #: on the whole cloud so scan / firing order and organised rows are kept) before
+    #: ``_segment``; the result reaches ``_segment`` as ``cloud.meta["_setup"]``.
+    detects_sensor: ClassVar[bool] = False
+    #: Whether the detected setup must carry rings for every point.
+    needs_rings: ClassVar[bool] = False
 
     def __init__(self, config: MethodConfig | None = None, **params: Any) -> None:
         if config is not None and params:
@@ -212,9 +220,16 @@ class GroundSegmenter:
         timings: dict[str, float] = {}
         valid = c.valid
         n_valid = int(np.count_nonzero(valid))
+        info: dict[str, Any] = {}
         if n_valid:
             sub = c if n_valid == n else c.subset(valid)
-            s, m = self._segment(sub, timings)
+            if self.detects_sensor:
+                sub = self._with_setup(c, sub, valid, n_valid, timings)
+            out = self._segment(sub, timings)
+            if len(out) == 3:
+                s, m, info = out
+            else:
+                s, m = out
             s = np.asarray(s, dtype=np.float32)
             m = np.asarray(m, dtype=bool)
             if s.shape != (n_valid,) or m.shape != (n_valid,):
@@ -228,9 +243,29 @@ class GroundSegmenter:
                 mask[valid] = m
         valid = np.array(valid, dtype=bool)
         timings["total"] = (time.perf_counter() - t0) * 1e3
-        return GroundResult(mask, score, valid, self.name, self.params, timings)
+        return GroundResult(mask, score, valid, self.name, {**self.params, **info}, timings)
 
-    def _segment(self, cloud: Cloud, timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    def _detect_kwargs(self) -> dict[str, Any]:
+        """The given sensor fields of the config (``sensor``, ``sensor_height``, ``roll_deg``,
+        ``pitch_deg``) for :func:`pcground.autodetect.detect_setup`."""
+        return {k: getattr(self.config, k, None)
+                for k in ("sensor", "sensor_height", "roll_deg", "pitch_deg")}
+
+    def _with_setup(self, c: Cloud, sub: Cloud, valid: np.ndarray, n_valid: int,
+                    timings: dict[str, float]) -> Cloud:
+        from .autodetect import detect_setup
+
+        t0 = time.perf_counter()
+        kw = self._detect_kwargs()
+        setup = detect_setup(c, kw.pop("sensor", None), need_rings=self.needs_rings, **kw)
+        if n_valid != len(c):
+            setup = setup.subset(valid)
+        timings["detect"] = (time.perf_counter() - t0) * 1e3
+        return Cloud(sub.xyz, sub.attrs, sub.valid, {**sub.meta, "_setup": setup})
+
+    def _segment(self, cloud: Cloud, timings: dict[str, float]) -> tuple:
+        """(score, mask) or (score, mask, info) for a cloud of valid points; ``info`` (e.g.
+        ``{"detected": ...}``, what was detected for this frame) joins the result's params."""
         raise NotImplementedError
 
     @property

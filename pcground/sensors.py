@@ -16,8 +16,16 @@ HDL-64E    64     +2.0 ... -24.9   1.73        KITTI; 1/3 deg upper, ~1/2 deg lo
 HDL-32E    32     +10.67 ... -30.67 1.84       nuScenes; native ring 0 = bottom beam
 VLP-16     16     +15 ... -15      1.0         2 deg spacing
 VLP-32C    32     +15 ... -25      1.5         non-uniform, dense near the horizon
-OS1-64     64     +22.5 ... -22.5  1.5         uniform
+OS1-64     64     +22.5 ... -22.5  1.5         Ouster OS1 (rev. 6 and later), uniform
 OS-128     128    +22.5 ... -22.5  1.5         Ouster OS1-128, uniform
+OS1-32     32     +22.5 ... -22.5  1.5         uniform
+OS1-64-G1  64     +16.6 ... -16.6  1.5         first-generation OS1-64 (RELLIS-3D)
+OS0-32/64  32/64  +45 ... -45      1.0         Ouster OS0, uniform
+OS0-128    128    +45 ... -45      1.0
+OS2-32/64  32/64  +11.25 ... -11.25 2.0        Ouster OS2, uniform
+OS2-128    128    +11.25 ... -11.25 2.0
+VLS-128    128    +15 ... -25      1.9         Alpha Prime; uniform approximation of the
+                                               non-uniform fan
 =========  =====  ===============  ==========  ===================================
 """
 
@@ -161,7 +169,8 @@ def _norm(name: str) -> str:
 
 
 _add(SensorProfile("HDL-64E", _hdl64e(), mount_height=1.73, azimuth_resolution_deg=0.1728,
-                   min_range=2.5, max_range=120.0, range_noise=0.02, aliases=("kitti", "hdl64")))
+                   min_range=2.5, max_range=120.0, range_noise=0.02,
+                   aliases=("kitti", "hdl64")))
 _add(SensorProfile("HDL-32E", tuple(np.linspace(10.67, -30.67, 32)), mount_height=1.84,
                    azimuth_resolution_deg=0.1728, min_range=1.0, max_range=100.0,
                    intensity_scale=255.0, native_ring_order="bottom_up",
@@ -179,6 +188,27 @@ _add(SensorProfile("OS1-64", tuple(np.linspace(22.5, -22.5, 64)), mount_height=1
 _add(SensorProfile("OS-128", tuple(np.linspace(22.5, -22.5, 128)), mount_height=1.5,
                    azimuth_resolution_deg=360 / 2048, min_range=0.5, max_range=120.0,
                    range_noise=0.03, intensity_scale=255.0, aliases=("OS1-128", "ouster128")))
+
+
+def _ouster(name: str, beams: int, half_fov: float, mount: float, *aliases: str) -> None:
+    _add(SensorProfile(name, tuple(np.linspace(half_fov, -half_fov, beams)),
+                       mount_height=mount, azimuth_resolution_deg=360 / 1024, min_range=0.3,
+                       max_range=200.0 if half_fov < 12 else 120.0, range_noise=0.03,
+                       intensity_scale=255.0, aliases=aliases))
+
+
+_ouster("OS1-32", 32, 22.5, 1.5, "ouster32")
+_ouster("OS1-64-G1", 64, 16.6, 1.5, "os1-64-gen1", "rellis-os1")
+_ouster("OS0-32", 32, 45.0, 1.0)
+_ouster("OS0-64", 64, 45.0, 1.0)
+_ouster("OS0-128", 128, 45.0, 1.0)
+_ouster("OS2-32", 32, 11.25, 2.0)
+_ouster("OS2-64", 64, 11.25, 2.0)
+_ouster("OS2-128", 128, 11.25, 2.0)
+_add(SensorProfile("VLS-128", tuple(np.linspace(15.0, -25.0, 128)), mount_height=1.9,
+                   azimuth_resolution_deg=0.2, min_range=1.0, max_range=245.0,
+                   intensity_scale=255.0, native_ring_order="bottom_up",
+                   aliases=("alpha-prime", "vls128")))
 
 SensorLike = "str | SensorProfile"
 

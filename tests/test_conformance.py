@@ -121,7 +121,13 @@ def test_mask_follows_input_order(method, scan):
 def test_params_are_recorded(method):
     s = _seg(method)
     res = s.segment(np.array([[10.0, 0.0, -1.73]], np.float32))
-    assert res.method == method and res.params == s.params
+    extra = {k: v for k, v in res.params.items() if k not in s.params}
+    assert res.method == method
+    assert {k: v for k, v in res.params.items() if k in s.params} == s.params
+    # what a method adds is what it detected (and a fallback it used)
+    assert set(extra) <= {"detected", "fallback_used"}
+    if s.detects_sensor:
+        assert set(extra["detected"]["sources"]) >= {"sensor", "sensor_height"}
 
 
 def test_config_builds_from_defaults(method):
@@ -161,10 +167,11 @@ def test_segment_ground_reuses_a_cached_segmenter(method, scan, monkeypatch):
         return real(name, **params)
 
     monkeypatch.setattr(methods, "make_segmenter", counting)
-    a = pcground.segment_ground(pts[:500], method=method)
-    b = pcground.segment_ground(pts[:500], method=method)
+    part = pts[: len(pts) // 4]  # a quarter revolution's rings: enough to detect the sensor
+    a = pcground.segment_ground(part, method=method)
+    b = pcground.segment_ground(part, method=method)
     seg = real(method)
     expected = 1 if seg.cacheable else 2
     assert len(built) == expected
     _assert_same_mask(seg, a.mask, b.mask)
-    _assert_same_mask(seg, a.mask, seg.segment(pts[:500]).mask)
+    _assert_same_mask(seg, a.mask, seg.segment(part).mask)

@@ -135,10 +135,15 @@ def test_tilted_mount_is_undone():
     level = np.c_[rng.uniform(5, 30, 500), rng.uniform(-10, 10, 500), np.full(500, -1.73)]
     rot = mount_rotation(4.0, -3.0)
     sensor_pts = (level @ rot).astype(np.float32)  # p_sensor = R^T p_level
-    plain = pcground.segment_ground(sensor_pts, method="height")
-    fixed = pcground.segment_ground(sensor_pts, method="height", roll_deg=4.0, pitch_deg=-3.0)
-    assert fixed.mask.all()
+    kw = {"sensor": "HDL-64E", "sensor_height": 1.73}
+    plain = pcground.segment_ground(sensor_pts, method="height", roll_deg=0.0, pitch_deg=0.0,
+                                    **kw)
+    fixed = pcground.segment_ground(sensor_pts, method="height", roll_deg=4.0, pitch_deg=-3.0,
+                                    **kw)
+    auto = pcground.segment_ground(sensor_pts, method="height", **kw)  # tilt from the plane
+    assert fixed.mask.all() and auto.mask.all()
     assert plain.mask.mean() < 0.9
+    assert abs(auto.params["detected"]["roll_deg"] - 4.0) < 0.1
 
 
 @pytest.mark.parametrize("rel", [
@@ -155,16 +160,12 @@ def test_segment_every_real_file_kind(rel):
 
     path = data_path(rel)
     cloud = io.read_cloud(path, xyz_only="xyz_only" in rel)
-    sensor = {"nuscenes": "HDL-32E", "os128": "OS-128", "rellis": "VLP-32C",
-              "argoverse2": "VLP-32C"}
-    other = next((v for k, v in sensor.items() if k in rel), None)
-    if other is None:  # HDL-64E: the default method (the CNN)
-        res = pcground.segment_ground(cloud)
-    else:  # the CNN's weights are for HDL-64E: it refuses, a classical method works
-        if cloud.ring is not None:
-            with pytest.raises(ValueError, match="trained for HDL-64E"):
-                pcground.segment_ground(cloud)
-        res = pcground.segment_ground(cloud, method="polar_grid", sensor=other)
+    res = pcground.segment_ground(cloud)  # the default, everything detected
+    used = res.params.get("fallback_used")
+    if "kitti" in rel:  # HDL-64E: the CNN itself
+        assert used is None and res.params["detected"]["sensor"] == "HDL-64E"
+    else:  # the CNN's weights are for HDL-64E: a logged, recorded fallback
+        assert used["method"] == "polar_grid" and used["reason"]
     assert len(res) == len(cloud)
     assert not res.mask[~res.valid].any()
     np.testing.assert_array_equal(res.valid, cloud.valid)

@@ -14,7 +14,8 @@ def add_parsers(sub) -> None:
                                                   "from 'pcground label')")
     s.add_argument("--out", "-o", required=True, help="labels file to save (int8 .npy)")
     s.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (0: any free)")
-    s.add_argument("--sensor", default="HDL-64E", help="profile for ring recovery")
+    s.add_argument("--sensor", default="auto",
+                   help="profile for ring recovery (default auto: detected)")
     s.add_argument("--t1", type=float, default=0.03, help="height step to the previous point, m")
     s.add_argument("--t2", type=float, default=0.07, help="height difference to the seed, m")
     s.add_argument("--max-gap", type=float, default=1.0, help="3-D gap along the ring, m")

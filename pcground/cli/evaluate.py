@@ -61,7 +61,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--topic", default=None, help="the point-cloud topic of a bag")
     s.add_argument("--sensor", default=None,
                    help="sensor profile, passed to the method when it takes one (and used for "
-                        "the range image; default HDL-64E)")
+                        "the range image; default: detected)")
     s.add_argument("--protocol", default="patchworkpp")
     s.add_argument("--xyz-only", action="store_const", const=True, default=None)
     s.add_argument("--no-3d", action="store_true", help="skip the Open3D render")
@@ -201,13 +201,13 @@ def cmd_show(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .. import io
+    from ..autodetect import detected_rings
     from ..datasets import Dataset, find_gt
     from ..methods import make_segmenter
     from ..registry import applicable_params, default_method
-    from ..rings import rings_of
     from ..viz import plot_show, prediction_colours, render_open3d
 
-    sensor = args.sensor or "HDL-64E"
+    sensor = args.sensor or "auto"
     with user_errors():
         ds = Dataset(args.file, xyz_only=args.xyz_only, topic=args.topic)
         if ds.source is not None:  # a recording: one of its frames
@@ -233,7 +233,8 @@ def cmd_show(args: argparse.Namespace) -> int:
     g = find_gt(args.file)
     gt = io.read_ground_truth(g, len(cloud), xyz=cloud.xyz, protocol=args.protocol) \
         if g else None
-    rings = rings_of(cloud, sensor)
+    with user_errors():
+        rings = detected_rings(cloud, sensor)
     out = Path(args.out)
     title = f"{Path(args.file).name}: {what}" + (" vs ground truth" if gt is not None else "")
     plot_show(cloud.xyz, pred, gt, rings, out, title=title)

@@ -28,6 +28,10 @@ def add_parsers(sub) -> None:
     s.add_argument("--method", "-m", default=None, help="method name (default: best available)")
     add_param_option(s)
     add_config_option(s)
+    s.add_argument("--sensor", default=None,
+                   help="sensor profile for methods that take one (default: detected per frame)")
+    s.add_argument("--sensor-height", type=float, default=None,
+                   help="metres above the ground (default: fitted per frame)")
     s.add_argument("--out", "-o", required=True, help="output folder")
     s.add_argument("--format", choices=("npy", "label", "both"), default=None,
                    help="npy: uint8 0/1 per point; label: SemanticKITTI uint32 "
@@ -56,7 +60,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--nonground-max", type=float, default=None,
                    help="score below which a point is labelled not ground (default 0.2)")
     s.add_argument("--max-range", type=float, default=None, help="abstain beyond, metres")
-    s.add_argument("--sensor", default=None, help="sensor profile (default HDL-64E)")
+    s.add_argument("--sensor", default=None, help="sensor profile (default: detected per frame)")
     s.add_argument("--sensor-height", type=float, default=None, help="metres")
     s.add_argument("--workers", type=int, default=1, help="processes")
     s.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -109,8 +113,12 @@ def cmd_segment(args: argparse.Namespace) -> int:
         ds = Dataset(args.input, xyz_only=xyz_only, topic=args.topic)
         if not len(ds):
             raise CLIError(f"no point-cloud files in {args.input}")
-        seg = make_segmenter(args.method or conf.get("method"),
-                             **merged_params(conf, args.param))
+        from ..registry import applicable_params, default_method
+
+        method = args.method or conf.get("method") or default_method()
+        shared = applicable_params(method, {"sensor": args.sensor,
+                                            "sensor_height": args.sensor_height})
+        seg = make_segmenter(method, **{**shared, **merged_params(conf, args.param)})
         plan = Outputs(ds, args.out, suffix, resume=args.resume)
         config = {"command": "segment", "method": seg.name, "params": seg.params,
                   "input": str(args.input), "layout": ds.layout, "frames": len(ds),
@@ -133,6 +141,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
     times = []
     failed: list[tuple[str, str]] = []
     masks: dict[int, np.ndarray] = {}
+    detected: dict[str, dict] = {}
     todo = [r for r in ds.frames if not plan.done(r)]
     skipped = len(ds.frames) - len(todo)
     if split_bag is not None and split_bag.exists():
@@ -151,6 +160,11 @@ def cmd_segment(args: argparse.Namespace) -> int:
         if split_bag is not None:
             masks[ref.index] = res.mask
         times.append(res.timings["total"])
+        if "detected" in res.params:
+            detected[ref.name if ref.index is not None else str(ref.path)] = {
+                **res.params["detected"],
+                **({"fallback_used": res.params["fallback_used"]}
+                   if "fallback_used" in res.params else {})}
         protect = plan.protect(ref)
         if ".npy" in suffix:
             with io.atomic_open(plan.path(ref, ".npy"), protect=protect) as fh:
@@ -169,6 +183,12 @@ def cmd_segment(args: argparse.Namespace) -> int:
         write_split_bag(split_bag, ds.source, masks)
         print(f"wrote {split_bag} ({ds.source.topic}/ground and /nonground, "
               f"{len(masks)} message(s))")
+    if detected:  # what was detected per frame, beside config.json (merged on --resume)
+        import json
+
+        path = plan.out / "detected.json"
+        old = json.loads(path.read_text()) if path.is_file() else {}
+        io.atomic_write_text(path, json.dumps({**old, **detected}, indent=1, sort_keys=True))
     med = float(np.median(times)) if times else float("nan")
     print(f"segmented {done} frame(s) with {seg.name} into {plan.out} "
           f"(skipped {skipped} finished; median {med:.1f} ms/frame)")

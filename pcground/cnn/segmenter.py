@@ -7,6 +7,7 @@ a bin (invalid, or ring ids the weights do not cover) score 0. ``mask = score >=
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,8 @@ from . import MODEL_NAMES
 from .inference import Engine, ground_scores, resolve_precision
 
 __all__ = ["CNNConfig", "CNNSegmenter"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -38,8 +41,20 @@ class CNNConfig(MethodConfig):
     threshold : float or None
         Ground-probability threshold; None takes the one stored with the weights (0.5).
     sensor : str or None
-        Sensor profile; None takes the one the weights were trained for. A different sensor
-        is refused.
+        Sensor profile, or ``"auto"`` / None (default): detected from the scan
+        (:func:`pcground.autodetect.detect_setup`). A cloud the weights do not cover -- another
+        beam count than the weights' rows, another 64-beam fan than theirs, or no ring
+        structure at all -- goes to ``fallback``.
+    sensor_height, roll_deg, pitch_deg : float or None
+        The mounting (metres, degrees); None (default) fits it to the near ground. When it lies
+        outside what training covered (height within 0.15 m of the weights' sensor's mount
+        height, tilt within 2 deg), the points are levelled and shifted to the training mount
+        height before encoding.
+    fallback : str or None
+        Method for the clouds the weights do not cover (default ``"polar_grid"``, the
+        strongest classical baseline in CV), run with the detected sensor and mounting; the
+        result's ``params["fallback_used"]`` names it and why, and the first such frame logs a
+        warning. None raises a ``ValueError`` instead.
     threads : int or None
         CPU threads per inference. None (default): before every call, the cores free at that
         moment (:class:`pcground.runtime.ThreadPolicy`; all usable cores on an idle machine,
@@ -78,8 +93,27 @@ class CNNConfig(MethodConfig):
     precision: str = "auto"
     refine_height: float | None = None
     ensemble: tuple[str, ...] | None = None
+    sensor_height: float | None = None
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
+    fallback: str | None = "polar_grid"
 
     def __post_init__(self) -> None:
+        if self.sensor is not None and str(self.sensor).lower() != "auto":
+            from ..sensors import get_sensor
+
+            get_sensor(self.sensor)
+        if self.sensor_height is not None:
+            self._check_positive("sensor_height")
+        for name in ("roll_deg", "pitch_deg"):
+            if getattr(self, name) is not None:
+                self._check_finite(name)
+                self._check(name, abs(getattr(self, name)) < 45, "must be within +-45 degrees")
+        if self.fallback is not None:
+            from ..registry import list_methods
+
+            self._check("fallback", self.fallback in list_methods() and self.fallback != "cnn",
+                        "must be None or a registered method other than 'cnn'")
         if self.ensemble is not None:
             if isinstance(self.ensemble, str) or not all(isinstance(e, str)
                                                          for e in self.ensemble):
@@ -116,6 +150,8 @@ class CNNSegmenter(GroundSegmenter):
     name = "cnn"
     Config = CNNConfig
     uses_intensity = True
+    detects_sensor = True
+    needs_rings = True
 
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)
@@ -179,10 +215,8 @@ class CNNSegmenter(GroundSegmenter):
             raise ValueError(f"{path} holds weights of {model!r}, not {cfg.model!r}")
         self.meta = meta
         trained_for = get_sensor(meta["sensor"])
-        if cfg.sensor is not None and get_sensor(cfg.sensor).name != trained_for.name:
-            raise ValueError(f"the {cfg.model} weights in {path} were trained for "
-                             f"{trained_for.name}, not {get_sensor(cfg.sensor).name}")
         self.sensor = trained_for
+        self._warned_fallback = False
         self.columns = int(meta["columns"])
         self.n_rings = int(meta["n_rings"])
         self.threshold = float(cfg.threshold if cfg.threshold is not None
@@ -267,12 +301,81 @@ class CNNSegmenter(GroundSegmenter):
 
         return refine_scores(cloud.xyz, score, self.threshold, float(h))
 
+    #: Mounting the training augmentation covered: height offset (m) and tilt (deg).
+    HEIGHT_ENVELOPE = 0.15
+    TILT_ENVELOPE = 2.0
+
+    def _prepare(self, cloud, timings=None):
+        """The detected setup and the cloud as the network should see it, or (setup, None, why)
+        when the weights do not cover this sensor."""
+        from ..autodetect import detect_setup
+        from ..cloud import Cloud
+
+        cfg: CNNConfig = self.config
+        setup = detect_setup(cloud, cfg.sensor, sensor_height=cfg.sensor_height,
+                             roll_deg=cfg.roll_deg, pitch_deg=cfg.pitch_deg)
+        prof = setup.sensor
+        why = None
+        src = setup.sources.get("sensor", "")
+        if src.startswith("default("):
+            why = f"too few valid points to detect the sensor ({src[8:-1]})"
+        elif src == "custom(elevation_histogram)":
+            why = ("no ring structure and beam angles that match no built-in profile "
+                   f"({prof.n_beams} elevation peaks)")
+        elif prof.n_beams != self.n_rings:
+            why = (f"a {prof.n_beams}-beam sensor ({prof.name}); the {cfg.model} weights take "
+                   f"{self.n_rings} rings ({self.sensor.name})")
+        else:
+            fan = float(np.median(np.abs(np.asarray(prof.elevation_deg)
+                                         - np.asarray(self.sensor.elevation_deg))))
+            if fan > 1.0:
+                why = (f"its beams ({prof.name}, {prof.elevation_deg[0]:+.1f} to "
+                       f"{prof.elevation_deg[-1]:+.1f} deg) differ from the weights' "
+                       f"{self.sensor.name} fan by {fan:.1f} deg (median)")
+        if why is not None:
+            return setup, None, why
+        xyz = cloud.xyz
+        h_train = self.sensor.mount_height
+        outside = (abs(setup.height - h_train) > self.HEIGHT_ENVELOPE
+                   or max(abs(setup.roll_deg), abs(setup.pitch_deg)) > self.TILT_ENVELOPE)
+        if outside:
+            xyz = setup.levelled_xyz(xyz) + np.float32([0.0, 0.0, setup.height - h_train])
+            xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+        elif setup.origin_z:
+            xyz = setup.sensor_xyz(xyz)
+        attrs = {**cloud.attrs, "ring": setup.rings}
+        meta = {**cloud.meta, "ring_numbering": "top_down"}
+        return setup, Cloud(xyz, attrs, cloud.valid, meta), None
+
+    def _fallback(self, cloud, setup, why, timings):
+        from ..registry import get_method
+
+        cfg: CNNConfig = self.config
+        if cfg.fallback is None:
+            raise ValueError(f"the {cfg.model} weights do not cover this cloud: {why}; use a "
+                             "classical method (e.g. method='polar_grid') or fallback=...")
+        if not self._warned_fallback:
+            log.warning("cnn: %s; segmenting with %s instead (CNNConfig.fallback)", why,
+                        cfg.fallback)
+            self._warned_fallback = True
+        if getattr(self, "_fallback_seg", None) is None:
+            # the detected setup travels in cloud.meta["_setup"]: the fallback uses it as is
+            self._fallback_seg = get_method(cfg.fallback)()
+        res = self._fallback_seg._segment(cloud, timings)
+        return res[0], res[1], {"detected": setup.to_dict(),
+                                "fallback_used": {"method": cfg.fallback, "reason": why}}
+
     def _segment(self, cloud, timings):
-        score = self._refine(cloud, self._scores([cloud], timings)[0])
-        return score, score >= self.threshold
+        setup, net_cloud, why = self._prepare(cloud, timings)
+        if net_cloud is None:
+            return self._fallback(cloud, setup, why, timings)
+        score = self._refine(net_cloud, self._scores([net_cloud], timings)[0])
+        return score, score >= self.threshold, {"detected": setup.to_dict()}
 
     def segment_batch(self, clouds) -> list:
-        """Segment several frames in one network pass (the paper's batch of 4)."""
+        """Segment several frames in one network pass (the paper's batch of 4). Frames the
+        weights do not cover, and frames with too few valid points, are segmented one by one
+        (:meth:`segment`)."""
         from ..cloud import as_cloud
         from ..methods import GroundResult
 
@@ -280,13 +383,27 @@ class CNNSegmenter(GroundSegmenter):
         cs = [as_cloud(c) for c in clouds]
         if not cs:
             return []
-        subs = [c if c.all_valid else c.subset(c.valid) for c in cs]
-        scores = [self._refine(c, s) for c, s in zip(subs, self._scores(subs))]
-        total = (time.perf_counter() - t0) * 1e3
-        out = []
-        for c, sub_score in zip(cs, scores):
-            s = np.zeros(len(c), np.float32)
-            s[c.valid] = sub_score
-            out.append(GroundResult(s >= self.threshold, s, np.array(c.valid), self.name,
-                                    self.params, {"total": total / len(cs)}))
+        out: list = [None] * len(cs)
+        batch = []
+        for i, c in enumerate(cs):
+            if int(c.valid.sum()) < 1:
+                out[i] = self.segment(c)
+                continue
+            sub = c if c.all_valid else c.subset(c.valid)
+            sub = self._with_setup(c, sub, c.valid, int(c.valid.sum()), {})
+            setup, net_cloud, _ = self._prepare(sub)
+            if net_cloud is None:
+                out[i] = self.segment(c)
+            else:
+                batch.append((i, c, net_cloud, setup))
+        if batch:
+            nets = [b[2] for b in batch]
+            scores = [self._refine(nc, sc) for nc, sc in zip(nets, self._scores(nets))]
+            total = (time.perf_counter() - t0) * 1e3
+            for (i, c, _, setup), sub_score in zip(batch, scores):
+                s = np.zeros(len(c), np.float32)
+                s[c.valid] = sub_score
+                out[i] = GroundResult(s >= self.threshold, s, np.array(c.valid), self.name,
+                                      {**self.params, "detected": setup.to_dict()},
+                                      {"total": total / len(batch)})
         return out

@@ -46,11 +46,18 @@ def test_other_sensor_profiles(method, sensor):
 def test_tilted_mount_is_honoured(method):
     mount = sim.Mount(height=1.9, roll_deg=4.0, pitch_deg=-3.0)
     cloud, ground = sim.scan(sim.scenes.urban(seed=4), seed=4, mount=mount)
-    plain = evaluate(pcground.segment_ground(cloud, method=method, sensor_height=1.9), ground)
+    plain = evaluate(pcground.segment_ground(cloud, method=method, sensor_height=1.9,
+                                             roll_deg=0.0, pitch_deg=0.0), ground)
     fixed = evaluate(pcground.segment_ground(cloud, method=method, sensor_height=1.9,
                                              roll_deg=4.0, pitch_deg=-3.0), ground)
-    assert fixed.f1 > 0.9
+    res = pcground.segment_ground(cloud, method=method)  # everything detected
+    auto = evaluate(res, ground)
+    assert fixed.f1 > 0.9 and auto.f1 > 0.9
     assert fixed.f1 >= plain.f1 - 0.005
+    assert auto.f1 >= fixed.f1 - 0.02
+    det = res.params["detected"]
+    assert abs(det["sensor_height"] - 1.9) < 0.1
+    assert abs(det["roll_deg"] - 4.0) < 1.0 and abs(det["pitch_deg"] + 3.0) < 1.0
 
 
 def test_bad_parameters():

@@ -93,8 +93,19 @@ def test_weight_errors(tiny_run, tmp_path):
     w = str(out / "weights.pt")
     with pytest.raises(ValueError, match="holds weights of"):
         pcground.make_segmenter("cnn", model="L05+deconv", weights=w)
-    with pytest.raises(ValueError, match="trained for HDL-64E, not VLP-16"):
-        pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w, sensor="VLP-16")
+    # a sensor the weights do not cover: the recorded fallback, or an error naming why
+    from pcground import sim
+
+    vlp, _ = sim.scan(sim.scenes.suburban(seed=1), sensor="VLP-16", seed=1)
+    strict = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w, sensor="VLP-16",
+                                     fallback=None)
+    with pytest.raises(ValueError, match="do not cover .*16-beam sensor"):
+        strict.segment(vlp)
+    res = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w).segment(vlp)
+    assert res.params["fallback_used"]["method"] == "polar_grid"
+    assert res.params["detected"]["sensor"] == "VLP-16"
+    with pytest.raises(ValueError, match="fallback"):
+        pcground.make_segmenter("cnn", fallback="cnn")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match="not a readable torch weights file"):
@@ -105,13 +116,10 @@ def test_weight_errors(tiny_run, tmp_path):
         pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(other))
     with pytest.raises(FileNotFoundError):
         pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(tmp_path / "no.pt"))
-    seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w)
+    strict = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=w, fallback=None)
     pts = np.array([[10, 0, -1.7, 0.2, 70], [12, 1, -1.7, 0.2, 3]], np.float32)
-    with pytest.raises(ValueError, match="has 71 rings but .* trained for HDL-64E"):
-        seg.segment(pts)
-    pts[0, 4] = 65  # within two of the 64 rings: passes the sensor check, ring 65 has no row
-    with pytest.raises(ValueError, match="ring ids up to 65"):
-        seg.segment(pts)
+    with pytest.raises(ValueError, match="too few valid points"):
+        strict.segment(pts)
     with pytest.raises(ValueError, match="threshold"):
         pcground.make_segmenter("cnn", threshold=1.5)
 

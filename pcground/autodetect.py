@@ -1,0 +1,795 @@
+"""``sensor="auto"``: the sensor, its optical centre and its mounting, detected from the scan.
+
+Every method resolves its sensor fields through :func:`detect_setup`, which returns a
+:class:`SensorSetup`. Each field is either given by the user (it always wins) or detected:
+
+1. **Beam structure** (:func:`beam_structure`): rings from the cloud's ``ring`` field, from an
+   organised cloud's rows, from KITTI scan order (front crossings), or from firing order
+   (point ``i`` from laser ``i % n``, for the beam counts that divide the cloud); each
+   candidate must fit one cone per ring (the median spread of a ring's elevation angles at
+   most :data:`CONE_TOLERANCE_DEG`). None of these needs the beam angles.
+2. **Optical centre** (:func:`optical_centre_z`): where the cones meet. With rings, a
+   least-squares fit of ``z_i = z0 + d_i tan(e_r)`` (one slope per ring, one shared
+   intercept) over the points beyond 4 m; without, the ``z0`` that makes the elevation
+   histogram of the points off the ground plane sharpest. A cloud in a vehicle or ground
+   frame (the ground at z = 0) has its optical centre at ``z0`` ~ the mount height; offsets
+   under :data:`ORIGIN_DEADBAND` (KITTI's HDL-64E lasers sit 0.19 m above its frame origin,
+   an Ouster's 0.036 m) count as 0.
+3. **Beam angles and profile**: each ring's median elevation seen from the optical centre
+   (rings renumbered top beam = 0 by those angles, whatever the source's numbering); without
+   any ring structure, the peaks of the elevation histogram. The angles are matched to the
+   built-in profiles of that beam count (median difference at most
+   :data:`PROFILE_MATCH_DEG`); otherwise they make a custom profile (``custom-<n>``).
+4. **Mounting** (:func:`fit_ground_plane`): a robust plane fit of the near ground (2-25 m):
+   the second-lowest point of every polar cell seeds a RANSAC over near-horizontal planes
+   (no more than 20 deg), the largest plane with the fewest seeds far below it wins, and two
+   least-squares refits on all points within 0.2 and 0.1 m follow. Its distance to the optical
+   centre is the sensor height, its normal gives roll and pitch.
+5. **Intensity**: the scale :func:`pcground.as_cloud` divided out (``meta["intensity_scale"]``,
+   the rule of :func:`pcground.cloud.intensity_scale`).
+
+Where detection fails (no plane found, too few points), :class:`DetectionError` (a
+``ValueError``) names what could not be detected and the parameter that sets it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .cloud import Cloud, as_cloud
+from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
+
+__all__ = ["SensorSetup", "DetectionError", "detect_setup", "beam_structure",
+           "optical_centre_z", "fit_ground_plane", "match_profile", "roll_pitch_of_normal",
+           "detected_rings",
+           "AUTO", "CONE_TOLERANCE_DEG", "PROFILE_MATCH_DEG", "ORIGIN_DEADBAND"]
+
+log = logging.getLogger(__name__)
+
+#: The value of ``sensor`` that asks for detection.
+AUTO = "auto"
+#: Largest median spread (degrees) of a ring's elevation angles for a ring structure to count.
+CONE_TOLERANCE_DEG = 0.35
+#: Largest median difference (degrees) between measured beam angles and a built-in profile.
+PROFILE_MATCH_DEG = 0.8
+#: Optical-centre offsets below this (metres) are taken as 0: the sensor's own frame (KITTI's
+#: HDL-64E cones meet 0.19 m above its frame origin, Ouster's 0.036 m).
+ORIGIN_DEADBAND = 0.25
+#: Beam counts tried for firing-order clouds.
+FIRING_BEAMS = (16, 32, 64, 128, 40, 24)
+#: Points used by the fits at most (a stride subsample beyond).
+_FIT_POINTS = 8000
+
+
+class DetectionError(ValueError):
+    """A sensor property could not be detected from the scan; the message names the parameter
+    to set instead."""
+
+
+@dataclass(frozen=True, eq=False)
+class SensorSetup:
+    """The resolved sensor of one scan.
+
+    Attributes
+    ----------
+    sensor : SensorProfile
+        The profile (a built-in one or ``custom-<n>`` from the measured beam angles).
+    origin_z : float
+        z of the optical centre in the cloud's frame, metres (0: the sensor at the origin).
+    height : float
+        Height of the optical centre above the fitted ground plane, metres.
+    roll_deg, pitch_deg : float
+        Mount rotation: the points are levelled with ``Ry(pitch) @ Rx(roll)`` (see
+        :func:`pcground.geometry.rotation_rpy`) after moving the optical centre to the origin.
+    intensity_scale : float
+        The divisor :func:`pcground.as_cloud` applied to the intensity (1: none).
+    rings : ndarray, int32, (N,) or None
+        Top-down ring id of every point (None when not computed).
+    sources : dict of str to str
+        For each of ``sensor``, ``rings``, ``origin_z``, ``height``, ``roll_deg``,
+        ``pitch_deg``: ``"given"`` or how it was detected.
+    details : dict
+        Diagnostics (beam count, plane inliers, match error ...).
+    """
+
+    sensor: SensorProfile
+    origin_z: float = 0.0
+    height: float = 1.73
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    intensity_scale: float = 1.0
+    rings: np.ndarray | None = field(default=None, repr=False)
+    sources: dict[str, str] = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) float64 levelling rotation ``Ry(pitch) @ Rx(roll)``."""
+        from .geometry import rotation_rpy
+
+        return rotation_rpy(self.roll_deg, self.pitch_deg)
+
+    @property
+    def is_level(self) -> bool:
+        """True when the points need no rotation and no shift."""
+        return self.roll_deg == 0 and self.pitch_deg == 0 and self.origin_z == 0
+
+    def sensor_xyz(self, xyz: np.ndarray) -> np.ndarray:
+        """Points with the optical centre at the origin (float32 (N, 3); no copy when 0)."""
+        if self.origin_z == 0:
+            return xyz
+        return np.ascontiguousarray(xyz - np.float32([0.0, 0.0, self.origin_z]))
+
+    def levelled_xyz(self, xyz: np.ndarray) -> np.ndarray:
+        """Points in the levelled sensor frame: optical centre at the origin, the fitted
+        ground plane horizontal at ``z = -height`` (float32, C-contiguous)."""
+        p = self.sensor_xyz(xyz)
+        if self.roll_deg == 0 and self.pitch_deg == 0:
+            return p
+        rot = self.rotation.astype(np.float32)
+        return np.ascontiguousarray(p @ rot.T)
+
+    def subset(self, index: np.ndarray) -> SensorSetup:
+        """The same setup for the points ``index`` selects (rings follow)."""
+        rings = None if self.rings is None else np.ascontiguousarray(self.rings[index])
+        return SensorSetup(self.sensor, self.origin_z, self.height, self.roll_deg,
+                           self.pitch_deg, self.intensity_scale, rings, dict(self.sources),
+                           dict(self.details))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly description (what goes into ``GroundResult.params["detected"]``)."""
+        return {
+            "sensor": self.sensor.name,
+            "n_beams": self.sensor.n_beams,
+            "origin_z": round(float(self.origin_z), 4),
+            "sensor_height": round(float(self.height), 4),
+            "roll_deg": round(float(self.roll_deg), 3),
+            "pitch_deg": round(float(self.pitch_deg), 3),
+            "intensity_scale": float(self.intensity_scale),
+            "sources": dict(self.sources),
+            **({"elevation_deg": [round(v, 3) for v in self.sensor.elevation_deg]}
+               if self.sources.get("sensor", "").startswith("custom") else {}),
+            **{k: v for k, v in self.details.items() if isinstance(v, (int, float, str))},
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# beam structure and optical centre
+
+def _subsample(idx: np.ndarray, n: int) -> np.ndarray:
+    if idx.size <= n:
+        return idx
+    return idx[:: int(np.ceil(idx.size / n))]
+
+
+def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: int,
+             ) -> np.ndarray:
+    """Indices of about ``n`` valid points with horizontal range in [r_min, r_max]: a stride
+    through the cloud first (cheap on 100k+ points), then the filter."""
+    step = max(1, xyz.shape[0] // (2 * n))
+    while step > 1 and (step % 2 == 0 or step % 3 == 0 or step % 5 == 0):
+        step += 1  # coprime with every beam count of FIRING_BEAMS: all lasers are sampled
+    idx = np.arange(0, xyz.shape[0], step)
+    p = xyz[idx]
+    d = np.hypot(p[:, 0], p[:, 1])
+    keep = valid[idx] & (d >= r_min) & (d <= r_max)
+    idx = idx[keep]
+    if idx.size < n // 4 and step > 1:  # sparse in that ring: look at every point
+        d = np.hypot(xyz[:, 0], xyz[:, 1])
+        idx = np.flatnonzero(valid & (d >= r_min) & (d <= r_max))
+    return _subsample(idx, n)
+
+
+def _cone_fit(d: np.ndarray, z: np.ndarray, r: np.ndarray, n: int,
+              ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Shared-intercept fit ``z = z0 + d * t_r``: (z0, t (n,), points per ring (n,))."""
+    cnt = np.bincount(r, minlength=n).astype(np.float64)
+    sd = np.bincount(r, d, minlength=n)
+    sdd = np.bincount(r, d * d, minlength=n)
+    sz = np.bincount(r, z, minlength=n)
+    sdz = np.bincount(r, d * z, minlength=n)
+    ok = cnt >= 5
+    sdd_ = np.where(ok, sdd, 1.0)
+    num = (sz - sdz * sd / sdd_)[ok].sum()
+    den = (cnt - sd * sd / sdd_)[ok].sum()
+    z0 = float(num / den) if den > 1e-6 else 0.0
+    t = np.where(ok, (sdz - z0 * sd) / sdd_, np.nan)
+    return z0, t, cnt
+
+
+def _ring_spread(el: np.ndarray, r: np.ndarray, med: np.ndarray) -> float:
+    """Median over points of |elevation - its ring's median| (degrees)."""
+    dev = np.abs(el - med[r])
+    dev = dev[np.isfinite(dev)]
+    return float(np.median(dev)) if dev.size else float("inf")
+
+
+def _ring_medians(el: np.ndarray, r: np.ndarray, n: int, min_count: int = 3) -> np.ndarray:
+    """(n,) median of ``el`` per ring id in ``r`` (NaN for rings with fewer than
+    ``min_count`` values): one sort of a combined key."""
+    fin = np.isfinite(el)
+    el, r = el[fin], r[fin]
+    med = np.full(n, np.nan)
+    if el.size == 0:
+        return med
+    lo, span = float(el.min()), float(el.max() - el.min()) + 1.0
+    order = np.argsort(r.astype(np.float64) + (el - lo) / span, kind="stable")
+    cnt = np.bincount(r, minlength=n)
+    start = np.r_[0, np.cumsum(cnt)[:-1]]
+    ok = cnt >= min_count
+    es = el[order]
+    lo_i = start[ok] + (cnt[ok] - 1) // 2
+    hi_i = start[ok] + cnt[ok] // 2
+    med[ok] = 0.5 * (es[lo_i] + es[hi_i])
+    return med
+
+
+@dataclass
+class _Structure:
+    rings: np.ndarray  # (N,) raw ring ids (any numbering)
+    n: int
+    source: str
+    z0: float  # where the cones meet (z in the cloud's frame)
+    medians: np.ndarray  # (n,) median elevation per raw ring, degrees, seen from z0
+    spread: float
+    ordered: bool  # raw ids follow the elevation order (one way or the other)
+
+
+def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n: int,
+                     source: str, ordered: bool) -> _Structure | None:
+    if n < 2:
+        return None
+    p = xyz[fit_idx].astype(np.float64)
+    r = rings[fit_idx]
+    ok = (r >= 0) & (r < n)
+    p, r = p[ok], r[ok]
+    if r.size < 10 * n:
+        return None
+    d = np.hypot(p[:, 0], p[:, 1])
+    z0, _, _ = _cone_fit(d, p[:, 2], r, n)
+    el = np.degrees(np.arctan2(p[:, 2] - z0, d))
+    med = _ring_medians(el, r, n)
+    spread = _ring_spread(el, r, med)
+    return _Structure(rings, n, source, z0, med, spread, ordered)
+
+
+def beam_structure(cloud: Cloud) -> _Structure | None:
+    """The cloud's ring structure, found without beam angles (see the module notes), or None.
+
+    Returns a private record: raw ring ids, beam count, source, where the cones meet and the
+    median elevation of each raw ring.
+    """
+    from ._kernels.rings import front_crossing_rings
+
+    xyz = cloud.xyz
+    n_pts = len(cloud)
+    valid = cloud.valid
+    fit_idx = _strided(xyz, valid, 4.0, 80.0, _FIT_POINTS)
+    if fit_idx.size < 100:
+        fit_idx = _strided(xyz, valid, 0.5, np.inf, _FIT_POINTS)
+    if fit_idx.size < 100:
+        return None
+    if cloud.ring is not None:
+        raw = np.ascontiguousarray(cloud.ring, dtype=np.int32)
+        s = _score_structure(xyz, fit_idx, raw, int(raw.max()) + 1, "ring_field", True)
+        if s is not None:
+            return s  # the sensor's own rings: trusted
+    candidates: list[_Structure] = []
+    w, h = cloud.meta.get("width"), cloud.meta.get("height")
+    if w and h and int(w) * int(h) == n_pts and int(h) >= 2:
+        rows = (np.arange(n_pts, dtype=np.int64) // int(w)).astype(np.int32)
+        s = _score_structure(xyz, fit_idx, rows, int(h), "organized", True)
+        if s is not None and s.spread <= CONE_TOLERANCE_DEG:
+            return s
+    scan = front_crossing_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid))
+    n_scan = int(scan.max()) + 1 if scan.size else 0
+    if 8 <= n_scan <= 600:
+        from .rings import _merge_splinters
+
+        scan, n_scan = _merge_splinters(scan, valid, n_scan)
+        s = _score_structure(xyz, fit_idx, scan, n_scan, "scan_order", True)
+        if s is not None:
+            candidates.append(s)
+    for nb in FIRING_BEAMS:
+        if n_pts % nb == 0 and n_pts >= 20 * nb:
+            slots = (np.arange(n_pts, dtype=np.int64) % nb).astype(np.int32)
+            s = _score_structure(xyz, fit_idx, slots, nb, "firing_order", False)
+            if s is not None:
+                candidates.append(s)
+    good = [s for s in candidates if s.spread <= CONE_TOLERANCE_DEG]
+    if not good:
+        log.debug("no ring structure: %s", [(s.source, s.n, round(s.spread, 3))
+                                            for s in candidates])
+        return None
+    # A beam count's multiples fit as well (each laser split into alternate columns): the
+    # fewest rings among the near-best fits.
+    best = min(s.spread for s in good)
+    return min((s for s in good if s.spread <= 1.5 * best + 0.02), key=lambda s: s.n)
+
+
+def _elevation_sharpness(d: np.ndarray, z: np.ndarray, z0s: np.ndarray, bin_deg: float,
+                         ) -> np.ndarray:
+    """Collision probability of the elevation histogram for each candidate centre."""
+    nb = int(180 / bin_deg) + 1
+    out = np.empty(z0s.size)
+    for k, z0 in enumerate(z0s):
+        el = np.degrees(np.arctan2(z - z0, d))
+        h = np.bincount(((el + 90.0) / bin_deg).astype(np.int64), minlength=nb)
+        out[k] = float((h.astype(np.float64) ** 2).sum()) / max(el.size, 1) ** 2
+    return out
+
+
+def optical_centre_z(cloud: Cloud, structure: _Structure | None = None,
+                     off_ground: np.ndarray | None = None) -> tuple[float, str]:
+    """z of the optical centre in the cloud's frame, metres, and how it was found.
+
+    With a ring structure, its cone fit; without, the sharpest elevation histogram of the
+    ``off_ground`` points (bool (N,): valid points clearly above the fitted ground plane) over
+    candidate centres from -3 to 3 m.
+    """
+    if structure is not None:
+        z0 = structure.z0
+        return (0.0 if abs(z0) < ORIGIN_DEADBAND else z0), f"cone_fit({structure.source})"
+    if off_ground is None or off_ground.sum() < 500:
+        return 0.0, "assumed"
+    xyz = cloud.xyz
+    idx = _subsample(np.flatnonzero(off_ground), 12000)
+    p = xyz[idx].astype(np.float64)
+    d = np.hypot(p[:, 0], p[:, 1])
+    keep = (d > 4.0) & (d < 80.0)
+    d, z = d[keep], p[keep, 2]
+    if d.size < 300:
+        return 0.0, "assumed"
+    coarse = np.arange(-3.0, 3.0001, 0.05)
+    s = _elevation_sharpness(d, z, coarse, 0.1)
+    best = coarse[int(np.argmax(s))]
+    fine = np.arange(best - 0.06, best + 0.0601, 0.005)
+    z0 = float(fine[int(np.argmax(_elevation_sharpness(d, z, fine, 0.05)))])
+    at0 = _elevation_sharpness(d, z, np.array([0.0]), 0.1)[0]
+    if abs(z0) < ORIGIN_DEADBAND or s.max() < 1.15 * at0:
+        return 0.0, "histogram(origin)"
+    return z0, "histogram"
+
+
+# --------------------------------------------------------------------------------------------
+# profiles
+
+def _fill_absent(el: np.ndarray) -> np.ndarray:
+    """Angles (top first, NaN where a beam returned nothing) with the gaps interpolated and
+    the ends extrapolated by the neighbouring spacing."""
+    el = np.asarray(el, dtype=np.float64).copy()
+    ok = np.isfinite(el)
+    idx = np.arange(el.size)
+    if ok.sum() == 1:
+        return np.where(ok, el, el[ok][0] - 0.5 * (idx - idx[ok][0]))
+    k = idx[ok]
+    step = (el[k[-1]] - el[k[0]]) / max(k[-1] - k[0], 1)
+    el[~ok] = np.interp(idx[~ok], k, el[ok])
+    el[: k[0]] = el[k[0]] + step * (idx[: k[0]] - k[0])
+    el[k[-1] + 1:] = el[k[-1]] + step * (idx[k[-1] + 1:] - k[-1])
+    return el
+
+
+def match_profile(elevation_deg: np.ndarray, n_beams: int | None = None, *,
+                  positional: bool = True) -> tuple[SensorProfile | None, float, float]:
+    """The built-in profile that best matches measured beam angles.
+
+    Parameters
+    ----------
+    elevation_deg : array_like of float, top first
+        Measured beam angles, degrees. With ``n_beams``, one entry per beam in ring order and
+        NaN for beams that returned nothing; without, just the angles that were seen.
+    n_beams : int, optional
+        The beam count, when the ring structure tells it.
+    positional : bool
+        With ``n_beams``: entry ``k`` is beam ``k`` (True), or the entries are just the angles
+        seen and are placed into each profile in order (False).
+
+    Returns
+    -------
+    profile : SensorProfile or None
+    median_error, max_error : float
+        Absolute differences, degrees (inf when no built-in fits the count).
+    """
+    el = np.asarray(elevation_deg, dtype=np.float64)
+    best, err, worst = None, float("inf"), float("inf")
+    for name in list_sensors():
+        p = get_sensor(name)
+        ref = np.asarray(p.elevation_deg)
+        if n_beams is not None and p.n_beams != n_beams:
+            continue
+        if n_beams is not None and positional:
+            if el.size != n_beams:
+                continue
+            ok = np.isfinite(el)
+            diff = np.abs(ref[ok] - el[ok])
+        else:
+            seen = np.sort(el[np.isfinite(el)])[::-1]
+            if p.n_beams < seen.size or seen.size < 2:
+                continue
+            diff = np.abs(ref[_place_in_profile(seen, p)] - seen)
+        e = float(np.median(diff))
+        if e < err:
+            best, err, worst = p, e, float(diff.max())
+    return best, err, worst
+
+
+def _place_in_profile(measured: np.ndarray, prof: SensorProfile) -> np.ndarray:
+    """For each measured beam (top first), the index of the profile beam it is: the
+    order-preserving assignment with the smallest total difference (dynamic programming),
+    so a frame where some beams returned nothing keeps the others in place."""
+    ref = np.asarray(prof.elevation_deg, dtype=np.float64)
+    m, n = measured.size, ref.size
+    cost = np.abs(measured[:, None] - ref[None, :])
+    big = 1e18
+    acc = np.full((m, n), big)
+    acc[0] = cost[0]
+    arg = np.zeros((m, n), dtype=np.int64)
+    cols = np.arange(n)
+    for i in range(1, m):
+        prev = acc[i - 1]
+        # for every j, the best previous beam k < j: prefix minima of prev shifted by one
+        shifted = np.r_[big, prev[:-1]]
+        run = np.minimum.accumulate(shifted)
+        at = np.where(shifted == run, cols - 1, -1)
+        arg[i] = np.maximum.accumulate(at)
+        acc[i] = run + cost[i]
+    out = np.empty(m, dtype=np.int64)
+    out[-1] = int(np.argmin(acc[-1]))
+    for i in range(m - 1, 0, -1):
+        out[i - 1] = arg[i, out[i]]
+    return out
+
+
+def _histogram_peaks(el: np.ndarray, bin_deg: float = 0.05, min_sep_deg: float = 0.2,
+                     ) -> np.ndarray:
+    """Beam elevations as the peaks of a lightly smoothed elevation histogram (descending)."""
+    lo, hi = float(el.min()) - 1.0, float(el.max()) + 1.0
+    nb = int((hi - lo) / bin_deg) + 1
+    h = np.bincount(((el - lo) / bin_deg).astype(np.int64), minlength=nb).astype(np.float64)
+    h = np.convolve(h, np.array([1.0, 2.0, 3.0, 2.0, 1.0]) / 9.0, mode="same")
+    peak = (h[1:-1] > h[:-2]) & (h[1:-1] >= h[2:])
+    idx = np.flatnonzero(peak) + 1
+    if idx.size == 0:
+        return np.zeros(0)
+    strong = h[idx] >= 0.15 * np.median(np.sort(h[idx])[-max(1, idx.size // 4):])
+    idx = idx[strong]
+    # merge peaks closer than min_sep: keep the higher one
+    keep: list[int] = []
+    for i in idx[np.argsort(-h[idx])]:
+        if all(abs(i - j) * bin_deg >= min_sep_deg for j in keep):
+            keep.append(int(i))
+    return np.sort(lo + (np.array(keep) + 0.5) * bin_deg)[::-1]
+
+
+# --------------------------------------------------------------------------------------------
+# mounting
+
+def roll_pitch_of_normal(normal: np.ndarray) -> tuple[float, float]:
+    """Roll and pitch (degrees) whose levelling rotation ``Ry(pitch) @ Rx(roll)`` turns the
+    unit ``normal`` (pointing up) into +z."""
+    nx, ny, nz = (float(v) for v in normal)
+    roll = np.degrees(np.arctan2(ny, nz))
+    pitch = np.degrees(np.arctan2(-nx, np.hypot(ny, nz)))
+    return float(roll), float(pitch)
+
+
+def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
+                     r_max: float = 25.0, max_tilt_deg: float = 20.0, seed: int = 0,
+                     ) -> tuple[np.ndarray, float, int]:
+    """Robust plane of the near ground: ``n . p = c`` with unit ``n`` pointing up.
+
+    Parameters
+    ----------
+    xyz : float32 (N, 3)
+        Points (optical centre at the origin or not: only the vertical direction matters).
+    valid : bool (N,)
+    r_min, r_max : float
+        Horizontal ring of the fit, metres.
+    max_tilt_deg : float
+        Steepest plane considered, degrees.
+    seed : int
+        RANSAC seed (the fit is deterministic for a given seed).
+
+    Returns
+    -------
+    normal : float64 (3,)
+    c : float
+        Plane offset, metres (the plane's height at the origin is ``c / normal[2]``).
+    inliers : int
+        Points within 0.1 m of the final plane (of the subsample).
+
+    Raises
+    ------
+    DetectionError
+        Too few points near the sensor or no near-horizontal plane among them.
+    """
+    idx = _strided(xyz, valid, r_min, r_max, _FIT_POINTS)
+    if idx.size < 50:
+        raise DetectionError(
+            f"the mounting (sensor height, roll, pitch) could not be detected: only "
+            f"{idx.size} points lie {r_min:g}-{r_max:g} m from the sensor; give sensor_height "
+            "(and roll_deg / pitch_deg)")
+    p = xyz[idx].astype(np.float64)
+    dd = np.hypot(p[:, 0], p[:, 1])
+    az = np.arctan2(p[:, 1], p[:, 0])
+    n_sec = 16
+    cell = (((dd - r_min) / 2.0).astype(np.int64) * n_sec
+            + (((az + np.pi) / (2 * np.pi) * n_sec).astype(np.int64) % n_sec))
+    zlo, zspan = float(p[:, 2].min()), float(np.ptp(p[:, 2])) + 1.0
+    order = np.argsort(cell + (p[:, 2] - zlo) / zspan)
+    cs = cell[order]
+    first = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+    count = np.diff(np.r_[first, cs.size])
+    seeds = p[order[first[count >= 3] + 1]]  # the second-lowest point of each cell
+    if seeds.shape[0] < 6:
+        seeds = p[order[first]]
+    if seeds.shape[0] < 3:
+        raise DetectionError("the mounting could not be detected: the points near the sensor "
+                             "do not spread around it; give sensor_height, roll_deg, pitch_deg")
+    rng = np.random.default_rng(seed)
+    k = 400
+    tri = rng.integers(0, seeds.shape[0], size=(k, 3))
+    a, b, c3 = seeds[tri[:, 0]], seeds[tri[:, 1]], seeds[tri[:, 2]]
+    nrm = np.cross(b - a, c3 - a)
+    length = np.linalg.norm(nrm, axis=1)
+    ok = length > 1e-9
+    nrm[ok] /= length[ok, None]
+    nrm[nrm[:, 2] < 0] *= -1
+    ok &= nrm[:, 2] >= np.cos(np.radians(max_tilt_deg))
+    if not ok.any():
+        raise DetectionError(f"the mounting could not be detected: no plane within "
+                             f"{max_tilt_deg:g} deg of horizontal near the sensor; give "
+                             "sensor_height, roll_deg and pitch_deg")
+    nrm, a = nrm[ok], a[ok]
+    off = np.einsum("ij,ij->i", nrm, a)
+    dist = seeds @ nrm.T - off  # (seeds, hypotheses)
+    score = (np.abs(dist) < 0.15).sum(axis=0) - 2 * (dist < -0.5).sum(axis=0)
+    best = int(np.argmax(score))
+    n_vec, c = nrm[best], float(off[best])
+    inl = 0
+    for tol in (0.2, 0.1):
+        q = p[np.abs(p @ n_vec - c) < tol]
+        if q.shape[0] < 10:
+            break
+        m = q.mean(axis=0)
+        _, _, vt = np.linalg.svd(q - m, full_matrices=False)
+        cand = vt[2] if vt[2, 2] > 0 else -vt[2]
+        if cand[2] < np.cos(np.radians(max_tilt_deg)):
+            break
+        n_vec, c = cand, float(m @ cand)
+        inl = int(q.shape[0])
+    return n_vec, c, inl
+
+
+# --------------------------------------------------------------------------------------------
+# the whole detection
+
+
+#: Largest single-beam difference (degrees) for a profile match.
+PROFILE_MAX_DEG = 2.0
+#: Fewer valid points than this: nothing is detected (the defaults are used, with a warning).
+MIN_POINTS = 200
+
+
+def _given(v: Any) -> bool:
+    return v is not None and not (isinstance(v, str) and v.lower() == AUTO)
+
+
+def _nearest_beam(el: np.ndarray, prof: SensorProfile) -> np.ndarray:
+    ref = np.asarray(prof.elevation_deg, dtype=np.float64)[::-1]  # ascending
+    mids = 0.5 * (ref[1:] + ref[:-1])
+    return (prof.n_beams - 1 - np.searchsorted(mids, el)).astype(np.int32)
+
+
+def _elevations(xyz: np.ndarray, idx: np.ndarray | None, z0: float) -> np.ndarray:
+    p = xyz if idx is None else xyz[idx]
+    with np.errstate(invalid="ignore"):
+        return np.degrees(np.arctan2(p[:, 2].astype(np.float64) - z0,
+                                     np.hypot(p[:, 0], p[:, 1]).astype(np.float64)))
+
+
+def _accept(built: SensorProfile | None, err: float, worst: float) -> bool:
+    return built is not None and err <= PROFILE_MATCH_DEG and worst <= PROFILE_MAX_DEG
+
+
+def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_raw: np.ndarray,
+                          place: np.ndarray | None, z0: float) -> np.ndarray:
+    raw = st.rings
+    inside = (raw >= 0) & (raw < st.n)
+    top = np.full(raw.shape[0], -1, dtype=np.int64)
+    top[inside] = top_of_raw[raw[inside]]
+    if place is not None:
+        ok = top >= 0
+        top[ok] = place[top[ok]]
+    bad = (top < 0) | (top >= prof.n_beams)
+    if bad.any():  # points of a beam that was not measured: the nearest beam by elevation
+        top[bad] = _nearest_beam(np.nan_to_num(_elevations(c.xyz, np.flatnonzero(bad), z0)),
+                                 prof)
+    return np.ascontiguousarray(top, dtype=np.int32)
+
+
+def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
+                 sensor_height: float | None = None, roll_deg: float | None = None,
+                 pitch_deg: float | None = None, need_rings: bool = True) -> SensorSetup:
+    """Resolve the sensor of one scan: given values win, the rest is detected.
+
+    Parameters
+    ----------
+    cloud : anything :func:`pcground.as_cloud` accepts
+    sensor : str, SensorProfile, "auto" or None
+        A profile name / profile (given), or ``"auto"`` / None (detected).
+    sensor_height : float or None
+        Height of the optical centre above the ground, metres; None detects it.
+    roll_deg, pitch_deg : float or None
+        Mount rotation, degrees; None detects it (a given one is kept, the other detected).
+    need_rings : bool
+        Also give top-down rings for every point (``SensorSetup.rings``).
+
+    Returns
+    -------
+    SensorSetup
+
+    Raises
+    ------
+    DetectionError
+        Something that must be detected could not be; the message names the parameter.
+    """
+    c = as_cloud(cloud)
+    known = c.meta.get("_setup")
+    if isinstance(known, SensorSetup) and (known.rings is not None or not need_rings):
+        return known  # resolved on the whole cloud by GroundSegmenter.segment
+    sources: dict[str, str] = {}
+    details: dict[str, Any] = {}
+    n_valid = int(c.valid.sum())
+    given_prof = get_sensor(sensor) if _given(sensor) else None
+    if n_valid < MIN_POINTS:
+        prof = given_prof or get_sensor("HDL-64E")
+        log.warning("only %d valid points: nothing detected, using %s mounted level at %.2f m",
+                    n_valid, prof.name, prof.mount_height if sensor_height is None
+                    else sensor_height)
+        rings = None
+        if need_rings:
+            from .rings import rings_of
+
+            rings = rings_of(c, prof) if len(c) else np.zeros(0, np.int32)
+        why = f"default(only {n_valid} valid points)"
+        return SensorSetup(
+            prof, 0.0,
+            float(sensor_height) if _given(sensor_height) else prof.mount_height,
+            float(roll_deg) if _given(roll_deg) else 0.0,
+            float(pitch_deg) if _given(pitch_deg) else 0.0,
+            float(c.meta.get("intensity_scale", 1.0)), rings,
+            {k: ("given" if _given(v) else why) for k, v in
+             (("sensor", sensor), ("sensor_height", sensor_height), ("roll_deg", roll_deg),
+              ("pitch_deg", pitch_deg))} | {"origin_z": why, "rings": "profile"}, {})
+    if given_prof is not None:
+        sources["sensor"] = "given"
+    st = beam_structure(c)
+    prof = given_prof
+    rings = None
+    origin_z = 0.0
+    normal = plane_c = None
+    if st is not None:
+        details["ring_source"] = st.source
+        details["ring_spread_deg"] = round(st.spread, 4)
+        med, n = st.medians, st.n
+        present = np.flatnonzero(np.isfinite(med))
+        details["beams_seen"] = int(present.size)
+        place = None
+        if st.ordered:
+            falling = present.size < 2 or np.polyfit(present, med[present], 1)[0] < 0
+            top_of_raw = np.arange(n) if falling else (n - 1 - np.arange(n))
+            measured = np.full(n, np.nan)
+            measured[top_of_raw] = med
+            built, err, worst = match_profile(measured, n)
+            custom = lambda: _custom(_fill_absent(measured))  # noqa: E731
+        else:
+            order = present[np.argsort(-med[present], kind="stable")]
+            top_of_raw = np.full(n, -1, dtype=np.int64)
+            top_of_raw[order] = np.arange(order.size)
+            measured = med[order]
+            built, err, worst = match_profile(measured, n, positional=order.size == n)
+            custom = lambda: _custom(measured)  # noqa: E731
+        if prof is None:
+            if _accept(built, err, worst):
+                prof = built
+                sources["sensor"] = f"matched({st.source})"
+                details["profile_error_deg"] = round(err, 3)
+            else:
+                prof = custom()
+                sources["sensor"] = f"custom({st.source})"
+                if built is not None:
+                    details["nearest_profile"] = f"{built.name} ({err:.2f} deg)"
+        if not st.ordered and prof.n_beams > measured.size:
+            place = _place_in_profile(measured, prof)
+        apex = st.z0
+        origin_z = apex if abs(apex) >= ORIGIN_DEADBAND else 0.0
+        sources["origin_z"] = f"cone_fit({st.source})"
+        details["cone_apex_z"] = round(apex, 4)
+        if need_rings:
+            if prof.n_beams == (n if st.ordered else max(measured.size, prof.n_beams)):
+                rings = _rings_from_structure(c, st, prof, top_of_raw, place, apex)
+                sources["rings"] = st.source
+            else:  # a given profile the structure does not fit
+                from .rings import rings_of
+
+                rings = rings_of(c, prof)
+                sources["rings"] = "profile"
+    need_plane = not (_given(sensor_height) and _given(roll_deg) and _given(pitch_deg))
+    if need_plane or st is None:
+        normal, plane_c, inliers = fit_ground_plane(c.xyz, c.valid)
+        details["plane_inliers"] = inliers
+        plane_c -= origin_z * normal[2]  # into the frame of the optical centre
+    if st is None:
+        off = c.valid & ((c.xyz.astype(np.float64) @ normal - plane_c) > 0.3)
+        origin_z, how = optical_centre_z(c, None, off)
+        sources["origin_z"] = how
+        plane_c -= origin_z * normal[2]
+        if prof is None:
+            far = np.flatnonzero(c.valid & (np.hypot(c.xyz[:, 0], c.xyz[:, 1]) > 4.0))
+            el = _elevations(c.xyz, _subsample(far, 4 * _FIT_POINTS), origin_z)
+            peaks = _histogram_peaks(el) if el.size > 100 else np.zeros(0)
+            if peaks.size < 2:
+                raise DetectionError("the sensor could not be detected: no ring field, no scan "
+                                     "or firing order and no beam peaks in the elevation "
+                                     "angles; give sensor=<profile name> "
+                                     f"({', '.join(list_sensors())})")
+            built, err, worst = match_profile(peaks)
+            if _accept(built, err, worst):
+                prof, sources["sensor"] = built, "matched(elevation_histogram)"
+                details["profile_error_deg"] = round(err, 3)
+            else:
+                prof, sources["sensor"] = _custom(peaks), "custom(elevation_histogram)"
+        if need_rings:
+            from .rings import estimate_rings
+
+            rings = estimate_rings(c, prof, method="elevation", origin=(0.0, 0.0, origin_z))
+            sources["rings"] = "elevation"
+    assert prof is not None
+    if normal is not None:
+        roll0, pitch0 = roll_pitch_of_normal(normal)
+    else:
+        roll0 = pitch0 = 0.0
+    roll = float(roll_deg) if _given(roll_deg) else roll0
+    pitch = float(pitch_deg) if _given(pitch_deg) else pitch0
+    sources["roll_deg"] = "given" if _given(roll_deg) else "plane_fit"
+    sources["pitch_deg"] = "given" if _given(pitch_deg) else "plane_fit"
+    if _given(sensor_height):
+        height = float(sensor_height)
+        sources["sensor_height"] = "given"
+    else:
+        height = float(-plane_c)  # the optical centre is the origin; the plane is below it
+        sources["sensor_height"] = "plane_fit"
+        if not height > 0.05:
+            raise DetectionError(
+                f"the sensor height could not be detected: the fitted ground plane lies "
+                f"{-height:.2f} m above the optical centre; give sensor_height")
+    return SensorSetup(prof, float(origin_z), height, roll, pitch,
+                       float(c.meta.get("intensity_scale", 1.0)), rings, sources, details)
+
+
+def _custom(measured: np.ndarray) -> SensorProfile:
+    el = np.sort(np.asarray(measured, dtype=np.float64))[::-1]
+    keep = np.r_[True, np.diff(el) < -1e-6]
+    el = np.clip(el[keep], -89.0, 89.0)
+    return custom_sensor(f"custom-{el.size}", el, mount_height=1.73)
+
+
+def detected_rings(cloud: Any, sensor: str | SensorProfile | None = AUTO) -> np.ndarray:
+    """Top-down ring ids of every point: with a given profile :func:`pcground.rings.rings_of`,
+    otherwise the rings :func:`detect_setup` finds (the mounting is not needed, so a frame
+    whose ground cannot be fitted still gets its rings when it has a ring structure)."""
+    from .rings import rings_of
+
+    if _given(sensor):
+        return rings_of(cloud, sensor)
+    c = as_cloud(cloud)
+    if not len(c):
+        return np.zeros(0, np.int32)
+    setup = detect_setup(c, AUTO, sensor_height=1.0, roll_deg=0.0, pitch_deg=0.0)
+    return setup.rings
