@@ -4,7 +4,8 @@ Every method resolves its sensor fields through :func:`detect_setup`, which retu
 :class:`SensorSetup`. Each field is either given by the user (it always wins) or detected:
 
 1. **Beam structure** (:func:`beam_structure`): rings from the cloud's ``ring`` field, from an
-   organised cloud's rows, from KITTI scan order (front crossings), or from firing order
+   organised cloud's rows, from KITTI scan order (azimuth wraps from the scan's start), or from
+   firing order
    (point ``i`` from laser ``i % n``, for the beam counts that divide the cloud); each
    candidate must fit one cone per ring (the median spread of a ring's elevation angles at
    most :data:`CONE_TOLERANCE_DEG`). None of these needs the beam angles.
@@ -41,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from .cloud import Cloud, as_cloud
+from .geometry import rotation_rpy
 from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
 
 __all__ = ["SensorSetup", "DetectionError", "detect_setup", "beam_structure",
@@ -105,18 +107,23 @@ class SensorSetup:
     rings: np.ndarray | None = field(default=None, repr=False)
     sources: dict[str, str] = field(default_factory=dict)
     details: dict[str, Any] = field(default_factory=dict)
+    yaw_deg: float = 0.0
 
     @property
     def rotation(self) -> np.ndarray:
-        """(3, 3) float64 levelling rotation ``Ry(pitch) @ Rx(roll)``."""
+        """(3, 3) float64 rotation into the levelled frame, ``Rz(-yaw) @ Ry(pitch) @ Rx(roll)``:
+        levelling, then the scan's start azimuth (``yaw_deg``) turned to straight ahead, so that
+        grids and slices over azimuth do not move when the cloud is rotated about z."""
         from .geometry import rotation_rpy
 
-        return rotation_rpy(self.roll_deg, self.pitch_deg)
+        return rotation_rpy(0.0, 0.0, -self.yaw_deg) @ rotation_rpy(self.roll_deg,
+                                                                   self.pitch_deg)
 
     @property
     def is_level(self) -> bool:
         """True when the points need no rotation and no shift."""
-        return self.roll_deg == 0 and self.pitch_deg == 0 and self.origin_z == 0
+        return (self.roll_deg == 0 and self.pitch_deg == 0 and self.origin_z == 0
+                and self.yaw_deg == 0)
 
     def sensor_xyz(self, xyz: np.ndarray) -> np.ndarray:
         """Points with the optical centre at the origin (float32 (N, 3); no copy when 0)."""
@@ -126,9 +133,10 @@ class SensorSetup:
 
     def levelled_xyz(self, xyz: np.ndarray) -> np.ndarray:
         """Points in the levelled sensor frame: optical centre at the origin, the fitted
-        ground plane horizontal at ``z = -height`` (float32, C-contiguous)."""
+        ground plane horizontal at ``z = -height``, the scan's start azimuth straight ahead
+        (float32, C-contiguous)."""
         p = self.sensor_xyz(xyz)
-        if self.roll_deg == 0 and self.pitch_deg == 0:
+        if self.roll_deg == 0 and self.pitch_deg == 0 and self.yaw_deg == 0:
             return p
         rot = self.rotation.astype(np.float32)
         return np.ascontiguousarray(p @ rot.T)
@@ -138,7 +146,7 @@ class SensorSetup:
         rings = None if self.rings is None else np.ascontiguousarray(self.rings[index])
         return SensorSetup(self.sensor, self.origin_z, self.height, self.roll_deg,
                            self.pitch_deg, self.intensity_scale, rings, dict(self.sources),
-                           dict(self.details))
+                           dict(self.details), self.yaw_deg)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly description (what goes into ``GroundResult.params["detected"]``)."""
@@ -149,6 +157,7 @@ class SensorSetup:
             "sensor_height": round(float(self.height), 4),
             "roll_deg": round(float(self.roll_deg), 3),
             "pitch_deg": round(float(self.pitch_deg), 3),
+            "yaw_deg": round(float(self.yaw_deg), 3),
             "intensity_scale": float(self.intensity_scale),
             "sources": dict(self.sources),
             **({"elevation_deg": [round(v, 3) for v in self.sensor.elevation_deg]}
@@ -169,18 +178,16 @@ def _subsample(idx: np.ndarray, n: int) -> np.ndarray:
 def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: int,
              ) -> np.ndarray:
     """Indices of about ``n`` valid points with horizontal range in [r_min, r_max]: a stride
-    through the cloud first (cheap on 100k+ points), then the filter."""
+    through the cloud (coprime with every beam count of :data:`FIRING_BEAMS`, so every laser
+    is sampled) filtered in one kernel pass."""
+    from ._kernels.mount import near_sample
+
     step = max(1, xyz.shape[0] // (2 * n))
     while step > 1 and (step % 2 == 0 or step % 3 == 0 or step % 5 == 0):
-        step += 1  # coprime with every beam count of FIRING_BEAMS: all lasers are sampled
-    idx = np.arange(0, xyz.shape[0], step)
-    p = xyz[idx]
-    d = np.hypot(p[:, 0], p[:, 1])
-    keep = valid[idx] & (d >= r_min) & (d <= r_max)
-    idx = idx[keep]
+        step += 1
+    idx = near_sample(xyz, valid, step, float(r_min), float(r_max))
     if idx.size < n // 4 and step > 1:  # sparse in that ring: look at every point
-        d = np.hypot(xyz[:, 0], xyz[:, 1])
-        idx = np.flatnonzero(valid & (d >= r_min) & (d <= r_max))
+        idx = near_sample(xyz, valid, 1, float(r_min), float(r_max))
     return _subsample(idx, n)
 
 
@@ -263,7 +270,7 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     Returns a private record: raw ring ids, beam count, source, where the cones meet and the
     median elevation of each raw ring.
     """
-    from ._kernels.rings import front_crossing_rings
+    from ._kernels.rings import wrap_rings
 
     xyz = cloud.xyz
     n_pts = len(cloud)
@@ -285,7 +292,11 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
         s = _score_structure(xyz, fit_idx, rows, int(h), "organized", True)
         if s is not None and s.spread <= CONE_TOLERANCE_DEG:
             return s
-    scan = front_crossing_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid))
+    # azimuth wraps from the scan's own start (the first valid point's azimuth, less 0.3 deg),
+    # not crossings of straight ahead: a cloud rotated about z keeps its rings
+    first = int(np.argmax(valid))
+    ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
+    scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid), ref)
     n_scan = int(scan.max()) + 1 if scan.size else 0
     if 8 <= n_scan <= 600:
         from .rings import _merge_splinters
@@ -514,20 +525,15 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
             f"the mounting (sensor height, roll, pitch) could not be detected: only "
             f"{idx.size} points lie {r_min:g}-{r_max:g} m from the sensor; give sensor_height "
             "(and roll_deg / pitch_deg)")
+    from ._kernels.mount import lowest_two
+
     p = xyz[idx].astype(np.float64)
-    dd = np.hypot(p[:, 0], p[:, 1])
-    az = np.arctan2(p[:, 1], p[:, 0])
-    n_sec = 16
-    cell = (((dd - r_min) / 2.0).astype(np.int64) * n_sec
-            + (((az + np.pi) / (2 * np.pi) * n_sec).astype(np.int64) % n_sec))
-    zlo, zspan = float(p[:, 2].min()), float(np.ptp(p[:, 2])) + 1.0
-    order = np.argsort(cell + (p[:, 2] - zlo) / zspan)
-    cs = cell[order]
-    first = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
-    count = np.diff(np.r_[first, cs.size])
-    seeds = p[order[first[count >= 3] + 1]]  # the second-lowest point of each cell
-    if seeds.shape[0] < 6:
-        seeds = p[order[first]]
+    n_rad = int(np.ceil((r_max - r_min) / 2.0))
+    low1, low2, count = lowest_two(xyz, idx, float(r_min), 2.0, n_rad, 16)
+    pick = low2[(count >= 3) & (low2 >= 0)]  # the second-lowest point of each cell
+    if pick.size < 6:
+        pick = low1[low1 >= 0]
+    seeds = xyz[pick].astype(np.float64)
     if seeds.shape[0] < 3:
         raise DetectionError("the mounting could not be detected: the points near the sensor "
                              "do not spread around it; give sensor_height, roll_deg, pitch_deg")
@@ -599,13 +605,12 @@ def _accept(built: SensorProfile | None, err: float, worst: float) -> bool:
 
 def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_raw: np.ndarray,
                           place: np.ndarray | None, z0: float) -> np.ndarray:
-    raw = st.rings
-    inside = (raw >= 0) & (raw < st.n)
-    top = np.full(raw.shape[0], -1, dtype=np.int64)
-    top[inside] = top_of_raw[raw[inside]]
+    from ._kernels.mount import map_rings
+
+    table = np.asarray(top_of_raw, dtype=np.int64)
     if place is not None:
-        ok = top >= 0
-        top[ok] = place[top[ok]]
+        table = np.where(table >= 0, place[np.clip(table, 0, None)], -1)
+    top = map_rings(np.ascontiguousarray(st.rings, dtype=np.int32), table)
     bad = (top < 0) | (top >= prof.n_beams)
     if bad.any():  # points of a beam that was not measured: the nearest beam by elevation
         top[bad] = _nearest_beam(np.nan_to_num(_elevations(c.xyz, np.flatnonzero(bad), z0)),
@@ -769,8 +774,12 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
             raise DetectionError(
                 f"the sensor height could not be detected: the fitted ground plane lies "
                 f"{-height:.2f} m above the optical centre; give sensor_height")
+    # the scan's start azimuth in the levelled frame (the first valid point's)
+    first = int(np.argmax(c.valid))
+    p0 = rotation_rpy(roll, pitch) @ (c.xyz[first].astype(np.float64) - [0.0, 0.0, origin_z])
+    yaw = float(np.degrees(np.arctan2(p0[1], p0[0]))) if np.hypot(p0[0], p0[1]) > 0 else 0.0
     return SensorSetup(prof, float(origin_z), height, roll, pitch,
-                       float(c.meta.get("intensity_scale", 1.0)), rings, sources, details)
+                       float(c.meta.get("intensity_scale", 1.0)), rings, sources, details, yaw)
 
 
 def _custom(measured: np.ndarray) -> SensorProfile:

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import pcground
+import pcground.cnn.weights_io
 import pcground.io
 import pcground.rings
 from pcground import sim
@@ -147,13 +148,12 @@ def test_invariances(method, frame):
     bare = as_cloud(cloud.xyz, intensity=inten)
     other = as_cloud(cloud.xyz, intensity=inten, ring=pcground.rings.rings_of(cloud))
     assert _changed(seg.segment(bare), seg.segment(other)) <= 0.005
-    # rotated about z: the issue asks at most 1 %; measured up to 1.4 % for polar_grid (its
-    # sectors move) and 5.3 % for the CNN (its range image's seam and scan-order rings move
-    # with the rotation): issue #13 keeps this open
-    rz = rotation_rpy(0, 0, 37.0)
-    turned = as_cloud((xyz @ rz.T).astype(np.float32), intensity=inten)
-    assert _changed(seg.segment(bare), seg.segment(turned)) <= (0.06 if method == "cnn"
-                                                                 else 0.02)
+    # rotated about z: at most 1 % (scan-order rings and the levelled frame start at the
+    # scan's own start azimuth, so grids and slices turn with the cloud)
+    for yaw in (37.0, -120.0):
+        rz = rotation_rpy(0, 0, yaw)
+        turned = as_cloud((xyz @ rz.T).astype(np.float32), intensity=inten)
+        assert _changed(seg.segment(bare), seg.segment(turned)) <= 0.01
     # translated in z (the cloud in a frame whose origin is the ground): at most 1 %
     lifted = as_cloud((xyz + [0, 0, 1.73]).astype(np.float32), intensity=inten)
     res = seg.segment(lifted)
@@ -189,3 +189,28 @@ def test_cli_segment_records_what_it_detected(tmp_path):
     assert entry["sources"]["sensor"] == "given" and entry["sensor_height"] == 1.0
     cfg = json.loads((out2 / "config.json").read_text())
     assert cfg["params"]["sensor"] == "VLP-16" and cfg["params"]["sensor_height"] == 1.0
+
+
+def test_cnn_anybeam_weights_cover_other_beam_counts():
+    from pcground.cnn.weights_io import load_weights, shipped_anybeam
+    from pcground.evaluation import evaluate
+
+    meta = load_weights(shipped_anybeam("L05+deconv"))["meta"]
+    assert meta["any_beams"] and meta["trained_rows"] == [16, 32, 64, 128]
+    assert meta["ignore_intensity"] and "train_anybeam.py" in meta["training"]["recipe"]
+    assert meta["metrics"]["test"]["cnn (any-beam weights)"]["rellis_os1_000001"] > 0.9
+    seg = pcground.make_segmenter("cnn", anybeam="shipped")
+    for name in ("VLP-16", "OS-128"):
+        cloud, ground = sim.scan(sim.scenes.suburban(seed=31), sensor=name, seed=31)
+        res = seg.segment(cloud)
+        assert res.params["weights_used"]["anybeam"].endswith("L05+deconv-anybeam.pt")
+        assert "fallback_used" not in res.params
+        assert evaluate(res, ground).f1 > 0.93
+    # the default: the classical fallback, named
+    res = pcground.make_segmenter("cnn").segment(cloud)
+    assert res.params["fallback_used"]["method"] == "polar_grid"
+    with pytest.raises(FileNotFoundError):
+        pcground.make_segmenter("cnn", anybeam="/no/such.pt").segment(cloud)
+    main = str(pcground.cnn.weights_io.shipped_weights("L05+deconv"))
+    with pytest.raises(ValueError, match="any-beam"):
+        pcground.make_segmenter("cnn", anybeam=main).segment(cloud)

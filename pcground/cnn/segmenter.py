@@ -18,7 +18,7 @@ from ..methods import GroundSegmenter, MethodConfig
 from . import MODEL_NAMES
 from .inference import Engine, ground_scores, resolve_precision
 
-__all__ = ["CNNConfig", "CNNSegmenter"]
+__all__ = ["CNNConfig", "CNNSegmenter", "network_cloud", "HEIGHT_ENVELOPE", "TILT_ENVELOPE"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,14 @@ class CNNConfig(MethodConfig):
         strongest classical baseline in CV), run with the detected sensor and mounting; the
         result's ``params["fallback_used"]`` names it and why, and the first such frame logs a
         warning. None raises a ``ValueError`` instead.
+    anybeam : str or None
+        Weights for the sensors the main weights do not cover, trained on every beam count
+        (16 to 128 rings, without intensity; ``benchmarks/train_anybeam.py``): ``"shipped"``
+        (the ones shipped for ``model``: ``L05+deconv-anybeam.pt``), a ``.pt`` path, or None
+        (default: straight to ``fallback``). Opt-in because on the one labelled real frame of
+        another sensor (RELLIS-3D OS1-64) they score F1 0.938 against ``polar_grid``'s 0.950,
+        although they beat it on simulated scans of every profile (docs/sensors.md). The
+        result's ``params["weights_used"]`` says when they ran.
     threads : int or None
         CPU threads per inference. None (default): before every call, the cores free at that
         moment (:class:`pcground.runtime.ThreadPolicy`; all usable cores on an idle machine,
@@ -97,6 +105,7 @@ class CNNConfig(MethodConfig):
     roll_deg: float | None = None
     pitch_deg: float | None = None
     fallback: str | None = "polar_grid"
+    anybeam: str | None = None
 
     def __post_init__(self) -> None:
         if self.sensor is not None and str(self.sensor).lower() != "auto":
@@ -138,6 +147,35 @@ class CNNConfig(MethodConfig):
         if self.threads is not None:
             self._check("threads", isinstance(self.threads, int) and self.threads > 0,
                         "must be a positive integer")
+
+
+#: Mounting the training augmentation covered: height offset (m) and tilt (deg).
+HEIGHT_ENVELOPE = 0.15
+TILT_ENVELOPE = 2.0
+
+
+def network_cloud(cloud, setup, train_height: float, ignore_intensity: bool = False):
+    """The cloud as a network trained at ``train_height`` sees it: rings from ``setup``
+    (top-down), the optical centre at the origin, and -- when the mounting lies outside what
+    training covered (:data:`HEIGHT_ENVELOPE`, :data:`TILT_ENVELOPE`) -- levelled and shifted so
+    that the ground lies ``train_height`` below the sensor. ``ignore_intensity`` zeroes the
+    intensity (weights trained without it: ``meta["ignore_intensity"]``)."""
+    from ..cloud import Cloud
+
+    xyz = cloud.xyz
+    outside = (abs(setup.height - train_height) > HEIGHT_ENVELOPE
+               or max(abs(setup.roll_deg), abs(setup.pitch_deg)) > TILT_ENVELOPE)
+    if outside:
+        xyz = setup.levelled_xyz(xyz) + np.float32([0.0, 0.0, setup.height - train_height])
+        xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+    elif setup.origin_z:
+        xyz = setup.sensor_xyz(xyz)
+    attrs = {**cloud.attrs, "ring": setup.rings}
+    if ignore_intensity:
+        attrs["intensity"] = np.zeros(len(cloud), np.float32)
+    meta = {k: v for k, v in cloud.meta.items() if k != "_setup"}
+    meta["ring_numbering"] = "top_down"
+    return Cloud(xyz, attrs, cloud.valid, meta)
 
 
 #: Deprecated alias of :func:`pcground.cnn.inference.resolve_precision`.
@@ -278,7 +316,15 @@ class CNNSegmenter(GroundSegmenter):
         """(B, C, R, W) range images -> (B, R, W) ground probabilities."""
         return self.engine(batch)
 
-    def _scores(self, clouds, timings=None) -> list[np.ndarray]:
+    def _scores(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
+        """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
+        only) sets the rows."""
+        if sensor is not None and self.meta.get("any_beams"):
+            return ground_scores(self.engine, clouds, columns=self.columns,
+                                 n_rings=sensor.n_beams, sensor=sensor,
+                                 height_norm=float(self.meta.get("height_norm", 3.0)),
+                                 what=f"the {self.config.model} any-beam weights",
+                                 timings=timings, fill=str(self.meta.get("fill", "ring")))
         return ground_scores(self.engine, clouds, columns=self.columns, n_rings=self.n_rings,
                              sensor=self.sensor, height_norm=float(self.meta.get("height_norm",
                                                                                 3.0)),
@@ -301,51 +347,69 @@ class CNNSegmenter(GroundSegmenter):
 
         return refine_scores(cloud.xyz, score, self.threshold, float(h))
 
-    #: Mounting the training augmentation covered: height offset (m) and tilt (deg).
-    HEIGHT_ENVELOPE = 0.15
-    TILT_ENVELOPE = 2.0
+    def _coverage(self, setup) -> str | None:
+        """Why the main weights do not cover the detected sensor (None: they do)."""
+        prof = setup.sensor
+        if prof.n_beams != self.n_rings:
+            return (f"a {prof.n_beams}-beam sensor ({prof.name}); the {self.config.model} "
+                    f"weights take {self.n_rings} rings ({self.sensor.name})")
+        fan = float(np.median(np.abs(np.asarray(prof.elevation_deg)
+                                     - np.asarray(self.sensor.elevation_deg))))
+        if fan > 1.0:
+            return (f"its beams ({prof.name}, {prof.elevation_deg[0]:+.1f} to "
+                    f"{prof.elevation_deg[-1]:+.1f} deg) differ from the weights' "
+                    f"{self.sensor.name} fan by {fan:.1f} deg (median)")
+        return None
 
     def _prepare(self, cloud, timings=None):
-        """The detected setup and the cloud as the network should see it, or (setup, None, why)
-        when the weights do not cover this sensor."""
+        """(setup, network cloud, why, which): the detected setup; the cloud as the network
+        sees it (None when no network covers the sensor, ``why`` says why); ``which`` is
+        ``"main"`` or ``"anybeam"`` (the any-beam-count weights, for other sensors)."""
         from ..autodetect import detect_setup
-        from ..cloud import Cloud
 
         cfg: CNNConfig = self.config
         setup = detect_setup(cloud, cfg.sensor, sensor_height=cfg.sensor_height,
                              roll_deg=cfg.roll_deg, pitch_deg=cfg.pitch_deg)
-        prof = setup.sensor
-        why = None
         src = setup.sources.get("sensor", "")
         if src.startswith("default("):
-            why = f"too few valid points to detect the sensor ({src[8:-1]})"
-        elif src == "custom(elevation_histogram)":
-            why = ("no ring structure and beam angles that match no built-in profile "
-                   f"({prof.n_beams} elevation peaks)")
-        elif prof.n_beams != self.n_rings:
-            why = (f"a {prof.n_beams}-beam sensor ({prof.name}); the {cfg.model} weights take "
-                   f"{self.n_rings} rings ({self.sensor.name})")
-        else:
-            fan = float(np.median(np.abs(np.asarray(prof.elevation_deg)
-                                         - np.asarray(self.sensor.elevation_deg))))
-            if fan > 1.0:
-                why = (f"its beams ({prof.name}, {prof.elevation_deg[0]:+.1f} to "
-                       f"{prof.elevation_deg[-1]:+.1f} deg) differ from the weights' "
-                       f"{self.sensor.name} fan by {fan:.1f} deg (median)")
-        if why is not None:
-            return setup, None, why
-        xyz = cloud.xyz
-        h_train = self.sensor.mount_height
-        outside = (abs(setup.height - h_train) > self.HEIGHT_ENVELOPE
-                   or max(abs(setup.roll_deg), abs(setup.pitch_deg)) > self.TILT_ENVELOPE)
-        if outside:
-            xyz = setup.levelled_xyz(xyz) + np.float32([0.0, 0.0, setup.height - h_train])
-            xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-        elif setup.origin_z:
-            xyz = setup.sensor_xyz(xyz)
-        attrs = {**cloud.attrs, "ring": setup.rings}
-        meta = {**cloud.meta, "ring_numbering": "top_down"}
-        return setup, Cloud(xyz, attrs, cloud.valid, meta), None
+            return setup, None, f"too few valid points to detect the sensor ({src[8:-1]})", ""
+        if src == "custom(elevation_histogram)":
+            return setup, None, ("no ring structure and beam angles that match no built-in "
+                                 f"profile ({setup.sensor.n_beams} elevation peaks)"), ""
+        why = self._coverage(setup)
+        if why is None:
+            return setup, network_cloud(cloud, setup, self.sensor.mount_height), None, "main"
+        anybeam = self._anybeam()
+        if anybeam is None:
+            return setup, None, why, ""
+        return setup, network_cloud(cloud, setup, anybeam.sensor.mount_height,
+                                    bool(anybeam.meta.get("ignore_intensity"))), None, "anybeam"
+
+    def _anybeam(self):
+        """The segmenter of the any-beam-count weights (loaded on first use), or None."""
+        cfg: CNNConfig = self.config
+        if cfg.anybeam is None:
+            return None
+        if getattr(self, "_anybeam_seg", None) is None:
+            from .weights_io import shipped_anybeam
+
+            path = shipped_anybeam(cfg.model) if cfg.anybeam == "shipped" else Path(cfg.anybeam)
+            if not path.is_file():
+                if cfg.anybeam != "shipped":
+                    raise FileNotFoundError(f"anybeam weights {path}: no such file")
+                self._anybeam_seg = False
+                return None
+            backend = "torch"  # the any-beam net runs on every row count: torch only
+            self._anybeam_seg = CNNSegmenter(model=cfg.model, weights=str(path),
+                                             device=cfg.device, backend=backend,
+                                             precision=cfg.precision, threads=cfg.threads,
+                                             ensemble=(), anybeam=None, fallback=None,
+                                             refine_height=cfg.refine_height,
+                                             threshold=cfg.threshold)
+            if not self._anybeam_seg.meta.get("any_beams"):
+                raise ValueError(f"{path} holds weights for {self._anybeam_seg.n_rings} rings "
+                                 "only, not any-beam-count weights (meta['any_beams'])")
+        return self._anybeam_seg or None
 
     def _fallback(self, cloud, setup, why, timings):
         from ..registry import get_method
@@ -366,9 +430,16 @@ class CNNSegmenter(GroundSegmenter):
                                 "fallback_used": {"method": cfg.fallback, "reason": why}}
 
     def _segment(self, cloud, timings):
-        setup, net_cloud, why = self._prepare(cloud, timings)
+        setup, net_cloud, why, which = self._prepare(cloud, timings)
         if net_cloud is None:
             return self._fallback(cloud, setup, why, timings)
+        if which == "anybeam":
+            net = self._anybeam()
+            score = net._refine(net_cloud, net._scores([net_cloud], timings,
+                                                       sensor=setup.sensor)[0])
+            return score, score >= net.threshold, {
+                "detected": setup.to_dict(),
+                "weights_used": {"anybeam": net.weights_path, "reason": self._coverage(setup)}}
         score = self._refine(net_cloud, self._scores([net_cloud], timings)[0])
         return score, score >= self.threshold, {"detected": setup.to_dict()}
 
@@ -391,8 +462,8 @@ class CNNSegmenter(GroundSegmenter):
                 continue
             sub = c if c.all_valid else c.subset(c.valid)
             sub = self._with_setup(c, sub, c.valid, int(c.valid.sum()), {})
-            setup, net_cloud, _ = self._prepare(sub)
-            if net_cloud is None:
+            setup, net_cloud, _, which = self._prepare(sub)
+            if net_cloud is None or which != "main":
                 out[i] = self.segment(c)
             else:
                 batch.append((i, c, net_cloud, setup))

@@ -41,12 +41,17 @@ IGNORE = -100
 
 @dataclass
 class Frame:
-    """A training / validation frame: a cloud with rings and per-point labels (1/0/-1)."""
+    """A training / validation frame: a cloud with rings and per-point labels (1/0/-1).
+
+    ``n_rings`` is the frame's own row count (another sensor, or a beam-subsampled copy);
+    None takes the training sensor's. A training step batches frames of one row count.
+    """
 
     name: str
     cloud: Cloud
     labels: np.ndarray
     source: str = ""
+    n_rings: int | None = None
 
 
 @dataclass(frozen=True)
@@ -361,11 +366,17 @@ def train(
         bar = tqdm(range(first, steps), desc=f"{cfg.model} {pname}", unit="step",
                    disable=not progress, initial=first, total=steps)
         run_loss = None
+        rows = np.array([f.n_rings or n_rings for f in frames])
         for step in bar:
             net.train()
-            idx = rng.integers(0, len(frames), cfg.batch)
-            sub = cfg.beam_subsample if cfg.beam_subsample > 1 and rng.random() < 0.25 else 1
-            xs, ts = zip(*(_sample(frames[i], cfg, rng, n_rings, sub) for i in idx))
+            first_i = int(rng.integers(0, len(frames)))  # one row count per batch
+            group = np.flatnonzero(rows == rows[first_i])
+            idx = np.r_[first_i, rng.choice(group, cfg.batch - 1)] if cfg.batch > 1 else \
+                np.array([first_i])
+            r = int(rows[first_i])
+            sub = cfg.beam_subsample if (cfg.beam_subsample > 1 and rng.random() < 0.25
+                                         and r % cfg.beam_subsample == 0) else 1
+            xs, ts = zip(*(_sample(frames[i], cfg, rng, r, sub) for i in idx))
             x = torch.from_numpy(np.stack(xs)).to(dev)
             t = torch.from_numpy(np.stack(ts)).to(dev)
             loss = _loss(loss_fn, net(x), t, x, cfg.range_weight)
@@ -399,8 +410,10 @@ def train(
         state = None
     final = evaluate_model(net, val, cfg, dev) if val else {}
     final_near = evaluate_model(net, val, cfg, dev, max_range=60.0) if val else {}
+    all_rows = sorted({f.n_rings or n_rings for _, fr, _ in phases for f in fr})
     meta = {"in_channels": 3, "n_rings": n_rings, "columns": cfg.columns, "sensor": cfg.sensor,
             "height_norm": 3.0, "threshold": float(threshold),
+            **({"any_beams": True, "trained_rows": all_rows} if all_rows != [n_rings] else {}),
             "training": {**{k: v for k, v in asdict(cfg).items() if k != "notes"},
                          "notes": cfg.notes,
                          "init": str(init) if init is not None else None,

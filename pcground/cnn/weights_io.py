@@ -16,7 +16,8 @@ from typing import Any
 FORMAT = "pcground-cnn/1"
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
-__all__ = ["FORMAT", "WEIGHTS_DIR", "shipped_weights", "shipped_onnx", "check_meta",
+__all__ = ["FORMAT", "WEIGHTS_DIR", "shipped_weights", "shipped_onnx", "shipped_anybeam",
+           "check_meta",
            "load_weights", "save_weights"]
 
 
@@ -24,6 +25,12 @@ def shipped_onnx(model: str) -> Path:
     """Path of the ONNX export shipped for ``model`` (``weights/<model>.onnx``, made from the
     ``.pt`` by ``make weights``; runs with ``backend="onnxruntime"`` without torch)."""
     return WEIGHTS_DIR / f"{model}.onnx"
+
+
+def shipped_anybeam(model: str) -> Path:
+    """Path of the any-beam-count weights shipped for ``model`` (``weights/<model>-anybeam.pt``,
+    made by ``benchmarks/train_anybeam.py --install``; may be absent)."""
+    return WEIGHTS_DIR / f"{model}-anybeam.pt"
 
 
 def shipped_weights(model: str) -> Path:
