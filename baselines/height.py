@@ -44,6 +44,13 @@ class HeightConfig(MountConfig):
         self._check("min_height", self.min_height < self.max_height, "must be < max_height")
 
 
+def _levelled_z(xyz: np.ndarray, setup) -> np.ndarray:
+    """z of the levelled frame only (float64): one row of the rotation."""
+    r = setup.rotation[2]
+    p = xyz.astype(np.float64)
+    return r[0] * p[:, 0] + r[1] * p[:, 1] + r[2] * (p[:, 2] - setup.origin_z)
+
+
 class HeightSegmenter(GroundSegmenter):
     """Height-band thresholding; see the module notes."""
 
@@ -55,7 +62,7 @@ class HeightSegmenter(GroundSegmenter):
         cfg: HeightConfig = self.config
         setup = resolve_mount(cloud, cfg, timings)
         t0 = time.perf_counter()
-        z = setup.levelled_xyz(cloud.xyz)[:, 2].astype(np.float64) + setup.height
+        z = _levelled_z(cloud.xyz, setup) + setup.height
         margin = np.minimum(cfg.max_height - z, z - cfg.min_height)
         score = 1.0 / (1.0 + np.exp(-np.clip(margin / cfg.softness, -60, 60)))
         timings["threshold"] = (time.perf_counter() - t0) * 1e3

@@ -6,10 +6,10 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
 * ``accuracy``: the leave-one-source-out CV figures recorded in each shipped weights file
   (``bench_cv.py --train --install`` made them), beside Patchwork++'s per-source F1 measured
   in this run.
-* ``speed``: the whole pipeline per 124k-point KITTI frame (ring recovery + encode + network +
-  back-projection), every backend x precision x threads, batch 1 (and batch 4 with adaptive
-  threads), network-only time, and the pipeline around the network, all as ratios to
-  Patchwork++ measured in the same process.
+* ``speed``: the whole pipeline per 124k-point KITTI frame (sensor detection + encode +
+  network + back-projection; ring recovery and detection also alone), every backend x
+  precision x threads, batch 1 (and batch 4 with adaptive threads), network-only time, and
+  the pipeline around the network, all as ratios to Patchwork++ measured in the same process.
 * ``load``: the same with one busy process started beside it: the default method's slowdown
   against Patchwork++'s slowdown (and a fixed all-cores thread count, the old behaviour).
 * ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, with
@@ -143,6 +143,17 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
                                         repeat) for c in sample]))
     print(f"ring recovery {ring_ms:.2f} ms; ring recovery + encode + back-projection "
           f"{around:.2f} ms = {around / pw:.3f}x Patchwork++ (target <= 0.1x)")
+    # what the segmenter runs instead of ring recovery: sensor="auto" detection
+    from pcground.autodetect import detect_setup
+
+    det = float(np.median([median_ms(lambda c=c: detect_setup(c), repeat) for c in sample]))
+    given = float(np.median([median_ms(lambda c=c: detect_setup(
+        c, "HDL-64E", sensor_height=1.73, roll_deg=0.0, pitch_deg=0.0), repeat)
+        for c in sample]))
+    print(f"sensor detection (rings, optical centre, profile, mounting) {det:.2f} ms = "
+          f"{det / pw:.3f}x; with sensor, sensor_height, roll_deg, pitch_deg given {given:.2f} "
+          f"ms = {given / pw:.3f}x; detection + encode + back-projection "
+          f"{det + around - ring_ms:.2f} ms = {(det + around - ring_ms) / pw:.3f}x Patchwork++")
     note = " (onnxruntime uses the CPU's full ISA)" if info.onednn_limit else ""
     print("| model | engine | pipeline b1 ms | x PW++ | network ms | b4 ms/frame | x PW++ |")
     print("|---|---|---:|---:|---:|---:|---:|")

@@ -63,8 +63,9 @@ PROFILE_MATCH_DEG = 0.8
 ORIGIN_DEADBAND = 0.25
 #: Beam counts tried for firing-order clouds.
 FIRING_BEAMS = (16, 32, 64, 128, 40, 24)
-#: Points used by the fits at most (a stride subsample beyond).
+#: Points used by the cone fits and the plane fit at most (a stride subsample beyond).
 _FIT_POINTS = 8000
+_PLANE_POINTS = 6000
 
 
 class DetectionError(ValueError):
@@ -296,12 +297,15 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     # not crossings of straight ahead: a cloud rotated about z keeps its rings
     first = int(np.argmax(valid))
     ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
-    scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid), ref)
+    scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
+                      float(np.cos(ref)), float(np.sin(ref)))
     n_scan = int(scan.max()) + 1 if scan.size else 0
     if 8 <= n_scan <= 600:
-        from .rings import _merge_splinters
+        counts = np.bincount(scan, minlength=n_scan)
+        if counts.min() < 0.05 * np.median(counts):  # a stray point made a splinter ring
+            from .rings import _merge_splinters
 
-        scan, n_scan = _merge_splinters(scan, valid, n_scan)
+            scan, n_scan = _merge_splinters(scan, valid, n_scan)
         s = _score_structure(xyz, fit_idx, scan, n_scan, "scan_order", True)
         if s is not None:
             candidates.append(s)
@@ -519,7 +523,7 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     DetectionError
         Too few points near the sensor or no near-horizontal plane among them.
     """
-    idx = _strided(xyz, valid, r_min, r_max, _FIT_POINTS)
+    idx = _strided(xyz, valid, r_min, r_max, _PLANE_POINTS)
     if idx.size < 50:
         raise DetectionError(
             f"the mounting (sensor height, roll, pitch) could not be detected: only "
@@ -541,8 +545,12 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     k = 400
     tri = rng.integers(0, seeds.shape[0], size=(k, 3))
     a, b, c3 = seeds[tri[:, 0]], seeds[tri[:, 1]], seeds[tri[:, 2]]
-    nrm = np.cross(b - a, c3 - a)
-    length = np.linalg.norm(nrm, axis=1)
+    u, w = b - a, c3 - a
+    nrm = np.empty_like(u)  # u x w, written out (np.cross is slow on small batches)
+    nrm[:, 0] = u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1]
+    nrm[:, 1] = u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2]
+    nrm[:, 2] = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
+    length = np.sqrt((nrm * nrm).sum(axis=1))
     ok = length > 1e-9
     nrm[ok] /= length[ok, None]
     nrm[nrm[:, 2] < 0] *= -1
@@ -555,7 +563,11 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     off = np.einsum("ij,ij->i", nrm, a)
     dist = seeds @ nrm.T - off  # (seeds, hypotheses)
     score = (np.abs(dist) < 0.15).sum(axis=0) - 2 * (dist < -0.5).sum(axis=0)
-    best = int(np.argmax(score))
+    # the ten best by the seeds, decided on every sampled point (steadier than the seeds)
+    top = np.argsort(-score, kind="stable")[:10]
+    pd = p @ nrm[top].T - off[top]
+    full = (np.abs(pd) < 0.1).sum(axis=0) - 2 * (pd < -0.5).sum(axis=0)
+    best = int(top[int(np.argmax(full))])
     n_vec, c = nrm[best], float(off[best])
     inl = 0
     for tol in (0.2, 0.1):

@@ -42,18 +42,21 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref: float) -> np.ndarray:
+def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: float,
+               ) -> np.ndarray:
     """Ring id by counting azimuth wraps in scan order: a new ring starts where the azimuth,
-    measured from ``ref`` (radians) into [0, 2 pi), falls by more than pi from one valid point
-    to the next. Unlike front crossings this needs no return near any particular direction (a
-    ring may miss up to half a turn) and does not depend on the cloud's rotation about z when
-    ``ref`` is the scan's start. Invalid points take the current ring.
+    measured from the reference direction ``(ref_cos, ref_sin)``, falls by more than half a
+    turn from one valid point to the next. Unlike front crossings this needs no return near
+    any particular direction (a ring may miss up to half a turn) and does not depend on the
+    cloud's rotation about z when the reference is the scan's start. The azimuth is the
+    "diamond angle" (monotonic in the angle, 0 to 4 per turn; no trigonometry). Invalid points
+    take the current ring.
 
     Parameters
     ----------
     xyz : float32 (N, 3)
     valid : bool (N,)
-    ref : float
+    ref_cos, ref_sin : float
 
     Returns
     -------
@@ -61,17 +64,21 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref: float) -> np.ndarray:
     """
     n = xyz.shape[0]
     out = np.empty(n, dtype=np.int32)
-    two_pi = 2.0 * np.pi
     ring = 0
     have_prev = False
     prev = 0.0
     for i in range(n):
         if valid[i]:
-            a = np.arctan2(float(xyz[i, 1]), float(xyz[i, 0])) - ref
-            a = a - two_pi * np.floor(a / two_pi)
-            if have_prev and prev - a > np.pi:
-                ring += 1
-            prev = a
-            have_prev = True
+            x0 = float(xyz[i, 0])
+            y0 = float(xyz[i, 1])
+            x = x0 * ref_cos + y0 * ref_sin
+            y = y0 * ref_cos - x0 * ref_sin
+            s = abs(x) + abs(y)
+            if s > 0.0:
+                a = 1.0 - x / s if y >= 0.0 else 3.0 + x / s
+                if have_prev and prev - a > 2.0:
+                    ring += 1
+                prev = a
+                have_prev = True
         out[i] = ring
     return out
