@@ -109,6 +109,13 @@ class SensorSetup:
     sources: dict[str, str] = field(default_factory=dict)
     details: dict[str, Any] = field(default_factory=dict)
     yaw_deg: float = 0.0
+    origin_xy: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def origin(self) -> np.ndarray:
+        """(3,) float64 optical centre in the cloud's frame, metres (``origin_xy`` is non-zero
+        only for a cloud whose beam cones are tilted against its z axis)."""
+        return np.array([self.origin_xy[0], self.origin_xy[1], self.origin_z])
 
     @property
     def rotation(self) -> np.ndarray:
@@ -124,13 +131,13 @@ class SensorSetup:
     def is_level(self) -> bool:
         """True when the points need no rotation and no shift."""
         return (self.roll_deg == 0 and self.pitch_deg == 0 and self.origin_z == 0
-                and self.yaw_deg == 0)
+                and self.yaw_deg == 0 and self.origin_xy == (0.0, 0.0))
 
     def sensor_xyz(self, xyz: np.ndarray) -> np.ndarray:
         """Points with the optical centre at the origin (float32 (N, 3); no copy when 0)."""
-        if self.origin_z == 0:
+        if self.origin_z == 0 and self.origin_xy == (0.0, 0.0):
             return xyz
-        return np.ascontiguousarray(xyz - np.float32([0.0, 0.0, self.origin_z]))
+        return np.ascontiguousarray(xyz - self.origin.astype(np.float32))
 
     def levelled_xyz(self, xyz: np.ndarray) -> np.ndarray:
         """Points in the levelled sensor frame: optical centre at the origin, the fitted
@@ -147,7 +154,7 @@ class SensorSetup:
         rings = None if self.rings is None else np.ascontiguousarray(self.rings[index])
         return SensorSetup(self.sensor, self.origin_z, self.height, self.roll_deg,
                            self.pitch_deg, self.intensity_scale, rings, dict(self.sources),
-                           dict(self.details), self.yaw_deg)
+                           dict(self.details), self.yaw_deg, self.origin_xy)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly description (what goes into ``GroundResult.params["detected"]``)."""
@@ -155,6 +162,8 @@ class SensorSetup:
             "sensor": self.sensor.name,
             "n_beams": self.sensor.n_beams,
             "origin_z": round(float(self.origin_z), 4),
+            **({"origin_xy": [round(float(v), 4) for v in self.origin_xy]}
+               if self.origin_xy != (0.0, 0.0) else {}),
             "sensor_height": round(float(self.height), 4),
             "roll_deg": round(float(self.roll_deg), 3),
             "pitch_deg": round(float(self.pitch_deg), 3),
@@ -245,6 +254,7 @@ class _Structure:
     medians: np.ndarray  # (n,) median elevation per raw ring, degrees, seen from z0
     spread: float
     ordered: bool  # raw ids follow the elevation order (one way or the other)
+    tilt: tuple[float, float] = (0.0, 0.0)  # dz/dx, dz/dy of the cones' axis in the cloud
 
 
 def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n: int,
@@ -258,11 +268,42 @@ def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n:
     if r.size < 10 * n:
         return None
     d = np.hypot(p[:, 0], p[:, 1])
-    z0, _, _ = _cone_fit(d, p[:, 2], r, n)
-    el = np.degrees(np.arctan2(p[:, 2] - z0, d))
+    z0, gx, gy = _tilted_cone_fit(d, p, r, n)
+    el = np.degrees(np.arctan2(p[:, 2] - gx * p[:, 0] - gy * p[:, 1] - z0, d))
     med = _ring_medians(el, r, n)
     spread = _ring_spread(el, r, med)
-    return _Structure(rings, n, source, z0, med, spread, ordered)
+    return _Structure(rings, n, source, z0, med, spread, ordered, (gx, gy))
+
+
+def _tilted_cone_fit(d: np.ndarray, p: np.ndarray, r: np.ndarray, n: int,
+                     ) -> tuple[float, float, float]:
+    """Least squares of ``z = z0 + gx x + gy y + t_r d`` (one slope per ring; the shared
+    intercept and, for cones tilted against the cloud's z axis by small angles, the shared
+    gradient): the ring slopes are eliminated in closed form, leaving a 3 x 3 system."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    cols = (np.ones_like(x), x, y)
+
+    def sums(v):
+        return np.bincount(r, v, minlength=n)
+
+    cnt = sums(cols[0])
+    ok = cnt >= 5
+    sdd = np.where(ok, sums(d * d), 1.0)
+    ad = [sums(a * d) for a in cols]  # per ring: sum a d
+    zd = sums(z * d)
+    m = np.empty((3, 3))
+    b = np.empty(3)
+    for i in range(3):
+        b[i] = (sums(cols[i] * z) - ad[i] * zd / sdd)[ok].sum()
+        for j in range(i, 3):
+            m[i, j] = m[j, i] = (sums(cols[i] * cols[j]) - ad[i] * ad[j] / sdd)[ok].sum()
+    try:
+        z0, gx, gy = np.linalg.solve(m, b)
+    except np.linalg.LinAlgError:
+        return _cone_fit(d, z, r, n)[0], 0.0, 0.0
+    if not (np.isfinite([z0, gx, gy]).all() and abs(gx) < 0.2 and abs(gy) < 0.2):
+        return _cone_fit(d, z, r, n)[0], 0.0, 0.0  # beyond ~11 deg: not a small tilt
+    return float(z0), float(gx), float(gy)
 
 
 def beam_structure(cloud: Cloud) -> _Structure | None:
@@ -690,6 +731,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
     prof = given_prof
     rings = None
     origin_z = 0.0
+    origin = np.zeros(3)
     normal = plane_c = None
     if st is not None:
         details["ring_source"] = st.source
@@ -726,7 +768,11 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
             place = _place_in_profile(measured, prof)
         apex = st.z0
         origin_z = apex if abs(apex) >= ORIGIN_DEADBAND else 0.0
+        origin = np.array([0.0, 0.0, origin_z])
         sources["origin_z"] = f"cone_fit({st.source})"
+        tilt = float(np.degrees(np.arctan(np.hypot(*st.tilt))))
+        if tilt >= 0.05:
+            details["cones_tilted_deg"] = round(tilt, 3)
         details["cone_apex_z"] = round(apex, 4)
         if need_rings:
             if prof.n_beams == (n if st.ordered else max(measured.size, prof.n_beams)):
@@ -738,13 +784,15 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                 rings = rings_of(c, prof)
                 sources["rings"] = "profile"
     need_plane = not (_given(sensor_height) and _given(roll_deg) and _given(pitch_deg))
-    if need_plane or st is None:
+    if (need_plane or st is None) and normal is None:
         normal, plane_c, inliers = fit_ground_plane(c.xyz, c.valid)
         details["plane_inliers"] = inliers
-        plane_c -= origin_z * normal[2]  # into the frame of the optical centre
+    if normal is not None and st is not None:
+        plane_c -= float(normal @ origin)  # into the frame of the optical centre
     if st is None:
         off = c.valid & ((c.xyz.astype(np.float64) @ normal - plane_c) > 0.3)
         origin_z, how = optical_centre_z(c, None, off)
+        origin = np.array([0.0, 0.0, origin_z])
         sources["origin_z"] = how
         plane_c -= origin_z * normal[2]
         if prof is None:
@@ -788,10 +836,11 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                 f"{-height:.2f} m above the optical centre; give sensor_height")
     # the scan's start azimuth in the levelled frame (the first valid point's)
     first = int(np.argmax(c.valid))
-    p0 = rotation_rpy(roll, pitch) @ (c.xyz[first].astype(np.float64) - [0.0, 0.0, origin_z])
+    p0 = rotation_rpy(roll, pitch) @ (c.xyz[first].astype(np.float64) - origin)
     yaw = float(np.degrees(np.arctan2(p0[1], p0[0]))) if np.hypot(p0[0], p0[1]) > 0 else 0.0
-    return SensorSetup(prof, float(origin_z), height, roll, pitch,
-                       float(c.meta.get("intensity_scale", 1.0)), rings, sources, details, yaw)
+    return SensorSetup(prof, float(origin[2]), height, roll, pitch,
+                       float(c.meta.get("intensity_scale", 1.0)), rings, sources, details, yaw,
+                       (float(origin[0]), float(origin[1])))
 
 
 def _custom(measured: np.ndarray) -> SensorProfile:

@@ -71,7 +71,14 @@ class _PeerConfig(MethodConfig):
 
     _tuples: tuple[str, ...] = ()
 
+    def _auto_height(self) -> bool:
+        return isinstance(getattr(self, "sensor_height", None), str) and \
+            self.sensor_height.lower() == "auto"
+
     def _normalise(self) -> None:
+        if isinstance(getattr(self, "sensor_height", None), str) and not self._auto_height():
+            raise ValueError(f"{type(self).__name__}.sensor_height = {self.sensor_height!r}: "
+                             "must be a height in metres or 'auto'")
         for name in self._tuples:
             v = getattr(self, name)
             if not isinstance(v, (list, tuple)) or not v:
@@ -84,7 +91,7 @@ class _PeerConfig(MethodConfig):
                                      "numbers")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name in self._tuples:
+            if f.name in self._tuples or (f.name == "sensor_height" and self._auto_height()):
                 continue
             if isinstance(f.default, bool):
                 self._check(f.name, isinstance(v, bool), "must be True or False")
@@ -102,8 +109,11 @@ class PatchworkppConfig(_PeerConfig):
 
     Attributes
     ----------
-    sensor_height : float
-        Sensor height above the ground, metres (1.723, KITTI).
+    sensor_height : float or "auto"
+        Sensor height above the ground, metres (1.723, KITTI: the package's default), or
+        ``"auto"``: detected per frame (:mod:`pcground.autodetect`; the cloud is levelled and
+        its optical centre moved to the origin first, and ``params["detected"]`` says what was
+        used). The peers keep their packages' published defaults unless asked.
     sequence : bool
         Keep one instance across ``segment`` calls (adaptive thresholds of a sequence);
         default False: a fresh instance per frame, as for unrelated frames.
@@ -134,7 +144,7 @@ class PatchworkppConfig(_PeerConfig):
 
     _tuples = ("elevation_thr", "flatness_thr", "num_sectors_each_zone", "num_rings_each_zone")
 
-    sensor_height: float = 1.723
+    sensor_height: float | str = 1.723
     sequence: bool = False
     num_iter: int = 3
     num_lpr: int = 20
@@ -163,7 +173,9 @@ class PatchworkppConfig(_PeerConfig):
 
     def __post_init__(self) -> None:
         self._normalise()
-        self._check_positive("sensor_height", "max_range", "th_dist", "num_iter", "num_lpr",
+        if not self._auto_height():
+            self._check_positive("sensor_height")
+        self._check_positive("max_range", "th_dist", "num_iter", "num_lpr",
                              "num_zones")
         self._check("min_range", 0 <= self.min_range < self.max_range, "must be in [0, max_range)")
         self._check("num_sectors_each_zone", len(self.num_sectors_each_zone) == self.num_zones,
@@ -179,8 +191,11 @@ class PatchworkOriginalConfig(_PeerConfig):
 
     Attributes
     ----------
-    sensor_height : float
-        Sensor height above the ground, metres (1.723, KITTI).
+    sensor_height : float or "auto"
+        Sensor height above the ground, metres (1.723, KITTI: the package's default), or
+        ``"auto"``: detected per frame (:mod:`pcground.autodetect`; the cloud is levelled and
+        its optical centre moved to the origin first, and ``params["detected"]`` says what was
+        used). The peers keep their packages' published defaults unless asked.
     sequence : bool
         Keep one instance across ``segment`` calls (see :class:`PatchworkppConfig`).
     ATAT_ON, max_h_for_ATAT, num_sectors_for_ATAT, noise_bound : see Patchwork's paper
@@ -197,7 +212,7 @@ class PatchworkOriginalConfig(_PeerConfig):
     _tuples = ("elevation_thr", "flatness_thr", "min_ranges", "num_sectors_each_zone",
                "num_rings_each_zone")
 
-    sensor_height: float = 1.723
+    sensor_height: float | str = 1.723
     sequence: bool = False
     ATAT_ON: bool = True  # noqa: N815 - the binding's name
     max_h_for_ATAT: float = 0.3  # noqa: N815
@@ -223,7 +238,9 @@ class PatchworkOriginalConfig(_PeerConfig):
 
     def __post_init__(self) -> None:
         self._normalise()
-        self._check_positive("sensor_height", "max_range", "th_dist", "num_iter", "num_lpr",
+        if not self._auto_height():
+            self._check_positive("sensor_height")
+        self._check_positive("max_range", "th_dist", "num_iter", "num_lpr",
                              "num_zones")
         self._check("min_range", 0 <= self.min_range < self.max_range, "must be in [0, max_range)")
         for name in ("num_sectors_each_zone", "num_rings_each_zone", "min_ranges"):
@@ -244,12 +261,17 @@ class _PatchworkBase(GroundSegmenter):
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)
         self._instance = None
+        # sensor_height="auto": GroundSegmenter.segment resolves the setup on the whole cloud
+        self.detects_sensor = self.config._auto_height()
 
     @property
     def cacheable(self) -> bool:
         return not self.config.sequence
 
-    def _new(self):
+    def _detect_kwargs(self) -> dict:
+        return {"sensor": None, "sensor_height": None, "roll_deg": None, "pitch_deg": None}
+
+    def _new(self, height: float | None = None):
         import pypatchworkpp
 
         p = getattr(pypatchworkpp, self._params)()
@@ -257,16 +279,23 @@ class _PatchworkBase(GroundSegmenter):
         for f in dataclasses.fields(self.config):
             if f.name != "sequence":
                 v = getattr(self.config, f.name)
+                if f.name == "sensor_height" and height is not None:
+                    v = float(height)
                 setattr(p, f.name, list(v) if isinstance(v, tuple) else v)
         with _quiet_stdout():
             return getattr(pypatchworkpp, self._cls)(p)
 
     def _segment(self, cloud: Cloud, timings):
         t0 = time.perf_counter()
-        if self._instance is None or not self.config.sequence:
-            self._instance = self._new()
+        setup = cloud.meta.get("_setup") if self.detects_sensor else None
+        if setup is None and self.detects_sensor:
+            from .autodetect import detect_setup
+
+            setup = detect_setup(cloud, need_rings=False)
+        if self._instance is None or not self.config.sequence or setup is not None:
+            self._instance = self._new(setup.height if setup is not None else None)
         pts = np.zeros((len(cloud), 4), dtype=np.float32)
-        pts[:, :3] = cloud.xyz
+        pts[:, :3] = cloud.xyz if setup is None else setup.levelled_xyz(cloud.xyz)
         if cloud.intensity is not None:
             pts[:, 3] = cloud.intensity
         self._instance.estimateGround(pts)
@@ -275,6 +304,8 @@ class _PatchworkBase(GroundSegmenter):
         idx = idx[(idx >= 0) & (idx < len(cloud))]
         mask[idx] = True
         timings["peer"] = (time.perf_counter() - t0) * 1e3
+        if setup is not None:
+            return mask.astype(np.float32), mask, {"detected": setup.to_dict()}
         return mask.astype(np.float32), mask
 
 

@@ -160,7 +160,15 @@ def test_invariances(method, frame):
     # (KITTI's cones meet 0.19 m above its frame origin: the lifted apex is at 1.92 m)
     assert abs(res.params["detected"]["origin_z"] - 1.73) < 0.25
     assert _changed(seg.segment(bare), res) <= 0.01
-    if frame == "sim":  # a sensor pitched by 3 deg, the same scene: at most 2 %
+    # pitched by 3 deg: at most 2 % (the beam cones tilt with the cloud: the cone fit finds
+    # their axis, the plane the ground)
+    for pitch in (3.0, -3.0):
+        rp = rotation_rpy(0, pitch)
+        pitched = as_cloud((xyz @ rp).astype(np.float32), intensity=inten)
+        res = seg.segment(pitched)
+        assert abs(res.params["detected"]["cones_tilted_deg"] - 3.0) < 0.2
+        assert _changed(seg.segment(bare), res) <= 0.02
+    if frame == "sim":  # and a sensor mounted pitched by 3 deg over the same scene
         scene = sim.scenes.urban(seed=8)
         pitched, _ = sim.scan(scene, seed=8, mount=sim.Mount(pitch_deg=3.0))
         level, _ = sim.scan(scene, seed=8)
@@ -214,3 +222,20 @@ def test_cnn_anybeam_weights_cover_other_beam_counts():
     main = str(pcground.cnn.weights_io.shipped_weights("L05+deconv"))
     with pytest.raises(ValueError, match="any-beam"):
         pcground.make_segmenter("cnn", anybeam=main).segment(cloud)
+
+
+def test_patchwork_sensor_height_auto(kitti_like):
+    pytest.importorskip("pypatchworkpp")
+    cloud, ground = kitti_like
+    lifted = as_cloud(cloud.xyz + np.float32([0, 0, 1.73]), intensity=cloud.intensity)
+    plain = pcground.segment_ground(lifted, "patchworkpp")  # the package's 1.723 m
+    auto = pcground.segment_ground(lifted, "patchworkpp", sensor_height="auto")
+    ref = pcground.segment_ground(cloud, "patchworkpp", sensor_height="auto")
+    assert auto.params["detected"]["origin_z"] == pytest.approx(1.73, abs=0.05)
+    assert np.mean(auto.mask != ref.mask) <= 0.01
+    from pcground.evaluation import evaluate
+
+    assert evaluate(auto, ground).f1 > evaluate(plain, ground).f1 + 0.02
+    assert "detected" not in plain.params
+    with pytest.raises(ValueError, match="sensor_height"):
+        pcground.make_segmenter("patchworkpp", sensor_height="tall")

@@ -168,7 +168,7 @@ def network_cloud(cloud, setup, train_height: float, ignore_intensity: bool = Fa
     if outside:
         xyz = setup.levelled_xyz(xyz) + np.float32([0.0, 0.0, setup.height - train_height])
         xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-    elif setup.origin_z:
+    elif setup.origin_z or setup.origin_xy != (0.0, 0.0):
         xyz = setup.sensor_xyz(xyz)
     attrs = {**cloud.attrs, "ring": setup.rings}
     if ignore_intensity:
