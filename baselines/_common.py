@@ -64,13 +64,11 @@ def resolve_mount(cloud, cfg: MountConfig, timings: dict | None = None,
     detected (:func:`pcground.autodetect.detect_setup`)."""
     import time
 
-    known = cloud.meta.get("_setup")
-    if isinstance(known, SensorSetup) and (known.rings is not None or not need_rings):
-        return known  # resolved by GroundSegmenter.segment on the whole cloud
     t0 = time.perf_counter()
+    # returns the setup GroundSegmenter.segment resolved on the whole cloud (meta "_setup")
     setup = detect_setup(cloud, cfg.sensor, sensor_height=cfg.sensor_height,
                          roll_deg=cfg.roll_deg, pitch_deg=cfg.pitch_deg, need_rings=need_rings)
-    if timings is not None:
+    if timings is not None and "detect" not in timings:
         timings["detect"] = (time.perf_counter() - t0) * 1e3
     return setup
 

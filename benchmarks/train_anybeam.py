@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -43,8 +42,6 @@ from _common import DATA, cpu_caps, machine
 import pcground
 from pcground import io
 from pcground.evaluation import Accumulator
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MODEL = "L05+deconv"
 SIM_PROFILES = ("VLP-16", "HDL-32E", "VLP-32C", "OS1-32", "OS1-64", "OS0-64", "OS2-64",
@@ -80,10 +77,6 @@ def subsampled(frame, k: int, offset: int):
     return Frame(f"{frame.name}/every{k}", sub, frame.labels[keep], frame.source, n)
 
 
-def vote_labels(cloud, labeller):
-    return labeller.label(cloud)
-
-
 def other_sensor_frames(cache: Path):
     """Real frames of other sensors with the peers' vote labels (cached)."""
     from pcground.autolabel import AutoLabeler
@@ -112,7 +105,7 @@ def other_sensor_frames(cache: Path):
         if path.is_file():
             labels = np.load(path)
         else:
-            labels = vote_labels(net, labeller)
+            labels = labeller.label(net)
             tmp = path.with_suffix(".tmp.npy")
             np.save(tmp, labels)
             os.replace(tmp, path)
@@ -228,14 +221,11 @@ def main() -> None:
         cloud, ground = sim.scan(sim.make_scene("urban", seed=9100), sensor=p, seed=9100)
         tests.append((f"sim-{p}", cloud, ground.astype(np.int8)))
     rows = {}
-    import pcground.cnn.weights_io as wio
-
     blob = load_weights(weights)  # the run's weights with the shipped settings, for scoring
     tmp = out / "scoring.pt"
     save_weights(tmp, MODEL, blob["state_dict"], {**blob["meta"], "refine_height": refine,
                                                   "ignore_intensity": IGNORE_INTENSITY,
                                                   "any_beams": True})
-    assert wio.load_weights(tmp)["meta"]["any_beams"]
     rows["cnn (any-beam weights)"] = score(lambda: pcground.make_segmenter(
         "cnn", anybeam=str(tmp)), tests)
     rows["cnn (main weights, fallback)"] = score(lambda: pcground.make_segmenter(

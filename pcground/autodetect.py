@@ -201,21 +201,15 @@ def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: 
     return _subsample(idx, n)
 
 
-def _cone_fit(d: np.ndarray, z: np.ndarray, r: np.ndarray, n: int,
-              ) -> tuple[float, np.ndarray, np.ndarray]:
-    """Shared-intercept fit ``z = z0 + d * t_r``: (z0, t (n,), points per ring (n,))."""
+def _cone_fit(d: np.ndarray, z: np.ndarray, r: np.ndarray, n: int) -> float:
+    """z0 of the shared-intercept fit ``z = z0 + d * t_r`` (one slope per ring)."""
     cnt = np.bincount(r, minlength=n).astype(np.float64)
     sd = np.bincount(r, d, minlength=n)
-    sdd = np.bincount(r, d * d, minlength=n)
-    sz = np.bincount(r, z, minlength=n)
-    sdz = np.bincount(r, d * z, minlength=n)
     ok = cnt >= 5
-    sdd_ = np.where(ok, sdd, 1.0)
-    num = (sz - sdz * sd / sdd_)[ok].sum()
-    den = (cnt - sd * sd / sdd_)[ok].sum()
-    z0 = float(num / den) if den > 1e-6 else 0.0
-    t = np.where(ok, (sdz - z0 * sd) / sdd_, np.nan)
-    return z0, t, cnt
+    sdd = np.where(ok, np.bincount(r, d * d, minlength=n), 1.0)
+    num = (np.bincount(r, z, minlength=n) - np.bincount(r, d * z, minlength=n) * sd / sdd)[ok]
+    den = (cnt - sd * sd / sdd)[ok].sum()
+    return float(num.sum() / den) if den > 1e-6 else 0.0
 
 
 def _ring_spread(el: np.ndarray, r: np.ndarray, med: np.ndarray) -> float:
@@ -300,9 +294,9 @@ def _tilted_cone_fit(d: np.ndarray, p: np.ndarray, r: np.ndarray, n: int,
     try:
         z0, gx, gy = np.linalg.solve(m, b)
     except np.linalg.LinAlgError:
-        return _cone_fit(d, z, r, n)[0], 0.0, 0.0
+        return _cone_fit(d, z, r, n), 0.0, 0.0
     if not (np.isfinite([z0, gx, gy]).all() and abs(gx) < 0.2 and abs(gy) < 0.2):
-        return _cone_fit(d, z, r, n)[0], 0.0, 0.0  # beyond ~11 deg: not a small tilt
+        return _cone_fit(d, z, r, n), 0.0, 0.0  # beyond ~11 deg: not a small tilt
     return float(z0), float(gx), float(gy)
 
 
@@ -767,15 +761,14 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         if not st.ordered and prof.n_beams > measured.size:
             place = _place_in_profile(measured, prof)
         apex = st.z0
-        origin_z = apex if abs(apex) >= ORIGIN_DEADBAND else 0.0
+        origin_z, sources["origin_z"] = optical_centre_z(c, st)
         origin = np.array([0.0, 0.0, origin_z])
-        sources["origin_z"] = f"cone_fit({st.source})"
         tilt = float(np.degrees(np.arctan(np.hypot(*st.tilt))))
         if tilt >= 0.05:
             details["cones_tilted_deg"] = round(tilt, 3)
         details["cone_apex_z"] = round(apex, 4)
         if need_rings:
-            if prof.n_beams == (n if st.ordered else max(measured.size, prof.n_beams)):
+            if prof.n_beams == n if st.ordered else prof.n_beams >= measured.size:
                 rings = _rings_from_structure(c, st, prof, top_of_raw, place, apex)
                 sources["rings"] = st.source
             else:  # a given profile the structure does not fit

@@ -268,9 +268,6 @@ class _PatchworkBase(GroundSegmenter):
     def cacheable(self) -> bool:
         return not self.config.sequence
 
-    def _detect_kwargs(self) -> dict:
-        return {"sensor": None, "sensor_height": None, "roll_deg": None, "pitch_deg": None}
-
     def _new(self, height: float | None = None):
         import pypatchworkpp
 
