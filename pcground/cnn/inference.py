@@ -193,6 +193,11 @@ class Engine:
         differs; onnxruntime keeps one session per thread count.
     shape : (in_channels, n_rings, columns)
         Input shape, for the ONNX export.
+    fast : bool
+        On the CPU (torch backend), run the net's inference form
+        (:func:`pcground.cnn.fastnet.inference_net`: polyphase convolutions instead of
+        transposed ones, a one-channel log-odds output; the same function up to float
+        rounding, 1.2-1.5x faster for L05+deconv on AVX2). False runs the module as it is.
 
     Calling the engine with a float32 (B, C, R, W) batch returns float32 (B, R, W) ground
     probabilities (softmax of the two logits). :attr:`last_threads` is the thread count of the
@@ -200,7 +205,8 @@ class Engine:
     """
 
     def __init__(self, net, *, device="cpu", precision: str = "fp32", backend: str = "torch",
-                 threads: int | None = None, shape: tuple[int, int, int] | None = None) -> None:
+                 threads: int | None = None, shape: tuple[int, int, int] | None = None,
+                 fast: bool = True) -> None:
         import torch
 
         from ..runtime import ThreadPolicy
@@ -216,6 +222,13 @@ class Engine:
         self._channels_last = self.device.type == "cpu" or self.precision == "bf16"
         if self._channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
+        # on the CPU the torch backend runs the net's inference form (pcground.cnn.fastnet:
+        # the same function with faster kernels; it returns the ground log-odds)
+        self._fast = None
+        if self.device.type == "cpu" and backend == "torch" and fast:
+            from .fastnet import inference_net
+
+            self._fast = inference_net(self.net).to(memory_format=torch.channels_last)
         self.policy = ThreadPolicy(threads)
         self.last_threads: int | None = None
         self._onnx: OnnxEngine | None = None
@@ -245,13 +258,16 @@ class Engine:
             x = torch.from_numpy(batch).to(self.device)
             if self._channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
+            net = self._fast if self._fast is not None else self.net
             if self.precision == "bf16":
                 with torch.autocast(self.device.type, dtype=torch.bfloat16):
-                    logits = self.net(x)
+                    out = net(x)
             else:
-                logits = self.net(x)
-            d = (logits[:, 1] - logits[:, 0]).float()
-            prob = torch.sigmoid(-d)
+                out = net(x)
+            if self._fast is not None:
+                prob = torch.sigmoid(out.float())       # the log-odds l0 - l1
+            else:
+                prob = torch.sigmoid((out[:, 0] - out[:, 1]).float())
             return np.ascontiguousarray(prob.cpu().numpy())
 
 
