@@ -255,48 +255,41 @@ def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n:
                      source: str, ordered: bool) -> _Structure | None:
     if n < 2:
         return None
-    p = xyz[fit_idx].astype(np.float64)
     r = rings[fit_idx]
     ok = (r >= 0) & (r < n)
-    p, r = p[ok], r[ok]
-    if r.size < 10 * n:
+    if int(ok.sum()) < 10 * n:
         return None
+    idx, r = fit_idx[ok], r[ok]
+    z0, gx, gy = _tilted_cone_fit(xyz, idx, rings, n)
+    p = xyz[idx].astype(np.float64)
     d = np.hypot(p[:, 0], p[:, 1])
-    z0, gx, gy = _tilted_cone_fit(d, p, r, n)
     el = np.degrees(np.arctan2(p[:, 2] - gx * p[:, 0] - gy * p[:, 1] - z0, d))
     med = _ring_medians(el, r, n)
     spread = _ring_spread(el, r, med)
     return _Structure(rings, n, source, z0, med, spread, ordered, (gx, gy))
 
 
-def _tilted_cone_fit(d: np.ndarray, p: np.ndarray, r: np.ndarray, n: int,
+def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,
                      ) -> tuple[float, float, float]:
-    """Least squares of ``z = z0 + gx x + gy y + t_r d`` (one slope per ring; the shared
-    intercept and, for cones tilted against the cloud's z axis by small angles, the shared
-    gradient): the ring slopes are eliminated in closed form, leaving a 3 x 3 system."""
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    cols = (np.ones_like(x), x, y)
+    """Least squares of ``z = z0 + gx x + gy y + t_r d`` over the points ``idx`` (one slope
+    per ring; the shared intercept and, for cones tilted against the cloud's z axis by small
+    angles, the shared gradient): the ring slopes are eliminated in closed form, leaving a
+    3 x 3 system (one kernel pass, :func:`pcground._kernels.mount.tilted_cone_system`)."""
+    from ._kernels.mount import tilted_cone_system
 
-    def sums(v):
-        return np.bincount(r, v, minlength=n)
+    m, b, _ = tilted_cone_system(xyz, np.ascontiguousarray(idx, dtype=np.int64),
+                                 np.ascontiguousarray(rings, dtype=np.int32), int(n), 5)
 
-    cnt = sums(cols[0])
-    ok = cnt >= 5
-    sdd = np.where(ok, sums(d * d), 1.0)
-    ad = [sums(a * d) for a in cols]  # per ring: sum a d
-    zd = sums(z * d)
-    m = np.empty((3, 3))
-    b = np.empty(3)
-    for i in range(3):
-        b[i] = (sums(cols[i] * z) - ad[i] * zd / sdd)[ok].sum()
-        for j in range(i, 3):
-            m[i, j] = m[j, i] = (sums(cols[i] * cols[j]) - ad[i] * ad[j] / sdd)[ok].sum()
+    def level():
+        p = xyz[idx].astype(np.float64)
+        return _cone_fit(np.hypot(p[:, 0], p[:, 1]), p[:, 2], rings[idx], n), 0.0, 0.0
+
     try:
         z0, gx, gy = np.linalg.solve(m, b)
     except np.linalg.LinAlgError:
-        return _cone_fit(d, z, r, n), 0.0, 0.0
+        return level()
     if not (np.isfinite([z0, gx, gy]).all() and abs(gx) < 0.2 and abs(gy) < 0.2):
-        return _cone_fit(d, z, r, n), 0.0, 0.0  # beyond ~11 deg: not a small tilt
+        return level()  # beyond ~11 deg: not a small tilt
     return float(z0), float(gx), float(gy)
 
 
@@ -306,6 +299,7 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     Returns a private record: raw ring ids, beam count, source, where the cones meet and the
     median elevation of each raw ring.
     """
+    from ._kernels.mount import id_counts
     from ._kernels.rings import wrap_rings
 
     xyz = cloud.xyz
@@ -334,9 +328,9 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
     scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
                       float(np.cos(ref)), float(np.sin(ref)))
-    n_scan = int(scan.max()) + 1 if scan.size else 0
+    counts = id_counts(scan)
+    n_scan = counts.size
     if 8 <= n_scan <= 600:
-        counts = np.bincount(scan, minlength=n_scan)
         if counts.min() < 0.05 * np.median(counts):  # a stray point made a splinter ring
             from .rings import _merge_splinters
 
@@ -576,46 +570,29 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     if seeds.shape[0] < 3:
         raise DetectionError("the mounting could not be detected: the points near the sensor "
                              "do not spread around it; give sensor_height, roll_deg, pitch_deg")
+    from ._kernels.mount import plane_moments, ransac_plane
+
     rng = np.random.default_rng(seed)
-    k = 400
-    tri = rng.integers(0, seeds.shape[0], size=(k, 3))
-    a, b, c3 = seeds[tri[:, 0]], seeds[tri[:, 1]], seeds[tri[:, 2]]
-    u, w = b - a, c3 - a
-    nrm = np.empty_like(u)  # u x w, written out (np.cross is slow on small batches)
-    nrm[:, 0] = u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1]
-    nrm[:, 1] = u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2]
-    nrm[:, 2] = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
-    length = np.sqrt((nrm * nrm).sum(axis=1))
-    ok = length > 1e-9
-    nrm[ok] /= length[ok, None]
-    nrm[nrm[:, 2] < 0] *= -1
-    ok &= nrm[:, 2] >= np.cos(np.radians(max_tilt_deg))
-    if not ok.any():
+    tri = rng.integers(0, seeds.shape[0], size=(400, 3))
+    cos_max = float(np.cos(np.radians(max_tilt_deg)))
+    # the ten best by the seeds, decided on every sampled point (steadier than the seeds)
+    n_vec, c, kept = ransac_plane(np.ascontiguousarray(seeds), tri, p, cos_max, 10)
+    if kept == 0:
         raise DetectionError(f"the mounting could not be detected: no plane within "
                              f"{max_tilt_deg:g} deg of horizontal near the sensor; give "
                              "sensor_height, roll_deg and pitch_deg")
-    nrm, a = nrm[ok], a[ok]
-    off = np.einsum("ij,ij->i", nrm, a)
-    dist = seeds @ nrm.T - off  # (seeds, hypotheses)
-    score = (np.abs(dist) < 0.15).sum(axis=0) - 2 * (dist < -0.5).sum(axis=0)
-    # the ten best by the seeds, decided on every sampled point (steadier than the seeds)
-    top = np.argsort(-score, kind="stable")[:10]
-    pd = p @ nrm[top].T - off[top]
-    full = (np.abs(pd) < 0.1).sum(axis=0) - 2 * (pd < -0.5).sum(axis=0)
-    best = int(top[int(np.argmax(full))])
-    n_vec, c = nrm[best], float(off[best])
+    c = float(c)
     inl = 0
     for tol in (0.2, 0.1):
-        q = p[np.abs(p @ n_vec - c) < tol]
-        if q.shape[0] < 10:
+        count, mean, scatter = plane_moments(p, n_vec, c, tol)
+        if count < 10:
             break
-        m = q.mean(axis=0)
-        _, _, vt = np.linalg.svd(q - m, full_matrices=False)
-        cand = vt[2] if vt[2, 2] > 0 else -vt[2]
-        if cand[2] < np.cos(np.radians(max_tilt_deg)):
+        _, vecs = np.linalg.eigh(scatter)   # ascending: the first is the normal
+        cand = vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0]
+        if cand[2] < cos_max:
             break
-        n_vec, c = cand, float(m @ cand)
-        inl = int(q.shape[0])
+        n_vec, c = cand, float(mean @ cand)
+        inl = int(count)
     return n_vec, c, inl
 
 

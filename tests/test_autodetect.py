@@ -239,3 +239,75 @@ def test_patchwork_sensor_height_auto(kitti_like):
     assert "detected" not in plain.params
     with pytest.raises(ValueError, match="sensor_height"):
         pcground.make_segmenter("patchworkpp", sensor_height="tall")
+
+
+# --- the detection kernels (pcground._kernels.mount) against plain numpy ---------------------
+
+def test_tilted_cone_system_is_the_least_squares_fit():
+    """The kernel's 3 x 3 system gives the same (z0, gx, gy) as a full least-squares solve
+    with one slope per ring; rings with fewer than 5 points and ids out of range are left
+    out."""
+    from pcground._kernels.mount import tilted_cone_system
+
+    rng = np.random.default_rng(4)
+    n_rings, m = 6, 3000
+    r = rng.integers(0, n_rings, m).astype(np.int32)
+    r[:3] = 7                                   # out of range: ignored
+    r[3:6] = 5                                  # ring 5 gets few points ...
+    r[r == 5] = 4
+    r[3:6] = 5                                  # ... three: ignored
+    d = rng.uniform(3, 60, m)
+    az = rng.uniform(-np.pi, np.pi, m)
+    x, y = d * np.cos(az), d * np.sin(az)
+    slopes = np.linspace(-0.3, 0.05, n_rings)
+    z = 0.4 + 0.02 * x - 0.01 * y + slopes[np.clip(r, 0, n_rings - 1)] * d
+    z += rng.normal(0, 0.01, m)
+    xyz = np.c_[x, y, z].astype(np.float32)
+    idx = np.arange(m, dtype=np.int64)
+    mat, b, cnt = tilted_cone_system(xyz, idx, r, n_rings, 5)
+    z0, gx, gy = np.linalg.solve(mat, b)
+    use = (r >= 0) & (r < 5)
+    p = xyz[use].astype(np.float64)
+    dd = np.hypot(p[:, 0], p[:, 1])
+    cols = [np.ones(use.sum()), p[:, 0], p[:, 1]] + [dd * (r[use] == k) for k in range(5)]
+    ref = np.linalg.lstsq(np.stack(cols, 1), p[:, 2], rcond=None)[0]
+    np.testing.assert_allclose([z0, gx, gy], ref[:3], atol=1e-6)
+    assert abs(z0 - 0.4) < 0.01 and abs(gx - 0.02) < 1e-3 and abs(gy + 0.01) < 1e-3
+    assert cnt[5] == 3 and cnt.sum() == m - 3
+
+
+def test_ransac_plane_and_moments():
+    from pcground._kernels.mount import plane_moments, ransac_plane
+
+    rng = np.random.default_rng(2)
+    n = np.array([0.05, -0.03, 1.0])
+    n /= np.linalg.norm(n)
+    xy = rng.uniform(-20, 20, (4000, 2))
+    z = (-1.7 - n[0] * xy[:, 0] - n[1] * xy[:, 1]) / n[2]
+    ground = np.c_[xy, z + rng.normal(0, 0.02, len(z))]
+    clutter = np.c_[rng.uniform(-20, 20, (1500, 2)), rng.uniform(-1.0, 2.0, 1500)]
+    p = np.ascontiguousarray(np.r_[ground, clutter])
+    seeds = np.ascontiguousarray(ground[::40])
+    tri = rng.integers(0, len(seeds), (400, 3))
+    normal, c, kept = ransac_plane(seeds, tri, p, np.cos(np.radians(20)), 10)
+    assert kept > 300 and normal[2] > 0
+    assert np.degrees(np.arccos(min(1.0, normal @ n))) < 1.0
+    assert abs(c / normal[2] - (-1.7 / n[2])) < 0.05
+    cnt, mean, scatter = plane_moments(p, normal, c, 0.1)
+    near = np.abs(p @ normal - c) < 0.1
+    assert cnt == near.sum()
+    np.testing.assert_allclose(mean, p[near].mean(0), atol=1e-9)
+    e = p[near] - p[near].mean(0)
+    np.testing.assert_allclose(scatter, e.T @ e, rtol=1e-9, atol=1e-6)
+    # no hypothesis steep enough to keep: a zero normal
+    wall = np.c_[np.zeros(50), rng.uniform(-5, 5, (50, 2))]
+    _, _, kept = ransac_plane(wall, rng.integers(0, 50, (20, 3)), wall, 0.9, 10)
+    assert kept == 0
+
+
+def test_id_counts():
+    from pcground._kernels.mount import id_counts
+
+    ids = np.random.default_rng(0).integers(0, 70, 5000).astype(np.int32)
+    np.testing.assert_array_equal(id_counts(ids), np.bincount(ids))
+    assert id_counts(np.zeros(0, np.int32)).size == 0

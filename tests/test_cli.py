@@ -103,7 +103,9 @@ def test_warmup_fills_an_empty_kernel_cache(tmp_path):
     names = {p.name.split("-")[0] for p in cache.rglob("*.nbi")}
     for kernel in ("encoding.bin_points", "encoding.finish_image", "encoding.backproject_1",
                    "rings.wrap_rings", "mount.near_sample", "mount.lowest_two",
-                   "mount.map_rings", "refine.gate_scores", "lzf.lzf_decompress"):
+                   "mount.map_rings", "mount.tilted_cone_system", "mount.ransac_plane",
+                   "mount.plane_moments", "mount.id_counts", "refine.gate_scores",
+                   "lzf.lzf_decompress"):
         assert kernel in names, (kernel, sorted(names))
     bad = subprocess.run([sys.executable, "-c", "from pcground.cli import main; raise "
                           "SystemExit(main(['warmup', '--methods', 'nope']))"],

@@ -74,3 +74,176 @@ def map_rings(raw: np.ndarray, table: np.ndarray) -> np.ndarray:
         r = raw[i]
         out[i] = table[r] if 0 <= r < m else -1
     return out
+
+
+@njit(cache=True, nogil=True)
+def tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,
+                       min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 3 x 3 normal equations of ``z = z0 + gx x + gy y + t_r d`` over the points ``idx``
+    (ring ids ``rings[idx]`` in [0, n); ``d`` the horizontal range), the ring slopes
+    ``t_r`` eliminated in closed form; rings with fewer than ``min_count`` points do not
+    count. Returns (m (3, 3), b (3,), per-ring counts (n,)), float64 sums in one pass."""
+    # per ring: count, sum d^2, sum a d (a = 1, x, y), sum z d, sum a b, sum a z
+    cnt = np.zeros(n)
+    sdd = np.zeros(n)
+    ad = np.zeros((n, 3))
+    zd = np.zeros(n)
+    ab = np.zeros((n, 6))   # 11, 1x, 1y, xx, xy, yy
+    az = np.zeros((n, 3))
+    for j in range(idx.shape[0]):
+        i = idx[j]
+        r = rings[i]
+        if r < 0 or r >= n:
+            continue
+        x = float(xyz[i, 0])
+        y = float(xyz[i, 1])
+        z = float(xyz[i, 2])
+        d = math.sqrt(x * x + y * y)
+        cnt[r] += 1.0
+        sdd[r] += d * d
+        ad[r, 0] += d
+        ad[r, 1] += x * d
+        ad[r, 2] += y * d
+        zd[r] += z * d
+        ab[r, 0] += 1.0
+        ab[r, 1] += x
+        ab[r, 2] += y
+        ab[r, 3] += x * x
+        ab[r, 4] += x * y
+        ab[r, 5] += y * y
+        az[r, 0] += z
+        az[r, 1] += x * z
+        az[r, 2] += y * z
+    m = np.zeros((3, 3))
+    b = np.zeros(3)
+    pair = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+    for r in range(n):
+        if cnt[r] < min_count:
+            continue
+        s = sdd[r]
+        for a in range(3):
+            b[a] += az[r, a] - ad[r, a] * zd[r] / s
+            for c in range(3):
+                m[a, c] += ab[r, pair[a, c]] - ad[r, a] * ad[r, c] / s
+    return m, b, cnt
+
+
+@njit(cache=True, nogil=True)
+def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: float,
+                 n_top: int) -> tuple[np.ndarray, float, int]:
+    """The best plane through three seeds per hypothesis (``tri``: (K, 3) seed indices).
+
+    A hypothesis is kept when its unit normal (pointing up) is within ``arccos(cos_max)`` of
+    vertical. Scored on the seeds (within 0.15 m: +1, more than 0.5 m below: -2), the
+    ``n_top`` best (ties: the earlier) are decided on the points ``p`` (within 0.1 m: +1, more
+    than 0.5 m below: -2; ties: the earlier). Returns (normal, offset, hypotheses kept); no
+    hypothesis kept: a zero normal."""
+    k = tri.shape[0]
+    nrm = np.zeros((k, 3))
+    off = np.zeros(k)
+    keep = np.zeros(k, dtype=np.bool_)
+    n_keep = 0
+    for h in range(k):
+        a = seeds[tri[h, 0]]
+        b = seeds[tri[h, 1]]
+        c = seeds[tri[h, 2]]
+        u0, u1, u2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+        w0, w1, w2 = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+        nx = u1 * w2 - u2 * w1
+        ny = u2 * w0 - u0 * w2
+        nz = u0 * w1 - u1 * w0
+        length = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if not length > 1e-9:
+            continue
+        nx, ny, nz = nx / length, ny / length, nz / length
+        if nz < 0:
+            nx, ny, nz = -nx, -ny, -nz
+        if nz < cos_max:
+            continue
+        nrm[h, 0], nrm[h, 1], nrm[h, 2] = nx, ny, nz
+        off[h] = nx * a[0] + ny * a[1] + nz * a[2]
+        keep[h] = True
+        n_keep += 1
+    if n_keep == 0:
+        return np.zeros(3), 0.0, 0
+    sx = np.ascontiguousarray(seeds[:, 0])
+    sy = np.ascontiguousarray(seeds[:, 1])
+    sz = np.ascontiguousarray(seeds[:, 2])
+    px = np.ascontiguousarray(p[:, 0])
+    py = np.ascontiguousarray(p[:, 1])
+    pz = np.ascontiguousarray(p[:, 2])
+    score = np.full(k, -(10 ** 9), dtype=np.int64)
+    for h in range(k):
+        if not keep[h]:
+            continue
+        s = 0
+        hx, hy, hz, ho = nrm[h, 0], nrm[h, 1], nrm[h, 2], off[h]
+        for q in range(seeds.shape[0]):   # branch-free: the loop vectorises
+            dd = sx[q] * hx + sy[q] * hy + sz[q] * hz - ho
+            s += np.int64(abs(dd) < 0.15) - 2 * np.int64(dd < -0.5)
+        score[h] = s
+    # the n_top best: repeated selection (ties to the earlier hypothesis)
+    taken = np.zeros(k, dtype=np.bool_)
+    best_h = -1
+    best_full = 0
+    for _ in range(min(n_top, n_keep)):
+        t = -1
+        for h in range(k):
+            if keep[h] and not taken[h] and (t < 0 or score[h] > score[t]):
+                t = h
+        taken[t] = True
+        f = 0
+        hx, hy, hz, ho = nrm[t, 0], nrm[t, 1], nrm[t, 2], off[t]
+        for q in range(p.shape[0]):
+            dd = px[q] * hx + py[q] * hy + pz[q] * hz - ho
+            f += np.int64(abs(dd) < 0.1) - 2 * np.int64(dd < -0.5)
+        if best_h < 0 or f > best_full:
+            best_h, best_full = t, f
+    return nrm[best_h].copy(), off[best_h], n_keep
+
+
+@njit(cache=True, nogil=True)
+def plane_moments(p: np.ndarray, normal: np.ndarray, c: float, tol: float,
+                  ) -> tuple[int, np.ndarray, np.ndarray]:
+    """Count, mean (3,) and scatter matrix (3, 3) of the points ``p`` within ``tol`` of the
+    plane ``normal . q = c`` (two passes: the scatter about the mean)."""
+    n = 0
+    mean = np.zeros(3)
+    for q in range(p.shape[0]):
+        dd = p[q, 0] * normal[0] + p[q, 1] * normal[1] + p[q, 2] * normal[2] - c
+        if abs(dd) < tol:
+            n += 1
+            for a in range(3):
+                mean[a] += p[q, a]
+    scatter = np.zeros((3, 3))
+    if n == 0:
+        return 0, mean, scatter
+    for a in range(3):
+        mean[a] /= n
+    for q in range(p.shape[0]):
+        dd = p[q, 0] * normal[0] + p[q, 1] * normal[1] + p[q, 2] * normal[2] - c
+        if abs(dd) < tol:
+            e0, e1, e2 = p[q, 0] - mean[0], p[q, 1] - mean[1], p[q, 2] - mean[2]
+            scatter[0, 0] += e0 * e0
+            scatter[0, 1] += e0 * e1
+            scatter[0, 2] += e0 * e2
+            scatter[1, 1] += e1 * e1
+            scatter[1, 2] += e1 * e2
+            scatter[2, 2] += e2 * e2
+    scatter[1, 0] = scatter[0, 1]
+    scatter[2, 0] = scatter[0, 2]
+    scatter[2, 1] = scatter[1, 2]
+    return n, mean, scatter
+
+
+@njit(cache=True, nogil=True)
+def id_counts(ids: np.ndarray) -> np.ndarray:
+    """Occurrences of every id 0..max(ids) (int64; empty for no ids). Ids are >= 0."""
+    top = -1
+    for i in range(ids.shape[0]):
+        if ids[i] > top:
+            top = ids[i]
+    out = np.zeros(top + 1, dtype=np.int64)
+    for i in range(ids.shape[0]):
+        out[ids[i]] += 1
+    return out
