@@ -145,7 +145,19 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return v
 
 
+#: From this many points on, the input boundary's copies and checks run as numba kernels
+#: (one pass instead of several numpy passes; smaller clouds do not import numba).
+KERNEL_POINTS = 20000
+
+
 def _valid_rows(xyz: np.ndarray, intensity: np.ndarray | None = None) -> np.ndarray:
+    if (xyz.shape[0] >= KERNEL_POINTS and xyz.dtype == np.float32 and xyz.flags.c_contiguous
+            and (intensity is None or (intensity.dtype == np.float32
+                                       and intensity.flags.c_contiguous))):
+        from ._kernels.cloud import valid_rows
+
+        inten = intensity if intensity is not None else np.zeros(0, np.float32)
+        return _readonly(valid_rows(xyz, inten, intensity is not None))
     # column by column: ~6x faster than .all(axis=1) / .any(axis=1) on (N, 3)
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     ok = np.isfinite(x)
@@ -229,6 +241,10 @@ def _xyz_array(a: np.ndarray, what: str) -> np.ndarray:
         raise ValueError(f"{what} has dtype {a.dtype}, expected a real number type")
     if a.dtype == np.float32 and a.flags.c_contiguous:
         return _readonly(a)  # zero copy (read-only view)
+    if a.dtype == np.float32 and a.shape[0] >= KERNEL_POINTS:
+        from ._kernels.cloud import copy_xyz  # e.g. the x, y, z columns of an (N, 4) array
+
+        return _readonly(copy_xyz(a))
     return _readonly(np.ascontiguousarray(a, dtype=np.float32))
 
 

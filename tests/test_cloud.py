@@ -64,6 +64,31 @@ def test_nonfinite_and_zero_rows_are_invalid_but_kept():
     np.testing.assert_array_equal(c.valid, [True, False, False, False, True])
 
 
+@pytest.mark.parametrize("columns", [3, 4])
+def test_large_clouds_take_the_kernel_path_with_the_same_result(columns):
+    """From KERNEL_POINTS on, the copy and the validity check are numba kernels: the same
+    coordinates and the same invalid rows (NaN / inf coordinates, all-zero rows, NaN / inf
+    intensity) as the numpy path on a small cloud."""
+    from pcground.cloud import KERNEL_POINTS
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(KERNEL_POINTS + 7, columns)).astype(np.float32)
+    bad = {5: (0, np.nan), 6: (1, np.inf), 7: (2, -np.inf)}
+    for row, (col, v) in bad.items():
+        a[row, col] = v
+    a[8, :3] = 0
+    if columns == 4:
+        a[9, 3] = np.nan
+        a[10, 3] = np.inf
+    big = as_cloud(a)
+    assert big.xyz.flags.c_contiguous and big.xyz.dtype == np.float32
+    np.testing.assert_array_equal(big.xyz, a[:, :3])
+    small = np.concatenate([as_cloud(a[i:i + 1000]).valid for i in range(0, len(a), 1000)])
+    np.testing.assert_array_equal(big.valid, small)
+    want = {5, 6, 7, 8} | ({9, 10} if columns == 4 else set())
+    assert set(np.flatnonzero(~big.valid)) == want
+
+
 def test_empty():
     c = as_cloud(np.zeros((0, 4), np.float32))
     assert len(c) == 0 and c.intensity.shape == (0,)

@@ -1,0 +1,38 @@
+"""Kernels of the input boundary (:func:`pcground.cloud.as_cloud`)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def copy_xyz(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous float32 (N, 3) copy of the float32 (N, 3) view ``a`` (any strides)."""
+    n = a.shape[0]
+    out = np.empty((n, 3), dtype=np.float32)
+    for i in range(n):
+        out[i, 0] = a[i, 0]
+        out[i, 1] = a[i, 1]
+        out[i, 2] = a[i, 2]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def valid_rows(xyz: np.ndarray, intensity: np.ndarray, use_intensity: bool) -> np.ndarray:
+    """Rows with finite, not all-zero coordinates (and a finite intensity where
+    ``use_intensity``): bool (N,)."""
+    n = xyz.shape[0]
+    out = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        x = xyz[i, 0]
+        y = xyz[i, 1]
+        z = xyz[i, 2]
+        ok = math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+        ok = ok and (x != 0 or y != 0 or z != 0)
+        if use_intensity:
+            ok = ok and math.isfinite(intensity[i])
+        out[i] = ok
+    return out
