@@ -190,6 +190,9 @@ class GroundSegmenter:
         if config is not None and params:
             raise ValueError("pass either a config object or keyword parameters, not both")
         self.config = config if config is not None else make_config(self.Config, params, self.name)
+        from .runtime import tune_malloc
+
+        tune_malloc()  # once per process: reuse freed blocks (pcground.runtime.tune_malloc)
 
     @property
     def params(self) -> dict[str, Any]:

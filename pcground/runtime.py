@@ -13,6 +13,11 @@ Three questions decide how fast (and how robustly) the CNN runs on a CPU:
   slower than the same network on one thread. :class:`ThreadPolicy` sizes the thread count
   to the free cores before every inference.
 
+A fourth is the C allocator (:func:`tune_malloc`): glibc returns freed memory above 128 KiB
+to the system at once and maps every larger block afresh, so a pipeline that allocates and
+frees megabyte arrays per frame (numba kernels, torch activations) pays page faults on every
+frame.
+
 Everything here reads ``/proc`` and ``/sys`` on Linux and degrades to ``os.cpu_count()``
 elsewhere; nothing here imports torch.
 """
@@ -26,7 +31,8 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CpuInfo", "cpu_info", "available_cores", "free_cores", "ThreadPolicy"]
+__all__ = ["CpuInfo", "cpu_info", "available_cores", "free_cores", "ThreadPolicy",
+           "tune_malloc", "MALLOC_ENV"]
 
 # oneDNN's ISA names, weakest first (ONEDNN_MAX_CPU_ISA); the AMX / BF16 levels are the ones
 # that give bf16 convolutions their speed.
@@ -212,3 +218,62 @@ class ThreadPolicy:
         if self.fixed is not None:
             return self.fixed
         return min(self.max_threads, free_cores(self.max_threads))
+
+
+#: Environment variable: ``0`` / ``off`` leaves the C allocator as it is (:func:`tune_malloc`).
+MALLOC_ENV = "PCGROUND_MALLOC_TUNING"
+#: Blocks up to this size come from the heap instead of fresh mappings (bytes).
+MALLOC_MMAP_THRESHOLD = 32 << 20
+#: Freed memory kept at the top of the heap before it goes back to the system (bytes).
+MALLOC_TRIM_THRESHOLD = 64 << 20
+_malloc_state: dict[str, object] = {}
+
+
+def tune_malloc(force: bool = False) -> bool:
+    """Let glibc keep and reuse freed blocks up to 32 MiB (``mallopt``), once per process.
+
+    By default glibc maps every block above 128 KiB afresh and returns freed heap memory above
+    its trim threshold at once, so each frame's megabyte arrays cost page faults (measured on
+    the development machine: a KITTI frame's refinement 5.3 -> 2.0 ms, the default CNN
+    pipeline 40 -> 27 ms, Patchwork++ in the same process 30 -> 24 ms; docs/speed.md). With
+    ``M_MMAP_THRESHOLD`` at :data:`MALLOC_MMAP_THRESHOLD` and ``M_TRIM_THRESHOLD`` at
+    :data:`MALLOC_TRIM_THRESHOLD` they are reused; the cost is up to 64 MiB of freed memory
+    the process keeps. Every segmenter calls it on construction; ``PCGROUND_MALLOC_TUNING=0``
+    (:data:`MALLOC_ENV`) or the glibc variables ``MALLOC_MMAP_THRESHOLD_`` /
+    ``MALLOC_TRIM_THRESHOLD_`` (the user's own choice) leave the allocator alone.
+
+    Parameters
+    ----------
+    force : bool
+        Apply even where the environment says not to (not where glibc is absent).
+
+    Returns
+    -------
+    bool
+        Whether the settings are in force (False: not glibc, or left alone).
+    """
+    if "applied" in _malloc_state and not force:
+        return bool(_malloc_state["applied"])
+    applied = False
+    off = os.environ.get(MALLOC_ENV, "").strip().lower() in ("0", "off", "false", "no")
+    own = any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"))
+    if force or not (off or own):
+        try:
+            import ctypes
+            import ctypes.util
+
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            if hasattr(libc, "gnu_get_libc_version") and hasattr(libc, "mallopt"):
+                m_trim, m_mmap = -1, -3   # glibc's M_TRIM_THRESHOLD, M_MMAP_THRESHOLD
+                applied = bool(libc.mallopt(m_mmap, MALLOC_MMAP_THRESHOLD)) and bool(
+                    libc.mallopt(m_trim, MALLOC_TRIM_THRESHOLD))
+        except (OSError, AttributeError):  # pragma: no cover - no C library to load
+            applied = False
+        log.info("malloc tuning %s (M_MMAP_THRESHOLD %d MiB, M_TRIM_THRESHOLD %d MiB)",
+                 "applied" if applied else "not available", MALLOC_MMAP_THRESHOLD >> 20,
+                 MALLOC_TRIM_THRESHOLD >> 20)
+    else:
+        log.info("malloc tuning left off (%s)", MALLOC_ENV + "=0" if off
+                 else "MALLOC_*_THRESHOLD_ set in the environment")
+    _malloc_state["applied"] = applied
+    return applied

@@ -75,3 +75,53 @@ def test_thread_policy():
     for bad in (0, -1, 1.5, "2"):
         with pytest.raises(ValueError, match="threads"):
             ThreadPolicy(bad)
+
+
+_FAULTS = """
+import resource, sys
+import numpy as np
+import pcground
+from pcground.runtime import tune_malloc
+if sys.argv[1] == "segmenter":
+    pcground.make_segmenter("height")         # construction tunes the allocator
+    applied = tune_malloc()
+else:
+    applied = tune_malloc()
+def cycle():
+    blocks = [np.ones(1 << 19) for _ in range(4)]   # four 4 MiB blocks, touched, freed
+    return sum(float(b[-1]) for b in blocks)
+cycle()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(30):
+    cycle()
+print(int(applied), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+_MALLOC_VARS = ("PCGROUND_MALLOC_TUNING", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+
+
+def _faults(mode, **env):
+    base = {k: v for k, v in os.environ.items() if k not in _MALLOC_VARS}
+    out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True,
+                         timeout=120, env={**base, **env})
+    assert out.returncode == 0, out.stderr
+    applied, faults = out.stdout.split()
+    return int(applied), int(faults)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux")
+def test_tune_malloc_reuses_freed_blocks():
+    """With the tuning (a segmenter's construction applies it) freed 4 MiB blocks are reused:
+    no page faults per frame-like cycle; PCGROUND_MALLOC_TUNING=0 and the user's own glibc
+    variables leave the allocator alone, which maps and faults them again every cycle."""
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("not glibc")
+    applied, tuned = _faults("segmenter")
+    assert applied == 1 and tuned < 100
+    off, untuned = _faults("direct", PCGROUND_MALLOC_TUNING="0")
+    assert off == 0 and untuned > 30 * 1000      # 16 MiB = 4096 pages per cycle, mapped anew
+    own, _ = _faults("direct", MALLOC_TRIM_THRESHOLD_="1000000000")
+    assert own == 0

@@ -77,6 +77,10 @@ def _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations)
         b0 = 0.0
         c0 = 0.0
         ok = False
+        prev_m = -1.0
+        prev_sz = 0.0
+        prev_sxz = 0.0
+        prev_syz = 0.0
         for it in range(iterations + 1):
             m = 0.0
             sx = 0.0
@@ -109,6 +113,12 @@ def _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations)
             if m < min_points:
                 ok = False
                 break
+            if m == prev_m and sz == prev_sz and sxz == prev_sxz and syz == prev_syz:
+                break  # the same points as the last fit: the same plane, converged
+            prev_m = m
+            prev_sz = sz
+            prev_sxz = sxz
+            prev_syz = syz
             # centred sums: solve the 2x2 slope system, then the offset
             mx = sx / m
             my = sy / m
