@@ -269,12 +269,23 @@ def main() -> None:
                     help="comma-separated: accuracy, speed, load, first-call")
     ap.add_argument("--isa", choices=("native", "avx2", "both"), default="both",
                     help="CPU class(es) to time: this CPU, AVX2-only (ISA limits), or both")
+    ap.add_argument("--no-malloc-tuning", action="store_true",
+                    help="time everything (Patchwork++ too) with glibc's allocator as it is "
+                         "(PCGROUND_MALLOC_TUNING=0)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.no_malloc_tuning:
+        os.environ["PCGROUND_MALLOC_TUNING"] = "0"
+    from pcground.runtime import tune_malloc
+
+    # before anything is timed: Patchwork++ runs in this process under the same allocator
+    # settings as pcground's pipeline (every segmenter would apply them on construction)
+    tuned = tune_malloc()
     models = args.models.split(",")
     parts = set(args.part.split(","))
     if not args.child:
-        print(f"machine: {machine()}; CPU: {cpu_caps()}")
+        print(f"machine: {machine()}; CPU: {cpu_caps()}; malloc tuning (pcground.runtime."
+              f"tune_malloc, for every row incl. Patchwork++): {'on' if tuned else 'off'}")
         if "accuracy" in parts:
             accuracy(models)
     timed = parts & {"speed", "load", "first-call"}
