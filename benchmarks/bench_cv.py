@@ -31,7 +31,8 @@ pooled recall of ground points beyond 20 m.
      same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
 
   Variants (rows tagged in brackets, models in ``models-<variant>``): ``--range-weight W``
-  (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone).
+  (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone),
+  ``--columns C`` (range images of C columns instead of 360).
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
@@ -116,6 +117,8 @@ def _variant(args) -> str:
         parts.append(f"rw{args.range_weight:g}")
     if args.labeller != "vote":
         parts.append(f"lab-{args.labeller}")
+    if args.columns != 360:
+        parts.append(f"c{args.columns}")
     return "-".join(parts)
 
 
@@ -171,7 +174,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
 
     root = _models_dir(out, args) / model
     common = dict(model=model, eval_every=100, seed=0, threads=args.threads,
-                  range_weight=args.range_weight)
+                  range_weight=args.range_weight, columns=args.columns)
     pre_dir = root / "pretrain"
     if not (pre_dir / "weights.pt").is_file():
         pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
@@ -299,6 +302,9 @@ def main() -> None:
     ap.add_argument("--labeller", choices=sorted(LABELLERS), default="vote",
                     help="pre-training labels: the Patchwork++ AND LineFit vote (default) or "
                          "Patchwork++ alone")
+    ap.add_argument("--columns", type=int, default=360,
+                    help="train a variant with range images of this many columns (360: the "
+                         "paper's)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
     ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",

@@ -9,10 +9,12 @@ Every method resolves its sensor fields through :func:`detect_setup`, which retu
    (point ``i`` from laser ``i % n``, for the beam counts that divide the cloud); each
    candidate must fit one cone per ring (the median spread of a ring's elevation angles at
    most :data:`CONE_TOLERANCE_DEG`). None of these needs the beam angles.
-2. **Optical centre** (:func:`optical_centre_z`): where the cones meet. With rings, a
+2. **Optical centre** (:func:`optical_centre`): where the cones meet. With rings, a
    least-squares fit of ``z_i = z0 + d_i tan(e_r)`` (one slope per ring, one shared
-   intercept) over the points beyond 4 m; without, the ``z0`` that makes the elevation
-   histogram of the points off the ground plane sharpest. A cloud in a vehicle or ground
+   intercept) over the points beyond 4 m; without, the centre that makes the elevation
+   histogram of the points off the ground plane sharpest (on the z axis, or off it where
+   that is clearly sharper: a vehicle frame whose origin is not the sensor's). A cloud in a
+   vehicle or ground
    frame (the ground at z = 0) has its optical centre at ``z0`` ~ the mount height; offsets
    under :data:`ORIGIN_DEADBAND` (KITTI's HDL-64E lasers sit 0.19 m above its frame origin,
    an Ouster's 0.036 m) count as 0.
@@ -46,8 +48,8 @@ from .geometry import rotation_rpy
 from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
 
 __all__ = ["SensorSetup", "DetectionError", "detect_setup", "beam_structure",
-           "optical_centre_z", "fit_ground_plane", "match_profile", "roll_pitch_of_normal",
-           "detected_rings",
+           "optical_centre", "optical_centre_z", "fit_ground_plane", "match_profile",
+           "roll_pitch_of_normal", "detected_rings",
            "AUTO", "CONE_TOLERANCE_DEG", "PROFILE_MATCH_DEG", "ORIGIN_DEADBAND"]
 
 log = logging.getLogger(__name__)
@@ -357,46 +359,93 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
 
 def _elevation_sharpness(d: np.ndarray, z: np.ndarray, z0s: np.ndarray, bin_deg: float,
                          ) -> np.ndarray:
-    """Collision probability of the elevation histogram for each candidate centre."""
-    nb = int(180 / bin_deg) + 1
-    out = np.empty(z0s.size)
-    for k, z0 in enumerate(z0s):
-        el = np.degrees(np.arctan2(z - z0, d))
-        h = np.bincount(((el + 90.0) / bin_deg).astype(np.int64), minlength=nb)
-        out[k] = float((h.astype(np.float64) ** 2).sum()) / max(el.size, 1) ** 2
-    return out
+    """Collision probability of the elevation histogram for each candidate centre (0, 0, z0)
+    of points at horizontal range ``d`` and height ``z``."""
+    from ._kernels.mount import elevation_sharpness
+
+    p = np.ascontiguousarray(np.c_[d, np.zeros_like(d), z], dtype=np.float64)
+    cands = np.zeros((np.size(z0s), 3))
+    cands[:, 2] = z0s
+    return elevation_sharpness(p, cands, float(bin_deg))
 
 
-def optical_centre_z(cloud: Cloud, structure: _Structure | None = None,
-                     off_ground: np.ndarray | None = None) -> tuple[float, str]:
-    """z of the optical centre in the cloud's frame, metres, and how it was found.
+#: Horizontal offsets (metres) searched for an optical centre without rings: +-XY_SEARCH in x,
+#: +-XY_SEARCH / 2 in y (a sensor mounted ahead of a vehicle frame's origin).
+XY_SEARCH = 2.0
+#: How much sharper (collision probability ratio) an off-axis centre must be to be taken.
+XY_GAIN = 1.15
 
-    With a ring structure, its cone fit; without, the sharpest elevation histogram of the
-    ``off_ground`` points (bool (N,): valid points clearly above the fitted ground plane) over
-    candidate centres from -3 to 3 m.
+
+def optical_centre(cloud: Cloud, structure: _Structure | None = None,
+                   off_ground: np.ndarray | None = None,
+                   ) -> tuple[tuple[float, float, float], str]:
+    """(x, y, z) of the optical centre in the cloud's frame, metres, and how it was found.
+
+    With a ring structure, its cone fit (x = y = 0: scan and firing order come from a sensor
+    at the frame's origin). Without, the sharpest elevation histogram of the ``off_ground``
+    points (bool (N,): valid points clearly above the fitted ground plane): first over centres
+    on the z axis from -3 to 3 m, then also off the axis (x within +-2 m, y within +-1 m: a
+    vehicle frame whose origin is not the sensor's), taken only when it is :data:`XY_GAIN`
+    times sharper. Offsets below :data:`ORIGIN_DEADBAND` count as 0.
     """
     if structure is not None:
         z0 = structure.z0
-        return (0.0 if abs(z0) < ORIGIN_DEADBAND else z0), f"cone_fit({structure.source})"
+        return (0.0, 0.0, 0.0 if abs(z0) < ORIGIN_DEADBAND else z0), \
+            f"cone_fit({structure.source})"
     if off_ground is None or off_ground.sum() < 500:
-        return 0.0, "assumed"
+        return (0.0, 0.0, 0.0), "assumed"
+    from ._kernels.mount import elevation_sharpness
+
     xyz = cloud.xyz
     idx = _subsample(np.flatnonzero(off_ground), 12000)
     p = xyz[idx].astype(np.float64)
     d = np.hypot(p[:, 0], p[:, 1])
-    keep = (d > 4.0) & (d < 80.0)
-    d, z = d[keep], p[keep, 2]
-    if d.size < 300:
-        return 0.0, "assumed"
-    coarse = np.arange(-3.0, 3.0001, 0.05)
-    s = _elevation_sharpness(d, z, coarse, 0.1)
-    best = coarse[int(np.argmax(s))]
-    fine = np.arange(best - 0.06, best + 0.0601, 0.005)
-    z0 = float(fine[int(np.argmax(_elevation_sharpness(d, z, fine, 0.05)))])
-    at0 = _elevation_sharpness(d, z, np.array([0.0]), 0.1)[0]
-    if abs(z0) < ORIGIN_DEADBAND or s.max() < 1.15 * at0:
-        return 0.0, "histogram(origin)"
-    return z0, "histogram"
+    p = np.ascontiguousarray(p[(d > 4.0) & (d < 80.0)])
+    if p.shape[0] < 300:
+        return (0.0, 0.0, 0.0), "assumed"
+
+    # the coarse off-axis grid on a subsample of about 3000 points, the rest on all of them
+    sub = np.ascontiguousarray(p[:: max(1, p.shape[0] // 3000)])
+
+    def sharp(cands, bin_deg, pts=sub):
+        return elevation_sharpness(pts, np.ascontiguousarray(cands, dtype=np.float64), bin_deg)
+
+    def grid(xs, ys, zs):
+        return np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+
+    def refine_z(x0, y0, z_best):
+        fine = grid([x0], [y0], np.arange(z_best - 0.06, z_best + 0.0601, 0.005))
+        return float(fine[int(np.argmax(sharp(fine, 0.05, p))), 2])
+
+    axis = grid([0.0], [0.0], np.arange(-3.0, 3.0001, 0.05))
+    s_axis = sharp(axis, 0.1, p)
+    at0 = float(sharp(np.zeros((1, 3)), 0.1, p)[0])
+    best_axis = float(s_axis.max())
+    # off the axis: a coarse grid, then a finer one around its best
+    coarse = grid(np.arange(-XY_SEARCH, XY_SEARCH + 1e-9, 0.5),
+                  np.arange(-XY_SEARCH / 2, XY_SEARCH / 2 + 1e-9, 0.5),
+                  np.arange(-3.0, 3.0001, 0.15))
+    c0 = coarse[int(np.argmax(sharp(coarse, 0.1)))]
+    near = grid(c0[0] + np.arange(-0.375, 0.3751, 0.125), c0[1] + np.arange(-0.375, 0.3751, 0.125),
+                c0[2] + np.arange(-0.12, 0.1201, 0.03))
+    s_near = sharp(near, 0.1, p)
+    c1 = near[int(np.argmax(s_near))]
+    if (np.hypot(c1[0], c1[1]) >= ORIGIN_DEADBAND and float(s_near.max()) >= XY_GAIN * best_axis
+            and float(s_near.max()) >= XY_GAIN * at0):
+        x0, y0 = float(c1[0]), float(c1[1])
+        z0 = refine_z(x0, y0, float(c1[2]))
+        return (x0, y0, z0), "histogram(off_axis)"
+    z0 = refine_z(0.0, 0.0, float(axis[int(np.argmax(s_axis)), 2]))
+    if abs(z0) < ORIGIN_DEADBAND or best_axis < 1.15 * at0:
+        return (0.0, 0.0, 0.0), "histogram(origin)"
+    return (0.0, 0.0, z0), "histogram"
+
+
+def optical_centre_z(cloud: Cloud, structure: _Structure | None = None,
+                     off_ground: np.ndarray | None = None) -> tuple[float, str]:
+    """z of :func:`optical_centre` (metres) and how it was found."""
+    (_, _, z0), how = optical_centre(cloud, structure, off_ground)
+    return z0, how
 
 
 # --------------------------------------------------------------------------------------------
@@ -761,13 +810,18 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         plane_c -= float(normal @ origin)  # into the frame of the optical centre
     if st is None:
         off = c.valid & ((c.xyz.astype(np.float64) @ normal - plane_c) > 0.3)
-        origin_z, how = optical_centre_z(c, None, off)
-        origin = np.array([0.0, 0.0, origin_z])
+        centre, how = optical_centre(c, None, off)
+        origin = np.array(centre, dtype=np.float64)
+        origin_z = float(origin[2])
         sources["origin_z"] = how
-        plane_c -= origin_z * normal[2]
+        if origin[0] or origin[1]:
+            sources["origin_xy"] = how
+        plane_c -= float(normal @ origin)
         if prof is None:
-            far = np.flatnonzero(c.valid & (np.hypot(c.xyz[:, 0], c.xyz[:, 1]) > 4.0))
-            el = _elevations(c.xyz, _subsample(far, 4 * _FIT_POINTS), origin_z)
+            rel = (c.xyz - np.float32([origin[0], origin[1], 0.0])) if (origin[0] or origin[1]) \
+                else c.xyz
+            far = np.flatnonzero(c.valid & (np.hypot(rel[:, 0], rel[:, 1]) > 4.0))
+            el = _elevations(rel, _subsample(far, 4 * _FIT_POINTS), origin_z)
             peaks = _histogram_peaks(el) if el.size > 100 else np.zeros(0)
             if peaks.size < 2:
                 raise DetectionError("the sensor could not be detected: no ring field, no scan "
@@ -783,7 +837,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         if need_rings:
             from .rings import estimate_rings
 
-            rings = estimate_rings(c, prof, method="elevation", origin=(0.0, 0.0, origin_z))
+            rings = estimate_rings(c, prof, method="elevation", origin=tuple(origin))
             sources["rings"] = "elevation"
     assert prof is not None
     if normal is not None:

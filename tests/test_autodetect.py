@@ -54,6 +54,29 @@ def test_a_cloud_whose_ground_is_at_zero_gets_its_optical_centre(kitti_like):
     assert s.sources["origin_z"].startswith("cone_fit")
 
 
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (1.5, 0.0), (-1.0, 0.5)])
+def test_an_unordered_cloud_gets_its_optical_centre_off_the_axis(offset):
+    """No ring field, no scan order (the points shuffled): the centre comes from the
+    elevation histogram, also where a vehicle frame puts it ahead of the origin; a sensor at
+    the origin gets no offset."""
+    prof = get_sensor("HDL-32E")
+    cloud, _ = sim.scan(sim.scenes.suburban(seed=6), sensor="HDL-32E", seed=6,
+                        mount=sim.Mount(height=prof.mount_height))
+    rng = np.random.default_rng(1)
+    keep = np.flatnonzero(cloud.valid)
+    order = rng.permutation(keep)
+    shift = np.float32([offset[0], offset[1], prof.mount_height])  # the ground at z = 0
+    s = detect_setup(as_cloud(cloud.xyz[order] + shift))
+    assert not s.sources["rings"].startswith(("scan", "firing")), s.sources
+    assert abs(s.origin_z - prof.mount_height) < 0.1, s.sources
+    assert abs(s.height - prof.mount_height) < 0.1
+    if offset == (0.0, 0.0):
+        assert s.origin_xy == (0.0, 0.0) and s.sources["origin_z"] == "histogram"
+    else:
+        assert s.sources["origin_xy"] == "histogram(off_axis)"
+        assert np.hypot(s.origin_xy[0] - offset[0], s.origin_xy[1] - offset[1]) < 0.2
+
+
 def test_tilt_is_measured_with_the_right_sign():
     rot = rotation_rpy(2.5, -3.0)  # levelling rotation of a sensor mounted with this tilt
     tilted, _ = sim.scan(sim.scenes.urban(seed=3), seed=3,

@@ -247,3 +247,32 @@ def id_counts(ids: np.ndarray) -> np.ndarray:
     for i in range(ids.shape[0]):
         out[ids[i]] += 1
     return out
+
+
+@njit(cache=True, nogil=True)
+def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.ndarray:
+    """For every candidate optical centre (``cands``: (K, 3)), the collision probability
+    ``sum(h^2) / M^2`` of the histogram ``h`` of the points' elevation angles seen from it
+    (bins of ``bin_deg`` degrees from -90): high where the points fall on few cones. ``p``:
+    (M, 3) float64 points."""
+    k = cands.shape[0]
+    m = p.shape[0]
+    nb = int(180.0 / bin_deg) + 2
+    h = np.zeros(nb, dtype=np.int64)
+    out = np.zeros(k)
+    to_bin = 180.0 / math.pi / bin_deg
+    for c in range(k):
+        cx, cy, cz = cands[c, 0], cands[c, 1], cands[c, 2]
+        h[:] = 0
+        for q in range(m):
+            dx = p[q, 0] - cx
+            dy = p[q, 1] - cy
+            b = int((math.atan2(p[q, 2] - cz, math.sqrt(dx * dx + dy * dy)) + 0.5 * math.pi)
+                    * to_bin)
+            if 0 <= b < nb:
+                h[b] += 1
+        s = 0.0
+        for b in range(nb):
+            s += float(h[b]) * float(h[b])
+        out[c] = s / max(float(m) * float(m), 1.0)
+    return out
