@@ -61,6 +61,8 @@ def picture(name: str, cloud, path: Path) -> list[str]:
     fig, axes = plt.subplots(2, 3, figsize=(12, 8))
     v = np.flatnonzero(cloud.valid)
     show = v[:: max(1, v.size // 40000)]
+    # a square around the scan that holds 98 % of its points (a room: metres; a street: 40 m)
+    half = float(np.clip(np.percentile(np.abs(cloud.xyz[show, :2]), 98) * 1.1, 5.0, 40.0))
     rows = []
     for ax, m in zip(axes.ravel(), METHODS):
         res = pcground.segment_ground(cloud, method=m)
@@ -73,8 +75,8 @@ def picture(name: str, cloud, path: Path) -> list[str]:
         xy = cloud.xyz[show]
         ax.scatter(xy[~g, 0], xy[~g, 1], s=0.3, c="0.6", linewidths=0)
         ax.scatter(xy[g, 0], xy[g, 1], s=0.3, c="tab:green", linewidths=0)
-        ax.set_xlim(-40, 40)
-        ax.set_ylim(-40, 40)
+        ax.set_xlim(-half, half)
+        ax.set_ylim(-half, half)
         ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])
@@ -82,7 +84,9 @@ def picture(name: str, cloud, path: Path) -> list[str]:
         rows.append(f"{m}{tag} {res.mask[cloud.valid].mean():.2f}")
     fig.suptitle(f"{name}: {det['sensor']} at {det['sensor_height']:.2f} m, roll "
                  f"{det['roll_deg']:+.1f}, pitch {det['pitch_deg']:+.1f} deg"
-                 + (f", optical centre z {det['origin_z']:+.2f} m" if det["origin_z"] else ""),
+                 + (f", optical centre z {det['origin_z']:+.2f} m" if det["origin_z"] else "")
+                 + (f", x/y {det['origin_xy'][0]:+.2f} / {det['origin_xy'][1]:+.2f} m"
+                    if det.get("origin_xy") else "") + f" (view +-{half:.0f} m)",
                  fontsize=11)
     fig.tight_layout()
     _save(fig, path)
@@ -104,15 +108,16 @@ def main() -> None:
         frames += [("real", n, c) for n, c in real_frames()]
     from pcground.autodetect import detect_setup
 
-    lines = ["| frame | detected | source | height m | roll / pitch deg | optical centre z m | "
-             "default method |", "|---|---|---|---:|---:|---:|---|"]
+    lines = ["| frame | detected | source | height m | roll / pitch deg | optical centre x / y / z "
+             "m | default method |", "|---|---|---|---:|---:|---:|---|"]
     for kind, name, cloud in frames:
         stem = name.replace("simulated ", "").replace("#", "_").replace("/", "_")
         rows = picture(name, cloud, out / f"{kind}_{stem}.png")
         s = detect_setup(cloud)
         lines.append(f"| {name} | {s.sensor.name} ({s.sensor.n_beams}) | {s.sources['sensor']} "
                      f"| {s.height:.2f} | {s.roll_deg:+.1f} / {s.pitch_deg:+.1f} | "
-                     f"{s.origin_z:+.2f} | {rows[0].rsplit(' ', 1)[0]} |")
+                     f"{s.origin_xy[0]:+.2f} / {s.origin_xy[1]:+.2f} / {s.origin_z:+.2f} | "
+                     f"{rows[0].rsplit(' ', 1)[0]} |")
         print(f"{name}: " + "; ".join(rows), flush=True)
     table = "\n".join(lines)
     print(table)

@@ -301,7 +301,6 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     Returns a private record: raw ring ids, beam count, source, where the cones meet and the
     median elevation of each raw ring.
     """
-    from ._kernels.mount import id_counts
     from ._kernels.rings import wrap_rings
 
     xyz = cloud.xyz
@@ -330,7 +329,7 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
     scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
                       float(np.cos(ref)), float(np.sin(ref)))
-    counts = id_counts(scan)
+    counts = np.bincount(scan) if scan.size else np.zeros(0, np.int64)
     n_scan = counts.size
     if 8 <= n_scan <= 600:
         if counts.min() < 0.05 * np.median(counts):  # a stray point made a splinter ring
@@ -637,7 +636,7 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
         if count < 10:
             break
         _, vecs = np.linalg.eigh(scatter)   # ascending: the first is the normal
-        cand = vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0]
+        cand = np.ascontiguousarray(vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0])
         if cand[2] < cos_max:
             break
         n_vec, c = cand, float(mean @ cand)

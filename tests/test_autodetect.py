@@ -326,11 +326,3 @@ def test_ransac_plane_and_moments():
     wall = np.c_[np.zeros(50), rng.uniform(-5, 5, (50, 2))]
     _, _, kept = ransac_plane(wall, rng.integers(0, 50, (20, 3)), wall, 0.9, 10)
     assert kept == 0
-
-
-def test_id_counts():
-    from pcground._kernels.mount import id_counts
-
-    ids = np.random.default_rng(0).integers(0, 70, 5000).astype(np.int32)
-    np.testing.assert_array_equal(id_counts(ids), np.bincount(ids))
-    assert id_counts(np.zeros(0, np.int32)).size == 0

@@ -139,67 +139,60 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
     than 0.5 m below: -2; ties: the earlier). Returns (normal, offset, hypotheses kept); no
     hypothesis kept: a zero normal."""
     k = tri.shape[0]
-    nrm = np.zeros((k, 3))
-    off = np.zeros(k)
-    keep = np.zeros(k, dtype=np.bool_)
+    hyp = np.zeros((k, 4))          # nx, ny, nz, offset
+    score = np.full(k, -(1 << 40), dtype=np.int64)
     n_keep = 0
     for h in range(k):
-        a = seeds[tri[h, 0]]
-        b = seeds[tri[h, 1]]
-        c = seeds[tri[h, 2]]
-        u0, u1, u2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-        w0, w1, w2 = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+        i, j, m = tri[h, 0], tri[h, 1], tri[h, 2]
+        u0 = seeds[j, 0] - seeds[i, 0]
+        u1 = seeds[j, 1] - seeds[i, 1]
+        u2 = seeds[j, 2] - seeds[i, 2]
+        w0 = seeds[m, 0] - seeds[i, 0]
+        w1 = seeds[m, 1] - seeds[i, 1]
+        w2 = seeds[m, 2] - seeds[i, 2]
         nx = u1 * w2 - u2 * w1
         ny = u2 * w0 - u0 * w2
         nz = u0 * w1 - u1 * w0
         length = math.sqrt(nx * nx + ny * ny + nz * nz)
         if not length > 1e-9:
             continue
-        nx, ny, nz = nx / length, ny / length, nz / length
         if nz < 0:
-            nx, ny, nz = -nx, -ny, -nz
+            length = -length
+        nx /= length
+        ny /= length
+        nz /= length
         if nz < cos_max:
             continue
-        nrm[h, 0], nrm[h, 1], nrm[h, 2] = nx, ny, nz
-        off[h] = nx * a[0] + ny * a[1] + nz * a[2]
-        keep[h] = True
+        off = nx * seeds[i, 0] + ny * seeds[i, 1] + nz * seeds[i, 2]
+        hyp[h, 0] = nx
+        hyp[h, 1] = ny
+        hyp[h, 2] = nz
+        hyp[h, 3] = off
+        score[h] = _plane_score(seeds, nx, ny, nz, off, 0.15)
         n_keep += 1
     if n_keep == 0:
         return np.zeros(3), 0.0, 0
-    sx = np.ascontiguousarray(seeds[:, 0])
-    sy = np.ascontiguousarray(seeds[:, 1])
-    sz = np.ascontiguousarray(seeds[:, 2])
-    px = np.ascontiguousarray(p[:, 0])
-    py = np.ascontiguousarray(p[:, 1])
-    pz = np.ascontiguousarray(p[:, 2])
-    score = np.full(k, -(10 ** 9), dtype=np.int64)
-    for h in range(k):
-        if not keep[h]:
-            continue
-        s = 0
-        hx, hy, hz, ho = nrm[h, 0], nrm[h, 1], nrm[h, 2], off[h]
-        for q in range(seeds.shape[0]):   # branch-free: the loop vectorises
-            dd = sx[q] * hx + sy[q] * hy + sz[q] * hz - ho
-            s += np.int64(abs(dd) < 0.15) - 2 * np.int64(dd < -0.5)
-        score[h] = s
-    # the n_top best: repeated selection (ties to the earlier hypothesis)
-    taken = np.zeros(k, dtype=np.bool_)
+    # the n_top best by the seeds (ties: the earlier), decided on p (ties: the earlier)
     best_h = -1
     best_full = 0
     for _ in range(min(n_top, n_keep)):
-        t = -1
-        for h in range(k):
-            if keep[h] and not taken[h] and (t < 0 or score[h] > score[t]):
-                t = h
-        taken[t] = True
-        f = 0
-        hx, hy, hz, ho = nrm[t, 0], nrm[t, 1], nrm[t, 2], off[t]
-        for q in range(p.shape[0]):
-            dd = px[q] * hx + py[q] * hy + pz[q] * hz - ho
-            f += np.int64(abs(dd) < 0.1) - 2 * np.int64(dd < -0.5)
+        t = int(np.argmax(score))
+        score[t] = -(1 << 41)
+        f = _plane_score(p, hyp[t, 0], hyp[t, 1], hyp[t, 2], hyp[t, 3], 0.1)
         if best_h < 0 or f > best_full:
             best_h, best_full = t, f
-    return nrm[best_h].copy(), off[best_h], n_keep
+    return hyp[best_h, :3].copy(), hyp[best_h, 3], n_keep
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _plane_score(q: np.ndarray, nx: float, ny: float, nz: float, off: float, tol: float
+                 ) -> int:
+    """Points of ``q`` within ``tol`` of the plane minus twice those more than 0.5 m below."""
+    s = 0
+    for r in range(q.shape[0]):
+        dd = q[r, 0] * nx + q[r, 1] * ny + q[r, 2] * nz - off
+        s += (abs(dd) < tol) - 2 * (dd < -0.5)
+    return s
 
 
 @njit(cache=True, nogil=True)
@@ -234,19 +227,6 @@ def plane_moments(p: np.ndarray, normal: np.ndarray, c: float, tol: float,
     scatter[2, 0] = scatter[0, 2]
     scatter[2, 1] = scatter[1, 2]
     return n, mean, scatter
-
-
-@njit(cache=True, nogil=True)
-def id_counts(ids: np.ndarray) -> np.ndarray:
-    """Occurrences of every id 0..max(ids) (int64; empty for no ids). Ids are >= 0."""
-    top = -1
-    for i in range(ids.shape[0]):
-        if ids[i] > top:
-            top = ids[i]
-    out = np.zeros(top + 1, dtype=np.int64)
-    for i in range(ids.shape[0]):
-        out[ids[i]] += 1
-    return out
 
 
 @njit(cache=True, nogil=True)
