@@ -403,8 +403,8 @@ def optical_centre(cloud: Cloud, structure: _Structure | None = None,
     if p.shape[0] < 300:
         return (0.0, 0.0, 0.0), "assumed"
 
-    # the coarse off-axis grid on a subsample of about 3000 points, the rest on all of them
-    sub = np.ascontiguousarray(p[:: max(1, p.shape[0] // 3000)])
+    # the coarse grids on a subsample of about 2000 points, the finer steps on all of them
+    sub = np.ascontiguousarray(p[:: max(1, p.shape[0] // 2000)])
 
     def sharp(cands, bin_deg, pts=sub):
         return elevation_sharpness(pts, np.ascontiguousarray(cands, dtype=np.float64), bin_deg)
@@ -417,24 +417,34 @@ def optical_centre(cloud: Cloud, structure: _Structure | None = None,
         return float(fine[int(np.argmax(sharp(fine, 0.05, p))), 2])
 
     axis = grid([0.0], [0.0], np.arange(-3.0, 3.0001, 0.05))
-    s_axis = sharp(axis, 0.1, p)
+    z_axis = float(axis[int(np.argmax(sharp(axis, 0.1))), 2])
+    z_axis = refine_z(0.0, 0.0, z_axis)
+    best_axis = float(sharp(np.array([[0.0, 0.0, z_axis]]), 0.1, p)[0])
     at0 = float(sharp(np.zeros((1, 3)), 0.1, p)[0])
-    best_axis = float(s_axis.max())
     # off the axis: a coarse grid, then a finer one around its best
     coarse = grid(np.arange(-XY_SEARCH, XY_SEARCH + 1e-9, 0.5),
                   np.arange(-XY_SEARCH / 2, XY_SEARCH / 2 + 1e-9, 0.5),
-                  np.arange(-3.0, 3.0001, 0.15))
+                  np.arange(-3.0, 3.0001, 0.3))
     c0 = coarse[int(np.argmax(sharp(coarse, 0.1)))]
-    near = grid(c0[0] + np.arange(-0.375, 0.3751, 0.125), c0[1] + np.arange(-0.375, 0.3751, 0.125),
-                c0[2] + np.arange(-0.12, 0.1201, 0.03))
-    s_near = sharp(near, 0.1, p)
-    c1 = near[int(np.argmax(s_near))]
-    if (np.hypot(c1[0], c1[1]) >= ORIGIN_DEADBAND and float(s_near.max()) >= XY_GAIN * best_axis
-            and float(s_near.max()) >= XY_GAIN * at0):
+    # then coordinate steps on all points: x, y, z in turn, twice
+    c1 = np.array(c0, dtype=np.float64)
+    best_near = float(sharp(c1[None], 0.1, p)[0])
+    steps = (np.arange(-0.375, 0.3751, 0.125), np.arange(-0.375, 0.3751, 0.125),
+             np.arange(-0.18, 0.1801, 0.03))
+    for _ in range(2):
+        for axis_i, step in enumerate(steps):
+            line = np.repeat(c1[None], step.size, axis=0)
+            line[:, axis_i] += step
+            s_line = sharp(line, 0.1, p)
+            if float(s_line.max()) > best_near:
+                best_near = float(s_line.max())
+                c1 = line[int(np.argmax(s_line))]
+    if (np.hypot(c1[0], c1[1]) >= ORIGIN_DEADBAND and best_near >= XY_GAIN * best_axis
+            and best_near >= XY_GAIN * at0):
         x0, y0 = float(c1[0]), float(c1[1])
         z0 = refine_z(x0, y0, float(c1[2]))
         return (x0, y0, z0), "histogram(off_axis)"
-    z0 = refine_z(0.0, 0.0, float(axis[int(np.argmax(s_axis)), 2]))
+    z0 = z_axis
     if abs(z0) < ORIGIN_DEADBAND or best_axis < 1.15 * at0:
         return (0.0, 0.0, 0.0), "histogram(origin)"
     return (0.0, 0.0, z0), "histogram"
