@@ -326,3 +326,14 @@ def test_ransac_plane_and_moments():
     wall = np.c_[np.zeros(50), rng.uniform(-5, 5, (50, 2))]
     _, _, kept = ransac_plane(wall, rng.integers(0, 50, (20, 3)), wall, 0.9, 10)
     assert kept == 0
+
+
+def test_tilted_cone_system_skips_rings_without_range():
+    """Points all on the z axis (d = 0) leave no ring slope to eliminate: the ring is left out,
+    never a division by zero."""
+    from pcground._kernels.mount import tilted_cone_system
+
+    xyz = np.c_[np.zeros(20), np.zeros(20), np.arange(20.0)].astype(np.float32)
+    mat, b, cnt = tilted_cone_system(xyz, np.arange(20, dtype=np.int64),
+                                     np.zeros(20, np.int32), 1, 5)
+    assert cnt[0] == 20 and not mat.any() and not b.any()

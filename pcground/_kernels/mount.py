@@ -118,7 +118,7 @@ def tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: i
     b = np.zeros(3)
     pair = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
     for r in range(n):
-        if cnt[r] < min_count:
+        if cnt[r] < min_count or not sdd[r] > 0.0:   # (all at d = 0: no slope to eliminate)
             continue
         s = sdd[r]
         for a in range(3):
