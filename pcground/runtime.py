@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -201,13 +202,22 @@ class ThreadPolicy:
         the network's threads.
     max_threads : int, optional
         Upper bound of the adaptive count (default :func:`available_cores`).
+    refresh_s : float
+        The adaptive count is read again when the last reading is older than this (seconds):
+        reading ``/proc`` costs about 0.5 ms, so back-to-back frames (a dataset job, the two
+        nets of an ensemble) share one reading; a stream at 10-20 Hz reads it every frame.
     """
 
-    def __init__(self, threads: int | None = None, max_threads: int | None = None) -> None:
+    def __init__(self, threads: int | None = None, max_threads: int | None = None,
+                 refresh_s: float = 0.05) -> None:
         if threads is not None and (not isinstance(threads, int) or threads < 1):
             raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+        if not refresh_s >= 0:
+            raise ValueError(f"refresh_s must be >= 0 seconds, got {refresh_s!r}")
         self.fixed = threads
         self.max_threads = max(1, int(max_threads or available_cores()))
+        self.refresh_s = float(refresh_s)
+        self._last: tuple[float, int] | None = None
 
     @property
     def adaptive(self) -> bool:
@@ -217,7 +227,12 @@ class ThreadPolicy:
         """Threads to use for the next call."""
         if self.fixed is not None:
             return self.fixed
-        return min(self.max_threads, free_cores(self.max_threads))
+        now = time.monotonic()
+        if self._last is not None and now - self._last[0] < self.refresh_s:
+            return self._last[1]
+        n = min(self.max_threads, free_cores(self.max_threads))
+        self._last = (now, n)
+        return n
 
 
 #: Environment variable: ``0`` / ``off`` leaves the C allocator as it is (:func:`tune_malloc`).

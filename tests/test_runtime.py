@@ -75,6 +75,20 @@ def test_thread_policy():
     for bad in (0, -1, 1.5, "2"):
         with pytest.raises(ValueError, match="threads"):
             ThreadPolicy(bad)
+    with pytest.raises(ValueError, match="refresh_s"):
+        ThreadPolicy(None, refresh_s=-1)
+
+
+def test_thread_policy_reads_the_free_cores_at_most_every_refresh(monkeypatch):
+    import pcground.runtime as rt
+
+    free = iter([2, 1, 1, 2])
+    calls = []
+    monkeypatch.setattr(rt, "free_cores", lambda cores=None: calls.append(1) or next(free))
+    cached = ThreadPolicy(None, max_threads=2, refresh_s=60.0)
+    assert [cached.next() for _ in range(3)] == [2, 2, 2] and len(calls) == 1
+    fresh = ThreadPolicy(None, max_threads=2, refresh_s=0.0)
+    assert [fresh.next() for _ in range(3)] == [1, 1, 2] and len(calls) == 4
 
 
 _FAULTS = """
