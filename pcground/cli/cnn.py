@@ -45,6 +45,10 @@ def add_parsers(sub) -> None:
     s.add_argument("--out", "-o", required=True, help="ONNX file to write")
     s.add_argument("--batch", type=int, default=1, help="batch size of the example input "
                                                          "(the exported batch axis is dynamic)")
+    s.add_argument("--form", choices=("inference", "module"), default="inference",
+                   help="inference: the nets' inference form, output log_odds (B, R, C) "
+                        "(default, faster); module: the module as it is, output logits "
+                        "(B, 2, R, C)")
     s.set_defaults(func=cmd_export_onnx)
 
 
@@ -101,7 +105,7 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
         buf = _io.BytesIO()
         export_onnx(seg.net, buf, in_channels=int(seg.meta["in_channels"]),
                     n_rings=seg.n_rings, columns=seg.columns, batch=args.batch,
-                    model=args.model, meta=seg.meta)
+                    model=args.model, meta=seg.meta, form=args.form)
         fh.write(buf.getvalue())
     msg = f"wrote {out}"
     try:
@@ -115,6 +119,8 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     xin = rng.normal(size=shape).astype(np.float32)
     with torch.inference_mode():
         ref = seg.net(torch.from_numpy(xin)).numpy()
+    if args.form == "inference":
+        ref = ref[:, 0] - ref[:, 1]   # the log-odds
     got = sess.run(None, {ONNX_INPUT: xin})[0]
     err = float(np.abs(ref - got).max())
     print(msg + f" (onnxruntime max abs difference to torch: {err:.2e})")

@@ -90,7 +90,8 @@ class _PhaseDeconv(nn.Module):
         s, (kh, kw, ph, pw) = self.s, self.geom
         h, w = x.shape[-2:]
         oh, ow = (h - 1) * s + kh - 2 * ph, (w - 1) * s + kw - 2 * pw
-        mh, mw = -(-oh // s), -(-ow // s)
+        mh, mw = (oh + s - 1) // s, (ow + s - 1) // s   # (no negative floor division:
+        # an ONNX export traces // as a truncating division)
         # rows m + ylo .. m + yhi for m in [0, mh): pad (or crop) the input to fit exactly
         x = F.pad(x, (-xlo, mw - w + xhi, -ylo, mh - h + yhi))
         y = F.conv2d(x, self.weight, self.bias)                     # (B, s s c, mh, mw)

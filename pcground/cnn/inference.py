@@ -5,7 +5,8 @@ device, or onnxruntime on the CPU) and returns per-bin ground probabilities;
 :func:`encode_frame` encodes a cloud the way the weights expect; :func:`ground_scores` does
 the whole pipeline for a list of clouds in one network pass. The ``cnn`` segmenter, its batch
 segmentation and training-time evaluation all use these; :func:`export_onnx` is the one ONNX
-export (input ``range_image``, output ``logits``, dynamic batch axis).
+export (input ``range_image``; output ``log_odds`` of the nets' inference form, or ``logits``
+of the module as it is; dynamic batch axis).
 """
 
 from __future__ import annotations
@@ -24,9 +25,12 @@ from ..encoding import RangeImage, backproject, encode
 from ..sensors import SensorProfile
 
 __all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores", "export_onnx",
-           "resolve_precision", "refine_scores", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_META_KEY"]
+           "resolve_precision", "refine_scores", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_LOG_ODDS",
+           "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
+#: Output of an export of the nets' inference form: (B, R, C) ground log-odds ``l0 - l1``.
+ONNX_LOG_ODDS = "log_odds"
 ONNX_META_KEY = "pcground"
 
 log = logging.getLogger(__name__)
@@ -51,24 +55,34 @@ def resolve_precision(precision: str, device: str) -> str:
 
 def export_onnx(net, f: str | os.PathLike | _io.BytesIO, *, in_channels: int, n_rings: int,
                 columns: int, batch: int = 1, model: str | None = None,
-                meta: dict | None = None) -> None:
+                meta: dict | None = None, form: str = "inference") -> None:
     """Export ``net`` to ONNX (opset 17) into a path or a binary buffer.
 
-    The input is ``range_image`` (B, in_channels, n_rings, columns) float32, the output
-    ``logits`` (B, 2, n_rings, columns); the batch axis is dynamic. With ``model`` and ``meta``
-    (a weights file's metadata) the file also carries them (ONNX metadata ``pcground``, JSON),
-    so that :class:`OnnxEngine` and ``make_segmenter("cnn", backend="onnxruntime",
-    weights="m.onnx")`` run it without torch.
+    The input is ``range_image`` (B, in_channels, n_rings, columns) float32; the batch axis is
+    dynamic, the image size fixed. ``form="inference"`` (default) exports the net's inference
+    form (:func:`pcground.cnn.fastnet.inference_net`: the same function, 1.4x faster under
+    onnxruntime for L05+deconv) with the output ``log_odds`` (B, n_rings, columns), the ground
+    log-odds ``l0 - l1``; ``form="module"`` exports the module as it is, output ``logits``
+    (B, 2, n_rings, columns). With ``model`` and ``meta`` (a weights file's metadata) the file
+    also carries them (ONNX metadata ``pcground``, JSON), so that :class:`OnnxEngine` and
+    ``make_segmenter("cnn", backend="onnxruntime", weights="m.onnx")`` run it without torch.
     """
     import torch
 
+    if form not in ("inference", "module"):
+        raise ValueError(f"form must be 'inference' or 'module', got {form!r}")
+    out_name = ONNX_LOG_ODDS if form == "inference" else ONNX_OUTPUT
+    if form == "inference":
+        from .fastnet import inference_net
+
+        net = inference_net(net)
     x = torch.zeros(int(batch), int(in_channels), int(n_rings), int(columns))
     buf = _io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer notes
-        torch.onnx.export(net, x, buf, input_names=[ONNX_INPUT], output_names=[ONNX_OUTPUT],
+        torch.onnx.export(net, x, buf, input_names=[ONNX_INPUT], output_names=[out_name],
                           opset_version=17, dynamo=False,
-                          dynamic_axes={ONNX_INPUT: {0: "batch"}, ONNX_OUTPUT: {0: "batch"}})
+                          dynamic_axes={ONNX_INPUT: {0: "batch"}, out_name: {0: "batch"}})
     data = buf.getvalue()
     if model is not None or meta is not None:
         import onnx
@@ -93,7 +107,8 @@ class OnnxEngine:
     Parameters
     ----------
     onnx : bytes
-        The serialised model (input ``range_image``, output ``logits``).
+        The serialised model (input ``range_image``; output ``log_odds`` (B, R, C) or
+        ``logits`` (B, 2, R, C), :func:`export_onnx`).
     threads : int, optional
         Intra-op threads per call; None sizes them before every call to the cores free at that
         moment (:class:`pcground.runtime.ThreadPolicy`). One session is kept per thread count;
@@ -134,6 +149,11 @@ class OnnxEngine:
         names = [i.name for i in sess.get_inputs()]
         if names != [ONNX_INPUT]:
             raise ValueError(f"{source}: ONNX input(s) {names}, expected [{ONNX_INPUT!r}]")
+        outs = [o.name for o in sess.get_outputs()]
+        if outs not in ([ONNX_LOG_ODDS], [ONNX_OUTPUT]):
+            raise ValueError(f"{source}: ONNX output(s) {outs}, expected [{ONNX_LOG_ODDS!r}] "
+                             f"or [{ONNX_OUTPUT!r}]")
+        self.log_odds = outs == [ONNX_LOG_ODDS]
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, *, threads: int | None = None) -> OnnxEngine:
@@ -165,9 +185,9 @@ class OnnxEngine:
         batch = np.ascontiguousarray(batch, dtype=np.float32)
         threads = self.policy.next()
         self.last_threads = threads
-        logits = self._session(threads).run(None, {ONNX_INPUT: batch})[0]
+        out = self._session(threads).run(None, {ONNX_INPUT: batch})[0]
         # two-class softmax: p(ground) = 1 / (1 + exp(l1 - l0))
-        d = np.clip(logits[:, 1] - logits[:, 0], -60.0, 60.0)
+        d = np.clip(-out if self.log_odds else out[:, 1] - out[:, 0], -60.0, 60.0)
         return (1.0 / (1.0 + np.exp(d))).astype(np.float32)
 
 

@@ -93,3 +93,54 @@ def test_engines_record_their_thread_count(sim_cloud):
     from pcground.runtime import available_cores
 
     assert 1 <= auto.engine.last_threads <= available_cores()
+
+
+@pytest.mark.parametrize("name", ["L05+deconv", "L04-conv-dec", "L03+deconv-inc"])
+def test_both_onnx_forms_give_the_torch_probabilities(name):
+    """The inference form (output log_odds, the shipped files) and the module as it is (output
+    logits) run under onnxruntime to the probabilities of the torch module."""
+    torch = pytest.importorskip("torch")
+    import io
+
+    from pcground.cnn.inference import OnnxEngine, export_onnx
+    from pcground.cnn.models import build_model
+
+    torch.manual_seed(1)
+    net = build_model(name).eval()
+    for m in net.modules():
+        if getattr(m, "bias", None) is not None:
+            torch.nn.init.normal_(m.bias, 0.0, 0.1)
+    x = np.random.default_rng(2).normal(size=(2, 3, 64, 360)).astype(np.float32)
+    with torch.inference_mode():
+        ref = torch.softmax(net(torch.from_numpy(x)), 1)[:, 0].numpy()
+    for form, out in (("inference", "log_odds"), ("module", "logits")):
+        buf = io.BytesIO()
+        export_onnx(net, buf, in_channels=3, n_rings=64, columns=360, form=form)
+        eng = OnnxEngine(buf.getvalue(), threads=1)
+        assert eng.log_odds == (out == "log_odds")
+        np.testing.assert_allclose(eng(x), ref, atol=1e-5)
+    with pytest.raises(ValueError, match="form"):
+        export_onnx(net, io.BytesIO(), in_channels=3, n_rings=64, columns=360, form="fast")
+
+
+def test_shipped_onnx_files_are_the_inference_form():
+    from pcground.cnn.inference import OnnxEngine
+
+    for name in ("L05+deconv", "L04-conv-dec", "L03+deconv-inc"):
+        assert OnnxEngine.from_file(shipped_onnx(name), threads=1).log_odds, name
+
+
+def test_an_onnx_file_with_another_output_is_refused():
+    torch = pytest.importorskip("torch")
+    import io
+    import warnings
+
+    from pcground.cnn.models import build_model
+
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(build_model("L04-conv-dec").eval(), torch.zeros(1, 3, 8, 16), buf,
+                          input_names=["range_image"], output_names=["scores"], dynamo=False)
+    with pytest.raises(ValueError, match="output"):
+        OnnxEngine(buf.getvalue(), source="other.onnx")
