@@ -7,18 +7,22 @@ two-class softmax of the original logits). Three rewrites, each exact up to floa
 * **Transposed convolutions become polyphase convolutions.** A stride-``s`` transposed
   convolution is ``s x s`` ordinary convolutions over the input, one per output phase,
   interleaved. They run as one convolution with ``s^2`` times the output channels (taps a
-  phase does not use are zero) followed by ``pixel_shuffle``. oneDNN runs ordinary
-  convolutions several times faster than transposed ones: L05+deconv's 48 -> 24 deconvolution
-  took 5.6 ms and the polyphase form about 2 ms on two AVX2 cores (docs/speed.md).
+  phase does not use are zero) followed by an interleave of whole pixels (channels-last).
+  oneDNN runs ordinary convolutions faster than transposed ones: L05+deconv's 48 -> 24
+  deconvolution took 6.2 ms and the polyphase form 5.6 ms on two AVX2 cores, although it
+  multiplies 44 % more (zero) taps.
 * **The last layer computes one channel, the log-odds.** Its two output channels are only ever
   used through their difference, so the difference of the two filters is applied instead.
 * **A last convolution with one output channel runs as a matrix product and shifted adds.**
   ``k x k`` taps of a ``C -> 1`` convolution are one ``(H W, C) @ (C, k^2)`` product, whose
   ``k^2`` columns are summed at their offsets. oneDNN's kernels for so few output channels are
-  slow (L05+deconv's 4 x 4 64 -> 2 conv: 5.2 ms; this form 1.4 ms).
+  slow (L05+deconv's 4 x 4 64 -> 2 conv: 5.2 ms; this form 1.4-1.7 ms).
 
-ReLUs run in place. The rewritten net is checked against the original in
-``tests/cnn/test_fastnet.py`` for every topology, input size and precision.
+In all, L05+deconv's network went from 28-34 ms to 23 ms on two AVX2 cores (docs/speed.md).
+
+ReLUs run in place. ``tests/cnn/test_fastnet.py`` checks the rewritten net against the
+original for every topology and several input sizes (and, where the CPU runs bf16, its bf16
+probabilities against fp32).
 """
 
 from __future__ import annotations

@@ -60,8 +60,8 @@ def export_onnx(net, f: str | os.PathLike | _io.BytesIO, *, in_channels: int, n_
 
     The input is ``range_image`` (B, in_channels, n_rings, columns) float32; the batch axis is
     dynamic, the image size fixed. ``form="inference"`` (default) exports the net's inference
-    form (:func:`pcground.cnn.fastnet.inference_net`: the same function, 1.4x faster under
-    onnxruntime for L05+deconv) with the output ``log_odds`` (B, n_rings, columns), the ground
+    form (:func:`pcground.cnn.fastnet.inference_net`: the same function, about 1.2x faster
+    under onnxruntime for L05+deconv) with the output ``log_odds`` (B, n_rings, columns), the ground
     log-odds ``l0 - l1``; ``form="module"`` exports the module as it is, output ``logits``
     (B, 2, n_rings, columns). With ``model`` and ``meta`` (a weights file's metadata) the file
     also carries them (ONNX metadata ``pcground``, JSON), so that :class:`OnnxEngine` and
