@@ -87,8 +87,8 @@ def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
     if n > sensor.n_beams or n < sensor.n_beams - 2:
         log.debug("scan order gives %d rings for a %d-beam sensor: rejected", n, sensor.n_beams)
         return None
-    # the elevation check needs a few hundred points per ring, not all of them
-    stride = max(1, len(cloud) // (400 * max(n, 1)))
+    # the elevation check needs a hundred points per ring, not all of them
+    stride = max(1, len(cloud) // (100 * max(n, 1)))
     mean = _ring_mean_slope(cloud.xyz, valid, rings, n, stride)
     if not _falls(mean):
         log.debug("scan-order rings do not fall in elevation: rejected")
