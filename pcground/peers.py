@@ -494,6 +494,12 @@ class RansacConfig(MethodConfig):
         (default -1.0: below the sensor).
     softness : float
         Logistic scale of the score, metres (default 0.05).
+    frame : {"cloud", "auto"}
+        ``"cloud"`` (default, the reference behaviour): the cloud's own frame, which
+        ``max_height`` assumes to be the sensor's. ``"auto"``: the detected sensor frame
+        (:func:`pcground.autodetect.detect_setup`: optical centre at the origin, levelled), so
+        a cloud whose ground is at z = 0 or a tilted sensor works; the detected values go to
+        ``params["detected"]``.
     """
 
     distance: float = 0.2
@@ -501,10 +507,12 @@ class RansacConfig(MethodConfig):
     seed: int = 0
     max_height: float = -1.0
     softness: float = 0.05
+    frame: str = "cloud"
 
     def __post_init__(self) -> None:
         self._check_positive("distance", "softness")
         self._check_finite("max_height")
+        self._check("frame", self.frame in ("cloud", "auto"), "must be 'cloud' or 'auto'")
         self._check("iterations", isinstance(self.iterations, int) and self.iterations > 0,
                     "must be a positive integer")
         self._check("seed", isinstance(self.seed, int), "must be an integer")
@@ -579,10 +587,20 @@ class RansacSegmenter(GroundSegmenter):
     name = "ransac"
     Config = RansacConfig
 
+    def __init__(self, config=None, **params) -> None:
+        super().__init__(config, **params)
+        # frame="auto": GroundSegmenter.segment resolves the setup on the whole cloud
+        self.detects_sensor = self.config.frame == "auto"
+
     def _segment(self, cloud: Cloud, timings):
         cfg: RansacConfig = self.config
         t0 = time.perf_counter()
-        xyz = cloud.xyz.astype(np.float64)
+        setup = cloud.meta.get("_setup") if self.detects_sensor else None
+        if setup is None and self.detects_sensor:
+            from .autodetect import detect_setup
+
+            setup = detect_setup(cloud, need_rings=False)
+        xyz = (cloud.xyz if setup is None else setup.levelled_xyz(cloud.xyz)).astype(np.float64)
         low = np.flatnonzero(xyz[:, 2] < cfg.max_height)
         if low.size < 3:
             low = np.arange(len(xyz))
@@ -598,4 +616,6 @@ class RansacSegmenter(GroundSegmenter):
         margin = cfg.distance - d
         score = 1.0 / (1.0 + np.exp(-np.clip(margin / cfg.softness, -60, 60)))
         timings["peer"] = (time.perf_counter() - t0) * 1e3
+        if setup is not None:
+            return score.astype(np.float32), margin >= 0, {"detected": setup.to_dict()}
         return score.astype(np.float32), margin >= 0

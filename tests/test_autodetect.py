@@ -337,3 +337,19 @@ def test_tilted_cone_system_skips_rings_without_range():
     mat, b, cnt = tilted_cone_system(xyz, np.arange(20, dtype=np.int64),
                                      np.zeros(20, np.int32), 1, 5)
     assert cnt[0] == 20 and not mat.any() and not b.any()
+
+
+def test_ransac_frame_auto(kitti_like):
+    """frame="auto" puts the cloud in its detected sensor frame: a cloud whose ground is at
+    z = 0 gets the plane the sensor-frame cloud gets; frame="cloud" keeps the reference
+    behaviour (no detection)."""
+    cloud, ground = kitti_like
+    lifted = as_cloud(cloud.xyz + np.float32([0, 0, 1.73]), intensity=cloud.intensity)
+    auto = pcground.segment_ground(lifted, "ransac", frame="auto")
+    ref = pcground.segment_ground(cloud, "ransac")
+    assert auto.params["detected"]["origin_z"] == pytest.approx(1.73, abs=0.05)
+    assert np.mean(auto.mask != ref.mask) <= 0.01
+    plain = pcground.segment_ground(lifted, "ransac")
+    assert "detected" not in plain.params
+    with pytest.raises(ValueError, match="frame"):
+        pcground.make_segmenter("ransac", frame="sensor")
