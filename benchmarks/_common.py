@@ -64,3 +64,16 @@ def cpu_caps() -> str:
     from pcground.runtime import cpu_info
 
     return cpu_info().describe()
+
+
+def cached_labels(path: Path, label) -> np.ndarray:
+    """Labels cached as ``path`` (.npy): loaded when there, else ``label()`` and saved
+    atomically (a job that stops half-way leaves no truncated file and resumes)."""
+    from pcground.io import atomic_open
+
+    if path.is_file():
+        return np.load(path)
+    labels = label()
+    with atomic_open(path) as fh:
+        np.save(fh, labels)
+    return labels

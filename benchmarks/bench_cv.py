@@ -42,12 +42,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
-from _common import DATA, cpu_caps, machine
+from _common import DATA, cached_labels, cpu_caps, machine
 
 import pcground
 from pcground import io
@@ -149,14 +148,8 @@ def peer_labels(out: Path, labeller: str = "vote"):
     for p in paths + xyz_only:
         cloud = io.read_cloud(p, xyz_only=True) if p in xyz_only else io.read_cloud(p)
         cloud = with_rings(pcground.as_cloud(cloud), "HDL-64E")
-        cache = folder / f"{p.parent.name}_{p.stem}.npy"
-        if cache.is_file():
-            labels = np.load(cache)
-        else:
-            labels = lab.label(cloud)
-            tmp = cache.with_suffix(".tmp.npy")
-            np.save(tmp, labels)
-            os.replace(tmp, cache)
+        labels = cached_labels(folder / f"{p.parent.name}_{p.stem}.npy",
+                               lambda c=cloud: lab.label(c))
         frames.append(Frame(f"{p.parent.name}/{p.name}", cloud, labels, "heuristic"))
     return frames
 

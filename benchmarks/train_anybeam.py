@@ -32,12 +32,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
-from _common import DATA, cpu_caps, machine
+from _common import DATA, cached_labels, cpu_caps, machine
 
 import pcground
 from pcground import io
@@ -101,14 +100,7 @@ def other_sensor_frames(cache: Path):
     for name, cloud in items:
         net, setup = prepared(cloud)
         stem = name.replace("/", "_").replace("#", "_")
-        path = cache / f"{stem}.npy"
-        if path.is_file():
-            labels = np.load(path)
-        else:
-            labels = labeller.label(net)
-            tmp = path.with_suffix(".tmp.npy")
-            np.save(tmp, labels)
-            os.replace(tmp, path)
+        labels = cached_labels(cache / f"{stem}.npy", lambda c=net: labeller.label(c))
         out.append(Frame(name, net, labels, "heuristic", setup.sensor.n_beams))
     return out
 

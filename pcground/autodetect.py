@@ -48,7 +48,7 @@ from .geometry import rotation_rpy
 from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
 
 __all__ = ["SensorSetup", "DetectionError", "detect_setup", "beam_structure",
-           "optical_centre", "optical_centre_z", "fit_ground_plane", "match_profile",
+           "optical_centre", "fit_ground_plane", "match_profile",
            "roll_pitch_of_normal", "detected_rings",
            "AUTO", "CONE_TOLERANCE_DEG", "PROFILE_MATCH_DEG", "ORIGIN_DEADBAND"]
 
@@ -356,18 +356,6 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     return min((s for s in good if s.spread <= 1.5 * best + 0.02), key=lambda s: s.n)
 
 
-def _elevation_sharpness(d: np.ndarray, z: np.ndarray, z0s: np.ndarray, bin_deg: float,
-                         ) -> np.ndarray:
-    """Collision probability of the elevation histogram for each candidate centre (0, 0, z0)
-    of points at horizontal range ``d`` and height ``z``."""
-    from ._kernels.mount import elevation_sharpness
-
-    p = np.ascontiguousarray(np.c_[d, np.zeros_like(d), z], dtype=np.float64)
-    cands = np.zeros((np.size(z0s), 3))
-    cands[:, 2] = z0s
-    return elevation_sharpness(p, cands, float(bin_deg))
-
-
 #: Horizontal offsets (metres) searched for an optical centre without rings: +-XY_SEARCH in x,
 #: +-XY_SEARCH / 2 in y (a sensor mounted ahead of a vehicle frame's origin).
 XY_SEARCH = 2.0
@@ -448,13 +436,6 @@ def optical_centre(cloud: Cloud, structure: _Structure | None = None,
     if abs(z0) < ORIGIN_DEADBAND or best_axis < 1.15 * at0:
         return (0.0, 0.0, 0.0), "histogram(origin)"
     return (0.0, 0.0, z0), "histogram"
-
-
-def optical_centre_z(cloud: Cloud, structure: _Structure | None = None,
-                     off_ground: np.ndarray | None = None) -> tuple[float, str]:
-    """z of :func:`optical_centre` (metres) and how it was found."""
-    (_, _, z0), how = optical_centre(cloud, structure, off_ground)
-    return z0, how
 
 
 # --------------------------------------------------------------------------------------------
@@ -796,7 +777,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         if not st.ordered and prof.n_beams > measured.size:
             place = _place_in_profile(measured, prof)
         apex = st.z0
-        origin_z, sources["origin_z"] = optical_centre_z(c, st)
+        (_, _, origin_z), sources["origin_z"] = optical_centre(c, st)
         origin = np.array([0.0, 0.0, origin_z])
         tilt = float(np.degrees(np.arctan(np.hypot(*st.tilt))))
         if tilt >= 0.05:

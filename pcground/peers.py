@@ -284,8 +284,8 @@ class _PatchworkBase(GroundSegmenter):
 
     def _segment(self, cloud: Cloud, timings):
         t0 = time.perf_counter()
-        setup = cloud.meta.get("_setup") if self.detects_sensor else None
-        if setup is None and self.detects_sensor:
+        setup = None
+        if self.detects_sensor:  # the setup segment() resolved on the whole cloud
             from .autodetect import detect_setup
 
             setup = detect_setup(cloud, need_rings=False)
@@ -595,8 +595,8 @@ class RansacSegmenter(GroundSegmenter):
     def _segment(self, cloud: Cloud, timings):
         cfg: RansacConfig = self.config
         t0 = time.perf_counter()
-        setup = cloud.meta.get("_setup") if self.detects_sensor else None
-        if setup is None and self.detects_sensor:
+        setup = None
+        if self.detects_sensor:  # the setup segment() resolved on the whole cloud
             from .autodetect import detect_setup
 
             setup = detect_setup(cloud, need_rings=False)
