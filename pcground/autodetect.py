@@ -45,6 +45,7 @@ import numpy as np
 
 from .cloud import Cloud, as_cloud
 from .geometry import rotation_rpy
+from .runtime import run_beside
 from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
 
 __all__ = ["SensorSetup", "DetectionError", "detect_setup", "beam_structure",
@@ -737,6 +738,10 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
               ("pitch_deg", pitch_deg))} | {"origin_z": why, "rings": "profile"}, {})
     if given_prof is not None:
         sources["sensor"] = "given"
+    need_plane = not (_given(sensor_height) and _given(roll_deg) and _given(pitch_deg))
+    # the ground plane does not depend on the ring structure: fitted on a helper thread
+    # beside it where a core is free
+    plane_job = run_beside(n_valid, fit_ground_plane, c.xyz, c.valid) if need_plane else None
     st = beam_structure(c)
     prof = given_prof
     rings = None
@@ -792,9 +797,9 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
 
                 rings = rings_of(c, prof)
                 sources["rings"] = "profile"
-    need_plane = not (_given(sensor_height) and _given(roll_deg) and _given(pitch_deg))
     if (need_plane or st is None) and normal is None:
-        normal, plane_c, inliers = fit_ground_plane(c.xyz, c.valid)
+        normal, plane_c, inliers = (plane_job.result() if plane_job is not None
+                                    else fit_ground_plane(c.xyz, c.valid))
         details["plane_inliers"] = inliers
     if normal is not None and st is not None:
         plane_c -= float(normal @ origin)  # into the frame of the optical centre

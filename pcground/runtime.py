@@ -13,6 +13,9 @@ Three questions decide how fast (and how robustly) the CNN runs on a CPU:
   slower than the same network on one thread. :class:`ThreadPolicy` sizes the thread count
   to the free cores before every inference.
 
+A frame's independent steps may run side by side on the free cores (:func:`run_beside`,
+:func:`frame_threads`, capped by :func:`set_kernel_threads` / ``PCGROUND_KERNEL_THREADS``).
+
 A fourth is the C allocator (:func:`tune_malloc`): glibc returns freed memory above 128 KiB
 to the system at once and maps every larger block afresh, so a pipeline that allocates and
 frees megabyte arrays per frame (numba kernels, torch activations) pays page faults on every
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +37,8 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 __all__ = ["CpuInfo", "cpu_info", "available_cores", "free_cores", "ThreadPolicy",
-           "tune_malloc", "MALLOC_ENV"]
+           "tune_malloc", "MALLOC_ENV", "set_kernel_threads", "frame_threads", "run_beside",
+           "KERNEL_THREADS_ENV"]
 
 # oneDNN's ISA names, weakest first (ONEDNN_MAX_CPU_ISA); the AMX / BF16 levels are the ones
 # that give bf16 convolutions their speed.
@@ -292,3 +297,133 @@ def tune_malloc(force: bool = False) -> bool:
                  else "MALLOC_*_THRESHOLD_ set in the environment")
     _malloc_state["applied"] = applied
     return applied
+
+
+# --------------------------------------------------------------------------------------------
+# independent steps of one frame on the free cores
+
+#: Environment variable: the most threads one frame's independent steps run on (``1``: all on
+#: the calling thread; unset: the free cores). :func:`set_kernel_threads` overrides it.
+KERNEL_THREADS_ENV = "PCGROUND_KERNEL_THREADS"
+#: A step goes to a helper thread only for clouds of at least this many points: handing it
+#: over costs about 40 us. (Splitting single 120k-point passes of 0.3-0.9 ms over two threads
+#: was measured too and gained nothing on the development machine: the passes are memory-bound
+#: and the hand-over eats the rest.)
+SPLIT_MIN_POINTS = 50_000
+
+_pool_state: dict[str, object] = {}
+_BESIDE_LOCK = threading.Lock()
+
+
+def _reset_pool_after_fork() -> None:  # pragma: no cover - runs in forked children
+    # a forked child has none of the parent's threads: a stale executor would never run a task
+    _pool_state.pop("executor", None)
+    _pool_state.pop("beside", None)
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_reset_pool_after_fork)
+
+
+def set_kernel_threads(threads: int | None) -> None:
+    """Cap the threads one frame's independent steps run on (:func:`run_beside`).
+
+    Parameters
+    ----------
+    threads : int or None
+        ``1`` runs every step on the calling thread; ``n > 1`` allows up to ``n``; None goes
+        back to :data:`KERNEL_THREADS_ENV` (unset: the cores free at the moment).
+    """
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+    _pool_state["cap"] = threads
+
+
+def _cores_now() -> int:
+    """:func:`available_cores`, read again at most once a second (a reading costs ~60 us)."""
+    now = time.monotonic()
+    seen = _pool_state.get("cores")
+    if seen is None or now - seen[0] > 1.0:
+        seen = _pool_state["cores"] = (now, available_cores())
+    return int(seen[1])
+
+
+def _kernel_cap() -> int:
+    cap = _pool_state.get("cap")
+    if cap is None:
+        raw = os.environ.get(KERNEL_THREADS_ENV, "").strip()
+        if raw:
+            try:
+                cap = int(raw)
+            except ValueError:
+                raise ValueError(f"{KERNEL_THREADS_ENV} must be a positive integer, got "
+                                 f"{raw!r}") from None
+            if cap < 1:
+                raise ValueError(f"{KERNEL_THREADS_ENV} must be a positive integer, got {raw!r}")
+        else:
+            cap = _cores_now()
+    return int(cap)
+
+
+def frame_threads(n_items: int) -> int:
+    """How many threads a frame of ``n_items`` points may use now: 1 below
+    :data:`SPLIT_MIN_POINTS` or with one core free, else the free cores (a
+    :class:`ThreadPolicy` reading, reused for 50 ms) less the helper threads busy with
+    :func:`run_beside` jobs, up to the cap of :func:`set_kernel_threads` /
+    :data:`KERNEL_THREADS_ENV`."""
+    if n_items < SPLIT_MIN_POINTS:
+        return 1
+    cap = _kernel_cap()
+    if cap <= 1:
+        return 1
+    policy = _pool_state.get("policy")
+    if policy is None:
+        policy = _pool_state["policy"] = ThreadPolicy(None)
+    # helper threads busy with a job of run_beside cannot take a part
+    idle = _cores_now() - int(_pool_state.get("beside", 0))
+    return max(1, min(cap, policy.next(), idle, n_items // (SPLIT_MIN_POINTS // 2)))
+
+
+def _executor():
+    ex = _pool_state.get("executor")
+    if ex is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        ex = _pool_state["executor"] = ThreadPoolExecutor(
+            max_workers=max(1, available_cores() - 1), thread_name_prefix="pcground-kernel")
+    return ex
+
+
+def _beside_done(_future) -> None:
+    with _BESIDE_LOCK:
+        _pool_state["beside"] = max(0, int(_pool_state.get("beside", 0)) - 1)
+
+
+class _Deferred:
+    """A call run on a helper thread (``started``) or, without one, when its result is asked."""
+
+    def __init__(self, fn, args, kwargs, started: bool) -> None:
+        self._call = (fn, args, kwargs)
+        self._future = None
+        if started:
+            with _BESIDE_LOCK:
+                _pool_state["beside"] = int(_pool_state.get("beside", 0)) + 1
+            self._future = _executor().submit(fn, *args, **kwargs)
+            self._future.add_done_callback(_beside_done)
+
+    def result(self):
+        if self._future is not None:
+            return self._future.result()
+        fn, args, kwargs = self._call
+        return fn(*args, **kwargs)
+
+
+def run_beside(n_items: int, fn, *args, **kwargs) -> _Deferred:
+    """Start ``fn(*args, **kwargs)`` on a helper thread when :func:`frame_threads` allows a
+    second thread for ``n_items`` points, else defer it to ``.result()``, which gives its
+    value (or raises its exception) either way. ``fn`` should spend its time in numba kernels
+    with ``nogil=True`` (or other code that releases the GIL), so that it runs beside the
+    caller: e.g. the sensor detection's ground-plane fit beside its ring-structure search
+    (:func:`pcground.autodetect.detect_setup`, 4.2 instead of 5.1 ms per KITTI frame on the
+    development machine)."""
+    return _Deferred(fn, args, kwargs, frame_threads(n_items) > 1)

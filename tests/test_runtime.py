@@ -5,6 +5,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from pcground.runtime import CpuInfo, ThreadPolicy, available_cores, cpu_info, free_cores
@@ -139,3 +140,100 @@ def test_tune_malloc_reuses_freed_blocks():
     assert off == 0 and untuned > 30 * 1000      # 16 MiB = 4096 pages per cycle, mapped anew
     own, _ = _faults("direct", MALLOC_TRIM_THRESHOLD_="1000000000")
     assert own == 0
+
+
+@pytest.fixture
+def two_free_cores(monkeypatch):
+    """A machine with two cores, both free (the helper-thread decisions made deterministic)."""
+    from pcground import runtime
+
+    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
+    monkeypatch.setitem(runtime._pool_state, "policy", runtime.ThreadPolicy(2))
+    monkeypatch.delitem(runtime._pool_state, "cores", raising=False)
+    monkeypatch.delitem(runtime._pool_state, "cap", raising=False)
+    monkeypatch.delenv(runtime.KERNEL_THREADS_ENV, raising=False)
+    yield runtime
+    runtime.set_kernel_threads(None)
+
+
+def test_frame_threads_by_size_cap_and_environment(two_free_cores, monkeypatch):
+    rt = two_free_cores
+    assert rt.frame_threads(rt.SPLIT_MIN_POINTS - 1) == 1
+    assert rt.frame_threads(120_000) == 2
+    rt.set_kernel_threads(1)
+    assert rt.frame_threads(120_000) == 1
+    rt.set_kernel_threads(None)
+    monkeypatch.setenv(rt.KERNEL_THREADS_ENV, "1")
+    assert rt.frame_threads(120_000) == 1
+    monkeypatch.setenv(rt.KERNEL_THREADS_ENV, "two")
+    with pytest.raises(ValueError, match="PCGROUND_KERNEL_THREADS"):
+        rt.frame_threads(120_000)
+    monkeypatch.setenv(rt.KERNEL_THREADS_ENV, "0")
+    with pytest.raises(ValueError, match="positive"):
+        rt.frame_threads(120_000)
+    for bad in (0, -1, 1.5, "2"):
+        with pytest.raises(ValueError, match="positive integer"):
+            rt.set_kernel_threads(bad)
+
+
+def test_run_beside_runs_on_a_helper_thread_and_passes_errors(two_free_cores):
+    import threading
+
+    rt = two_free_cores
+    gate = threading.Event()
+
+    def job(x):
+        gate.wait(5)
+        return x * 2, threading.current_thread().name
+
+    j = rt.run_beside(120_000, job, 21)
+    # while the job holds the helper thread, a frame may use one thread only
+    assert rt.frame_threads(120_000) == 1
+    gate.set()
+    value, where = j.result()
+    assert value == 42 and where.startswith("pcground-kernel")
+
+    def boom():
+        raise ArithmeticError("from the helper")
+
+    with pytest.raises(ArithmeticError, match="from the helper"):
+        rt.run_beside(120_000, boom).result()
+    # too small a cloud, or a cap of 1: deferred to result(), on the calling thread
+    rt.set_kernel_threads(1)
+    value, where = rt.run_beside(120_000, lambda: (1, threading.current_thread().name)).result()
+    assert where == threading.current_thread().name
+    with pytest.raises(ArithmeticError):
+        rt.run_beside(10, boom).result()
+
+
+def test_run_beside_works_in_a_forked_child(two_free_cores):
+    import multiprocessing as mp
+
+    rt = two_free_cores
+    assert rt.run_beside(120_000, lambda: 7).result() == 7   # the parent's helper exists
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        assert pool.apply_async(_beside_in_child).get(timeout=60) == 8
+
+
+def _beside_in_child():
+    from pcground import runtime
+
+    runtime._pool_state["policy"] = runtime.ThreadPolicy(2)
+    return runtime.run_beside(120_000, lambda: 8).result()
+
+
+def test_detection_is_the_same_with_and_without_the_helper_thread(two_free_cores):
+    from pcground import sim
+    from pcground.autodetect import detect_setup
+
+    rt = two_free_cores
+    cloud, _ = sim.scan(sim.scenes.urban(seed=3), sensor="HDL-64E", seed=3)
+    pts = np.c_[cloud.xyz, cloud.intensity].astype(np.float32)   # no ring field
+    assert len(pts) >= rt.SPLIT_MIN_POINTS
+    rt.set_kernel_threads(1)
+    one = detect_setup(pts)
+    rt.set_kernel_threads(None)
+    two = detect_setup(pts)
+    assert one.to_dict() == two.to_dict()
+    assert np.array_equal(one.rings, two.rings)
