@@ -330,8 +330,10 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
     scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
                       float(np.cos(ref)), float(np.sin(ref)))
-    counts = np.bincount(scan) if scan.size else np.zeros(0, np.int64)
-    n_scan = counts.size
+    # the wrap counter never goes down: ring r's points are the run between the first
+    # positions of r and r + 1 (a search, not a pass over the points)
+    n_scan = int(scan[-1]) + 1 if scan.size else 0
+    counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
     if 8 <= n_scan <= 600:
         if counts.min() < 0.05 * np.median(counts):  # a stray point made a splinter ring
             from .rings import _merge_splinters
@@ -674,12 +676,12 @@ def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_
     table = np.asarray(top_of_raw, dtype=np.int64)
     if place is not None:
         table = np.where(table >= 0, place[np.clip(table, 0, None)], -1)
-    top = map_rings(np.ascontiguousarray(st.rings, dtype=np.int32), table)
-    bad = (top < 0) | (top >= prof.n_beams)
-    if bad.any():  # points of a beam that was not measured: the nearest beam by elevation
-        top[bad] = _nearest_beam(np.nan_to_num(_elevations(c.xyz, np.flatnonzero(bad), z0)),
-                                 prof)
-    return np.ascontiguousarray(top, dtype=np.int32)
+    top, n_bad = map_rings(np.ascontiguousarray(st.rings, dtype=np.int32),
+                           np.ascontiguousarray(table), int(prof.n_beams))
+    if n_bad:  # points of a beam that was not measured: the nearest beam by elevation
+        bad = np.flatnonzero(top < 0)
+        top[bad] = _nearest_beam(np.nan_to_num(_elevations(c.xyz, bad, z0)), prof)
+    return top
 
 
 def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,

@@ -105,7 +105,7 @@ def test_warmup_fills_an_empty_kernel_cache(tmp_path):
                    "rings.wrap_rings", "mount.near_sample", "mount.lowest_two",
                    "mount.map_rings", "mount.tilted_cone_system", "mount.ransac_plane",
                    "mount.plane_moments", "cloud.copy_xyz",
-                   "cloud.valid_rows", "refine.gate_scores",
+                   "cloud.valid_rows", "refine.gate_scores", "refine.assign_cells",
                    "lzf.lzf_decompress"):
         assert kernel in names, (kernel, sorted(names))
     bad = subprocess.run([sys.executable, "-c", "from pcground.cli import main; raise "

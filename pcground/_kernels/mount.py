@@ -65,15 +65,21 @@ def lowest_two(xyz: np.ndarray, idx: np.ndarray, r_min: float, r_cell: float, n_
 
 
 @njit(cache=True, nogil=True)
-def map_rings(raw: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """``table[raw[i]]`` for every point (int64), -1 where ``raw[i]`` is outside the table."""
+def map_rings(raw: np.ndarray, table: np.ndarray, n_beams: int) -> tuple[np.ndarray, int]:
+    """``table[raw[i]]`` for every point (int32), -1 where ``raw[i]`` is outside the table or
+    the entry outside [0, n_beams); and the count of those -1 points."""
     n = raw.shape[0]
     m = table.shape[0]
-    out = np.empty(n, dtype=np.int64)
+    out = np.empty(n, dtype=np.int32)
+    bad = 0
     for i in range(n):
         r = raw[i]
-        out[i] = table[r] if 0 <= r < m else -1
-    return out
+        t = table[r] if 0 <= r < m else -1
+        if t < 0 or t >= n_beams:
+            t = -1
+            bad += 1
+        out[i] = t
+    return out, bad
 
 
 @njit(cache=True, nogil=True)

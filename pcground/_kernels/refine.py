@@ -37,17 +37,29 @@ def _above(xyz, i, planes, k):
 
 
 @njit(cache=True, nogil=True)
-def _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations):
-    """Cell of every point and the plane of every cell (see :func:`height_above_ground`)."""
-    n = xyz.shape[0]
-    n_cells = (r_edges.shape[0] - 1) * n_sectors
+def assign_cells(xyz, r_edges, n_sectors):
+    """Cell of every point, int32 (N,) (-1 outside the cells): radial bins ``r_edges``
+    (float64, metres, increasing) x ``n_sectors`` diamond-angle sectors. It depends on the
+    points only, so it can be computed beside other work (:func:`pcground.runtime.run_beside`).
+    """
     r2_edges = r_edges * np.abs(r_edges)
+    n = xyz.shape[0]
     cell = np.empty(n, dtype=np.int32)
+    for i in range(n):
+        cell[i] = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
+    return cell
+
+
+@njit(cache=True, nogil=True)
+def _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier, iterations):
+    """The plane ``z = a + b x + c y`` of every cell, fitted to its points scoring at least
+    ``threshold`` (see :func:`height_above_ground`): float64 (n_cells, 3) and bool (n_cells,)
+    (whether the cell has one)."""
+    n = xyz.shape[0]
     counts = np.zeros(n_cells + 1, dtype=np.int64)
     for i in range(n):
-        k = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
-        cell[i] = k
-        if k >= 0 and ground[i]:
+        k = cell[i]
+        if k >= 0 and score[i] >= threshold:
             counts[k + 1] += 1
     # the fitting points, sorted by cell into contiguous float64 columns (counting sort), so
     # that every fit below is a sequential pass with its sums in registers
@@ -60,7 +72,7 @@ def _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations)
     fill = counts[:n_cells].copy()
     for i in range(n):
         k = cell[i]
-        if k >= 0 and ground[i]:
+        if k >= 0 and score[i] >= threshold:
             j = fill[k]
             px[j] = xyz[i, 0]
             py[j] = xyz[i, 1]
@@ -142,7 +154,7 @@ def _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier, iterations)
             planes[k, 1] = b0
             planes[k, 2] = c0
             have[k] = True
-    return cell, planes, have
+    return planes, have
 
 
 @njit(cache=True, nogil=True)
@@ -169,9 +181,14 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
         z minus the cell's plane at (x, y); NaN for points outside the cells or in cells
         without a plane.
     """
-    cell, planes, have = _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier,
-                                     iterations)
     n = xyz.shape[0]
+    cell = assign_cells(xyz, r_edges, n_sectors)
+    score = np.empty(n, dtype=np.float32)
+    for i in range(n):
+        score[i] = np.float32(1.0) if ground[i] else np.float32(0.0)
+    planes, have = _fit_planes(xyz, score, np.float32(0.5), cell,
+                               (r_edges.shape[0] - 1) * n_sectors, min_points, inlier,
+                               iterations)
     out = np.empty(n, dtype=np.float32)
     for i in range(n):
         k = cell[i]
@@ -183,16 +200,14 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
 
 
 @njit(cache=True, nogil=True)
-def gate_scores(xyz, score, threshold, height, band, r_edges, n_sectors, min_points, inlier,
+def gate_scores(xyz, score, cell, threshold, height, band, n_cells, min_points, inlier,
                 iterations):
     """``score`` times the height gate of :func:`pcground.cnn.inference.refine_scores`, with
-    the planes fitted to the points scoring at least ``threshold``; float32 (N,)."""
+    the planes fitted to the points scoring at least ``threshold``, given every point's cell
+    (:func:`assign_cells`, ``n_cells`` cells); float32 (N,)."""
     n = xyz.shape[0]
-    ground = np.empty(n, dtype=np.bool_)
-    for i in range(n):
-        ground[i] = score[i] >= threshold
-    cell, planes, have = _fit_planes(xyz, ground, r_edges, n_sectors, min_points, inlier,
-                                     iterations)
+    planes, have = _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier,
+                               iterations)
     out = np.empty(n, dtype=np.float32)
     top = height + 0.5 * band
     for i in range(n):

@@ -363,8 +363,18 @@ REFINE_SECTORS = 36
 REFINE_ITERATIONS = 4
 
 
+def refine_cells(xyz: np.ndarray) -> np.ndarray:
+    """The refinement cell of every point (int32 (N,), -1 outside :data:`REFINE_R_EDGES`):
+    what :func:`refine_scores` needs of the points alone, so a caller may compute it beside
+    the encoding and the network (:func:`pcground.runtime.run_beside`)."""
+    from .._kernels.refine import assign_cells
+
+    xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+    return assign_cells(xyz, np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS)
+
+
 def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: float,
-                  band: float = 0.1) -> np.ndarray:
+                  band: float = 0.1, cells: np.ndarray | None = None) -> np.ndarray:
     """Per-point refinement after back-projection: a point well above the locally fitted
     ground is not ground, whatever its bin says.
 
@@ -386,6 +396,8 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
         Metres above the local ground beyond which a point is not ground.
     band : float
         Width of the gate's ramp, metres.
+    cells : int32 (N,), optional
+        :func:`refine_cells` of ``xyz``, when the caller has it already.
 
     Returns
     -------
@@ -399,9 +411,16 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     score = np.ascontiguousarray(score, dtype=np.float32)
     if not len(score):
         return score
-    return gate_scores(xyz, score, np.float32(threshold), float(height), float(band),
-                       np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS, 30, 0.15,
-                       REFINE_ITERATIONS)
+    if xyz.shape != (len(score), 3):
+        raise ValueError(f"xyz must be ({len(score)}, 3) for {len(score)} scores, got "
+                         f"{xyz.shape}")
+    if cells is None:
+        cells = refine_cells(xyz)
+    elif cells.shape != score.shape or cells.dtype != np.int32:
+        raise ValueError(f"cells must be int32 ({len(score)},), got {cells.dtype} {cells.shape}")
+    return gate_scores(xyz, score, np.ascontiguousarray(cells), np.float32(threshold),
+                       float(height), float(band), (len(REFINE_R_EDGES) - 1) * REFINE_SECTORS,
+                       30, 0.15, REFINE_ITERATIONS)
 
 
 def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,

@@ -339,13 +339,24 @@ class CNNSegmenter(GroundSegmenter):
             h = self.meta.get("refine_height")
         return float(h) if h else None
 
-    def _refine(self, cloud, score):
+    def _refine(self, cloud, score, cells=None):
         h = self.refine_height
         if h is None:
             return score
         from .inference import refine_scores
 
-        return refine_scores(cloud.xyz, score, self.threshold, float(h))
+        return refine_scores(cloud.xyz, score, self.threshold, float(h),
+                             cells=cells.result() if cells is not None else None)
+
+    def _cells_beside(self, cloud):
+        """The refinement's cells of ``cloud`` started on a helper thread (beside the encoding
+        and the network) where a core is free; None without refinement."""
+        if self.refine_height is None:
+            return None
+        from ..runtime import run_beside
+        from .inference import refine_cells
+
+        return run_beside(len(cloud), refine_cells, cloud.xyz)
 
     def _coverage(self, setup) -> str | None:
         """Why the main weights do not cover the detected sensor (None: they do)."""
@@ -435,12 +446,14 @@ class CNNSegmenter(GroundSegmenter):
             return self._fallback(cloud, setup, why, timings)
         if which == "anybeam":
             net = self._anybeam()
+            cells = net._cells_beside(net_cloud)
             score = net._refine(net_cloud, net._scores([net_cloud], timings,
-                                                       sensor=setup.sensor)[0])
+                                                       sensor=setup.sensor)[0], cells)
             return score, score >= net.threshold, {
                 "detected": setup.to_dict(),
                 "weights_used": {"anybeam": net.weights_path, "reason": self._coverage(setup)}}
-        score = self._refine(net_cloud, self._scores([net_cloud], timings)[0])
+        cells = self._cells_beside(net_cloud)
+        score = self._refine(net_cloud, self._scores([net_cloud], timings)[0], cells)
         return score, score >= self.threshold, {"detected": setup.to_dict()}
 
     def segment_batch(self, clouds) -> list:

@@ -48,6 +48,25 @@ def test_refine_scores_removes_points_above_the_local_ground():
         refine_scores(xyz, score, 0.5, height=-1)
 
 
+def test_refine_scores_takes_the_cells_computed_beforehand():
+    from pcground.cnn.inference import refine_cells
+
+    xyz, _ = _scene(2)
+    score = np.random.default_rng(2).uniform(0, 1, len(xyz)).astype(np.float32)
+    cells = refine_cells(xyz)
+    assert cells.dtype == np.int32 and cells.shape == (len(xyz),)
+    far = np.hypot(xyz[:, 0], xyz[:, 1]) >= 120.0
+    assert (cells[far] == -1).all() and (cells[~far] >= 0).all()
+    np.testing.assert_array_equal(refine_scores(xyz, score, 0.5, 0.3, cells=cells),
+                                  refine_scores(xyz, score, 0.5, 0.3))
+    with pytest.raises(ValueError, match="cells must be int32"):
+        refine_scores(xyz, score, 0.5, 0.3, cells=cells[:-1])
+    with pytest.raises(ValueError, match="cells must be int32"):
+        refine_scores(xyz, score, 0.5, 0.3, cells=cells.astype(np.int64))
+    with pytest.raises(ValueError, match="xyz must be"):
+        refine_scores(xyz[:-1], score, 0.5, 0.3)
+
+
 def test_cnn_refine_height_parameter(small_cloud):
     pytest.importorskip("torch")
     import pcground
