@@ -56,8 +56,10 @@ def main() -> None:
     try:
         import pypatchworkpp  # noqa: F401
 
-        pw = per_frame_ms(lambda c: pcground.make_segmenter("patchworkpp").segment(c), clouds,
-                          args.repeat)
+        from pcground.peers import PUBLISHED
+
+        pw = per_frame_ms(lambda c: pcground.make_segmenter(
+            "patchworkpp", **PUBLISHED["patchworkpp"]).segment(c), clouds, args.repeat)
         print(f"Patchwork++ (reference, same run): {pw:.2f} ms")
     except ImportError:
         pw = float("nan")

@@ -52,6 +52,7 @@ import pcground
 from pcground import io
 from pcground.evaluation import Accumulator, semantickitti_gt
 from pcground.geometry import horizontal_range
+from pcground.peers import PUBLISHED
 
 SOURCES = ("seq00", "ssc", "p3d")
 BASELINES = ("height", "polar_grid", "ring_breakpoint", "range_diff", "mrf")
@@ -60,6 +61,8 @@ AUTHORS = (("L05+deconv", "L05-deconv_run03-fake-pretrained"),
            ("L04-conv-dec", "L04-conv-inc_run03-fake-pretrained"),
            ("L03+deconv-inc", "L03-deconv-inc_run03-fake-pretrained"))
 CHOSE = {"peer": "published defaults (no frame here)",
+         "peer-auto": "published defaults; mounting detected per frame (pcground.autodetect, "
+                      "developed on all shared frames)",
          "baseline": "defaults chosen on all six frames (round one): not held out",
          "authors": "the authors' training (KITTI; may include these sequences)",
          "shipped": "fine-tuned on seq00 0-2; labeller / settings chosen on all six",
@@ -134,7 +137,9 @@ def peer_labels(out: Path, labeller: str = "vote"):
     from pcground.cnn.train import Frame
     from pcground.rings import with_rings
 
-    lab = AutoLabeler(methods=LABELLERS[labeller])
+    # the peers as published (no mounting detection): the labels the recorded runs used
+    lab = AutoLabeler(methods=LABELLERS[labeller],
+                      params={m: PUBLISHED[m] for m in LABELLERS[labeller]})
     folder = out / ("labels" if labeller == "vote" else f"labels-{labeller}")
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "labeller.json").write_text(json.dumps(
@@ -325,8 +330,13 @@ def main() -> None:
         print(f"  {label}: done", flush=True)
 
     if not args.skip_fixed:
-        add("Patchwork++", "peer", lambda: pcground.make_segmenter("patchworkpp"))
-        add("LineFit", "peer", lambda: pcground.make_segmenter("linefit"))
+        # the peers' published configurations (the reference), then with the mounting detected
+        add("Patchwork++", "peer", lambda: pcground.make_segmenter(
+            "patchworkpp", **PUBLISHED["patchworkpp"]))
+        add("LineFit", "peer", lambda: pcground.make_segmenter("linefit", **PUBLISHED["linefit"]))
+        add("Patchwork++ (sensor_height auto)", "peer-auto",
+            lambda: pcground.make_segmenter("patchworkpp"))
+        add("LineFit (sensor_height auto)", "peer-auto", lambda: pcground.make_segmenter("linefit"))
         for b in BASELINES:
             add(b, "baseline", lambda b=b: pcground.make_segmenter(b))
         pw = DATA / "paper_weights"
@@ -401,7 +411,7 @@ def main() -> None:
         every = "-" if ref is None or label == "Patchwork++" else (
             "yes" if all(fs[s] >= ref[s] for s in SOURCES) else "no")
         # the peers' scores are their masks: no ranking, so no AP
-        ap_txt = f"{apv:.4f}" if np.isfinite(apv) and kind != "peer" else "-"
+        ap_txt = f"{apv:.4f}" if np.isfinite(apv) and not kind.startswith("peer") else "-"
         lines.append(f"| {label} | " + " | ".join(f"{fs[s]:.4f}" for s in SOURCES)
                      + f" | {mean:.4f} | {ap_txt} | {far:.4f} | {every} | {CHOSE[kind]} |")
         table[label] = {"folds": fs, "mean": mean, "ap": apv, "far_recall": far,

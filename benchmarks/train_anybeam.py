@@ -81,8 +81,11 @@ def other_sensor_frames(cache: Path):
     from pcground.autolabel import AutoLabeler
     from pcground.cnn.train import Frame
     from pcground.io.sources import open_source
+    from pcground.peers import PUBLISHED
 
-    labeller = AutoLabeler(methods=("patchworkpp", "linefit"))
+    # the peers as published (no mounting detection): the labels the shipped weights used
+    labeller = AutoLabeler(methods=("patchworkpp", "linefit"),
+                           params={m: PUBLISHED[m] for m in ("patchworkpp", "linefit")})
     cache.mkdir(parents=True, exist_ok=True)
     items = []
     for f in ("nuscenes_hdl32e.pcd.bin", "os128_000000.pcd", "os128_000002.pcd",

@@ -142,14 +142,19 @@ class SensorSetup:
             return xyz
         return np.ascontiguousarray(xyz - self.origin.astype(np.float32))
 
-    def levelled_xyz(self, xyz: np.ndarray) -> np.ndarray:
+    def levelled_xyz(self, xyz: np.ndarray, turn: bool = True) -> np.ndarray:
         """Points in the levelled sensor frame: optical centre at the origin, the fitted
-        ground plane horizontal at ``z = -height``, the scan's start azimuth straight ahead
-        (float32, C-contiguous)."""
+        ground plane horizontal at ``z = -height``, and (``turn``) the scan's start azimuth
+        straight ahead; ``turn=False`` keeps the cloud's own heading (float32,
+        C-contiguous)."""
         p = self.sensor_xyz(xyz)
-        if self.roll_deg == 0 and self.pitch_deg == 0 and self.yaw_deg == 0:
+        yaw = self.yaw_deg if turn else 0.0
+        if self.roll_deg == 0 and self.pitch_deg == 0 and yaw == 0:
             return p
-        rot = self.rotation.astype(np.float32)
+        from .geometry import rotation_rpy
+
+        rot = (rotation_rpy(0.0, 0.0, -yaw) @ rotation_rpy(self.roll_deg, self.pitch_deg)
+               ).astype(np.float32)
         return np.ascontiguousarray(p @ rot.T)
 
     def subset(self, index: np.ndarray) -> SensorSetup:
@@ -302,7 +307,6 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     Returns a private record: raw ring ids, beam count, source, where the cones meet and the
     median elevation of each raw ring.
     """
-    from ._kernels.rings import wrap_rings
 
     xyz = cloud.xyz
     n_pts = len(cloud)
@@ -328,20 +332,17 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     # not crossings of straight ahead: a cloud rotated about z keeps its rings
     first = int(np.argmax(valid))
     ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
-    scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
-                      float(np.cos(ref)), float(np.sin(ref)))
-    # the wrap counter never goes down: ring r's points are the run between the first
-    # positions of r and r + 1 (a search, not a pass over the points)
-    n_scan = int(scan[-1]) + 1 if scan.size else 0
-    counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
-    if 8 <= n_scan <= 600:
-        if counts.min() < 0.05 * np.median(counts):  # a stray point made a splinter ring
-            from .rings import _merge_splinters
-
-            scan, n_scan = _merge_splinters(scan, valid, n_scan)
-        s = _score_structure(xyz, fit_idx, scan, n_scan, "scan_order", True)
-        if s is not None:
-            candidates.append(s)
+    s = _scan_order_structure(xyz, valid, fit_idx, ref)
+    if s is not None and s.spread > RECUT_SPREAD_DEG:
+        # the first valid point need not be where the lasers' sweeps start (the top laser
+        # may see only sky there): cut the sweeps where the rings' elevations agree best
+        cut = _best_scan_cut(xyz, fit_idx, s, ref)
+        if cut is not None:
+            t = _scan_order_structure(xyz, valid, fit_idx, ref + cut - np.radians(0.3))
+            if t is not None and t.spread < s.spread:
+                s = t
+    if s is not None:
+        candidates.append(s)
     for nb in FIRING_BEAMS:
         if n_pts % nb == 0 and n_pts >= 20 * nb:
             slots = (np.arange(n_pts, dtype=np.int64) % nb).astype(np.int32)
@@ -357,6 +358,66 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     # fewest rings among the near-best fits.
     best = min(s.spread for s in good)
     return min((s for s in good if s.spread <= 1.5 * best + 0.02), key=lambda s: s.n)
+
+
+#: A scan-order ring structure whose elevation spread (degrees) exceeds this is re-cut
+#: (:func:`_best_scan_cut`); KITTI frames, cut at their first point, spread 0.01-0.13.
+RECUT_SPREAD_DEG = 0.15
+
+
+def _scan_order_structure(xyz: np.ndarray, valid: np.ndarray, fit_idx: np.ndarray,
+                          ref: float) -> _Structure | None:
+    """The ring structure of azimuth wraps across the direction ``ref`` (radians)."""
+    from ._kernels.rings import wrap_rings
+
+    scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
+                      float(np.cos(ref)), float(np.sin(ref)))
+    # the wrap counter never goes down: ring r's points are the run between the first
+    # positions of r and r + 1 (a search, not a pass over the points)
+    n_scan = int(scan[-1]) + 1 if scan.size else 0
+    if not 8 <= n_scan <= 600:
+        return None
+    counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
+    if counts.min() < 0.05 * np.median(counts):  # a stray point made a splinter ring
+        from .rings import _merge_splinters
+
+        scan, n_scan = _merge_splinters(scan, valid, n_scan)
+    return _score_structure(xyz, fit_idx, scan, n_scan, "scan_order", True)
+
+
+def _best_scan_cut(xyz: np.ndarray, fit_idx: np.ndarray, s: _Structure, ref: float,
+                   ) -> float | None:
+    """Where to cut the sweeps into rings instead of at ``ref``: the angle (radians, from
+    ``ref``, in (0, 2 pi)) that minimises the within-ring variance of the fit points'
+    elevations, or None when no cut beats ``ref``'s by 20 %.
+
+    Cutting at angle ``c`` moves the points of each wrap ring that lie ``c`` or more past
+    ``ref`` to the next ring. A grid of 32 cuts, then 1-degree steps around the best."""
+    p = xyz[fit_idx].astype(np.float64)
+    k = s.rings[fit_idx].astype(np.int64)
+    ok = (k >= 0) & (k < s.n)
+    p, k = p[ok], k[ok]
+    gx, gy = s.tilt
+    el = np.degrees(np.arctan2(p[:, 2] - gx * p[:, 0] - gy * p[:, 1] - s.z0,
+                               np.hypot(p[:, 0], p[:, 1])))
+    rel = np.mod(np.arctan2(p[:, 1], p[:, 0]) - ref, 2.0 * np.pi)
+    sq = float((el * el).sum())
+
+    def cost(c: float) -> float:  # sum over points of (el - its ring's mean)^2
+        r = k + (rel >= c)
+        cnt = np.bincount(r)
+        sm = np.bincount(r, el)
+        nz = cnt > 0
+        return sq - float((sm[nz] ** 2 / cnt[nz]).sum())
+
+    base = cost(2.0 * np.pi)
+    coarse = np.arange(1, 32) * (2.0 * np.pi / 32)
+    c0 = float(coarse[int(np.argmin([cost(c) for c in coarse]))])
+    fine = c0 + np.radians(np.arange(-6.0, 6.01, 1.0))
+    fine = fine[(fine > 0) & (fine < 2.0 * np.pi)]
+    costs = [cost(c) for c in fine]
+    best = int(np.argmin(costs))
+    return float(fine[best]) if costs[best] < 0.8 * base else None
 
 
 #: Horizontal offsets (metres) searched for an optical centre without rings: +-XY_SEARCH in x,
@@ -721,8 +782,8 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
     if n_valid < MIN_POINTS:
         prof = given_prof or get_sensor("HDL-64E")
         log.warning("only %d valid points: nothing detected, using %s mounted level at %.2f m",
-                    n_valid, prof.name, prof.mount_height if sensor_height is None
-                    else sensor_height)
+                    n_valid, prof.name, float(sensor_height) if _given(sensor_height)
+                    else prof.mount_height)
         rings = None
         if need_rings:
             from .rings import rings_of

@@ -14,6 +14,15 @@ ransac         (none)                 one plane by seeded RANSAC (Open3D ``segme
                                       algorithm, run sequentially so it is reproducible)
 =============  =====================  ==========================================================
 
+**The mounting is detected by default**, as for every other method: Patchwork(++) and
+LineFit take ``sensor_height="auto"`` and RANSAC ``frame="auto"`` (the cloud is levelled and
+its optical centre moved to the origin by :func:`pcground.autodetect.detect_setup`, its own
+heading kept, and the detected values go to ``params["detected"]``). The packages' own
+published behaviour -- a KITTI sensor at 1.723 m (Patchwork), linefit's compiled-in
+configuration, RANSAC in the cloud's own frame -- is :data:`PUBLISHED`
+(``make_segmenter(name, **PUBLISHED[name])``): the benchmarks use it where a peer is the
+reference.
+
 Patchwork(++) and LineFit return a set of ground points, no confidence: their ``score`` is the
 mask as 0/1 (the PR plots draw them as single operating points, as the paper draws Zhang et
 al.). RANSAC's score is the logistic of the distance margin to the plane. Open3D's
@@ -38,7 +47,29 @@ from .cloud import Cloud
 from .methods import GroundSegmenter, MethodConfig
 
 __all__ = ["available_peers", "PatchworkppSegmenter", "PatchworkSegmenter", "RansacSegmenter",
-           "LinefitSegmenter"]
+           "LinefitSegmenter", "PUBLISHED", "LINEFIT_BUILTIN_HEIGHT",
+           "RANSAC_REFERENCE_HEIGHT"]
+
+#: The sensor height of linefit's compiled-in (KITTI) configuration, metres: with
+#: ``sensor_height="auto"`` the cloud is levelled and shifted so that its detected ground lies
+#: this far below the sensor. (Probed on a simulated HDL-64E scan: the built-in configuration
+#: segments it equally well with the ground 1.6-1.8 m below, not at 1.4 or 1.9 m;
+#: ``tests/test_peers.py`` checks the plateau.)
+LINEFIT_BUILTIN_HEIGHT = 1.73
+
+#: The sensor height (metres) that RANSAC's ``max_height`` default assumes (KITTI's): with
+#: ``frame="auto"`` the levelled cloud is shifted so that its detected ground lies this far
+#: below the sensor.
+RANSAC_REFERENCE_HEIGHT = 1.73
+
+#: Each peer's parameters for its package's own published behaviour (no detection): the
+#: reference configuration of the benchmarks and the cross-validation tables.
+PUBLISHED: dict[str, dict] = {
+    "patchworkpp": {"sensor_height": 1.723},
+    "patchwork": {"sensor_height": 1.723},
+    "linefit": {"sensor_height": None},
+    "ransac": {"frame": "cloud"},
+}
 
 def available_peers() -> dict[str, str]:
     """Peer method name -> import path, for the peers whose package is installed (from the
@@ -110,10 +141,10 @@ class PatchworkppConfig(_PeerConfig):
     Attributes
     ----------
     sensor_height : float or "auto"
-        Sensor height above the ground, metres (1.723, KITTI: the package's default), or
-        ``"auto"``: detected per frame (:mod:`pcground.autodetect`; the cloud is levelled and
-        its optical centre moved to the origin first, and ``params["detected"]`` says what was
-        used). The peers keep their packages' published defaults unless asked.
+        ``"auto"`` (default): detected per frame (:mod:`pcground.autodetect`; the cloud is
+        levelled and its optical centre moved to the origin first, and ``params["detected"]``
+        says what was used). A number: the sensor height above the ground, metres, with the
+        cloud as it is (1.723, KITTI, is the package's own default: :data:`PUBLISHED`).
     sequence : bool
         Keep one instance across ``segment`` calls (adaptive thresholds of a sequence);
         default False: a fresh instance per frame, as for unrelated frames.
@@ -144,7 +175,7 @@ class PatchworkppConfig(_PeerConfig):
 
     _tuples = ("elevation_thr", "flatness_thr", "num_sectors_each_zone", "num_rings_each_zone")
 
-    sensor_height: float | str = 1.723
+    sensor_height: float | str = "auto"
     sequence: bool = False
     num_iter: int = 3
     num_lpr: int = 20
@@ -192,10 +223,10 @@ class PatchworkOriginalConfig(_PeerConfig):
     Attributes
     ----------
     sensor_height : float or "auto"
-        Sensor height above the ground, metres (1.723, KITTI: the package's default), or
-        ``"auto"``: detected per frame (:mod:`pcground.autodetect`; the cloud is levelled and
-        its optical centre moved to the origin first, and ``params["detected"]`` says what was
-        used). The peers keep their packages' published defaults unless asked.
+        ``"auto"`` (default): detected per frame (:mod:`pcground.autodetect`; the cloud is
+        levelled and its optical centre moved to the origin first, and ``params["detected"]``
+        says what was used). A number: the sensor height above the ground, metres, with the
+        cloud as it is (1.723, KITTI, is the package's own default: :data:`PUBLISHED`).
     sequence : bool
         Keep one instance across ``segment`` calls (see :class:`PatchworkppConfig`).
     ATAT_ON, max_h_for_ATAT, num_sectors_for_ATAT, noise_bound : see Patchwork's paper
@@ -212,7 +243,7 @@ class PatchworkOriginalConfig(_PeerConfig):
     _tuples = ("elevation_thr", "flatness_thr", "min_ranges", "num_sectors_each_zone",
                "num_rings_each_zone")
 
-    sensor_height: float | str = 1.723
+    sensor_height: float | str = "auto"
     sequence: bool = False
     ATAT_ON: bool = True  # noqa: N815 - the binding's name
     max_h_for_ATAT: float = 0.3  # noqa: N815
@@ -292,7 +323,9 @@ class _PatchworkBase(GroundSegmenter):
         if self._instance is None or not self.config.sequence or setup is not None:
             self._instance = self._new(setup.height if setup is not None else None)
         pts = np.zeros((len(cloud), 4), dtype=np.float32)
-        pts[:, :3] = cloud.xyz if setup is None else setup.levelled_xyz(cloud.xyz)
+        # levelled, the cloud's own heading kept (the zone model's sectors stay where the
+        # published configuration puts them)
+        pts[:, :3] = cloud.xyz if setup is None else setup.levelled_xyz(cloud.xyz, turn=False)
         if cloud.intensity is not None:
             pts[:, 3] = cloud.intensity
         self._instance.estimateGround(pts)
@@ -328,18 +361,24 @@ class PatchworkSegmenter(_PatchworkBase):
 class LinefitConfig(MethodConfig):
     """Configuration of :class:`LinefitSegmenter`: every key of linefit's TOML file.
 
-    With every field None (the default) linefit runs its built-in configuration (the
-    package's KITTI defaults, compiled in). Any field set -- or ``config_path`` -- makes
+    With every other field None (the default) linefit runs its built-in configuration (the
+    package's KITTI defaults, compiled in). Any other field set -- or ``config_path`` -- makes
     linefit read a TOML file; keys a file leaves out take linefit's *file* defaults, which
-    differ from the built-in ones (e.g. a sensor height of 0.4 m), so give ``sensor_height``
-    with the others. Fields given here override the same keys of ``config_path``.
+    differ from the built-in ones (e.g. a sensor height of 0.4 m). Fields given here override
+    the same keys of ``config_path``.
 
     Attributes
     ----------
     config_path : str or None
         linefit's TOML configuration file.
-    sensor_height : float or None
-        Sensor height above the ground, metres (TOML ``[important] height``).
+    sensor_height : "auto", float or None
+        ``"auto"`` (default): the mounting is detected per frame (:mod:`pcground.autodetect`)
+        and the cloud levelled and shifted so that its ground lies as far below the sensor as
+        the configuration in force expects (:data:`LINEFIT_BUILTIN_HEIGHT` for the built-in
+        one, the file's ``[important] height`` for a TOML file that sets it);
+        ``params["detected"]`` says what was found. A number: the sensor height, metres (TOML
+        ``[important] height``), with the cloud as it is. None: the configuration's own
+        height, the cloud as it is (the package's published behaviour: :data:`PUBLISHED`).
     r_min, r_max : float or None
         Range of the segmentation, metres (``[segments]``).
     n_bins, n_segments : int or None
@@ -359,7 +398,7 @@ class LinefitConfig(MethodConfig):
     """
 
     config_path: str | None = None
-    sensor_height: float | None = None
+    sensor_height: float | str | None = "auto"
     r_min: float | None = None
     r_max: float | None = None
     n_bins: int | None = None
@@ -391,9 +430,12 @@ class LinefitConfig(MethodConfig):
     def __post_init__(self) -> None:
         if self.config_path is not None and not os.path.isfile(self.config_path):
             raise ValueError(f"LinefitConfig.config_path: no such file {self.config_path!r}")
+        if isinstance(self.sensor_height, str) and self.sensor_height.lower() != "auto":
+            raise ValueError(f"LinefitConfig.sensor_height = {self.sensor_height!r}: must be "
+                             "a height in metres, 'auto' or None")
         for name in self.TOML_KEYS:
             v = getattr(self, name)
-            if v is None:
+            if v is None or (name == "sensor_height" and self.auto_height):
                 continue
             if name in ("n_bins", "n_segments", "n_threads"):
                 self._check(name, isinstance(v, int) and not isinstance(v, bool) and
@@ -401,9 +443,18 @@ class LinefitConfig(MethodConfig):
             else:
                 self._check_finite(name)
 
+    @property
+    def auto_height(self) -> bool:
+        """Whether the mounting is detected per frame (``sensor_height="auto"``)."""
+        return isinstance(self.sensor_height, str)
+
     def toml(self) -> str | None:
-        """The TOML text linefit reads, or None for its built-in configuration."""
-        given = {k: getattr(self, k) for k in self.TOML_KEYS if getattr(self, k) is not None}
+        """The TOML text linefit reads, or None for its built-in configuration. With
+        ``sensor_height="auto"`` a file that sets no height gets
+        :data:`LINEFIT_BUILTIN_HEIGHT` (the cloud is shifted to it)."""
+        given = {k: getattr(self, k) for k in self.TOML_KEYS
+                 if getattr(self, k) is not None and not (k == "sensor_height"
+                                                         and self.auto_height)}
         if not given and self.config_path is None:
             return None
         sections: dict[str, dict[str, object]] = {}
@@ -423,6 +474,8 @@ class LinefitConfig(MethodConfig):
         for k, v in given.items():
             sec, key = self.TOML_KEYS[k]
             sections.setdefault(sec, {})[key] = v
+        if self.auto_height:
+            sections.setdefault("important", {}).setdefault("height", LINEFIT_BUILTIN_HEIGHT)
         sections.setdefault("general", {})["verbose"] = False
         lines = []
         for sec, vals in sections.items():
@@ -452,6 +505,21 @@ class LinefitSegmenter(GroundSegmenter):
         from linefit import ground_seg
 
         text = self.config.toml()
+        #: the height below the sensor at which linefit's configuration expects the ground
+        self.reference_height = LINEFIT_BUILTIN_HEIGHT
+        if text is not None:
+            try:
+                import tomllib
+            except ImportError:  # pragma: no cover - Python 3.10
+                import tomli as tomllib
+
+            h = tomllib.loads(text).get("important", {}).get("height")
+            self.reference_height = float(h) if isinstance(h, (int, float)) else None
+        # sensor_height="auto": GroundSegmenter.segment resolves the setup on the whole cloud
+        self.detects_sensor = self.config.auto_height
+        if self.detects_sensor and not (self.reference_height and self.reference_height > 0):
+            raise ValueError(f"LinefitConfig: the TOML height {self.reference_height!r} is not a "
+                             "positive number: sensor_height='auto' needs one to shift to")
         with _quiet_stdout():
             if text is None:
                 self._fn = ground_seg()
@@ -469,11 +537,21 @@ class LinefitSegmenter(GroundSegmenter):
 
     def _segment(self, cloud: Cloud, timings):
         t0 = time.perf_counter()
-        lab = np.asarray(self._fn.run(np.ascontiguousarray(cloud.xyz))).ravel()
+        xyz = cloud.xyz
+        setup = None
+        if self.detects_sensor:  # the setup segment() resolved on the whole cloud
+            from .autodetect import detect_setup
+
+            setup = detect_setup(cloud, need_rings=False)
+            xyz = setup.levelled_xyz(xyz, turn=False) + np.float32(
+                [0.0, 0.0, setup.height - self.reference_height])
+        lab = np.asarray(self._fn.run(np.ascontiguousarray(xyz, dtype=np.float32))).ravel()
         if lab.shape[0] != len(cloud):
             raise RuntimeError(f"linefit returned {lab.shape[0]} labels for {len(cloud)} points")
         mask = lab.astype(bool)
         timings["peer"] = (time.perf_counter() - t0) * 1e3
+        if setup is not None:
+            return mask.astype(np.float32), mask, {"detected": setup.to_dict()}
         return mask.astype(np.float32), mask
 
 
@@ -491,15 +569,18 @@ class RansacConfig(MethodConfig):
         Random seed of the hypotheses (the same seed gives the same plane, always).
     max_height : float
         Only points lower than this (z, metres, sensor frame) take part in the fit
-        (default -1.0: below the sensor).
+        (default -1.0: 0.73 m above the ground of a sensor mounted at 1.73 m, as in KITTI).
+        With ``frame="auto"`` the levelled cloud is shifted so that its detected ground lies
+        :data:`RANSAC_REFERENCE_HEIGHT` below the sensor, so ``max_height`` keeps that meaning
+        on any mounting.
     softness : float
         Logistic scale of the score, metres (default 0.05).
-    frame : {"cloud", "auto"}
-        ``"cloud"`` (default, the reference behaviour): the cloud's own frame, which
-        ``max_height`` assumes to be the sensor's. ``"auto"``: the detected sensor frame
+    frame : {"auto", "cloud"}
+        ``"auto"`` (default): the detected sensor frame
         (:func:`pcground.autodetect.detect_setup`: optical centre at the origin, levelled), so
         a cloud whose ground is at z = 0 or a tilted sensor works; the detected values go to
-        ``params["detected"]``.
+        ``params["detected"]``. ``"cloud"`` (the reference behaviour, :data:`PUBLISHED`): the
+        cloud's own frame, which ``max_height`` assumes to be the sensor's.
     """
 
     distance: float = 0.2
@@ -507,7 +588,7 @@ class RansacConfig(MethodConfig):
     seed: int = 0
     max_height: float = -1.0
     softness: float = 0.05
-    frame: str = "cloud"
+    frame: str = "auto"
 
     def __post_init__(self) -> None:
         self._check_positive("distance", "softness")
@@ -600,7 +681,11 @@ class RansacSegmenter(GroundSegmenter):
             from .autodetect import detect_setup
 
             setup = detect_setup(cloud, need_rings=False)
-        xyz = (cloud.xyz if setup is None else setup.levelled_xyz(cloud.xyz)).astype(np.float64)
+        if setup is None:
+            xyz = cloud.xyz.astype(np.float64)
+        else:
+            xyz = setup.levelled_xyz(cloud.xyz, turn=False).astype(np.float64)
+            xyz[:, 2] += setup.height - RANSAC_REFERENCE_HEIGHT
         low = np.flatnonzero(xyz[:, 2] < cfg.max_height)
         if low.size < 3:
             low = np.arange(len(xyz))

@@ -251,8 +251,8 @@ def test_patchwork_sensor_height_auto(kitti_like):
     pytest.importorskip("pypatchworkpp")
     cloud, ground = kitti_like
     lifted = as_cloud(cloud.xyz + np.float32([0, 0, 1.73]), intensity=cloud.intensity)
-    plain = pcground.segment_ground(lifted, "patchworkpp")  # the package's 1.723 m
-    auto = pcground.segment_ground(lifted, "patchworkpp", sensor_height="auto")
+    plain = pcground.segment_ground(lifted, "patchworkpp", sensor_height=1.723)  # published
+    auto = pcground.segment_ground(lifted, "patchworkpp")  # the default: sensor_height="auto"
     ref = pcground.segment_ground(cloud, "patchworkpp", sensor_height="auto")
     assert auto.params["detected"]["origin_z"] == pytest.approx(1.73, abs=0.05)
     assert np.mean(auto.mask != ref.mask) <= 0.01
@@ -345,11 +345,30 @@ def test_ransac_frame_auto(kitti_like):
     behaviour (no detection)."""
     cloud, ground = kitti_like
     lifted = as_cloud(cloud.xyz + np.float32([0, 0, 1.73]), intensity=cloud.intensity)
-    auto = pcground.segment_ground(lifted, "ransac", frame="auto")
-    ref = pcground.segment_ground(cloud, "ransac")
+    auto = pcground.segment_ground(lifted, "ransac")   # the default: frame="auto"
+    ref = pcground.segment_ground(cloud, "ransac", frame="cloud")
     assert auto.params["detected"]["origin_z"] == pytest.approx(1.73, abs=0.05)
     assert np.mean(auto.mask != ref.mask) <= 0.01
-    plain = pcground.segment_ground(lifted, "ransac")
+    plain = pcground.segment_ground(lifted, "ransac", frame="cloud")
     assert "detected" not in plain.params
     with pytest.raises(ValueError, match="frame"):
         pcground.make_segmenter("ransac", frame="sensor")
+
+
+def test_scan_order_rings_are_cut_where_the_sweeps_start():
+    """Without a ring field the scan-order rings used to be cut at the first valid point's
+    azimuth; when the top laser sees only sky at the start of its sweep, that cut put the
+    first 45 deg of every laser into the ring before (here z0 0.93 instead of 0.8, sensor
+    height 1.02 instead of 0.89). The re-cut puts them back."""
+    from pcground.autodetect import beam_structure
+
+    cloud, _ = sim.scan(sim.scenes.suburban(seed=8), sensor="VLP-16", seed=8,
+                        mount=sim.Mount(height=0.9, pitch_deg=2.0))
+    true = np.asarray(cloud.attrs["ring"])
+    bare = as_cloud(cloud.xyz + np.float32([0, 0, 0.8]), intensity=cloud.intensity)
+    st = beam_structure(bare)
+    assert st.source == "scan_order" and st.n == 16 and st.spread < 0.05
+    s = detect_setup(bare)
+    assert np.mean(s.rings == true) > 0.99
+    assert s.origin_z == pytest.approx(0.8, abs=0.03)
+    assert s.height == pytest.approx(detect_setup(cloud).height, abs=0.03)

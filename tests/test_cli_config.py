@@ -58,11 +58,17 @@ def test_compare_config_keeps_per_method_params(frames, tmp_path):
 
 def test_patchworkpp_exposes_the_binding_parameters():
     pypatchworkpp = pytest.importorskip("pypatchworkpp")
+    from pcground.peers import PUBLISHED
+
     for method, cls in (("patchworkpp", "Parameters"), ("patchwork", "PatchworkParams")):
         seg = pcground.make_segmenter(method)
         ref = getattr(pypatchworkpp, cls)()
+        # every default is the binding's, except that the mounting is detected: the binding's
+        # sensor height is the published setting
+        assert seg.params["sensor_height"] == "auto"
+        assert PUBLISHED[method] == {"sensor_height": ref.sensor_height}
         for name, value in seg.params.items():
-            if name == "sequence":
+            if name in ("sequence", "sensor_height"):
                 continue
             want = getattr(ref, name)
             assert value == (list(want) if isinstance(want, (list, tuple)) else want), name
@@ -124,7 +130,8 @@ def test_linefit_parameters_reach_the_peer(tmp_path):
     assert steep.segment(cloud).n_ground != masks[0].sum()
     cfg = tmp_path / "lf.toml"
     cfg.write_text("[important]\nheight = 1.73\n[ground]\nmax_slope = 0.2\n")
-    from_file = pcground.make_segmenter("linefit", config_path=str(cfg), n_threads=1)
+    from_file = pcground.make_segmenter("linefit", config_path=str(cfg), n_threads=1,
+                                        sensor_height=None)   # the file's height, as it is
     np.testing.assert_array_equal(from_file.segment(cloud).mask, masks[0])
     with pytest.raises(ValueError, match="n_bins"):
         pcground.make_segmenter("linefit", n_bins=0)

@@ -45,8 +45,14 @@ def test_patchworkpp_matches_direct_call():
     p = data_path("semantickitti", "seq00_000001.bin")
     pts = io.read_kitti_bin(p)
     direct = patchworkpp_mask(pts)
-    ours = pcground.segment_ground(pts, method="patchworkpp")
+    from pcground.peers import PUBLISHED
+
+    ours = pcground.segment_ground(pts, method="patchworkpp", **PUBLISHED["patchworkpp"])
     np.testing.assert_array_equal(ours.mask, direct)
+    # the default detects the mounting: KITTI's is close to the published 1.723 m
+    auto = pcground.segment_ground(pts, method="patchworkpp")
+    assert auto.params["detected"]["sensor_height"] == pytest.approx(1.73, abs=0.05)
+    assert np.mean(auto.mask != direct) < 0.01
 
 
 def test_compare_real_semantickitti_all_methods(tmp_path):
