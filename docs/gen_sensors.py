@@ -4,10 +4,14 @@ every frame of ``../shared/data/other_sensors`` and every complete scan of
 
 Run: ``python docs/gen_sensors.py [--out docs/img/sensors] [--sim-only]``.
 
-Simulated pictures (``sim_<profile>.png``) are the project's own and are committed; the
-pictures of the real frames (``real_<frame>.png``) stay on the machine that made them (the
-datasets' licences: ``docs/img/sensors/real_*`` is git-ignored). The table (``sensors.md``
-next to the pictures) is printed too.
+Simulated pictures (``sim_<profile>.png``) are the project's own and are committed, and so
+are the pictures of the recordings (``rec_<scan>.png``: test captures that their projects
+publish under permissive licences -- rust-lidar-utils, MIT; ouster-sdk, BSD-3-Clause; nebula,
+Apache-2.0 -- see ``../shared/data/MANIFEST.tsv``). The pictures of the frames of
+``other_sensors/`` (``real_<frame>.png``: KITTI-family, nuScenes, RELLIS-3D and Argoverse 2
+data, non-commercial licences) stay on the machine that made them
+(``docs/img/sensors/real_*`` is git-ignored). The table (``sensors.md`` next to the
+pictures) is printed too.
 """
 
 from __future__ import annotations
@@ -28,17 +32,28 @@ METHODS = ("cnn", "polar_grid", "mrf", "ring_breakpoint", "range_diff", "height"
 SIM_PROFILES = ("HDL-64E", "HDL-32E", "VLP-16", "VLP-32C", "OS1-64", "OS-128")
 
 
-def real_frames():
-    from pcground.io.sources import open_source
+#: The recordings (``../shared/data/recordings``) drawn, one complete scan each.
+RECORDINGS = ("velodyne_hdl32e_rlu_a.pcap", "velodyne_vlp16_rlu.pcap", "nebula_vlp32c",
+              "ouster/OS-1-128_v2.3.0_1024x10_lb_n3.pcap",
+              "ouster/OS-0-32-U1_v2.2.0_1024x10.pcap", "ouster/OS-1-32-G_v2.1.1_1024x10.pcap")
 
+
+def real_frames():
+    """(name, cloud) of every frame of ``other_sensors/``."""
     out = []
     for p in sorted((DATA / "other_sensors").iterdir()):
         if p.suffix == ".label":
             continue
         out.append((p.name, io.read_cloud(p)))
-    for rel in ("velodyne_hdl32e_rlu_a.pcap", "velodyne_vlp16_rlu.pcap", "nebula_vlp32c",
-                "ouster/OS-1-128_v2.3.0_1024x10_lb_n3.pcap",
-                "ouster/OS-0-32-U1_v2.2.0_1024x10.pcap", "ouster/OS-1-32-G_v2.1.1_1024x10.pcap"):
+    return out
+
+
+def recording_frames():
+    """(name, cloud) of the first complete scan of each of :data:`RECORDINGS`."""
+    from pcground.io.sources import open_source
+
+    out = []
+    for rel in RECORDINGS:
         src = open_source(DATA / "recordings" / rel)
         for i, c in src.iter_clouds():
             if not c.meta.get("partial"):
@@ -106,6 +121,7 @@ def main() -> None:
         if not (DATA / "other_sensors").is_dir():
             sys.exit(f"no real frames under {DATA} (set PCGROUND_DATA); use --sim-only")
         frames += [("real", n, c) for n, c in real_frames()]
+        frames += [("rec", n, c) for n, c in recording_frames()]
     from pcground.autodetect import detect_setup
 
     lines = ["| frame | detected | source | height m | roll / pitch deg | optical centre x / y / z "
