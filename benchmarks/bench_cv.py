@@ -109,7 +109,12 @@ def fold_scores(per_frame: dict, frames) -> dict:
 
 # --- the training recipe ----------------------------------------------------------------------
 
-LABELLERS = {"vote": ("patchworkpp", "linefit"), "patchworkpp": ("patchworkpp",)}
+#: name -> (methods, whether they run at their published settings). ``vote`` and
+#: ``patchworkpp``: the peers as published (the labels the recorded runs used);
+#: ``vote-auto``: the same vote with the peers' default, the mounting detected per frame.
+LABELLERS = {"vote": (("patchworkpp", "linefit"), True),
+             "patchworkpp": (("patchworkpp",), True),
+             "vote-auto": (("patchworkpp", "linefit"), False)}
 
 
 def _variant(args) -> str:
@@ -137,13 +142,14 @@ def peer_labels(out: Path, labeller: str = "vote"):
     from pcground.cnn.train import Frame
     from pcground.rings import with_rings
 
-    # the peers as published (no mounting detection): the labels the recorded runs used
-    lab = AutoLabeler(methods=LABELLERS[labeller],
-                      params={m: PUBLISHED[m] for m in LABELLERS[labeller]})
+    methods, published = LABELLERS[labeller]
+    lab = AutoLabeler(methods=methods,
+                      params={m: PUBLISHED[m] for m in methods} if published else {})
     folder = out / ("labels" if labeller == "vote" else f"labels-{labeller}")
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "labeller.json").write_text(json.dumps(
-        {"methods": list(lab.config.methods), "ground_min": lab.config.ground_min,
+        {"methods": list(lab.config.methods), "params": lab.config.params,
+         "ground_min": lab.config.ground_min,
          "nonground_max": lab.config.nonground_max}, indent=2) + "\n")
     ku = DATA / "kitti_unlabeled"
     paths = [p for p in sorted(ku.glob("*.bin")) if not p.name.startswith("seq00")]
@@ -179,7 +185,9 @@ def run_training(model: str, frames, out: Path, args) -> Path:
         t = time.time()
         train(TrainConfig(pretrain_steps=args.pretrain_steps, finetune_steps=0, **common,
                           notes={"recipe": "cv",
-                                 "labeller": " AND ".join(LABELLERS[args.labeller])}),
+                                 "labeller": " AND ".join(LABELLERS[args.labeller][0])
+                                 + ("" if LABELLERS[args.labeller][1] else
+                                    " (mounting detected)")}),
               pre_dir, pretrain=pre, progress=not args.quiet)
         print(f"  {model}: pre-training {time.time() - t:.0f} s", flush=True)
     for held in SOURCES:
@@ -298,7 +306,8 @@ def main() -> None:
     ap.add_argument("--range-weight", type=float, default=0.0,
                     help="train a variant with the range-aware loss (TrainConfig.range_weight)")
     ap.add_argument("--labeller", choices=sorted(LABELLERS), default="vote",
-                    help="pre-training labels: the Patchwork++ AND LineFit vote (default) or "
+                    help="pre-training labels: the Patchwork++ AND LineFit vote (default), the "
+                         "same vote with the mounting detected (vote-auto) or "
                          "Patchwork++ alone")
     ap.add_argument("--columns", type=int, default=360,
                     help="train a variant with range images of this many columns (360: the "
