@@ -307,7 +307,6 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     Returns a private record: raw ring ids, beam count, source, where the cones meet and the
     median elevation of each raw ring.
     """
-
     xyz = cloud.xyz
     n_pts = len(cloud)
     valid = cloud.valid
