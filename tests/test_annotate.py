@@ -159,6 +159,25 @@ def _chrome(tmp_path):
     return webdriver.Chrome(service=Service(driver), options=opts)
 
 
+def _open_app(drv, url, tries: int = 3, wait_s: float = 15.0) -> None:
+    """Load the page until its app has loaded the scan. Once, on a fresh CI machine, the
+    first load left ``window.app`` undefined (app.js not run: the script request of a
+    just-started Chromium went unanswered); a reload is what a person would do."""
+    from selenium.common.exceptions import TimeoutException
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    for _ in range(tries):
+        drv.get(url)
+        try:
+            WebDriverWait(drv, wait_s).until(
+                lambda d: d.execute_script("return !!(window.app && window.app.ready)"))
+            return
+        except TimeoutException:
+            continue
+    raise AssertionError(f"the annotation page never became ready after {tries} loads: "
+                         f"{drv.page_source[:400]!r}")
+
+
 def test_browser_paint_flood_undo_save(served_flat, tmp_path):
     url, session, ground, tmp = served_flat
     drv = _chrome(tmp_path)
@@ -167,8 +186,7 @@ def test_browser_paint_flood_undo_save(served_flat, tmp_path):
         from selenium.webdriver.common.by import By
         from selenium.webdriver.support.ui import WebDriverWait
 
-        drv.get(url)
-        WebDriverWait(drv, 30).until(lambda d: d.execute_script("return window.app.ready"))
+        _open_app(drv, url)
         canvas = drv.find_element(By.ID, "bev")
         w, h = canvas.size["width"], canvas.size["height"]
         # the road 7-9 m ahead of the sensor: screen y = H/2 - 8 px/m * x
