@@ -125,10 +125,11 @@ class SensorSetup:
         """(3, 3) float64 rotation into the levelled frame, ``Rz(-yaw) @ Ry(pitch) @ Rx(roll)``:
         levelling, then the scan's start azimuth (``yaw_deg``) turned to straight ahead, so that
         grids and slices over azimuth do not move when the cloud is rotated about z."""
-        from .geometry import rotation_rpy
+        return self._rotation(turn=True)
 
-        return rotation_rpy(0.0, 0.0, -self.yaw_deg) @ rotation_rpy(self.roll_deg,
-                                                                   self.pitch_deg)
+    def _rotation(self, turn: bool) -> np.ndarray:
+        level = rotation_rpy(self.roll_deg, self.pitch_deg)
+        return rotation_rpy(0.0, 0.0, -self.yaw_deg) @ level if turn else level
 
     @property
     def is_level(self) -> bool:
@@ -142,20 +143,20 @@ class SensorSetup:
             return xyz
         return np.ascontiguousarray(xyz - self.origin.astype(np.float32))
 
-    def levelled_xyz(self, xyz: np.ndarray, turn: bool = True) -> np.ndarray:
+    def levelled_xyz(self, xyz: np.ndarray, turn: bool = True,
+                     ground_below: float | None = None) -> np.ndarray:
         """Points in the levelled sensor frame: optical centre at the origin, the fitted
         ground plane horizontal at ``z = -height``, and (``turn``) the scan's start azimuth
-        straight ahead; ``turn=False`` keeps the cloud's own heading (float32,
-        C-contiguous)."""
+        straight ahead; ``turn=False`` keeps the cloud's own heading. ``ground_below`` (metres)
+        shifts the points up or down so that the ground lies that far below the sensor
+        instead (what a method configured for another mounting expects). Float32,
+        C-contiguous."""
         p = self.sensor_xyz(xyz)
-        yaw = self.yaw_deg if turn else 0.0
-        if self.roll_deg == 0 and self.pitch_deg == 0 and yaw == 0:
-            return p
-        from .geometry import rotation_rpy
-
-        rot = (rotation_rpy(0.0, 0.0, -yaw) @ rotation_rpy(self.roll_deg, self.pitch_deg)
-               ).astype(np.float32)
-        return np.ascontiguousarray(p @ rot.T)
+        if self.roll_deg or self.pitch_deg or (turn and self.yaw_deg):
+            p = p @ self._rotation(turn).astype(np.float32).T
+        if ground_below is not None:
+            p = p + np.float32([0.0, 0.0, self.height - float(ground_below)])
+        return np.ascontiguousarray(p, dtype=np.float32)
 
     def subset(self, index: np.ndarray) -> SensorSetup:
         """The same setup for the points ``index`` selects (rings follow)."""

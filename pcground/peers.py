@@ -80,6 +80,25 @@ def available_peers() -> dict[str, str]:
             if b.target.startswith(__name__ + ":") and _available(b.requires)}
 
 
+def _detected_setup(seg: GroundSegmenter, cloud: Cloud):
+    """The setup :meth:`GroundSegmenter.segment` resolved on the whole cloud when ``seg``
+    detects its mounting (``seg.detects_sensor``), else None."""
+    if not seg.detects_sensor:
+        return None
+    from .autodetect import detect_setup
+
+    return detect_setup(cloud, need_rings=False)
+
+
+def _outputs(mask: np.ndarray, setup, score: np.ndarray | None = None) -> tuple:
+    """A peer's ``_segment`` result: (score, mask), plus ``{"detected": ...}`` when the
+    mounting was detected. ``score`` defaults to the mask as 0/1."""
+    score = mask.astype(np.float32) if score is None else score
+    if setup is None:
+        return score, mask
+    return score, mask, {"detected": setup.to_dict()}
+
+
 @contextlib.contextmanager
 def _quiet_stdout():
     """Silence C++ code that prints to file descriptor 1 (Patchwork++'s constructor does)."""
@@ -315,11 +334,7 @@ class _PatchworkBase(GroundSegmenter):
 
     def _segment(self, cloud: Cloud, timings):
         t0 = time.perf_counter()
-        setup = None
-        if self.detects_sensor:  # the setup segment() resolved on the whole cloud
-            from .autodetect import detect_setup
-
-            setup = detect_setup(cloud, need_rings=False)
+        setup = _detected_setup(self, cloud)
         if self._instance is None or not self.config.sequence or setup is not None:
             self._instance = self._new(setup.height if setup is not None else None)
         pts = np.zeros((len(cloud), 4), dtype=np.float32)
@@ -334,9 +349,7 @@ class _PatchworkBase(GroundSegmenter):
         idx = idx[(idx >= 0) & (idx < len(cloud))]
         mask[idx] = True
         timings["peer"] = (time.perf_counter() - t0) * 1e3
-        if setup is not None:
-            return mask.astype(np.float32), mask, {"detected": setup.to_dict()}
-        return mask.astype(np.float32), mask
+        return _outputs(mask, setup)
 
 
 class PatchworkppSegmenter(_PatchworkBase):
@@ -452,6 +465,19 @@ class LinefitConfig(MethodConfig):
         """The TOML text linefit reads, or None for its built-in configuration. With
         ``sensor_height="auto"`` a file that sets no height gets
         :data:`LINEFIT_BUILTIN_HEIGHT` (the cloud is shifted to it)."""
+        sections = self.sections()
+        if sections is None:
+            return None
+        lines = []
+        for sec, vals in sections.items():
+            lines.append(f"[{sec}]")
+            for key, v in vals.items():
+                lines.append(f"{key} = {str(v).lower() if isinstance(v, bool) else repr(v)}")
+        return "\n".join(lines) + "\n"
+
+    def sections(self) -> dict[str, dict[str, object]] | None:
+        """The TOML file linefit reads, as ``{section: {key: value}}`` (``config_path``'s
+        keys, then this config's), or None for its built-in configuration."""
         given = {k: getattr(self, k) for k in self.TOML_KEYS
                  if getattr(self, k) is not None and not (k == "sensor_height"
                                                          and self.auto_height)}
@@ -477,12 +503,7 @@ class LinefitConfig(MethodConfig):
         if self.auto_height:
             sections.setdefault("important", {}).setdefault("height", LINEFIT_BUILTIN_HEIGHT)
         sections.setdefault("general", {})["verbose"] = False
-        lines = []
-        for sec, vals in sections.items():
-            lines.append(f"[{sec}]")
-            for key, v in vals.items():
-                lines.append(f"{key} = {str(v).lower() if isinstance(v, bool) else repr(v)}")
-        return "\n".join(lines) + "\n"
+        return sections
 
 
 class LinefitSegmenter(GroundSegmenter):
@@ -508,12 +529,7 @@ class LinefitSegmenter(GroundSegmenter):
         #: the height below the sensor at which linefit's configuration expects the ground
         self.reference_height = LINEFIT_BUILTIN_HEIGHT
         if text is not None:
-            try:
-                import tomllib
-            except ImportError:  # pragma: no cover - Python 3.10
-                import tomli as tomllib
-
-            h = tomllib.loads(text).get("important", {}).get("height")
+            h = self.config.sections().get("important", {}).get("height")
             self.reference_height = float(h) if isinstance(h, (int, float)) else None
         # sensor_height="auto": GroundSegmenter.segment resolves the setup on the whole cloud
         self.detects_sensor = self.config.auto_height
@@ -537,22 +553,15 @@ class LinefitSegmenter(GroundSegmenter):
 
     def _segment(self, cloud: Cloud, timings):
         t0 = time.perf_counter()
-        xyz = cloud.xyz
-        setup = None
-        if self.detects_sensor:  # the setup segment() resolved on the whole cloud
-            from .autodetect import detect_setup
-
-            setup = detect_setup(cloud, need_rings=False)
-            xyz = setup.levelled_xyz(xyz, turn=False) + np.float32(
-                [0.0, 0.0, setup.height - self.reference_height])
+        setup = _detected_setup(self, cloud)
+        xyz = cloud.xyz if setup is None else setup.levelled_xyz(
+            cloud.xyz, turn=False, ground_below=self.reference_height)
         lab = np.asarray(self._fn.run(np.ascontiguousarray(xyz, dtype=np.float32))).ravel()
         if lab.shape[0] != len(cloud):
             raise RuntimeError(f"linefit returned {lab.shape[0]} labels for {len(cloud)} points")
         mask = lab.astype(bool)
         timings["peer"] = (time.perf_counter() - t0) * 1e3
-        if setup is not None:
-            return mask.astype(np.float32), mask, {"detected": setup.to_dict()}
-        return mask.astype(np.float32), mask
+        return _outputs(mask, setup)
 
 
 @dataclass(frozen=True)
@@ -676,11 +685,7 @@ class RansacSegmenter(GroundSegmenter):
     def _segment(self, cloud: Cloud, timings):
         cfg: RansacConfig = self.config
         t0 = time.perf_counter()
-        setup = None
-        if self.detects_sensor:  # the setup segment() resolved on the whole cloud
-            from .autodetect import detect_setup
-
-            setup = detect_setup(cloud, need_rings=False)
+        setup = _detected_setup(self, cloud)
         if setup is None:
             xyz = cloud.xyz.astype(np.float64)
         else:
@@ -701,6 +706,4 @@ class RansacSegmenter(GroundSegmenter):
         margin = cfg.distance - d
         score = 1.0 / (1.0 + np.exp(-np.clip(margin / cfg.softness, -60, 60)))
         timings["peer"] = (time.perf_counter() - t0) * 1e3
-        if setup is not None:
-            return score.astype(np.float32), margin >= 0, {"detected": setup.to_dict()}
-        return score.astype(np.float32), margin >= 0
+        return _outputs(margin >= 0, setup, score.astype(np.float32))

@@ -166,8 +166,7 @@ def network_cloud(cloud, setup, train_height: float, ignore_intensity: bool = Fa
     outside = (abs(setup.height - train_height) > HEIGHT_ENVELOPE
                or max(abs(setup.roll_deg), abs(setup.pitch_deg)) > TILT_ENVELOPE)
     if outside:
-        xyz = setup.levelled_xyz(xyz) + np.float32([0.0, 0.0, setup.height - train_height])
-        xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+        xyz = setup.levelled_xyz(xyz, ground_below=train_height)
     elif setup.origin_z or setup.origin_xy != (0.0, 0.0):
         xyz = setup.sensor_xyz(xyz)
     attrs = {**cloud.attrs, "ring": setup.rings}
