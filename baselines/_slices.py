@@ -41,7 +41,9 @@ class SliceConfig(LevelConfig):
 
 def segment_slices(cloud, cfg: SliceConfig, timings: dict, mode: int, ratio_min: float,
                    dot_min: float):
-    from pcground._kernels.grid import label_by_level, slice_bins, walk_slices
+    from pcground._kernels import kernels
+    label_by_level, slice_bins, walk_slices = kernels(
+        "grid", "label_by_level", "slice_bins", "walk_slices")
 
     t0 = time.perf_counter()
     setup = resolve_mount(cloud, cfg, None, need_rings=True)

@@ -98,13 +98,9 @@ class MRFSegmenter(GroundSegmenter):
     detects_sensor = True
 
     def _segment(self, cloud, timings):
-        from pcground._kernels.grid import (
-            cell_stats,
-            label_by_level,
-            lbp_ground,
-            mrf_unary,
-            polar_cells,
-        )
+        from pcground._kernels import kernels
+        cell_stats, label_by_level, lbp_ground, mrf_unary, polar_cells = kernels(
+            "grid", "cell_stats", "label_by_level", "lbp_ground", "mrf_unary", "polar_cells")
 
         cfg: MRFConfig = self.config
         t0 = time.perf_counter()

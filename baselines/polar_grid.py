@@ -82,13 +82,10 @@ class PolarGridSegmenter(GroundSegmenter):
     detects_sensor = True
 
     def _segment(self, cloud, timings):
-        from pcground._kernels.grid import (
-            cell_stats,
-            label_by_level,
-            polar_cells,
-            propagate_levels,
-            square_cells,
-        )
+        from pcground._kernels import kernels
+        cell_stats, label_by_level, polar_cells, propagate_levels, square_cells = kernels(
+            "grid", "cell_stats", "label_by_level", "polar_cells", "propagate_levels",
+            "square_cells")
 
         cfg: PolarGridConfig = self.config
         t0 = time.perf_counter()
@@ -96,7 +93,7 @@ class PolarGridSegmenter(GroundSegmenter):
         t0 = time.perf_counter()
         xyz, h = heights(cloud, setup)
         n_rad = int(np.ceil(cfg.max_range / cfg.r_step))
-        pcell, _ = polar_cells(xyz, float(cfg.r_step), n_rad, int(cfg.n_sectors))
+        pcell, _ = polar_cells(xyz, float(cfg.r_step), n_rad, int(cfg.n_sectors), False)
         n_polar = n_rad * cfg.n_sectors
         if cfg.variant == "li":
             cnt, mean, std, mn, mx = cell_stats(pcell, h, n_polar)

@@ -12,8 +12,10 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
   the pipeline around the network, all as ratios to Patchwork++ measured in the same process.
 * ``load``: the same with one busy process started beside it: the default method's slowdown
   against Patchwork++'s slowdown (and a fixed all-cores thread count, the old behaviour).
-* ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, with
-  an empty numba cache (cold) and a filled one (warm), for each backend.
+* ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, for
+  each backend: numba's JIT with an empty cache (cold) and a filled one (warm), and the kernels
+  compiled ahead of time (``pcground warmup --aot``, built here into a temporary folder for the
+  process's target) with an empty numba cache.
 
 ``--isa both`` (default) runs the speed parts natively and, on a CPU with AVX-512 / AMX, once
 more as an AVX2-only CPU (``ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2
@@ -229,17 +231,26 @@ t3 = time.perf_counter()
 res = pcground.segment_ground(pts, **json.loads(sys.argv[2]))
 t4 = time.perf_counter()
 print(json.dumps({"import": t1 - t0, "first": t3 - t2, "second": t4 - t3,
-                  "torch": "torch" in sys.modules}))
+                  "torch": "torch" in sys.modules, "numba": "numba" in sys.modules}))
 """
 
 
+def _aot_library(folder: str) -> str:
+    """Build the ahead-of-time kernel library for this process's target (``NUMBA_CPU_NAME`` or
+    the host) into ``folder``, in a child process (the JIT warm-up it needs uses the normal
+    numba cache). Returns a one-line description."""
+    env = dict(os.environ, PCGROUND_AOT_DIR=folder)
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "pcground", "warmup", "--aot"], env=env, check=True,
+                   capture_output=True, text=True)
+    return f"built in {time.perf_counter() - t:.0f} s (JIT warm-up + pycc)"
+
+
 def first_call(frame: Path, tag: str) -> None:
-    """Fresh processes: cold (empty numba cache) and warm, per backend."""
+    """Fresh processes, per backend: numba's JIT with an empty cache (cold) and a filled one
+    (warm), and the kernels compiled ahead (``pcground warmup --aot``) with an empty cache."""
     print(f"\n## first call ({tag}): fresh process, `import pcground` then "
           "`segment_ground(frame)` (file read excluded)")
-    print("| backend | cache | import pcground s | first segment_ground s | import + first s | "
-          "second call ms | torch imported |")
-    print("|---|---|---:|---:|---:|---:|---|")
     variants = [("torch (default)", {})]
     try:
         import onnxruntime  # noqa: F401
@@ -247,17 +258,29 @@ def first_call(frame: Path, tag: str) -> None:
         variants.append(("onnxruntime", {"backend": "onnxruntime"}))
     except ImportError:
         pass
-    for label, params in variants:
-        with tempfile.TemporaryDirectory() as cache:
-            env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-            for state in ("cold", "warm"):
-                out = subprocess.run([sys.executable, "-c", _FIRST, str(frame),
-                                      json.dumps(params)], env=env, capture_output=True,
-                                     text=True, check=True)
-                r = json.loads(out.stdout.strip().splitlines()[-1])
-                print(f"| {label} | {state} | {r['import']:.2f} | {r['first']:.2f} | "
-                      f"{r['import'] + r['first']:.2f} | {1e3 * r['second']:.1f} | "
-                      f"{'yes' if r['torch'] else 'no'} |", flush=True)
+    with tempfile.TemporaryDirectory() as lib:
+        how = _aot_library(lib)
+        print(f"(compiled-ahead library for target {os.environ.get('NUMBA_CPU_NAME') or 'host'}: "
+              f"{how})")
+        print("| backend | kernels | numba cache | import pcground s | first segment_ground s | "
+              "import + first s | second call ms | numba imported | torch imported |")
+        print("|---|---|---|---:|---:|---:|---:|---|---|")
+        for label, params in variants:
+            runs = [("JIT", "cold", {"PCGROUND_AOT": "0"}), ("JIT", "warm", {"PCGROUND_AOT": "0"}),
+                    ("compiled ahead", "empty", {"PCGROUND_AOT_DIR": lib})]
+            with tempfile.TemporaryDirectory() as cache, \
+                    tempfile.TemporaryDirectory() as empty:
+                for kern, state, extra in runs:
+                    env = dict(os.environ, NUMBA_CACHE_DIR=empty if state == "empty" else cache,
+                               **extra)
+                    out = subprocess.run([sys.executable, "-c", _FIRST, str(frame),
+                                          json.dumps(params)], env=env, capture_output=True,
+                                         text=True, check=True)
+                    r = json.loads(out.stdout.strip().splitlines()[-1])
+                    print(f"| {label} | {kern} | {state} | {r['import']:.2f} | {r['first']:.2f} | "
+                          f"{r['import'] + r['first']:.2f} | {1e3 * r['second']:.1f} | "
+                          f"{'yes' if r['numba'] else 'no'} | {'yes' if r['torch'] else 'no'} |",
+                          flush=True)
     print("(targets: <= 1.5 s warm, <= 5 s cold)")
 
 

@@ -34,7 +34,8 @@ class FloodIndex:
     """
 
     def __init__(self, cloud, sensor: str = "auto") -> None:
-        from ._kernels.flood import ring_order
+        from ._kernels import kernels
+        ring_order = kernels("flood", "ring_order")
         from .autodetect import detected_rings
 
         c = as_cloud(cloud)
@@ -88,7 +89,8 @@ def flood(
     int8 (N,)
         New labels.
     """
-    from ._kernels.flood import flood_rings
+    from ._kernels import kernels
+    flood_rings = kernels("flood", "flood_rings")
 
     if mode not in ("add", "remove"):
         raise ValueError(f"mode must be 'add' or 'remove', got {mode!r}")

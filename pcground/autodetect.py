@@ -199,7 +199,8 @@ def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: 
     """Indices of about ``n`` valid points with horizontal range in [r_min, r_max]: a stride
     through the cloud (coprime with every beam count of :data:`FIRING_BEAMS`, so every laser
     is sampled) filtered in one kernel pass."""
-    from ._kernels.mount import near_sample
+    from ._kernels import kernels
+    near_sample = kernels("mount", "near_sample")
 
     step = max(1, xyz.shape[0] // (2 * n))
     while step > 1 and (step % 2 == 0 or step % 3 == 0 or step % 5 == 0):
@@ -284,7 +285,8 @@ def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int
     per ring; the shared intercept and, for cones tilted against the cloud's z axis by small
     angles, the shared gradient): the ring slopes are eliminated in closed form, leaving a
     3 x 3 system (one kernel pass, :func:`pcground._kernels.mount.tilted_cone_system`)."""
-    from ._kernels.mount import tilted_cone_system
+    from ._kernels import kernels
+    tilted_cone_system = kernels("mount", "tilted_cone_system")
 
     m, b, _ = tilted_cone_system(xyz, np.ascontiguousarray(idx, dtype=np.int64),
                                  np.ascontiguousarray(rings, dtype=np.int32), int(n), 5)
@@ -368,7 +370,8 @@ RECUT_SPREAD_DEG = 0.15
 def _scan_order_structure(xyz: np.ndarray, valid: np.ndarray, fit_idx: np.ndarray,
                           ref: float) -> _Structure | None:
     """The ring structure of azimuth wraps across the direction ``ref`` (radians)."""
-    from ._kernels.rings import wrap_rings
+    from ._kernels import kernels
+    wrap_rings = kernels("rings", "wrap_rings")
 
     scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
                       float(np.cos(ref)), float(np.sin(ref)))
@@ -445,7 +448,8 @@ def optical_centre(cloud: Cloud, structure: _Structure | None = None,
             f"cone_fit({structure.source})"
     if off_ground is None or off_ground.sum() < 500:
         return (0.0, 0.0, 0.0), "assumed"
-    from ._kernels.mount import elevation_sharpness
+    from ._kernels import kernels
+    elevation_sharpness = kernels("mount", "elevation_sharpness")
 
     xyz = cloud.xyz
     idx = _subsample(np.flatnonzero(off_ground), 12000)
@@ -661,7 +665,8 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
             f"the mounting (sensor height, roll, pitch) could not be detected: only "
             f"{idx.size} points lie {r_min:g}-{r_max:g} m from the sensor; give sensor_height "
             "(and roll_deg / pitch_deg)")
-    from ._kernels.mount import lowest_two
+    from ._kernels import kernels
+    lowest_two = kernels("mount", "lowest_two")
 
     p = xyz[idx].astype(np.float64)
     n_rad = int(np.ceil((r_max - r_min) / 2.0))
@@ -673,7 +678,8 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     if seeds.shape[0] < 3:
         raise DetectionError("the mounting could not be detected: the points near the sensor "
                              "do not spread around it; give sensor_height, roll_deg, pitch_deg")
-    from ._kernels.mount import plane_moments, ransac_plane
+    from ._kernels import kernels
+    plane_moments, ransac_plane = kernels("mount", "plane_moments", "ransac_plane")
 
     rng = np.random.default_rng(seed)
     tri = rng.integers(0, seeds.shape[0], size=(400, 3))
@@ -732,7 +738,8 @@ def _accept(built: SensorProfile | None, err: float, worst: float) -> bool:
 
 def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_raw: np.ndarray,
                           place: np.ndarray | None, z0: float) -> np.ndarray:
-    from ._kernels.mount import map_rings
+    from ._kernels import kernels
+    map_rings = kernels("mount", "map_rings")
 
     table = np.asarray(top_of_raw, dtype=np.int64)
     if place is not None:

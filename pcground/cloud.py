@@ -154,7 +154,8 @@ def _valid_rows(xyz: np.ndarray, intensity: np.ndarray | None = None) -> np.ndar
     if (xyz.shape[0] >= KERNEL_POINTS and xyz.dtype == np.float32 and xyz.flags.c_contiguous
             and (intensity is None or (intensity.dtype == np.float32
                                        and intensity.flags.c_contiguous))):
-        from ._kernels.cloud import valid_rows
+        from ._kernels import kernels
+        valid_rows = kernels("cloud", "valid_rows")
 
         inten = intensity if intensity is not None else np.zeros(0, np.float32)
         return _readonly(valid_rows(xyz, inten, intensity is not None))
@@ -242,7 +243,8 @@ def _xyz_array(a: np.ndarray, what: str) -> np.ndarray:
     if a.dtype == np.float32 and a.flags.c_contiguous:
         return _readonly(a)  # zero copy (read-only view)
     if a.dtype == np.float32 and a.shape[0] >= KERNEL_POINTS:
-        from ._kernels.cloud import copy_xyz  # e.g. the x, y, z columns of an (N, 4) array
+        from ._kernels import kernels
+        copy_xyz = kernels("cloud", "copy_xyz")  # e.g. the x, y, z columns of an (N, 4) array
 
         return _readonly(copy_xyz(a))
     return _readonly(np.ascontiguousarray(a, dtype=np.float32))

@@ -112,7 +112,8 @@ def encode(
         raise ValueError(f"columns must be an integer in [1, 65536], got {columns!r}")
     if not np.isfinite(height_norm) or height_norm <= 0:
         raise ValueError(f"height_norm must be positive, got {height_norm!r}")
-    from ._kernels.encoding import bin_points, finish_image
+    from ._kernels import kernels
+    bin_points, finish_image = kernels("encoding", "bin_points", "finish_image")
 
     c = as_cloud(cloud)
     prof = get_sensor(sensor)
@@ -173,7 +174,8 @@ def backproject(pred_image: np.ndarray, index_map, fill: float = np.nan) -> np.n
     -------
     float32 (N,) or (N, K)
     """
-    from ._kernels.encoding import backproject_1, backproject_k
+    from ._kernels import kernels
+    backproject_1, backproject_k = kernels("encoding", "backproject_1", "backproject_k")
 
     index = index_map.index if isinstance(index_map, RangeImage) else index_map
     index = np.ascontiguousarray(index, dtype=np.int32)

@@ -77,7 +77,8 @@ def _falls(med: np.ndarray, tolerance: float = 0.9) -> bool:
 
 
 def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
-    from ._kernels.rings import front_crossing_rings
+    from ._kernels import kernels
+    front_crossing_rings = kernels("rings", "front_crossing_rings")
 
     valid = np.ascontiguousarray(cloud.valid)
     rings = front_crossing_rings(cloud.xyz, valid)

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 log = logging.getLogger(__name__)
 
-__all__ = ["warmup", "WARMUP_METHODS"]
+__all__ = ["warmup", "compile_ahead", "WARMUP_METHODS"]
 
 #: The methods whose kernels :func:`warmup` compiles by default (the classical baselines and
 #: the CNN's whole pipeline: ring recovery, encoding, back-projection, refinement).
@@ -23,7 +23,8 @@ WARMUP_METHODS = ("cnn", "height", "polar_grid", "ring_breakpoint", "range_diff"
 
 
 def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) -> dict:
-    """Run each method once on a small simulated scan; return seconds per method.
+    """Run each method once on a small simulated scan with numba's JIT (also where a library
+    compiled ahead exists); return seconds per method.
 
     Parameters
     ----------
@@ -42,6 +43,13 @@ def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) 
     ValueError
         An unknown method (the message lists the valid ones).
     """
+    from ._kernels.aot import jit_only
+
+    with jit_only():  # numba's own kernels, also where a compiled-ahead library exists
+        return _warmup(methods, backend)
+
+
+def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
     import numpy as np
 
     from . import sim
@@ -53,17 +61,21 @@ def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) 
     cloud, _ = sim.scan(sim.scenes.urban(seed=0), sensor="HDL-64E", seed=0)
     # the same scan without its ring field: the ring-recovery kernels run too
     bare = as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32))
+    # ... and in no scan order (no ring structure: the detection's elevation-histogram path)
+    order = np.random.default_rng(0).permutation(len(bare.xyz))
+    shuffled = as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32)[order])
     out: dict[str, float] = {}
     for name in names:
         params = {"backend": backend} if name == "cnn" and backend else {}
         t = time.perf_counter()
         seg = make_segmenter(name, **params)
-        seg.segment(cloud)
-        seg.segment(bare)
+        for c in (cloud, bare, shuffled):
+            seg.segment(c)
         out[name] = time.perf_counter() - t
         log.info("warmup %s: %.2f s", name, out[name])
     t = time.perf_counter()
-    from ._kernels.lzf import lzf_compress, lzf_decompress
+    from ._kernels import kernels
+    lzf_compress, lzf_decompress = kernels("lzf", "lzf_compress", "lzf_decompress")
 
     raw = (np.arange(4096) % 251).astype(np.uint8)
     packed = np.empty(len(raw) + len(raw) // 32 + 16, np.uint8)
@@ -73,3 +85,36 @@ def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) 
         raise RuntimeError("LZF round trip failed during warmup")
     out["io"] = time.perf_counter() - t
     return out
+
+
+def compile_ahead(methods: Sequence[str] | None = None, *, backend: str | None = None,
+                  folder: str | None = None) -> dict:
+    """Warm the JIT up (:func:`warmup`), then compile every kernel signature it used ahead of
+    time into one extension module (:func:`pcground._kernels.aot.build`).
+
+    Later processes on this CPU then call the compiled kernels without compiling or importing
+    numba (a fresh process's first ``segment_ground`` in well under a second with
+    ``backend="onnxruntime"``, measured in docs/speed.md).
+
+    Parameters
+    ----------
+    methods, backend
+        As for :func:`warmup`.
+    folder : str, optional
+        Where the library goes (default ``PCGROUND_AOT_DIR``, else the per-user cache
+        ``~/.cache/pcground/aot``).
+
+    Returns
+    -------
+    dict
+        :func:`pcground._kernels.aot.build`'s result (``library``, ``signatures``, ``skipped``,
+        ``warmup``: seconds per method, ``seconds``).
+
+    Raises
+    ------
+    RuntimeError
+        No C compiler, or numba without its ahead-of-time compiler.
+    """
+    from ._kernels import aot
+
+    return aot.build(folder, warm=lambda: warmup(methods, backend=backend))

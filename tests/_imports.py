@@ -117,5 +117,5 @@ if __name__ == "__main__":
         print("cycle:", " ".join(c))
     cli = {m for m in g if m == "pcground.cli" or m.startswith("pcground.cli.")}
     for m in sorted(g):
-        if m not in cli and g[m] & cli:
+        if m not in cli and m != "pcground.__main__" and g[m] & cli:
             print("library -> CLI:", m, "->", sorted(g[m] & cli))

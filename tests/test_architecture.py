@@ -8,7 +8,8 @@ import re
 
 from _imports import ROOT, cycles, import_graph, project_modules
 
-LIBRARY = [m for m in project_modules() if not (m == "pcground.cli"
+# the command line and its ``python -m pcground`` entry point are not library modules
+LIBRARY = [m for m in project_modules() if not (m in ("pcground.cli", "pcground.__main__")
                                                 or m.startswith("pcground.cli."))]
 
 

@@ -112,3 +112,28 @@ def test_warmup_fills_an_empty_kernel_cache(tmp_path):
                           "SystemExit(main(['warmup', '--methods', 'nope']))"],
                          env=env, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "nope" in bad.stderr
+
+
+def test_warmup_aot_builds_a_library_later_processes_use(tmp_path):
+    """``pcground warmup --aot`` writes the compiled library and its record into
+    PCGROUND_AOT_DIR; a later process uses it and segments without importing numba."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PCGROUND_AOT_DIR=str(tmp_path / "aot"))
+    env.pop("PCGROUND_AOT", None)
+    env.pop("NUMBA_CPU_NAME", None)
+    out = subprocess.run([sys.executable, "-m", "pcground", "warmup", "--aot", "--methods",
+                          "height"], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "compiled" in out.stdout and str(tmp_path / "aot") in out.stdout
+    assert (tmp_path / "aot" / "_pcground_kernels_host.json").is_file()
+    code = ("import sys, numpy as np, pcground; from pcground._kernels import aot; "
+            "from pcground import sim; c, _ = sim.scan(sim.scenes.flat(seed=0), "
+            "sensor='VLP-16', seed=0); r = pcground.segment_ground(c, method='height'); "
+            "print(aot.status()['used'], 'numba' in sys.modules, int(r.mask.sum()) > 0)")
+    later = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                           text=True, timeout=600)
+    assert later.returncode == 0, later.stderr
+    assert later.stdout.split() == ["True", "False", "True"], later.stdout

@@ -21,3 +21,11 @@ if "numba" not in _sys.modules and not _os.environ.get("NUMBA_CACHE_DIR"):
             _os.environ["NUMBA_CACHE_DIR"] = _dir
     except OSError:  # pragma: no cover - no writable home: numba's own default
         pass
+
+
+def kernels(module: str, *names: str):
+    """The kernels ``names`` of ``pcground._kernels.<module>``, compiled ahead where a library
+    for this CPU and these sources exists, else numba's JIT (:mod:`pcground._kernels.aot`)."""
+    from .aot import kernels as _kernels
+
+    return _kernels(module, *names)

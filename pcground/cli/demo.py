@@ -30,6 +30,10 @@ def add_parsers(sub) -> None:
     s.add_argument("--methods", default=None,
                    help="comma-separated methods (default: the CNN and the baselines)")
     s.add_argument("--backend", default=None, help="backend of the cnn method")
+    s.add_argument("--aot", action="store_true",
+                   help="also compile the kernels ahead of time into an extension module "
+                        "(needs a C compiler; later processes then neither compile nor import "
+                        "numba: a fast first call even with an empty cache)")
     s.set_defaults(func=run_warmup)
 
     s = sub.add_parser("simulate", help="write simulated scans with SemanticKITTI labels")
@@ -44,14 +48,29 @@ def add_parsers(sub) -> None:
 def run_warmup(args: argparse.Namespace) -> int:
     import os
 
-    from ..warmup import warmup
-
     methods = args.methods.split(",") if args.methods else None
+    res = None
     with user_errors():
-        times = warmup(methods, backend=args.backend)
+        if args.aot:  # the build warms the JIT up itself (its dispatchers give the signatures)
+            from ..warmup import compile_ahead
+
+            try:
+                res = compile_ahead(methods, backend=args.backend)
+            except RuntimeError as exc:
+                raise CLIError(str(exc)) from exc
+            times = res["warmup"]
+        else:
+            from ..warmup import warmup
+
+            times = warmup(methods, backend=args.backend)
     for name, sec in times.items():
         print(f"{name:>16}: {sec:6.2f} s")
     print(f"kernel cache: {os.environ.get('NUMBA_CACHE_DIR', 'numba default')}")
+    if res is not None:
+        print(f"compiled {res['signatures']} kernel signatures ahead in {res['seconds']:.1f} s: "
+              f"{res['library']}")
+        if res["skipped"]:
+            print(f"left to the JIT (not compilable ahead): {', '.join(res['skipped'])}")
     return 0
 
 

@@ -348,7 +348,8 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
         raise ValueError(f"fill must be 'ring' or 'column', got {fill!r}")
     img = encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm)
     if fill == "column":
-        from .._kernels.encoding import fill_columns
+        from .._kernels import kernels
+        fill_columns = kernels("encoding", "fill_columns")
 
         fill_columns(img.data, np.ascontiguousarray(img.valid))
     if img.rings.size and int(img.rings.max()) >= n_rings:
@@ -367,7 +368,8 @@ def refine_cells(xyz: np.ndarray) -> np.ndarray:
     """The refinement cell of every point (int32 (N,), -1 outside :data:`REFINE_R_EDGES`):
     what :func:`refine_scores` needs of the points alone, so a caller may compute it beside
     the encoding and the network (:func:`pcground.runtime.run_beside`)."""
-    from .._kernels.refine import assign_cells
+    from .._kernels import kernels
+    assign_cells = kernels("refine", "assign_cells")
 
     xyz = np.ascontiguousarray(xyz, dtype=np.float32)
     return assign_cells(xyz, np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS)
@@ -403,7 +405,8 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     -------
     float32 (N,)
     """
-    from .._kernels.refine import gate_scores
+    from .._kernels import kernels
+    gate_scores = kernels("refine", "gate_scores")
 
     if not (np.isfinite(height) and height > 0) or not (np.isfinite(band) and band > 0):
         raise ValueError(f"refine height and band must be positive, got {height!r}, {band!r}")

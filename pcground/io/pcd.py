@@ -170,7 +170,8 @@ def read_pcd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
                 f"{path}: binary_compressed PCD is {len(raw)} bytes; the compressed block needs "
                 f"{pos + 8 + int(csize)} (truncated)"
             )
-        from .._kernels.lzf import lzf_decompress
+        from .._kernels import kernels
+        lzf_decompress = kernels("lzf", "lzf_decompress")
 
         src = np.frombuffer(body[8:8 + int(csize)], dtype=np.uint8)
         out = np.empty(int(usize), dtype=np.uint8)
@@ -268,7 +269,8 @@ def write_pcd(
     elif data == "binary":
         body = le.tobytes()
     elif data == "binary_compressed":
-        from .._kernels.lzf import lzf_compress
+        from .._kernels import kernels
+        lzf_compress = kernels("lzf", "lzf_compress")
 
         soa = b"".join(np.ascontiguousarray(le[f]).tobytes() for f in fields)
         src = np.frombuffer(soa, dtype=np.uint8)

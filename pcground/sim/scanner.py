@@ -96,7 +96,8 @@ def scan(
         Exact ground truth: the return hit a traversable surface (road, parking, sidewalk,
         curb, other-ground, lane marking, terrain).
     """
-    from .._kernels.raycast import cast_rays
+    from .._kernels import kernels
+    cast_rays = kernels("raycast", "cast_rays")
 
     prof = get_sensor(sensor)
     mount = mount or Mount()

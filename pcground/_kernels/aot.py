@@ -1,0 +1,466 @@
+"""Ahead-of-time compiled kernels: a first call without numba's compiler.
+
+A fresh process pays for every numba kernel it calls: typing and LLVM lowering on a cold cache
+(~10 s for the CNN's pipeline), importing numba and loading the cache on a warm one (~0.7 s).
+:func:`build` compiles the kernels once, at install time (``pcground warmup --aot``,
+:func:`pcground.warmup.compile_ahead`), into a
+plain extension module with numba's ``pycc``; :func:`kernels` hands out callables that run the
+compiled code when a call's argument types are exactly those of a compiled signature, and the
+numba JIT otherwise. numba is imported only on such a miss.
+
+The compiled library is used only where it is known to be the current code for this CPU; it is
+ignored (logged) when
+
+* its record names other kernel sources than the installed ones (a sha-256 over every module
+  in ``pcground/_kernels/``), another Python or NumPy version;
+* it was compiled for the host CPU and this CPU's instruction-set flags differ (a library
+  copied to another machine), or ``NUMBA_CPU_NAME`` names another target (each target has its
+  own library: ``pcground warmup --aot`` with ``NUMBA_CPU_NAME=haswell`` builds the AVX2 one);
+* ``PCGROUND_AOT=0`` is set.
+
+pycc's entry points do not check their arguments (a float64 array given for float32 would be
+read as float32), so the guard here is the only gate: arrays must match dtype (native byte
+order), dimensions, alignment and layout (``C`` unless compiled for any layout) and may be
+read-only only where the signature allows it; Python ``int`` / ``float`` / ``bool`` and NumPy
+scalars match int64 / float64 / bool / their own dtype. Everything else goes to the JIT.
+The compiled functions release the GIL, like the ``nogil`` JIT kernels.
+
+Folder: ``PCGROUND_AOT_DIR``, else ``$XDG_CACHE_HOME/pcground/aot`` (``~/.cache/pcground/aot``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib
+import importlib.machinery
+import importlib.util
+import json
+import logging
+import os
+import sys
+import threading
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["kernels", "build", "status", "reset", "jit_only", "aot_dir", "FORMAT"]
+
+#: Version of the record written beside a compiled library.
+FORMAT = 1
+
+_KERNEL_DIR = Path(__file__).resolve().parent
+#: Kernel modules whose functions :func:`build` compiles (every public kernel they define).
+KERNEL_MODULES = ("cloud", "encoding", "flood", "grid", "lzf", "mount", "raycast", "refine",
+                  "rings")
+
+_DTYPES = {np.dtype(c): c for c in ("f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2", "u4",
+                                      "u8", "b1")}
+
+
+def aot_dir() -> Path:
+    """The folder that holds the compiled libraries (see the module docstring)."""
+    d = os.environ.get("PCGROUND_AOT_DIR")
+    if d:
+        return Path(d)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "pcground" / "aot"
+
+
+def _target() -> str:
+    return os.environ.get("NUMBA_CPU_NAME") or "host"
+
+
+def _module_name(target: str) -> str:
+    safe = "".join(ch if ch.isalnum() else "_" for ch in target)
+    return f"_pcground_kernels_{safe}"
+
+
+def source_digest() -> str:
+    """sha-256 over the kernel modules' source (what a compiled library must have been built
+    from)."""
+    h = hashlib.sha256()
+    for name in KERNEL_MODULES:
+        h.update(name.encode())
+        h.update((_KERNEL_DIR / f"{name}.py").read_bytes())
+    return h.hexdigest()
+
+
+def _cpu_flags() -> list[str] | None:
+    """This CPU's instruction-set flags (Linux ``/proc/cpuinfo``), None where unknown."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return sorted(set(line.split(":", 1)[1].split()))
+    except OSError:
+        return None
+    return None
+
+
+def _environment() -> dict:
+    return {"python": sys.version.split()[0], "numpy": np.__version__,
+            "platform": sys.platform, "sources": source_digest()}
+
+
+# --------------------------------------------------------------------------------- loading
+_lock = threading.Lock()
+_state: dict[str, Any] = {}
+
+
+def _load() -> tuple[Any, dict, str]:
+    """(module or None, record, reason) for the current target, computed once per process."""
+    with _lock:
+        target = _target()
+        if target in _state:
+            return _state[target]
+        _state[target] = res = _try_load(target)
+        if res[0] is None:
+            log.debug("compiled kernels not used: %s", res[2])
+        return res
+
+
+def _try_load(target: str) -> tuple[Any, dict, str]:
+    if os.environ.get("PCGROUND_AOT", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None, {}, "PCGROUND_AOT=0"
+    name = _module_name(target)
+    folder = aot_dir()
+    rec_path = folder / f"{name}.json"
+    try:
+        record = json.loads(rec_path.read_text())
+    except FileNotFoundError:
+        return None, {}, f"no compiled library in {folder} (pcground warmup --aot builds it)"
+    except (OSError, ValueError) as exc:
+        return None, {}, f"unreadable record {rec_path}: {exc}"
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        return None, {}, f"{rec_path}: unknown record format"
+    env = _environment()
+    for key, now in env.items():
+        if record.get(key) != now:
+            what = "kernel sources changed" if key == "sources" else \
+                f"{key} {record.get(key)} != {now}"
+            return None, record, f"{rec_path.name} is stale ({what}); rebuild with " \
+                                 "pcground warmup --aot"
+    if target == "host":
+        flags = _cpu_flags()
+        if flags is None or flags != record.get("cpu_flags"):
+            return None, record, "compiled for another CPU (instruction-set flags differ)"
+    lib = folder / record.get("library", "")
+    if not lib.is_file() or lib.parent != folder:
+        return None, record, f"library file missing: {lib}"
+    try:
+        spec = importlib.util.spec_from_file_location(name, lib)
+        if spec is None or spec.loader is None:
+            return None, record, f"cannot import {lib}"
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    except Exception as exc:  # noqa: BLE001 - any import failure means: use the JIT
+        return None, record, f"cannot import {lib}: {exc}"
+    return mod, record, "ok"
+
+
+def status() -> dict:
+    """Whether compiled kernels are used in this process, and why not if not.
+
+    Returns
+    -------
+    dict
+        ``used`` (bool), ``reason`` (str), ``target`` (``host`` or ``NUMBA_CPU_NAME``),
+        ``folder`` (str) and ``signatures`` (number compiled).
+    """
+    mod, record, reason = _load()
+    return {"used": mod is not None, "reason": reason, "target": _target(),
+            "folder": str(aot_dir()), "signatures": len(record.get("exports", ()))}
+
+
+# ------------------------------------------------------------------------------ dispatching
+def _argkey(a: Any) -> tuple | str | None:
+    if isinstance(a, np.ndarray):
+        dt = _DTYPES.get(a.dtype)
+        f = a.flags
+        if dt is None or not f.aligned:
+            return None
+        layout = "C" if f.c_contiguous else ("F" if f.f_contiguous else "A")
+        return (dt, a.ndim, layout, not f.writeable)
+    if isinstance(a, (bool, np.bool_)):
+        return "b1"
+    if isinstance(a, int):
+        return "i8" if -(2 ** 63) <= a < 2 ** 63 else None
+    if isinstance(a, float):
+        return "f8"
+    if isinstance(a, np.generic):
+        return _DTYPES.get(a.dtype)
+    return None
+
+
+def _fits(actual: tuple | str | None, param: Any) -> bool:
+    if actual is None:
+        return False
+    if isinstance(param, str):
+        return actual == param
+    if not isinstance(actual, tuple):
+        return False
+    dt, nd, layout, ro = actual
+    pdt, pnd, playout, pro = param
+    return (dt == pdt and nd == pnd and (playout == "A" or layout == playout)
+            and (pro or not ro))
+
+
+class _Kernel:
+    """A kernel: the compiled entry point whose signature fits the call, else the JIT."""
+
+    __slots__ = ("module", "name", "_compiled", "_jit")
+
+    def __init__(self, module: str, name: str, compiled: list):
+        self.module = module
+        self.name = name
+        self._compiled = compiled  # [(param keys, function)]
+        self._jit = None
+
+    def __call__(self, *args):
+        keys = [_argkey(a) for a in args]
+        for params, fn in self._compiled:
+            if len(params) == len(keys) and all(map(_fits, keys, params)):
+                return fn(*args)
+        return self.jit(*args)
+
+    @property
+    def jit(self) -> Callable:
+        """The numba JIT dispatcher (imports numba)."""
+        if self._jit is None:
+            log.debug("kernel %s.%s: no compiled signature fits; using the JIT", self.module,
+                      self.name)
+            self._jit = getattr(importlib.import_module(f"pcground._kernels.{self.module}"),
+                                self.name)
+        return self._jit
+
+    def __repr__(self) -> str:
+        return f"<kernel {self.module}.{self.name}: {len(self._compiled)} compiled signatures>"
+
+
+def kernels(module: str, *names: str) -> Any:
+    """The kernels ``names`` of ``pcground._kernels.<module>``: one callable, or a tuple.
+
+    Each is the JIT dispatcher itself when no compiled library is in use (or it holds none of
+    the kernel's signatures), else a guard over the compiled entry points (module docstring).
+    """
+    mod, record, _ = _load()
+    out = []
+    for name in names:
+        key = (_target(), module, name)
+        handle = _handles.get(key)
+        if handle is None:
+            handle = _handles[key] = _handle(mod, record, module, name)
+        out.append(handle)
+    return out[0] if len(out) == 1 else tuple(out)
+
+
+_handles: dict[tuple[str, str, str], Any] = {}
+
+
+def _handle(mod: Any, record: dict, module: str, name: str) -> Any:
+    compiled = []
+    if mod is not None:
+        for ex in record.get("exports", ()):
+            if ex["module"] == module and ex["name"] == name:
+                fn = getattr(mod, ex["symbol"], None)
+                if fn is not None:
+                    params = tuple(p if isinstance(p, str) else tuple(p) for p in ex["args"])
+                    compiled.append((params, fn))
+    if mod is not None:  # a kernel without compiled signatures imports numba when first called
+        return _Kernel(module, name, compiled)
+    return getattr(importlib.import_module(f"pcground._kernels.{module}"), name)
+
+
+# ---------------------------------------------------------------------------------- building
+def _type_key(t: Any) -> tuple | str | None:
+    from numba import types
+    from numba.np import numpy_support
+
+    if isinstance(t, types.Array):
+        try:
+            dt = _DTYPES.get(numpy_support.as_dtype(t.dtype))
+        except Exception:  # noqa: BLE001 - records, datetimes, ...: not compiled
+            return None
+        if dt is None or not t.aligned or t.layout not in ("C", "F", "A"):
+            return None
+        return [dt, t.ndim, t.layout, not t.mutable]
+    if isinstance(t, types.Boolean):
+        return "b1"
+    if isinstance(t, (types.Integer, types.Float)):
+        return _DTYPES.get(np.dtype(t.name))
+    return None
+
+
+def build(folder: str | os.PathLike | None = None, *, target: str | None = None,
+          modules: Sequence[str] = KERNEL_MODULES,
+          warm: Callable[[], dict] | None = None) -> dict:
+    """Compile the kernel signatures the JIT dispatchers hold into one extension module.
+
+    :func:`pcground.warmup.compile_ahead` first runs every built-in method on simulated scans
+    (``warm``), so the dispatchers hold every signature the methods use. The library and its
+    record are written into a temporary folder and moved into place, so a reader never sees a
+    half-written library.
+
+    Parameters
+    ----------
+    folder : path, optional
+        Where to write (default :func:`aot_dir`).
+    target : str, optional
+        LLVM CPU name (default ``NUMBA_CPU_NAME``, else ``host``: this CPU's full instruction
+        set; the library is then used only on a CPU with the same flags).
+    modules : sequence of str
+        Kernel modules to compile.
+    warm : callable, optional
+        Run first, with the compiled library switched off (``PCGROUND_AOT=0``), to make the
+        JIT compile (or load from its cache) the signatures to export; its return value is
+        returned as ``warmup``. Without it: the signatures compiled so far in this process.
+
+    Returns
+    -------
+    dict
+        ``library`` (path), ``record`` (path), ``signatures`` (int), ``skipped`` (list of
+        ``module.name`` whose signatures cannot be compiled ahead), ``warmup`` (what ``warm``
+        returned) and ``seconds`` (in all).
+
+    Raises
+    ------
+    RuntimeError
+        When numba's ``pycc`` is unavailable or compilation fails (no C compiler).
+    """
+    import tempfile
+    import time
+
+    t0 = time.perf_counter()
+    target = target or _target()
+    warmed: dict = {}
+    if warm is not None:
+        with jit_only():  # warm up the JIT itself: its dispatchers record the types
+            warmed = warm()
+    try:
+        import warnings
+
+        with warnings.catch_warnings():  # pycc is "pending deprecation"; the JIT stays the fallback
+            warnings.simplefilter("ignore")
+            import numba.pycc.compiler as pycc_compiler
+            from numba.pycc import CC
+        from numba.core.registry import CPUDispatcher
+    except ImportError as exc:  # pragma: no cover - numba without pycc
+        raise RuntimeError(f"numba's ahead-of-time compiler is unavailable: {exc}") from exc
+
+    folder = Path(folder) if folder is not None else aot_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    name = _module_name(target)
+    exports, skipped = [], []
+    with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
+        cc = CC(name)
+        cc.output_dir = tmp
+        cc.target_cpu = target
+        cc.verbose = False
+        for modname in modules:
+            mod = importlib.import_module(f"pcground._kernels.{modname}")
+            for kname, disp in sorted(vars(mod).items()):
+                if (not isinstance(disp, CPUDispatcher) or kname.startswith("_")
+                        or disp.__module__ != mod.__name__):
+                    continue
+                for i, cres in enumerate(disp.overloads.values()):
+                    sig = cres.signature
+                    keys = [_type_key(t) for t in sig.args]
+                    if any(k is None for k in keys):
+                        skipped.append(f"{modname}.{kname}{sig.args}")
+                        continue
+                    symbol = f"{modname}__{kname}__{i}"
+                    cc.export(symbol, sig)(disp.py_func)
+                    exports.append({"module": modname, "name": kname, "symbol": symbol,
+                                    "args": keys})
+        if not exports:
+            raise RuntimeError("no kernel signatures to compile (run the warm-up first)")
+        release = _release_gil_flags(pycc_compiler)
+        try:
+            cc.compile()
+        except Exception as exc:
+            raise RuntimeError(f"ahead-of-time compilation failed: {exc}") from exc
+        finally:
+            release()
+        built = [p for p in Path(tmp).iterdir() if p.name.startswith(name + ".")
+                 and p.suffix in (".so", ".pyd", ".dylib")]
+        if len(built) != 1:
+            raise RuntimeError(f"pycc wrote {[p.name for p in Path(tmp).iterdir()]}")
+        # a new file name per build: a process that has the old library loaded keeps it
+        lib_name = (f"{name}-{source_digest()[:12]}-{uuid.uuid4().hex[:10]}"
+                    f"{''.join(built[0].suffixes)}")
+        record = {"format": FORMAT, **_environment(), "target": target,
+                  "cpu_flags": _cpu_flags() if target == "host" else None,
+                  "library": lib_name, "exports": exports}
+        rec_tmp = Path(tmp) / "record.json"
+        rec_tmp.write_text(json.dumps(record, indent=1))
+        old = _previous_library(folder / f"{name}.json")
+        os.replace(built[0], folder / lib_name)
+        os.replace(rec_tmp, folder / f"{name}.json")
+        if old and old != lib_name:
+            try:
+                (folder / old).unlink()
+            except OSError:
+                pass
+    _state.clear()
+    _handles.clear()
+    log.info("compiled %d kernel signatures ahead into %s", len(exports), folder / lib_name)
+    return {"library": str(folder / lib_name), "record": str(folder / f"{name}.json"),
+            "signatures": len(exports), "skipped": skipped, "warmup": warmed,
+            "seconds": time.perf_counter() - t0}
+
+
+def _previous_library(rec: Path) -> str | None:
+    try:
+        return json.loads(rec.read_text()).get("library")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _release_gil_flags(pycc_compiler: Any) -> Callable[[], None]:
+    """Make pycc's entry points release the GIL (as the ``nogil=True`` JIT kernels do): pycc
+    builds its compile flags from ``numba.core.compiler.Flags`` with the default
+    ``release_gil=False``. Returns the undo."""
+    original = pycc_compiler.Flags
+
+    class _Flags(original):  # type: ignore[misc, valid-type]
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.release_gil = True
+
+    pycc_compiler.Flags = _Flags
+
+    def undo() -> None:
+        pycc_compiler.Flags = original
+
+    return undo
+
+
+@contextlib.contextmanager
+def jit_only() -> Iterator[None]:
+    """Within the block, every kernel handed out is numba's JIT dispatcher (as with
+    ``PCGROUND_AOT=0``); the setting before is restored after it."""
+    before = os.environ.get("PCGROUND_AOT")
+    os.environ["PCGROUND_AOT"] = "0"
+    reset()
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("PCGROUND_AOT", None)
+        else:
+            os.environ["PCGROUND_AOT"] = before
+        reset()
+
+
+def reset() -> None:
+    """Forget the loaded library and handed-out kernels (the next :func:`kernels` call looks
+    again: after a build, or a change of ``PCGROUND_AOT`` / ``PCGROUND_AOT_DIR``)."""
+    with _lock:
+        _state.clear()
+        _handles.clear()
