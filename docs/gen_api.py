@@ -38,6 +38,7 @@ MODULES = {
     "pcground.compare": ["compare"],
     "pcground.autolabel": ["AutoLabeler", "AutoLabelConfig", "label_dataset"],
     "pcground.sim": ["scan", "Mount", "make_scene", "write_dataset", "to_semantickitti"],
+    "pcground.warmup": ["warmup", "compile_ahead"],
     "pcground.viz": ["plot_bev", "plot_pr", "plot_range_image", "plot_show", "render_open3d"],
 }
 
