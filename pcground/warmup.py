@@ -5,6 +5,10 @@ A fresh install has an empty kernel cache (``~/.cache/pcground/numba``, or
 seconds). :func:`warmup` runs every built-in method whose packages are installed once on a
 small simulated scan (and the readers' kernels on small inputs), so the cache is filled and
 later processes start warm. ``pcground warmup`` runs it from the command line.
+
+:func:`compile_ahead` (``pcground warmup --aot``, run by ``make setup``) then compiles the
+kernels ahead of time into an extension module (:mod:`pcground._kernels.aot`): later
+processes neither compile nor import numba.
 """
 
 from __future__ import annotations
