@@ -274,9 +274,12 @@ def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n:
     p = xyz[idx].astype(np.float64)
     d = np.hypot(p[:, 0], p[:, 1])
     el = np.degrees(np.arctan2(p[:, 2] - gx * p[:, 0] - gy * p[:, 1] - z0, d))
-    med = _ring_medians(el, r, n)
-    spread = _ring_spread(el, r, med)
-    return _Structure(rings, n, source, z0, med, spread, ordered, (gx, gy))
+    from ._kernels import kernels
+
+    # the same as _ring_medians and _ring_spread (tests/test_autodetect.py), in one pass
+    med, spread = kernels("mount", "ring_medians_spread")(
+        el, np.ascontiguousarray(r, dtype=np.int64), int(n), 3)
+    return _Structure(rings, n, source, z0, med, float(spread), ordered, (gx, gy))
 
 
 def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,

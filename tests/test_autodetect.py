@@ -299,6 +299,34 @@ def test_tilted_cone_system_is_the_least_squares_fit():
     assert cnt[5] == 3 and cnt.sum() == m - 3
 
 
+def test_ring_medians_spread_equals_the_numpy_reference():
+    """The kernel's per-ring medians and spread are exactly those of _ring_medians /
+    _ring_spread (odd and even counts, NaN elevations, rings below min_count, empty rings),
+    and ids out of range are ignored."""
+    from pcground._kernels.mount import ring_medians_spread
+    from pcground.autodetect import _ring_medians, _ring_spread
+
+    rng = np.random.default_rng(7)
+    n = 9
+    r = rng.integers(0, 7, 4001).astype(np.int64)   # rings 7, 8 empty
+    r[:2] = 6                                       # ring 6: two values, below min_count 3
+    r[r == 6] = 5
+    r[:2] = 6
+    el = rng.normal(-8, 5, r.size)
+    el[10:20] = np.nan
+    el[30] = np.inf
+    med, spread = ring_medians_spread(el, r, n, 3)
+    ref = _ring_medians(el, r, n)
+    assert np.array_equal(med, ref, equal_nan=True)
+    assert np.isnan(med[6:]).all() and np.isfinite(med[:6]).all()
+    assert spread == _ring_spread(el, r, ref)
+    bad = np.r_[r, -1, 9, 50]
+    med2, spread2 = ring_medians_spread(np.r_[el, 0.0, 0.0, 0.0], bad, n, 3)
+    assert np.array_equal(med2, med, equal_nan=True) and spread2 == spread
+    none, inf = ring_medians_spread(np.zeros(0), np.zeros(0, np.int64), n, 3)
+    assert np.isnan(none).all() and inf == np.inf
+
+
 def test_ransac_plane_and_moments():
     from pcground._kernels.mount import plane_moments, ransac_plane
 

@@ -262,3 +262,53 @@ def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.
             s += float(h[b]) * float(h[b])
         out[c] = s / max(float(m) * float(m), 1.0)
     return out
+
+
+@njit(cache=True, nogil=True)
+def ring_medians_spread(el, r, n, min_count):
+    """Median elevation per ring and the ring structure's spread, in one pass.
+
+    Parameters
+    ----------
+    el : float64 (M,) elevations, degrees; r : int64 (M,) their ring ids;
+    n : int, ring count; min_count : int, fewest finite values for a ring's median.
+
+    Returns
+    -------
+    med : float64 (n,)
+        Median of each ring's finite elevations (NaN with fewer than ``min_count``; ids
+        outside [0, n) are ignored).
+    spread : float
+        Median over the finite values of |el - its ring's median| (inf when there is none).
+    """
+    m = el.shape[0]
+    cnt = np.zeros(n, dtype=np.int64)
+    for j in range(m):
+        if 0 <= r[j] < n and math.isfinite(el[j]):
+            cnt[r[j]] += 1
+    start = np.zeros(n + 1, dtype=np.int64)
+    for q in range(n):
+        start[q + 1] = start[q] + cnt[q]
+    fill = start[:n].copy()
+    grouped = np.empty(start[n], dtype=np.float64)
+    for j in range(m):
+        q = r[j]
+        if 0 <= q < n and math.isfinite(el[j]):
+            grouped[fill[q]] = el[j]
+            fill[q] += 1
+    med = np.full(n, np.nan)
+    for q in range(n):
+        if cnt[q] >= min_count:  # a selection (numba's np.median), not a sort
+            med[q] = np.median(grouped[start[q]:start[q + 1]])
+    dev = np.empty(m, dtype=np.float64)
+    nd = 0
+    for j in range(m):
+        q = r[j]
+        if 0 <= q < n:
+            v = abs(el[j] - med[q])
+            if math.isfinite(v):
+                dev[nd] = v
+                nd += 1
+    if nd == 0:
+        return med, np.inf
+    return med, np.median(dev[:nd])
