@@ -223,7 +223,8 @@ def _cone_fit(d: np.ndarray, z: np.ndarray, r: np.ndarray, n: int) -> float:
 
 
 def _ring_spread(el: np.ndarray, r: np.ndarray, med: np.ndarray) -> float:
-    """Median over points of |elevation - its ring's median| (degrees)."""
+    """Median over points of |elevation - its ring's median| (degrees); the numpy reference
+    of the kernel ``ring_medians_spread``, which :func:`_score_structure` calls."""
     dev = np.abs(el - med[r])
     dev = dev[np.isfinite(dev)]
     return float(np.median(dev)) if dev.size else float("inf")
@@ -231,7 +232,8 @@ def _ring_spread(el: np.ndarray, r: np.ndarray, med: np.ndarray) -> float:
 
 def _ring_medians(el: np.ndarray, r: np.ndarray, n: int, min_count: int = 3) -> np.ndarray:
     """(n,) median of ``el`` per ring id in ``r`` (NaN for rings with fewer than
-    ``min_count`` values): one sort of a combined key."""
+    ``min_count`` values): one sort of a combined key. The numpy reference of the kernel
+    ``ring_medians_spread``."""
     fin = np.isfinite(el)
     el, r = el[fin], r[fin]
     med = np.full(n, np.nan)

@@ -4,6 +4,10 @@ Wrappers in the public modules validate and cast inputs (float32 xyz, int32 ring
 calling a kernel, so every kernel compiles once per signature and is cached on disk
 (``NUMBA_CACHE_DIR``). Kernels never index out of bounds: every index they write through is
 range-checked inside the kernel.
+
+Call sites get their kernels through :func:`kernels`: the compiled-ahead library of
+:mod:`.aot` (``pcground warmup --aot``) where one is current for this CPU and these sources,
+else numba's JIT dispatchers.
 """
 
 import os as _os

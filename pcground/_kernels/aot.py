@@ -148,7 +148,10 @@ def _try_load(target: str) -> tuple[Any, dict, str]:
                                  "pcground warmup --aot"
     if target == "host":
         flags = _cpu_flags()
-        if flags is None or flags != record.get("cpu_flags"):
+        if flags is None:
+            return None, record, "this CPU's instruction-set flags are unknown (no " \
+                                 "/proc/cpuinfo): a host-compiled library cannot be checked"
+        if flags != record.get("cpu_flags"):
             return None, record, "compiled for another CPU (instruction-set flags differ)"
     lib = folder / record.get("library", "")
     if not lib.is_file() or lib.parent != folder:
