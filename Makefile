@@ -25,7 +25,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 # The numba kernels compiled ahead of time into the per-user cache (~/.cache/pcground/aot, or
 # PCGROUND_AOT_DIR): later processes start without compiling or importing numba. Rebuilt when a
 # kernel source changes; without a C compiler the JIT is used (a warning, not a failure).
-$(VENV)/.aot-kernels: $(VENV)/.installed $(wildcard pcground/_kernels/*.py)
+$(VENV)/.aot-kernels: $(VENV)/.installed $(wildcard pcground/_kernels/*.py) pcground/warmup.py
 	@if $(VENV)/bin/pcground warmup --aot; then touch $@; else \
 	  echo "warning: kernels not compiled ahead (no C compiler?); numba's JIT is used"; fi
 

@@ -40,7 +40,9 @@ def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) 
     Returns
     -------
     dict
-        ``{name: seconds}``; the readers' kernels (PCD LZF) under ``"io"``.
+        ``{name: seconds}``; the readers' kernels (PCD LZF) under ``"io"``; with the default
+        methods also ``"other"`` (the annotation tool's flood, ring recovery with the sensor
+        given, the per-column fill, multi-channel back-projection, polar_grid's square grid).
 
     Raises
     ------
@@ -88,7 +90,30 @@ def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
     if lzf_decompress(packed[:n], back) != len(raw) or not np.array_equal(back, raw):
         raise RuntimeError("LZF round trip failed during warmup")
     out["io"] = time.perf_counter() - t
+    if methods is None:  # kernels that the methods' defaults do not call
+        t = time.perf_counter()
+        _other_paths(cloud, bare)
+        out["other"] = time.perf_counter() - t
     return out
+
+
+def _other_paths(cloud, bare) -> None:
+    """The annotation tool's flood, ring recovery with the sensor given, the CNN's per-column
+    fill, multi-channel back-projection and polar_grid's square grid (Asvadi et al.)."""
+    import numpy as np
+
+    from .annotate import FloodIndex, flood
+    from .cnn.inference import encode_frame
+    from .encoding import backproject
+    from .methods import make_segmenter
+    from .rings import rings_of
+
+    idx = FloodIndex(cloud)
+    flood(cloud, [int(np.argmin(cloud.xyz[:, 2]))], index=idx)
+    rings_of(bare, "HDL-64E")
+    img = encode_frame(cloud, columns=360, n_rings=64, sensor="HDL-64E", fill="column")
+    backproject(np.zeros((2,) + tuple(img.shape), np.float32), img)
+    make_segmenter("polar_grid", variant="asvadi").segment(cloud)
 
 
 def compile_ahead(methods: Sequence[str] | None = None, *, backend: str | None = None,
