@@ -20,6 +20,19 @@ def data_path(*parts: str) -> Path:
     return p
 
 
+def toolchain_missing() -> str | None:
+    """Why numba's pycc cannot build an extension module here (no C compiler, no Python
+    headers), or None."""
+    import shutil
+    import sysconfig
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        return "no C compiler"
+    if not (Path(sysconfig.get_paths()["include"]) / "Python.h").is_file():
+        return "no Python headers (Python.h)"
+    return None
+
+
 @pytest.fixture(scope="session")
 def urban_scan():
     from pcground import sim

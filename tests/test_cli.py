@@ -121,6 +121,12 @@ def test_warmup_aot_builds_a_library_later_processes_use(tmp_path):
     import subprocess
     import sys
 
+    from conftest import toolchain_missing
+
+    missing = toolchain_missing()
+    if missing:
+        pytest.skip(f"numba's pycc cannot build a library: {missing}")
+
     env = dict(os.environ, PCGROUND_AOT_DIR=str(tmp_path / "aot"))
     env.pop("PCGROUND_AOT", None)
     env.pop("NUMBA_CPU_NAME", None)

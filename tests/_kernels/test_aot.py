@@ -17,8 +17,11 @@ import pytest
 
 from pcground._kernels import aot
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
-                                reason="no C compiler: numba's pycc cannot build a library")
+from conftest import toolchain_missing
+
+pytestmark = pytest.mark.skipif(toolchain_missing() is not None,
+                                reason=f"numba's pycc cannot build a library: "
+                                       f"{toolchain_missing()}")
 
 
 @pytest.fixture
