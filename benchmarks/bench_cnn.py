@@ -135,7 +135,7 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
     pw = pw_ms(sample, repeat)
     print(f"\n## speed ({tag}): {info.describe()}; torch kernels: {_torch_isa()}; "
           f"{ncores} usable cores; Patchwork++ {pw:.2f} ms/frame (same process, "
-          f"{len(sample)} frames)")
+          f"{len(sample)} frames); numba kernels: {_kernel_kind()}")
     # the pipeline around the network
     prof = get_sensor("HDL-64E")
     p = np.zeros((64, 360), np.float32)
@@ -233,6 +233,16 @@ t4 = time.perf_counter()
 print(json.dumps({"import": t1 - t0, "first": t3 - t2, "second": t4 - t3,
                   "torch": "torch" in sys.modules, "numba": "numba" in sys.modules}))
 """
+
+
+def _kernel_kind() -> str:
+    """Which numba kernels this process runs: compiled ahead or the JIT (and why)."""
+    from pcground._kernels import aot
+
+    st = aot.status()
+    if st["used"]:
+        return f"compiled ahead ({st['signatures']} signatures, target {st['target']})"
+    return f"JIT ({st['reason']})"
 
 
 def _aot_library(folder: str) -> str:
