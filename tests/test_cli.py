@@ -143,3 +143,25 @@ def test_warmup_aot_builds_a_library_later_processes_use(tmp_path):
                            text=True, timeout=600)
     assert later.returncode == 0, later.stderr
     assert later.stdout.split() == ["True", "False", "True"], later.stdout
+
+
+def test_warmup_status_says_which_kernels_run_and_why(tmp_path, monkeypatch, capsys):
+    """``pcground warmup --status`` builds nothing and names the reason the JIT is used."""
+    from pcground._kernels import aot
+
+    monkeypatch.setenv("PCGROUND_AOT_DIR", str(tmp_path / "none"))
+    monkeypatch.delenv("PCGROUND_AOT", raising=False)
+    monkeypatch.delenv("NUMBA_CPU_NAME", raising=False)
+    aot.reset()
+    try:
+        assert main(["warmup", "--status"]) == 0
+        out = capsys.readouterr().out
+        assert "CPU: " in out and "numba JIT" in out and "no compiled library" in out
+        assert not (tmp_path / "none").exists()
+        monkeypatch.setenv("PCGROUND_AOT", "0")
+        aot.reset()
+        assert main(["warmup", "--status"]) == 0
+        assert "PCGROUND_AOT=0" in capsys.readouterr().out
+    finally:
+        monkeypatch.undo()
+        aot.reset()

@@ -8,6 +8,7 @@ Simulates a scene with :mod:`pcground.sim`, runs every registered method on it, 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from ._common import CLIError, user_errors
@@ -34,6 +35,9 @@ def add_parsers(sub) -> None:
                    help="also compile the kernels ahead of time into an extension module "
                         "(needs a C compiler; later processes then neither compile nor import "
                         "numba: a fast first call even with an empty cache)")
+    s.add_argument("--status", action="store_true",
+                   help="only say whether this process would run compiled-ahead kernels or the "
+                        "JIT (and why), and the CPU's capabilities; builds nothing")
     s.set_defaults(func=run_warmup)
 
     s = sub.add_parser("simulate", help="write simulated scans with SemanticKITTI labels")
@@ -46,7 +50,8 @@ def add_parsers(sub) -> None:
 
 
 def run_warmup(args: argparse.Namespace) -> int:
-    import os
+    if args.status:
+        return _kernel_status()
 
     methods = args.methods.split(",") if args.methods else None
     res = None
@@ -71,6 +76,21 @@ def run_warmup(args: argparse.Namespace) -> int:
               f"{res['library']}")
         if res["skipped"]:
             print(f"left to the JIT (not compilable ahead): {', '.join(res['skipped'])}")
+    return 0
+
+
+def _kernel_status() -> int:
+    from .._kernels import aot
+    from ..runtime import cpu_info
+
+    st = aot.status()
+    print(f"CPU: {cpu_info().describe()}")
+    if st["used"]:
+        print(f"kernels: compiled ahead ({st['signatures']} signatures, target {st['target']}) "
+              f"from {st['folder']}")
+    else:
+        print(f"kernels: numba JIT, cache {os.environ.get('NUMBA_CACHE_DIR', 'numba default')} "
+              f"(compiled-ahead library not used: {st['reason']})")
     return 0
 
 
