@@ -222,35 +222,6 @@ def _cone_fit(d: np.ndarray, z: np.ndarray, r: np.ndarray, n: int) -> float:
     return float(num.sum() / den) if den > 1e-6 else 0.0
 
 
-def _ring_spread(el: np.ndarray, r: np.ndarray, med: np.ndarray) -> float:
-    """Median over points of |elevation - its ring's median| (degrees); the numpy reference
-    of the kernel ``ring_medians_spread``, which :func:`_score_structure` calls."""
-    dev = np.abs(el - med[r])
-    dev = dev[np.isfinite(dev)]
-    return float(np.median(dev)) if dev.size else float("inf")
-
-
-def _ring_medians(el: np.ndarray, r: np.ndarray, n: int, min_count: int = 3) -> np.ndarray:
-    """(n,) median of ``el`` per ring id in ``r`` (NaN for rings with fewer than
-    ``min_count`` values): one sort of a combined key. The numpy reference of the kernel
-    ``ring_medians_spread``."""
-    fin = np.isfinite(el)
-    el, r = el[fin], r[fin]
-    med = np.full(n, np.nan)
-    if el.size == 0:
-        return med
-    lo, span = float(el.min()), float(el.max() - el.min()) + 1.0
-    order = np.argsort(r.astype(np.float64) + (el - lo) / span, kind="stable")
-    cnt = np.bincount(r, minlength=n)
-    start = np.r_[0, np.cumsum(cnt)[:-1]]
-    ok = cnt >= min_count
-    es = el[order]
-    lo_i = start[ok] + (cnt[ok] - 1) // 2
-    hi_i = start[ok] + cnt[ok] // 2
-    med[ok] = 0.5 * (es[lo_i] + es[hi_i])
-    return med
-
-
 @dataclass
 class _Structure:
     rings: np.ndarray  # (N,) raw ring ids (any numbering)
@@ -278,7 +249,7 @@ def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n:
     el = np.degrees(np.arctan2(p[:, 2] - gx * p[:, 0] - gy * p[:, 1] - z0, d))
     from ._kernels import kernels
 
-    # the same as _ring_medians and _ring_spread (tests/test_autodetect.py), in one pass
+    # per-ring medians and the spread, in one pass (its numpy reference: tests/test_autodetect.py)
     med, spread = kernels("mount", "ring_medians_spread")(
         el, np.ascontiguousarray(r, dtype=np.int64), int(n), 3)
     return _Structure(rings, n, source, z0, med, float(spread), ordered, (gx, gy))

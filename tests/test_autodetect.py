@@ -299,12 +299,39 @@ def test_tilted_cone_system_is_the_least_squares_fit():
     assert cnt[5] == 3 and cnt.sum() == m - 3
 
 
+# the numpy computation the detection used before its kernel (the reference)
+def _ring_spread(el: np.ndarray, r: np.ndarray, med: np.ndarray) -> float:
+    """Median over points of |elevation - its ring's median| (degrees)."""
+    dev = np.abs(el - med[r])
+    dev = dev[np.isfinite(dev)]
+    return float(np.median(dev)) if dev.size else float("inf")
+
+
+def _ring_medians(el: np.ndarray, r: np.ndarray, n: int, min_count: int = 3) -> np.ndarray:
+    """(n,) median of ``el`` per ring id in ``r`` (NaN for rings with fewer than
+    ``min_count`` values): one sort of a combined key."""
+    fin = np.isfinite(el)
+    el, r = el[fin], r[fin]
+    med = np.full(n, np.nan)
+    if el.size == 0:
+        return med
+    lo, span = float(el.min()), float(el.max() - el.min()) + 1.0
+    order = np.argsort(r.astype(np.float64) + (el - lo) / span, kind="stable")
+    cnt = np.bincount(r, minlength=n)
+    start = np.r_[0, np.cumsum(cnt)[:-1]]
+    ok = cnt >= min_count
+    es = el[order]
+    lo_i = start[ok] + (cnt[ok] - 1) // 2
+    hi_i = start[ok] + cnt[ok] // 2
+    med[ok] = 0.5 * (es[lo_i] + es[hi_i])
+    return med
+
+
 def test_ring_medians_spread_equals_the_numpy_reference():
     """The kernel's per-ring medians and spread are exactly those of _ring_medians /
     _ring_spread (odd and even counts, NaN elevations, rings below min_count, empty rings),
     and ids out of range are ignored."""
     from pcground._kernels.mount import ring_medians_spread
-    from pcground.autodetect import _ring_medians, _ring_spread
 
     rng = np.random.default_rng(7)
     n = 9

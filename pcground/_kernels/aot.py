@@ -249,16 +249,16 @@ class _Kernel:
 def kernels(module: str, *names: str) -> Any:
     """The kernels ``names`` of ``pcground._kernels.<module>``: one callable, or a tuple.
 
-    Each is the JIT dispatcher itself when no compiled library is in use (or it holds none of
-    the kernel's signatures), else a guard over the compiled entry points (module docstring).
+    Each is the JIT dispatcher itself when no compiled library is in use, else a guard over
+    the kernel's compiled entry points (module docstring; with none, it imports the JIT when
+    first called).
     """
-    mod, record, _ = _load()
+    target = _target()
     out = []
     for name in names:
-        key = (_target(), module, name)
-        handle = _handles.get(key)
+        handle = _handles.get((target, module, name))
         if handle is None:
-            handle = _handles[key] = _handle(mod, record, module, name)
+            handle = _handles[(target, module, name)] = _handle(module, name)
         out.append(handle)
     return out[0] if len(out) == 1 else tuple(out)
 
@@ -266,18 +266,18 @@ def kernels(module: str, *names: str) -> Any:
 _handles: dict[tuple[str, str, str], Any] = {}
 
 
-def _handle(mod: Any, record: dict, module: str, name: str) -> Any:
+def _handle(module: str, name: str) -> Any:
+    mod, record, _ = _load()
+    if mod is None:
+        return getattr(importlib.import_module(f"pcground._kernels.{module}"), name)
     compiled = []
-    if mod is not None:
-        for ex in record.get("exports", ()):
-            if ex["module"] == module and ex["name"] == name:
-                fn = getattr(mod, ex["symbol"], None)
-                if fn is not None:
-                    params = tuple(p if isinstance(p, str) else tuple(p) for p in ex["args"])
-                    compiled.append((params, fn))
-    if mod is not None:  # a kernel without compiled signatures imports numba when first called
-        return _Kernel(module, name, compiled)
-    return getattr(importlib.import_module(f"pcground._kernels.{module}"), name)
+    for ex in record.get("exports", ()):
+        if ex["module"] == module and ex["name"] == name:
+            fn = getattr(mod, ex["symbol"], None)
+            if fn is not None:
+                params = tuple(p if isinstance(p, str) else tuple(p) for p in ex["args"])
+                compiled.append((params, fn))
+    return _Kernel(module, name, compiled)
 
 
 # ---------------------------------------------------------------------------------- building
@@ -383,21 +383,20 @@ def build(folder: str | os.PathLike | None = None, *, target: str | None = None,
                                     "args": keys})
         if not exports:
             raise RuntimeError("no kernel signatures to compile (run the warm-up first)")
-        release = _release_gil_flags(pycc_compiler)
         try:
-            cc.compile()
+            with _releasing_gil(pycc_compiler):
+                cc.compile()
         except Exception as exc:
             raise RuntimeError(f"ahead-of-time compilation failed: {exc}") from exc
-        finally:
-            release()
         built = [p for p in Path(tmp).iterdir() if p.name.startswith(name + ".")
                  and p.suffix in (".so", ".pyd", ".dylib")]
         if len(built) != 1:
             raise RuntimeError(f"pycc wrote {[p.name for p in Path(tmp).iterdir()]}")
         # a new file name per build: a process that has the old library loaded keeps it
-        lib_name = (f"{name}-{source_digest()[:12]}-{uuid.uuid4().hex[:10]}"
+        env = _environment()
+        lib_name = (f"{name}-{env['sources'][:12]}-{uuid.uuid4().hex[:10]}"
                     f"{''.join(built[0].suffixes)}")
-        record = {"format": FORMAT, **_environment(), "target": target,
+        record = {"format": FORMAT, **env, "target": target,
                   "cpu_flags": _cpu_flags() if target == "host" else None,
                   "library": lib_name, "exports": exports}
         rec_tmp = Path(tmp) / "record.json"
@@ -410,8 +409,7 @@ def build(folder: str | os.PathLike | None = None, *, target: str | None = None,
                 (folder / old).unlink()
             except OSError:
                 pass
-    _state.clear()
-    _handles.clear()
+    reset()
     log.info("compiled %d kernel signatures ahead into %s", len(exports), folder / lib_name)
     return {"library": str(folder / lib_name), "record": str(folder / f"{name}.json"),
             "signatures": len(exports), "skipped": skipped, "warmup": warmed,
@@ -425,10 +423,11 @@ def _previous_library(rec: Path) -> str | None:
         return None
 
 
-def _release_gil_flags(pycc_compiler: Any) -> Callable[[], None]:
-    """Make pycc's entry points release the GIL (as the ``nogil=True`` JIT kernels do): pycc
-    builds its compile flags from ``numba.core.compiler.Flags`` with the default
-    ``release_gil=False``. Returns the undo."""
+@contextlib.contextmanager
+def _releasing_gil(pycc_compiler: Any) -> Iterator[None]:
+    """Within the block, pycc's entry points release the GIL (as the ``nogil=True`` JIT kernels
+    do): pycc builds its compile flags from ``numba.core.compiler.Flags``, whose
+    ``release_gil`` is False."""
     original = pycc_compiler.Flags
 
     class _Flags(original):  # type: ignore[misc, valid-type]
@@ -437,11 +436,10 @@ def _release_gil_flags(pycc_compiler: Any) -> Callable[[], None]:
             self.release_gil = True
 
     pycc_compiler.Flags = _Flags
-
-    def undo() -> None:
+    try:
+        yield
+    finally:
         pycc_compiler.Flags = original
-
-    return undo
 
 
 @contextlib.contextmanager
