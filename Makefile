@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # Open3D bundles an old TBB: keep numba off it.
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup browser demo test lint fuzz bench results weights weights-multich onnx-weights clean
+.PHONY: setup browser demo test lint fuzz bench results weights weights-multich onnx-weights int8-weights clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -100,6 +100,18 @@ ONNX_MODELS := L05+deconv L04-conv-dec L03+deconv-inc
 onnx-weights: setup
 	for m in $(ONNX_MODELS); do \
 	  $(VENV)/bin/pcground export-onnx --model $$m -o pcground/cnn/weights/$$m.onnx || exit 1; \
+	done
+
+# int8 calibrations of the shipped weights (<model>.int8.json beside each; precision="auto"
+# runs int8 with them, docs/cnn.md): the unlabelled KITTI frames with intensity that the
+# pre-training uses (not the seq00 ones beside the labelled frames). bench_cv.py --install
+# writes them too.
+INT8_MODELS := L05+deconv L04-conv-dec L03+deconv-inc
+INT8_FRAMES = $(filter-out $(KU)/seq00%,$(wildcard $(KU)/*.bin)) $(KU)/raw_bin $(KU)/raw_pcd
+int8-weights: setup
+	for m in $(INT8_MODELS); do \
+	  $(VENV)/bin/pcground calibrate-int8 --weights pcground/cnn/weights/$$m.pt -q \
+	    --frames $(INT8_FRAMES) || exit 1; \
 	done
 
 clean:

@@ -103,10 +103,17 @@ def _torch_isa() -> str:
         return "?"
 
 
-def _engines(model: str, ncores: int, fast_bf16: bool):
-    """(label, params) of every backend x precision x threads to time."""
+def _engines(model: str, ncores: int, info):
+    """(label, params) of every backend x precision x threads to time: fp32, bf16 where
+    native, int8 where the weights have a calibration (oneDNN with AVX2 or more)."""
+    from pcground.cnn.quant import calibration_path
+    from pcground.cnn.weights_io import shipped_weights
+
     out = []
-    precisions = ["fp32"] + (["bf16"] if fast_bf16 else [])
+    precisions = ["fp32"] + (["bf16"] if info.fast_bf16 else [])
+    if info.effective_isa in ("AVX2", "AVX-512", "AMX") and \
+            calibration_path(shipped_weights(model)).is_file():
+        precisions.append("int8")
     for prec in precisions:
         for th in (1, ncores, None):
             out.append((f"torch {prec} threads={th or 'auto'}",
@@ -157,11 +164,13 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
           f"ms = {given / pw:.3f}x; detection + encode + back-projection "
           f"{det + around - ring_ms:.2f} ms = {(det + around - ring_ms) / pw:.3f}x Patchwork++")
     note = " (onnxruntime uses the CPU's full ISA)" if info.onednn_limit else ""
+    print(f"precision='auto' (the default) runs "
+          f"{pcground.make_segmenter('cnn', device='cpu').precision} here")
     print("| model | engine | pipeline b1 ms | x PW++ | network ms | b4 ms/frame | x PW++ |")
     print("|---|---|---:|---:|---:|---:|---:|")
     res = {"pw": pw, "around": around, "rows": {}}
     for m in models:
-        for label, params in _engines(m, ncores, info.fast_bf16):
+        for label, params in _engines(m, ncores, info):
             seg = pcground.make_segmenter("cnn", **params)
             b1 = float(np.median([median_ms(lambda c=c, s=seg: s.segment(c), repeat)
                                   for c in sample]))

@@ -165,6 +165,30 @@ def peer_labels(out: Path, labeller: str = "vote"):
     return frames
 
 
+def calibration_frames():
+    """(name, cloud) of the unlabelled KITTI frames the pre-training uses (those with
+    intensity: object, raw_bin, raw_pcd), read one at a time: what the int8 calibrations of
+    the fold models and of the shipped weights see (no labelled frame)."""
+    ku = DATA / "kitti_unlabeled"
+    paths = [p for p in sorted(ku.glob("*.bin")) if not p.name.startswith("seq00")]
+    paths += sorted((ku / "raw_bin").glob("*.bin")) + sorted((ku / "raw_pcd").glob("*.pcd"))
+    for p in paths:
+        yield f"{p.parent.name}/{p.name}", io.read_cloud(p)
+
+
+def ensure_int8(weights: Path) -> None:
+    """Calibrate the int8 form of ``weights`` unless a current calibration is beside it."""
+    from pcground.cnn.quant import load_calibration
+    from pcground.cnn.segmenter import calibrate_weights
+
+    try:
+        load_calibration(weights)
+        return
+    except (FileNotFoundError, ValueError):
+        pass
+    calibrate_weights(weights, calibration_frames())
+
+
 def human_frames(frames, sources):
     from pcground.cnn.train import load_frames
 
@@ -277,6 +301,7 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None) 
                                                                for (h, t), v in fits.items()}}
     dest = WEIGHTS_DIR / f"{model}.pt"
     save_weights(dest, model, blob["state_dict"], meta)
+    ensure_int8(dest)   # <model>.int8.json beside it (precision="auto" runs int8 with it)
     if model != "L03+deconv-inc-multich":
         from pcground.cli import main as cli
 
@@ -317,6 +342,8 @@ def main() -> None:
     ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",
                     help="other weights files to score as fixed methods, e.g. round one's "
                          "(git show <commit>:pcground/cnn/weights/L05+deconv.pt > f.pt)")
+    ap.add_argument("--no-int8", action="store_true",
+                    help="skip the int8 row (the default pair's fold models quantised)")
     ap.add_argument("--install", action="store_true",
                     help="with --train: ship the final weights into pcground/cnn/weights")
     ap.add_argument("--quiet", "-q", action="store_true")
@@ -408,6 +435,25 @@ def main() -> None:
         rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag} + refinement + "
                      f"threshold (per fold: {_fmt(chosen)})", "cv", pf, pooled["ap"],
                      pooled["far_recall"]))
+        if not args.no_int8:
+            # the same fold models in int8 (pcground.cnn.quant), each calibrated on the
+            # unlabelled pre-training frames; refinement and threshold chosen per fold again
+            for m in ("L05+deconv", "L03+deconv-inc"):
+                for held in SOURCES:
+                    ensure_int8(root / m / f"fold-{held}" / "weights.pt")
+
+            def ens_int8(held, h, t):
+                return pcground.make_segmenter(
+                    "cnn", model="L05+deconv", precision="int8", refine_height=h, threshold=t,
+                    weights=str(root / "L05+deconv" / f"fold-{held}" / "weights.pt"),
+                    ensemble=(f"L03+deconv-inc={root / 'L03+deconv-inc' / f'fold-{held}'}"
+                              "/weights.pt",))
+
+            pf, chosen, pooled = refined_per_fold(ens_int8, frames,
+                                                  _grid(REFINE_GRID, THRESHOLD_GRID))
+            rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8 + "
+                         f"refinement + threshold (per fold: {_fmt(chosen)})", "cv", pf,
+                         pooled["ap"], pooled["far_recall"]))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "

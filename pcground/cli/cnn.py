@@ -1,4 +1,4 @@
-"""``pcground train`` and ``pcground export-onnx``."""
+"""``pcground train``, ``pcground export-onnx`` and ``pcground calibrate-int8``."""
 
 from __future__ import annotations
 
@@ -50,6 +50,15 @@ def add_parsers(sub) -> None:
                         "(default, faster); module: the module as it is, output logits "
                         "(B, 2, R, C)")
     s.set_defaults(func=cmd_export_onnx)
+
+    s = sub.add_parser("calibrate-int8",
+                       help="calibrate a CNN's int8 form on scans (writes <stem>.int8.json)")
+    s.add_argument("--weights", required=True, help="a pcground .pt weights file")
+    s.add_argument("--frames", nargs="+", required=True,
+                   help="scans or folders of scans of the sensor the weights take (not the "
+                        "labelled frames that will test the weights)")
+    s.add_argument("--quiet", "-q", action="store_true")
+    s.set_defaults(func=cmd_calibrate_int8)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -124,4 +133,23 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     got = sess.run(None, {ONNX_INPUT: xin})[0]
     err = float(np.abs(ref - got).max())
     print(msg + f" (onnxruntime max abs difference to torch: {err:.2e})")
+    return 0
+
+
+def cmd_calibrate_int8(args: argparse.Namespace) -> int:
+    import json
+
+    from ..cnn.segmenter import calibrate_weights
+    from ..io import find_frames, read_cloud
+
+    with user_errors():
+        paths = [p for item in args.frames for p in find_frames(item)]
+        if not paths:
+            raise CLIError("no scans under " + ", ".join(args.frames))
+        frames = ((str(p), read_cloud(p)) for p in paths)   # read one at a time
+        out = calibrate_weights(args.weights, frames, progress=not args.quiet,
+                                total=len(paths))
+    cal = json.loads(out.read_text())
+    print(f"wrote {out}: {cal['images']} scans, mean |p(int8) - p(fp32)| "
+          f"{cal['agreement']:.2e} on them")
     return 0

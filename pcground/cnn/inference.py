@@ -24,9 +24,9 @@ import numpy as np
 from ..encoding import RangeImage, backproject, encode
 from ..sensors import SensorProfile
 
-__all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores", "export_onnx",
-           "resolve_precision", "refine_scores", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_LOG_ODDS",
-           "ONNX_META_KEY"]
+__all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores",
+           "export_onnx", "resolve_precision", "choose_precision", "refine_scores", "ONNX_INPUT",
+           "ONNX_OUTPUT", "ONNX_LOG_ODDS", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
 #: Output of an export of the nets' inference form: (B, R, C) ground log-odds ``l0 - l1``.
@@ -51,6 +51,42 @@ def resolve_precision(precision: str, device: str) -> str:
     chosen = "bf16" if info.fast_bf16 else "fp32"
     log.info("precision='auto' -> %s (%s)", chosen, info.describe())
     return chosen
+
+
+def choose_precision(precision: str, device: str, weights) -> tuple[str, dict | None]:
+    """The precision a torch engine runs, and the int8 calibration when it is int8.
+
+    ``"int8"`` needs the calibration beside ``weights`` (:func:`pcground.cnn.quant.
+    load_calibration`; raises when it is missing or stale). ``"auto"`` on the CPU is int8 where
+    the weights have a current calibration and oneDNN runs int8 with AVX2 or more, else
+    :func:`resolve_precision` (bf16 where native, fp32); a calibration that does not load is
+    logged and skipped. The choice is logged."""
+    if precision not in ("auto", "int8") or (precision == "auto" and device != "cpu"):
+        return resolve_precision(precision, device), None
+    if precision == "int8" and device != "cpu":
+        raise ValueError("precision='int8' runs on the CPU: use device='cpu'")
+    if str(weights).lower().endswith(".caffemodel"):
+        if precision == "int8":
+            raise ValueError("precision='int8' runs pcground .pt weights with an int8 "
+                             "calibration, not .caffemodel files")
+        return resolve_precision(precision, device), None
+    from ..runtime import cpu_info
+    from .quant import calibration_path, load_calibration
+
+    if precision == "int8":
+        return "int8", load_calibration(weights)
+    info = cpu_info()
+    if info.effective_isa not in ("AVX2", "AVX-512", "AMX"):
+        return resolve_precision(precision, device), None
+    if not calibration_path(weights).is_file():
+        return resolve_precision(precision, device), None
+    try:
+        cal = load_calibration(weights)
+    except ValueError as err:
+        log.warning("precision='auto': int8 calibration not used (%s)", err)
+        return resolve_precision(precision, device), None
+    log.info("precision='auto' -> int8 (calibrated; %s)", info.describe())
+    return "int8", cal
 
 
 def export_onnx(net, f: str | os.PathLike | _io.BytesIO, *, in_channels: int, n_rings: int,
@@ -200,10 +236,12 @@ class Engine:
         The network (any of :func:`pcground.cnn.models.build_model`); put in eval mode.
     device : str or torch.device
         Where the torch backend runs.
-    precision : {"fp32", "bf16"}
-        Arithmetic of the torch backend (bf16: autocast). On the CPU the network runs in
-        channels-last memory layout in both precisions (oneDNN's fastest convolutions:
-        measured 1.5-1.9x faster than NCHW for L05+deconv in fp32, docs/speed.md).
+    precision : {"fp32", "bf16", "int8"}
+        Arithmetic of the torch backend (bf16: autocast; int8: the calibrated static
+        quantisation of :mod:`pcground.cnn.quant`, CPU only, needs ``int8_calibration``). On
+        the CPU the network runs in channels-last memory layout (oneDNN's fastest
+        convolutions: measured 1.5-1.9x faster than NCHW for L05+deconv in fp32,
+        docs/speed.md).
     backend : {"torch", "onnxruntime"}
     threads : int, optional
         CPU threads per inference; None sizes them before every call to the cores free at that
@@ -218,6 +256,9 @@ class Engine:
         (:func:`pcground.cnn.fastnet.inference_net`: polyphase convolutions instead of
         transposed ones, a one-channel log-odds output; the same function up to float
         rounding, 1.2-1.5x faster for L05+deconv on AVX2). False runs the module as it is.
+    int8_calibration : dict, optional
+        The weights' ``meta["int8"]`` (:func:`pcground.cnn.quant.calibrate`), for
+        ``precision="int8"``.
 
     Calling the engine with a float32 (B, C, R, W) batch returns float32 (B, R, W) ground
     probabilities (softmax of the two logits). :attr:`last_threads` is the thread count of the
@@ -226,13 +267,20 @@ class Engine:
 
     def __init__(self, net, *, device="cpu", precision: str = "fp32", backend: str = "torch",
                  threads: int | None = None, shape: tuple[int, int, int] | None = None,
-                 fast: bool = True) -> None:
+                 fast: bool = True, int8_calibration: dict | None = None) -> None:
         import torch
 
         from ..runtime import ThreadPolicy
 
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if precision not in ("fp32", "bf16", "int8"):
+            raise ValueError(f"precision must be 'fp32', 'bf16' or 'int8', got {precision!r}")
+        if precision == "int8":
+            if backend != "torch" or torch.device(device).type != "cpu" or not fast:
+                raise ValueError("precision='int8' runs with backend='torch' on the CPU "
+                                 "(device='cpu'), in the inference form")
+            if int8_calibration is None:
+                raise ValueError("precision='int8' needs an int8 calibration (the weights' "
+                                 "meta['int8']: `pcground calibrate-int8`)")
         if backend not in ("torch", "onnxruntime"):
             raise ValueError(f"backend must be 'torch' or 'onnxruntime', got {backend!r}")
         self.device = torch.device(device)
@@ -249,6 +297,10 @@ class Engine:
             from .fastnet import inference_net
 
             self._fast = inference_net(self.net).to(memory_format=torch.channels_last)
+            if self.precision == "int8":
+                from .quant import quantized_net
+
+                self._fast = quantized_net(self._fast, int8_calibration)
         self.policy = ThreadPolicy(threads)
         self.last_threads: int | None = None
         self._onnx: OnnxEngine | None = None

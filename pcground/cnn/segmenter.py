@@ -8,6 +8,7 @@ a bin (invalid, or ring ids the weights do not cover) score 0. ``mask = score >=
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,9 +17,10 @@ import numpy as np
 
 from ..methods import GroundSegmenter, MethodConfig
 from . import MODEL_NAMES
-from .inference import Engine, ground_scores, resolve_precision
+from .inference import Engine, choose_precision, encode_frame, ground_scores, resolve_precision
 
-__all__ = ["CNNConfig", "CNNSegmenter", "network_cloud", "HEIGHT_ENVELOPE", "TILT_ENVELOPE"]
+__all__ = ["CNNConfig", "CNNSegmenter", "network_cloud", "calibrate_weights", "HEIGHT_ENVELOPE",
+           "TILT_ENVELOPE"]
 
 log = logging.getLogger(__name__)
 
@@ -71,12 +73,17 @@ class CNNConfig(MethodConfig):
     backend : {"torch", "onnxruntime"}
         Inference engine on the CPU: torch (``inference_mode``), or the network exported to
         ONNX in memory and run by onnxruntime (``pip install pcground[onnx]``).
-    precision : {"auto", "fp32", "bf16"}
-        Arithmetic of the torch backend. ``bf16`` runs the convolutions in bfloat16 (torch
-        autocast, channels-last; fast where the CPU has AMX or AVX512-BF16, e.g. Sapphire
-        Rapids, or on a GPU). Measured on a real KITTI frame with the shipped L05+deconv:
-        ground probabilities within 0.024 of fp32, masks equal on 99.9 % of the points.
-        ``auto`` picks bf16 where the hardware has it and fp32 elsewhere.
+    precision : {"auto", "fp32", "bf16", "int8"}
+        Arithmetic of the torch backend. ``int8`` (CPU) runs the calibrated static
+        quantisation of :mod:`pcground.cnn.quant` (the first and last layers in fp32, the
+        others in int8 with oneDNN); it needs the calibration file beside the weights
+        (``<stem>.int8.json``, ``pcground calibrate-int8``; shipped for the shipped weights).
+        Its cross-validated F1 equals fp32's to 1e-4 (docs/cnn.md). ``bf16`` runs the
+        convolutions in bfloat16 (torch autocast, channels-last; fast where the CPU has AMX or
+        AVX512-BF16, e.g. Sapphire Rapids, or on a GPU); measured on a real KITTI frame with
+        the shipped L05+deconv: ground probabilities within 0.024 of fp32, masks equal on
+        99.9 % of the points. ``auto`` picks int8 on a CPU with AVX2 or more where the weights
+        have a calibration, else bf16 where the hardware has it, else fp32.
     refine_height : float or None
         Per-point refinement after back-projection, metres: a point more than this above the
         ground plane fitted locally to the network's ground points is not ground, whatever its
@@ -129,10 +136,13 @@ class CNNConfig(MethodConfig):
                 raise ValueError("CNNConfig.ensemble must be None or a sequence of 'MODEL' / "
                                  f"'MODEL=PATH' strings, got {self.ensemble!r}")
             object.__setattr__(self, "ensemble", tuple(self.ensemble))
-        self._check("precision", self.precision in ("auto", "fp32", "bf16"),
-                    "must be 'auto', 'fp32' or 'bf16'")
+        self._check("precision", self.precision in ("auto", "fp32", "bf16", "int8"),
+                    "must be 'auto', 'fp32', 'bf16' or 'int8'")
         self._check("backend", self.backend in ("torch", "onnxruntime"),
                     "must be 'torch' or 'onnxruntime'")
+        if self.precision == "int8":
+            self._check("precision", self.backend == "torch" and self.device != "cuda",
+                        "'int8' runs with backend='torch' on the CPU")
         self._check("model", self.model in MODEL_NAMES, f"must be one of {MODEL_NAMES}")
         self._check("device", self.device in ("auto", "cpu", "cuda"),
                     "must be 'auto', 'cpu' or 'cuda'")
@@ -304,16 +314,35 @@ class CNNSegmenter(GroundSegmenter):
                 raise ValueError("device='cuda' but torch sees no CUDA device")
         if cfg.backend == "onnxruntime":
             dev = "cpu"
-        precision = resolve_precision(cfg.precision, dev) if cfg.backend == "torch" else "fp32"
+        precision, cal = (choose_precision(cfg.precision, dev, path) if cfg.backend == "torch"
+                          else ("fp32", None))
         self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
                              threads=cfg.threads,
-                             shape=(int(meta["in_channels"]), self.n_rings, self.columns))
+                             shape=(int(meta["in_channels"]), self.n_rings, self.columns),
+                             int8_calibration=cal)
         self.device, self.precision, self.net = self.engine.device, self.engine.precision, \
             self.engine.net
 
     def _infer(self, batch: np.ndarray) -> np.ndarray:
         """(B, C, R, W) range images -> (B, R, W) ground probabilities."""
         return self.engine(batch)
+
+    def network_input(self, cloud):
+        """The range image this segmenter's network sees for ``cloud`` (its valid points, the
+        detected setup, the weights' encoding), or None where the main weights do not cover
+        the scan (another sensor, too few points)."""
+        from ..cloud import as_cloud
+
+        c = as_cloud(cloud)
+        c = c.subset(c.valid)
+        _, net_cloud, why, which = self._prepare(c)
+        if net_cloud is None or which != "main":
+            return None
+        return encode_frame(net_cloud, columns=self.columns, n_rings=self.n_rings,
+                            sensor=self.sensor,
+                            height_norm=float(self.meta.get("height_norm", 3.0)),
+                            what=f"the {self.config.model} weights",
+                            fill=str(self.meta.get("fill", "ring")))
 
     def _scores(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
         """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
@@ -490,3 +519,56 @@ class CNNSegmenter(GroundSegmenter):
                                       {**self.params, "detected": setup.to_dict()},
                                       {"total": total / len(batch)})
         return out
+
+
+def calibrate_weights(weights: str | os.PathLike, frames, *, model: str | None = None,
+                      progress: bool = False, total: int | None = None) -> Path:
+    """Calibrate the int8 form of a weights file on scans and write :func:`calibration_path`.
+
+    Parameters
+    ----------
+    weights : path
+        A pcground ``.pt`` weights file (``.caffemodel`` files are not calibrated here).
+    frames : iterable of (name, cloud)
+        Scans of the sensor the weights take, never the labelled frames that will test the
+        weights; scans the network does not cover are skipped (logged). Consumed one at a
+        time (only the range images are kept).
+    model : str, optional
+        The topology; default: the one the file names.
+    progress : bool
+        A tqdm bar over the frames.
+    total : int, optional
+        The number of frames, for the bar.
+
+    Returns
+    -------
+    Path
+        The calibration written (:func:`pcground.cnn.quant.calibration_path`, atomically; the
+        weights file is not touched).
+    """
+    from .quant import calibrate, write_calibration
+    from .weights_io import load_weights
+
+    weights = Path(weights)
+    if weights.suffix.lower() != ".pt":
+        raise ValueError(f"{weights}: int8 calibration takes pcground .pt weights files")
+    blob = load_weights(weights)
+    seg = CNNSegmenter(model=model or blob["model"], weights=str(weights), precision="fp32",
+                       device="cpu", ensemble=(), refine_height=0, fallback=None)
+    images, names = [], []
+    items = frames
+    if progress:
+        from tqdm import tqdm
+
+        items = tqdm(frames, desc="calibrate", unit="frame", total=total)
+    for name, cloud in items:
+        img = seg.network_input(cloud)
+        if img is None:
+            log.info("calibrate-int8: %s skipped (the network does not cover it)", name)
+            continue
+        images.append(img.data[None])
+        names.append(str(name))
+    if not images:
+        raise ValueError("int8 calibration: none of the frames is a scan these weights cover")
+    cal = calibrate(seg.engine._fast, images, frames=names)
+    return write_calibration(weights, cal, seg.config.model)
