@@ -126,6 +126,8 @@ def _variant(args) -> str:
         parts.append(f"lab-{args.labeller}")
     if args.columns != 360:
         parts.append(f"c{args.columns}")
+    if args.self_train != "none":
+        parts.append(f"st-{args.self_train}")
     return "-".join(parts)
 
 
@@ -195,6 +197,58 @@ def human_frames(frames, sources):
     return load_frames([f["path"] for f in frames if f["source"] in sources])
 
 
+#: Self-training labels from the fold's default pair (fp32, its refinement and threshold chosen
+#: on the fold's training sources): ground at score >= ST_GROUND, not ground at <= ST_NOT,
+#: no label between (fixed a priori).
+ST_GROUND, ST_NOT = 0.7, 0.15
+
+
+def teacher_frames(held: str, frames, out: Path, args):
+    """The unlabelled pre-training frames labelled by the fold's teacher (the default pair of
+    the base recipe's fold models, with the (height, threshold) chosen on the fold's training
+    sources); cached per fold. ``teacher+peers`` also labels ground where the peers' vote says
+    ground and the teacher's score is at least half its threshold."""
+    import dataclasses
+
+    base = out / "models"
+    fold = {m: base / m / f"fold-{held}" / "weights.pt" for m in ("L05+deconv",
+                                                                  "L03+deconv-inc")}
+
+    def seg(h, t):
+        return pcground.make_segmenter(
+            "cnn", model="L05+deconv", precision="fp32", refine_height=h, threshold=t,
+            weights=str(fold["L05+deconv"]), ensemble=(f"L03+deconv-inc={fold['L03+deconv-inc']}",))
+
+    grid = _grid(REFINE_GRID, THRESHOLD_GRID)
+    train_frames = [f for f in frames if f["source"] != held]
+    folder = out / f"labels-st-{args.self_train}" / f"fold-{held}"
+    folder.mkdir(parents=True, exist_ok=True)
+    choice = folder / "teacher.json"
+    if choice.is_file():
+        h, t = json.loads(choice.read_text())["refine_height_threshold"]
+    else:
+        fits = {g: _fit_f1(seg(*g), train_frames) for g in grid}
+        h, t = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
+        choice.write_text(json.dumps({"refine_height_threshold": [h, t],
+                                      "ground_at": ST_GROUND, "not_ground_at": ST_NOT}) + "\n")
+    teacher = seg(h, t)
+    out_frames = []
+    for fr in peer_labels(out, "vote"):
+        def label(fr=fr):
+            score = teacher.segment(fr.cloud).score
+            lab = np.full(len(score), -1, np.int8)
+            lab[score >= ST_GROUND] = 1
+            lab[score <= ST_NOT] = 0
+            if args.self_train == "teacher+peers":
+                lab[(fr.labels == 1) & (score >= t / 2)] = 1
+            return lab
+
+        stem = fr.name.replace("/", "_")
+        labels = cached_labels(folder / f"{stem}.npy", label)
+        out_frames.append(dataclasses.replace(fr, labels=labels, source="teacher"))
+    return out_frames
+
+
 def run_training(model: str, frames, out: Path, args) -> Path:
     """Pre-train once, fine-tune per fold and on all sources (runs already done are kept);
     returns the folder of the model's runs."""
@@ -203,6 +257,24 @@ def run_training(model: str, frames, out: Path, args) -> Path:
     root = _models_dir(out, args) / model
     common = dict(model=model, eval_every=100, seed=0, threads=args.threads,
                   range_weight=args.range_weight, columns=args.columns)
+    if args.self_train != "none":
+        # from the base recipe's fold weights: the fold's human labels (four copies) and its
+        # teacher's labels of the unlabelled frames, the same steps
+        for held in SOURCES:
+            fold_dir = root / f"fold-{held}"
+            if not (fold_dir / "weights.pt").is_file():
+                t = time.time()
+                fine = human_frames(frames, set(SOURCES) - {held})
+                train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps,
+                                  **common, notes={"recipe": "cv", "held_out": held,
+                                                   "self_train": args.self_train}),
+                      fold_dir, finetune=fine * 4 + teacher_frames(held, frames, out, args),
+                      val=human_frames(frames, {held}),
+                      init=out / "models" / model / f"fold-{held}" / "weights.pt",
+                      progress=not args.quiet)
+                print(f"  {model}: fold {held} self-training {time.time() - t:.0f} s",
+                      flush=True)
+        return root
     pre_dir = root / "pretrain"
     if not (pre_dir / "weights.pt").is_file():
         pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
@@ -337,6 +409,11 @@ def main() -> None:
     ap.add_argument("--columns", type=int, default=360,
                     help="train a variant with range images of this many columns (360: the "
                          "paper's)")
+    ap.add_argument("--self-train", choices=("none", "teacher", "teacher+peers"),
+                    default="none",
+                    help="a variant fine-tuned further on the unlabelled frames labelled by the "
+                         "fold's default pair (teacher+peers: plus the peers' vote where the "
+                         "teacher does not object)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
     ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",
