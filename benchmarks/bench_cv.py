@@ -29,10 +29,15 @@ pooled recall of ground points beyond 20 m.
      training sources; the default averages L05+deconv with L03+deconv-inc (``ensemble``);
   5. the final weights: the same fine-tuning on all three sources, the settings chosen the
      same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
+  6. the default pair once more in int8 (``pcground.cnn.quant``): every fold model calibrated
+     on the unlabelled frames with intensity, the settings chosen per fold again
+     (``--no-int8`` skips it); ``--install`` writes the shipped weights' calibrations too.
 
   Variants (rows tagged in brackets, models in ``models-<variant>``): ``--range-weight W``
   (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone),
-  ``--columns C`` (range images of C columns instead of 360).
+  ``--columns C`` (range images of C columns instead of 360), ``--self-train teacher`` /
+  ``teacher+peers`` (300 more steps per fold on the unlabelled frames labelled by the fold's
+  default pair, plus the peers' vote where the pair does not object).
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
