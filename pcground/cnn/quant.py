@@ -59,14 +59,18 @@ warnings.filterwarnings("ignore", category=UserWarning,
 CALIBRATION_FORMAT = "pcground-int8/1"
 
 
+def _supported_engines() -> list[str]:
+    return list(torch.backends.quantized.supported_engines)
+
+
 @contextlib.contextmanager
 def _engine(name: str = "onednn"):
     """torch's quantised engine set to ``name`` while weights are packed, then restored (the
     packed weights keep their engine; the process-wide setting is the user's)."""
     old = torch.backends.quantized.engine
-    if name not in torch.backends.quantized.supported_engines:
+    if name not in _supported_engines():
         raise RuntimeError(f"this torch build has no {name!r} quantised engine "
-                           f"(has: {', '.join(torch.backends.quantized.supported_engines)})")
+                           f"(has: {', '.join(_supported_engines()) or 'none'})")
     torch.backends.quantized.engine = name
     try:
         yield

@@ -316,10 +316,20 @@ class CNNSegmenter(GroundSegmenter):
             dev = "cpu"
         precision, cal = (choose_precision(cfg.precision, dev, path) if cfg.backend == "torch"
                           else ("fp32", None))
-        self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
-                             threads=cfg.threads,
-                             shape=(int(meta["in_channels"]), self.n_rings, self.columns),
-                             int8_calibration=cal)
+        shape = (int(meta["in_channels"]), self.n_rings, self.columns)
+        try:
+            self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
+                                 threads=cfg.threads, shape=shape, int8_calibration=cal)
+        except (RuntimeError, NotImplementedError, AttributeError) as err:
+            if not (precision == "int8" and cfg.precision == "auto"):
+                raise
+            # a torch build without oneDNN's quantised engine (or without the quantised
+            # tensor functions): 'auto' goes on without int8
+            precision = resolve_precision("auto", dev)
+            log.warning("precision='auto': int8 unavailable in this torch build (%s: %s); "
+                        "running %s", type(err).__name__, err, precision)
+            self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
+                                 threads=cfg.threads, shape=shape)
         self.device, self.precision, self.net = self.engine.device, self.engine.precision, \
             self.engine.net
 

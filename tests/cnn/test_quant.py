@@ -23,6 +23,7 @@ from pcground.cnn.quant import (  # noqa: E402
 )
 from pcground.cnn.segmenter import calibrate_weights  # noqa: E402
 from pcground.cnn.weights_io import shipped_weights  # noqa: E402
+from pcground.runtime import cpu_info  # noqa: E402
 
 from conftest import data_path  # noqa: E402
 
@@ -110,7 +111,7 @@ def test_calibration_file_is_bound_to_its_weights(tmp_path, sim_scans):
     ref = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(w),
                                   precision="fp32").segment(sim_scans[0][1])
     assert (res.mask == ref.mask).mean() > 0.995
-    if pcground.runtime.cpu_info().effective_isa in ("AVX2", "AVX-512", "AMX"):
+    if cpu_info().effective_isa in ("AVX2", "AVX-512", "AMX"):
         assert pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(w),
                                        device="cpu").precision == "int8"
     # other weights under the same name: refused, and auto falls back
@@ -156,7 +157,7 @@ np.save(sys.argv[2], seg.engine(x))
 
 
 def test_int8_gives_the_same_scores_with_avx2_kernels(tmp_path, sim_scans):
-    info = pcground.runtime.cpu_info()
+    info = cpu_info()
     if info.effective_isa not in ("AVX-512", "AMX"):
         pytest.skip(f"needs a CPU beyond AVX2 to compare with AVX2 kernels ({info.describe()})")
     seg = _fp32("L05+deconv")
@@ -201,3 +202,17 @@ def test_cli_calibrate_int8(tmp_path, sim_scans):
     assert load_calibration(w)["images"] == 2
     assert main(["calibrate-int8", "--weights", str(w), "--frames",
                  str(tmp_path / "none")]) == 2
+
+
+def test_auto_goes_on_without_int8_where_torch_cannot_quantise(monkeypatch, caplog):
+    from pcground.cnn import quant
+
+    if cpu_info().effective_isa not in ("AVX2", "AVX-512", "AMX"):
+        pytest.skip("auto picks int8 only with AVX2 or more")
+    monkeypatch.setattr(quant, "_supported_engines", lambda: ["qnnpack"])   # no oneDNN
+    with caplog.at_level("WARNING"):
+        seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", device="cpu")
+    assert seg.precision in ("fp32", "bf16")
+    assert "int8 unavailable" in caplog.text and "onednn" in caplog.text
+    with pytest.raises(RuntimeError, match="onednn"):
+        pcground.make_segmenter("cnn", model="L03+deconv-inc", precision="int8")
