@@ -504,9 +504,9 @@ def main() -> None:
     if args.train and {"L05+deconv", "L03+deconv-inc"} <= set(models):
         root = _models_dir(out, args)
 
-        def ens_seg(held, h, t):
+        def ens_seg(held, h, t, precision="fp32"):
             return pcground.make_segmenter(
-                "cnn", model="L05+deconv", precision="fp32", refine_height=h, threshold=t,
+                "cnn", model="L05+deconv", precision=precision, refine_height=h, threshold=t,
                 weights=str(root / "L05+deconv" / f"fold-{held}" / "weights.pt"),
                 ensemble=(f"L03+deconv-inc={root / 'L03+deconv-inc' / f'fold-{held}'}"
                           "/weights.pt",))
@@ -524,15 +524,9 @@ def main() -> None:
                 for held in SOURCES:
                     ensure_int8(root / m / f"fold-{held}" / "weights.pt")
 
-            def ens_int8(held, h, t):
-                return pcground.make_segmenter(
-                    "cnn", model="L05+deconv", precision="int8", refine_height=h, threshold=t,
-                    weights=str(root / "L05+deconv" / f"fold-{held}" / "weights.pt"),
-                    ensemble=(f"L03+deconv-inc={root / 'L03+deconv-inc' / f'fold-{held}'}"
-                              "/weights.pt",))
-
-            pf, chosen, pooled = refined_per_fold(ens_int8, frames,
-                                                  _grid(REFINE_GRID, THRESHOLD_GRID))
+            pf, chosen, pooled = refined_per_fold(
+                lambda held, h, t: ens_seg(held, h, t, "int8"), frames,
+                _grid(REFINE_GRID, THRESHOLD_GRID))
             rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8 + "
                          f"refinement + threshold (per fold: {_fmt(chosen)})", "cv", pf,
                          pooled["ap"], pooled["far_recall"]))

@@ -199,13 +199,18 @@ class InferenceNet(nn.Module):
             y = m(y)
             if relu:
                 y = torch.relu_(y)
-        y = y[:, 0]
-        dr, dc = rows - y.shape[-2], cols - y.shape[-1]
-        if dr < 0 or dc < 0:
-            y = y[..., :rows, :cols]
-        if dr > 0 or dc > 0:
-            y = F.pad(y[:, None], (0, max(dc, 0), 0, max(dr, 0)), mode="replicate")[:, 0]
-        return y
+        return fit_size(y[:, 0], rows, cols)
+
+
+def fit_size(y: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
+    """A (B, R, C) map cropped, or padded by replication, to (B, rows, cols), as
+    ``GroundNet.forward`` does with its logits."""
+    dr, dc = rows - y.shape[-2], cols - y.shape[-1]
+    if dr < 0 or dc < 0:
+        y = y[..., :rows, :cols]
+    if dr > 0 or dc > 0:
+        y = F.pad(y[:, None], (0, max(dc, 0), 0, max(dr, 0)), mode="replicate")[:, 0]
+    return y
 
 
 def inference_net(net) -> InferenceNet:

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .fastnet import InferenceNet, _PhaseDeconv
+from .fastnet import InferenceNet, _PhaseDeconv, fit_size
 
 __all__ = ["calibrate", "quantized_net", "QuantizedNet", "CALIBRATION_FORMAT",
            "check_calibration", "calibration_path", "load_calibration", "write_calibration"]
@@ -264,8 +264,6 @@ class QuantizedNet(nn.Module):
         self.requires_grad_(False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        import torch.nn.functional as F
-
         rows, cols = x.shape[-2:]
         x = x.contiguous(memory_format=torch.channels_last)
         for m in self.head:
@@ -278,13 +276,7 @@ class QuantizedNet(nn.Module):
         y = self.last(y.dequantize().contiguous(memory_format=torch.channels_last))
         if self.last_relu:
             y = torch.relu_(y)
-        y = y[:, 0]
-        dr, dc = rows - y.shape[-2], cols - y.shape[-1]
-        if dr < 0 or dc < 0:
-            y = y[..., :rows, :cols]
-        if dr > 0 or dc > 0:
-            y = F.pad(y[:, None], (0, max(dc, 0), 0, max(dr, 0)), mode="replicate")[:, 0]
-        return y
+        return fit_size(y[:, 0], rows, cols)
 
 
 def _is_scale(m: nn.Module) -> bool:
