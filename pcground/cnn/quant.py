@@ -55,7 +55,7 @@ log = logging.getLogger(__name__)
 warnings.filterwarnings("ignore", category=UserWarning,
                         message=r"torch\.quantize_per_tensor, torch\.quantize_per_channel")
 
-#: ``meta["int8"]["format"]`` of the calibrations this module writes and reads.
+#: ``format`` of the calibrations (``<stem>.int8.json``) this module writes and reads.
 CALIBRATION_FORMAT = "pcground-int8/1"
 
 
@@ -89,6 +89,9 @@ def _split(layers: list[nn.Module]) -> tuple[int, int]:
     first = next(i for i, m in enumerate(layers) if not _is_scale(m))
     if not isinstance(layers[first], nn.Conv2d):
         raise ValueError("int8 needs a Conv2d as the first convolution")
+    if len(layers) - 1 - first < 2:
+        raise ValueError("int8 needs at least one layer between the first convolution and "
+                         "the last")
     return first, len(layers) - 1
 
 
@@ -234,8 +237,8 @@ class QuantizedNet(nn.Module):
     The first convolution (with L04-conv-dec's ``input x 0.2`` before it) runs in fp32 and its
     output is quantised; the layers after it run in int8 up to the last, which runs in fp32
     on the dequantised activations. The input (z, ln d, intensity) is not quantised: 8 bits of
-    it (0.02 m steps in z over the calibrated range) moved the cross-validated far recall by
-    -0.009 (docs/cnn.md), the first convolution in fp32 by nothing.
+    it (about 0.04 m steps in z over its calibrated range) moved the cross-validated far
+    recall by -0.009 (docs/cnn.md), the first convolution in fp32 by nothing.
     """
 
     def __init__(self, net: InferenceNet, cal: dict[str, Any], *,
