@@ -9,7 +9,10 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
 * ``speed``: the whole pipeline per 124k-point KITTI frame (sensor detection + encode +
   network + back-projection; ring recovery and detection also alone), every backend x
   precision x threads, batch 1 (and batch 4 with adaptive threads), network-only time, and
-  the pipeline around the network, all as ratios to Patchwork++ measured in the same process.
+  the pipeline around the network, all as ratios to Patchwork++ measured in the same process;
+  then each model's default (precision and threads auto) timed alternately with Patchwork++,
+  frame by frame (the median of the per-pair ratios: robust to a machine whose speed drifts
+  between the rows).
 * ``load``: the same with one busy process started beside it: the default method's slowdown
   against Patchwork++'s slowdown (and a fixed all-cores thread count, the old behaviour).
 * ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, for
@@ -186,7 +189,39 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
             print(f"| {m} | {lab} | {b1:.2f} | {b1 / pw:.2f} | {net:.2f} | {b4} | {b4x} |",
                   flush=True)
             res["rows"][f"{m} | {label}"] = b1 / pw
+    res["interleaved"] = interleaved(models, sample, repeat)
     return res
+
+
+def interleaved(models: list[str], clouds, rounds: int) -> dict:
+    """The default of each model (precision and threads auto) timed alternately with
+    Patchwork++: per round and frame, Patchwork++ then each model on the same frame; the median
+    of those per-pair ratios. Both sides of a ratio see the same phase of a noisy machine,
+    which the per-engine medians above (taken one engine after another) do not."""
+    segs = {m: pcground.make_segmenter("cnn", model=m, device="cpu") for m in models}
+    arrays = [c.to_numpy() for c in clouds]
+    for a in arrays:  # warm-up
+        pw_mask(a)
+        for s in segs.values():
+            s.segment(a)
+    ratios: dict[str, list[float]] = {m: [] for m in models}
+    pw_t: list[float] = []
+    for _ in range(rounds):
+        for a in arrays:
+            t = time.perf_counter()
+            pw_mask(a)
+            tp = time.perf_counter() - t
+            pw_t.append(tp)
+            for m, s in segs.items():
+                t = time.perf_counter()
+                s.segment(a)
+                ratios[m].append((time.perf_counter() - t) / tp)
+    out = {m: float(np.median(v)) for m, v in ratios.items()}
+    print(f"interleaved with Patchwork++ ({rounds} rounds x {len(arrays)} frames, Patchwork++ "
+          f"{np.median(pw_t) * 1e3:.2f} ms): " + "; ".join(
+              f"{m} ({segs[m].precision}, threads auto) {v:.2f}x" for m, v in out.items())
+          + " (median of per-pair ratios)", flush=True)
+    return out
 
 
 def load(clouds, repeat: int, tag: str) -> None:
