@@ -114,8 +114,7 @@ def _engines(model: str, ncores: int, info):
 
     out = []
     precisions = ["fp32"] + (["bf16"] if info.fast_bf16 else [])
-    if info.effective_isa in ("AVX2", "AVX-512", "AMX") and \
-            calibration_path(shipped_weights(model)).is_file():
+    if info.fast_int8 and calibration_path(shipped_weights(model)).is_file():
         precisions.append("int8")
     for prec in precisions:
         for th in (1, ncores, None):

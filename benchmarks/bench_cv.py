@@ -202,6 +202,16 @@ def human_frames(frames, sources):
     return load_frames([f["path"] for f in frames if f["source"] in sources])
 
 
+def pair_segmenter(root: Path, held: str, h, t, precision: str = "fp32"):
+    """The default pair of one fold: ``root``'s L05+deconv fold weights averaged with its
+    L03+deconv-inc fold weights, refinement height ``h``, threshold ``t``."""
+    fold = {m: root / m / f"fold-{held}" / "weights.pt" for m in ("L05+deconv",
+                                                                  "L03+deconv-inc")}
+    return pcground.make_segmenter(
+        "cnn", model="L05+deconv", precision=precision, refine_height=h, threshold=t,
+        weights=str(fold["L05+deconv"]), ensemble=(f"L03+deconv-inc={fold['L03+deconv-inc']}",))
+
+
 #: Self-training labels from the fold's default pair (fp32, its refinement and threshold chosen
 #: on the fold's training sources): ground at score >= ST_GROUND, not ground at <= ST_NOT,
 #: no label between (fixed a priori).
@@ -215,14 +225,8 @@ def teacher_frames(held: str, frames, out: Path, args):
     ground and the teacher's score is at least half its threshold."""
     import dataclasses
 
-    base = out / "models"
-    fold = {m: base / m / f"fold-{held}" / "weights.pt" for m in ("L05+deconv",
-                                                                  "L03+deconv-inc")}
-
     def seg(h, t):
-        return pcground.make_segmenter(
-            "cnn", model="L05+deconv", precision="fp32", refine_height=h, threshold=t,
-            weights=str(fold["L05+deconv"]), ensemble=(f"L03+deconv-inc={fold['L03+deconv-inc']}",))
+        return pair_segmenter(out / "models", held, h, t)
 
     grid = _grid(REFINE_GRID, THRESHOLD_GRID)
     train_frames = [f for f in frames if f["source"] != held]
@@ -505,11 +509,7 @@ def main() -> None:
         root = _models_dir(out, args)
 
         def ens_seg(held, h, t, precision="fp32"):
-            return pcground.make_segmenter(
-                "cnn", model="L05+deconv", precision=precision, refine_height=h, threshold=t,
-                weights=str(root / "L05+deconv" / f"fold-{held}" / "weights.pt"),
-                ensemble=(f"L03+deconv-inc={root / 'L03+deconv-inc' / f'fold-{held}'}"
-                          "/weights.pt",))
+            return pair_segmenter(root, held, h, t, precision)
 
         pf, chosen, pooled = refined_per_fold(ens_seg, frames, _grid(REFINE_GRID,
                                                                      THRESHOLD_GRID))

@@ -86,6 +86,12 @@ class CpuInfo:
         return True
 
     @property
+    def fast_int8(self) -> bool:
+        """True when oneDNN runs int8 convolutions with AVX2 or more (after the limit): where
+        ``precision="auto"`` picks int8 for calibrated weights."""
+        return self.effective_isa in ("AVX2", "AVX-512", "AMX")
+
+    @property
     def effective_isa(self) -> str:
         """The widest ISA the convolutions may use: ``AMX``, ``AVX-512``, ``AVX2`` or
         ``older``, after the oneDNN limit."""

@@ -61,24 +61,21 @@ def choose_precision(precision: str, device: str, weights) -> tuple[str, dict | 
     the weights have a current calibration and oneDNN runs int8 with AVX2 or more, else
     :func:`resolve_precision` (bf16 where native, fp32); a calibration that does not load is
     logged and skipped. The choice is logged."""
-    if precision not in ("auto", "int8") or (precision == "auto" and device != "cpu"):
-        return resolve_precision(precision, device), None
-    if precision == "int8" and device != "cpu":
-        raise ValueError("precision='int8' runs on the CPU: use device='cpu'")
-    if str(weights).lower().endswith(".caffemodel"):
-        if precision == "int8":
-            raise ValueError("precision='int8' runs pcground .pt weights with an int8 "
-                             "calibration, not .caffemodel files")
+    if precision not in ("auto", "int8"):
         return resolve_precision(precision, device), None
     from ..runtime import cpu_info
     from .quant import calibration_path, load_calibration
 
+    caffe = str(weights).lower().endswith(".caffemodel")
     if precision == "int8":
+        if device != "cpu":
+            raise ValueError("precision='int8' runs on the CPU: use device='cpu'")
+        if caffe:
+            raise ValueError("precision='int8' runs pcground .pt weights with an int8 "
+                             "calibration, not .caffemodel files")
         return "int8", load_calibration(weights)
-    info = cpu_info()
-    if info.effective_isa not in ("AVX2", "AVX-512", "AMX"):
-        return resolve_precision(precision, device), None
-    if not calibration_path(weights).is_file():
+    info = cpu_info() if device == "cpu" else None
+    if info is None or caffe or not info.fast_int8 or not calibration_path(weights).is_file():
         return resolve_precision(precision, device), None
     try:
         cal = load_calibration(weights)
@@ -257,7 +254,7 @@ class Engine:
         transposed ones, a one-channel log-odds output; the same function up to float
         rounding, 1.2-1.5x faster for L05+deconv on AVX2). False runs the module as it is.
     int8_calibration : dict, optional
-        The weights' ``meta["int8"]`` (:func:`pcground.cnn.quant.calibrate`), for
+        The weights' int8 calibration (:func:`pcground.cnn.quant.load_calibration`), for
         ``precision="int8"``.
 
     Calling the engine with a float32 (B, C, R, W) batch returns float32 (B, R, W) ground
@@ -279,8 +276,9 @@ class Engine:
                 raise ValueError("precision='int8' runs with backend='torch' on the CPU "
                                  "(device='cpu'), in the inference form")
             if int8_calibration is None:
-                raise ValueError("precision='int8' needs an int8 calibration (the weights' "
-                                 "meta['int8']: `pcground calibrate-int8`)")
+                raise ValueError("precision='int8' needs an int8 calibration (the "
+                                 "<stem>.int8.json beside the weights: `pcground "
+                                 "calibrate-int8`)")
         if backend not in ("torch", "onnxruntime"):
             raise ValueError(f"backend must be 'torch' or 'onnxruntime', got {backend!r}")
         self.device = torch.device(device)

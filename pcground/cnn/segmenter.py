@@ -337,6 +337,17 @@ class CNNSegmenter(GroundSegmenter):
         """(B, C, R, W) range images -> (B, R, W) ground probabilities."""
         return self.engine(batch)
 
+    def _encoding(self, sensor=None) -> dict:
+        """The encoding arguments of this segmenter's weights (:func:`encode_frame`); with
+        ``sensor`` (a profile, any-beam weights only) its rows."""
+        anybeam = sensor is not None and self.meta.get("any_beams")
+        return dict(columns=self.columns,
+                    n_rings=sensor.n_beams if anybeam else self.n_rings,
+                    sensor=sensor if anybeam else self.sensor,
+                    height_norm=float(self.meta.get("height_norm", 3.0)),
+                    what=f"the {self.config.model} {'any-beam ' if anybeam else ''}weights",
+                    fill=str(self.meta.get("fill", "ring")))
+
     def network_input(self, cloud):
         """The range image this segmenter's network sees for ``cloud`` (its valid points, the
         detected setup, the weights' encoding), or None where the main weights do not cover
@@ -344,30 +355,15 @@ class CNNSegmenter(GroundSegmenter):
         from ..cloud import as_cloud
 
         c = as_cloud(cloud)
-        c = c.subset(c.valid)
-        _, net_cloud, why, which = self._prepare(c)
+        _, net_cloud, _, which = self._prepare(c.subset(c.valid))
         if net_cloud is None or which != "main":
             return None
-        return encode_frame(net_cloud, columns=self.columns, n_rings=self.n_rings,
-                            sensor=self.sensor,
-                            height_norm=float(self.meta.get("height_norm", 3.0)),
-                            what=f"the {self.config.model} weights",
-                            fill=str(self.meta.get("fill", "ring")))
+        return encode_frame(net_cloud, **self._encoding())
 
     def _scores(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
         """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
         only) sets the rows."""
-        if sensor is not None and self.meta.get("any_beams"):
-            return ground_scores(self.engine, clouds, columns=self.columns,
-                                 n_rings=sensor.n_beams, sensor=sensor,
-                                 height_norm=float(self.meta.get("height_norm", 3.0)),
-                                 what=f"the {self.config.model} any-beam weights",
-                                 timings=timings, fill=str(self.meta.get("fill", "ring")))
-        return ground_scores(self.engine, clouds, columns=self.columns, n_rings=self.n_rings,
-                             sensor=self.sensor, height_norm=float(self.meta.get("height_norm",
-                                                                                3.0)),
-                             what=f"the {self.config.model} weights", timings=timings,
-                             fill=str(self.meta.get("fill", "ring")))
+        return ground_scores(self.engine, clouds, timings=timings, **self._encoding(sensor))
 
     @property
     def refine_height(self) -> float | None:
@@ -562,8 +558,8 @@ def calibrate_weights(weights: str | os.PathLike, frames, *, model: str | None =
     weights = Path(weights)
     if weights.suffix.lower() != ".pt":
         raise ValueError(f"{weights}: int8 calibration takes pcground .pt weights files")
-    blob = load_weights(weights)
-    seg = CNNSegmenter(model=model or blob["model"], weights=str(weights), precision="fp32",
+    seg = CNNSegmenter(model=model or load_weights(weights)["model"], weights=str(weights),
+                       precision="fp32",
                        device="cpu", ensemble=(), refine_height=0, fallback=None)
     images, names = [], []
     items = frames

@@ -111,7 +111,7 @@ def test_calibration_file_is_bound_to_its_weights(tmp_path, sim_scans):
     ref = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(w),
                                   precision="fp32").segment(sim_scans[0][1])
     assert (res.mask == ref.mask).mean() > 0.995
-    if cpu_info().effective_isa in ("AVX2", "AVX-512", "AMX"):
+    if cpu_info().fast_int8:
         assert pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(w),
                                        device="cpu").precision == "int8"
     # other weights under the same name: refused, and auto falls back
@@ -207,7 +207,7 @@ def test_cli_calibrate_int8(tmp_path, sim_scans):
 def test_auto_goes_on_without_int8_where_torch_cannot_quantise(monkeypatch, caplog):
     from pcground.cnn import quant
 
-    if cpu_info().effective_isa not in ("AVX2", "AVX-512", "AMX"):
+    if not cpu_info().fast_int8:
         pytest.skip("auto picks int8 only with AVX2 or more")
     monkeypatch.setattr(quant, "_supported_engines", lambda: ["qnnpack"])   # no oneDNN
     with caplog.at_level("WARNING"):
