@@ -27,6 +27,8 @@ pooled recall of ground points beyond 20 m.
      steps, threshold 0.5, the last step's weights (the held-out frames are only recorded);
   4. per fold, the refinement height and the decision threshold with the best mean F1 on the
      training sources; the default averages L05+deconv with L03+deconv-inc (``ensemble``);
+     the "+ steep veto" rows choose the vertical-surface veto (``CNNConfig.steep_deg``, off
+     or one of :data:`STEEP_GRID`) with them (``--no-steep`` skips those rows);
   5. the final weights: the same fine-tuning on all three sources, the settings chosen the
      same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
   6. the default pair once more in int8 (``pcground.cnn.quant``): every fold model calibrated
@@ -202,14 +204,16 @@ def human_frames(frames, sources):
     return load_frames([f["path"] for f in frames if f["source"] in sources])
 
 
-def pair_segmenter(root: Path, held: str, h, t, precision: str = "fp32"):
+def pair_segmenter(root: Path, held: str, h, t, a=0, s=0.04, precision: str = "fp32"):
     """The default pair of one fold: ``root``'s L05+deconv fold weights averaged with its
-    L03+deconv-inc fold weights, refinement height ``h``, threshold ``t``."""
+    L03+deconv-inc fold weights, refinement height ``h``, threshold ``t``, vertical-surface
+    veto angle ``a`` (degrees, 0: off) and step ``s`` (metres)."""
     fold = {m: root / m / f"fold-{held}" / "weights.pt" for m in ("L05+deconv",
                                                                   "L03+deconv-inc")}
     return pcground.make_segmenter(
         "cnn", model="L05+deconv", precision=precision, refine_height=h, threshold=t,
-        weights=str(fold["L05+deconv"]), ensemble=(f"L03+deconv-inc={fold['L03+deconv-inc']}",))
+        steep_deg=a, steep_step=s, weights=str(fold["L05+deconv"]),
+        ensemble=(f"L03+deconv-inc={fold['L03+deconv-inc']}",))
 
 
 #: Self-training labels from the fold's default pair (fp32, its refinement and threshold chosen
@@ -318,8 +322,25 @@ REFINE_GRID = (0, 0.15, 0.2, 0.3, 0.5)
 THRESHOLD_GRID = (0.5, 0.4, 0.3, 0.2)
 
 
-def _grid(heights, thresholds):
-    return [(h, t) for t in thresholds for h in heights]
+#: The vertical-surface veto's (angle in degrees, step in metres) options (CNNConfig.steep_deg /
+#: steep_step), off first.
+STEEP_GRID = ((0, 0.04), (20, 0.04), (30, 0.04), (45, 0.04))
+
+
+def _grid(heights, thresholds, steeps=None):
+    if steeps is None:
+        return [(h, t) for t in thresholds for h in heights]
+    return [(h, t, a, s) for a, s in steeps for t in thresholds for h in heights]
+
+
+def _best(grid, fits):
+    """The grid point with the best fit; ties go to the larger threshold, the smaller height
+    and the veto off (then the smaller angle)."""
+    def key(g):
+        k = (fits[g], g[1], -g[0])
+        return k + ((-(g[2] > 0), -g[2]) if len(g) > 2 else ())
+
+    return max(grid, key=key)
 
 
 def _fit_f1(seg, frames) -> float:
@@ -332,8 +353,9 @@ def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
     threshold grid, the decision threshold).
 
     ``factory(held, h, t)`` makes the fold's segmenter with ``refine_height=h`` and
-    ``threshold=t``; ``grid`` lists the (h, t) pairs (default: every height at 0.5). Ties go
-    to the larger threshold nearer 0.5 and the smaller height; a one-pair grid is used as it
+    ``threshold=t`` (``factory(held, h, t, a, s)`` also with the vertical-surface veto
+    ``steep_deg=a``, ``steep_step=s``); ``grid`` lists the (h, t) pairs or (h, t, a, s)
+    tuples (default: every height at 0.5). Ties: :func:`_best`; a one-pair grid is used as it
     is. Returns the held-out per-frame F1, the chosen settings, and pooled AP / far recall."""
     grid = grid or _grid(REFINE_GRID, (0.5,))
     per_frame, chosen = {}, {}
@@ -345,7 +367,7 @@ def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
         else:
             train_frames = [f for f in frames if f["source"] != held]
             fits = {g: _fit_f1(factory(held, *g), train_frames) for g in grid}
-            best = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
+            best = _best(grid, fits)
         chosen[held] = best
         seg = factory(held, *best)
         for fr in [f for f in frames if f["source"] == held]:
@@ -365,21 +387,24 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None) 
     from pcground.cnn.weights_io import WEIGHTS_DIR, load_weights, save_weights
 
     final = out / "models" / model / "final" / "weights.pt"
-    grid = _grid(REFINE_GRID, THRESHOLD_GRID)
+    grid = _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID)
     ens = (f"{member}={out / 'models' / member / 'final' / 'weights.pt'}",) if member else ()
     fits = {g: _fit_f1(pcground.make_segmenter("cnn", model=model, weights=str(final),
                                                precision="fp32", refine_height=g[0],
-                                               threshold=g[1], ensemble=ens), frames)
+                                               threshold=g[1], steep_deg=g[2],
+                                               steep_step=g[3], ensemble=ens), frames)
             for g in grid}
-    best = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
+    best = _best(grid, fits)
     blob = load_weights(final)
     meta = {**blob["meta"], "refine_height": float(best[0]) if best[0] else None,
-            "threshold": float(best[1]), "ensemble": [member] if member else []}
+            "threshold": float(best[1]), "ensemble": [member] if member else [],
+            "steep_deg": float(best[2]) if best[2] else None,
+            "steep_step": float(best[3]) if best[2] else None}
     meta["training"] = {**meta["training"], "recipe": "benchmarks/bench_cv.py --train "
                         "--install (leave-one-source-out CV; docs/cnn.md)"}
     meta["metrics"] = {**meta.get("metrics", {}), "cv": cv,
-                       "train_f1_by_refine_height_threshold": {f"{h} {t}": v
-                                                               for (h, t), v in fits.items()}}
+                       "train_f1_by_refine_height_threshold_steep": {
+                           " ".join(map(str, g)): v for g, v in fits.items()}}
     dest = WEIGHTS_DIR / f"{model}.pt"
     save_weights(dest, model, blob["state_dict"], meta)
     ensure_int8(dest)   # <model>.int8.json beside it (precision="auto" runs int8 with it)
@@ -390,13 +415,17 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None) 
             raise SystemExit(f"export-onnx failed for {model}")
     return (f"{model}: installed {dest.name}: ensemble {member or 'none'}, refine_height "
             f"{best[0] or 'off'}, threshold "
-            f"{best[1]} (F1 {fits[best]:.4f} on the six frames it was fine-tuned on)")
+            f"{best[1]}, steep veto {f'{best[2]} deg / {best[3]} m' if best[2] else 'off'} "
+            f"(F1 {fits[best]:.4f} on the six frames it was fine-tuned on)")
 
 
 def _fmt(chosen: dict) -> str:
     def one(g):
-        h, t = g
-        return f"h {h or 'off'}" + ("" if t == 0.5 else f" t {t}")
+        h, t = g[:2]
+        txt = f"h {h or 'off'}" + ("" if t == 0.5 else f" t {t}")
+        if len(g) > 2:
+            txt += f" s {g[2]}/{g[3]}" if g[2] else " s off"
+        return txt
 
     return ", ".join(f"{k}: {one(v)}" for k, v in chosen.items())
 
@@ -425,6 +454,9 @@ def main() -> None:
                          "teacher does not object)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
+    ap.add_argument("--no-steep", action="store_true",
+                    help="skip the rows with the vertical-surface veto (CNNConfig.steep_deg) "
+                         "and install without it")
     ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",
                     help="other weights files to score as fixed methods, e.g. round one's "
                          "(git show <commit>:pcground/cnn/weights/L05+deconv.pt > f.pt)")
@@ -489,10 +521,10 @@ def main() -> None:
             root = run_training(model, frames, out, args)
             tag = f" [{_variant(args)}]" if _variant(args) else ""
 
-            def fold_seg(held, h, t, m=model, root=root):
+            def fold_seg(held, h, t, a=0, s=0.04, m=model, root=root):
                 return pcground.make_segmenter(
                     "cnn", model=m, precision="fp32", refine_height=h, threshold=t,
-                    weights=str(root / f"fold-{held}" / "weights.pt"))
+                    steep_deg=a, steep_step=s, weights=str(root / f"fold-{held}" / "weights.pt"))
 
             pf, _, pooled = refined_per_fold(fold_seg, frames, [(0, 0.5)])
             rows.append((f"CV recipe {model}{tag}", "cv", pf, pooled["ap"],
@@ -504,12 +536,18 @@ def main() -> None:
                                                   _grid(REFINE_GRID, THRESHOLD_GRID))
             rows.append((f"CV recipe {model}{tag} + refinement + threshold (per fold: "
                          f"{_fmt(chosen)})", "cv", pf, pooled["ap"], pooled["far_recall"]))
+            if not args.no_steep:
+                pf, chosen, pooled = refined_per_fold(
+                    fold_seg, frames, _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
+                rows.append((f"CV recipe {model}{tag} + refinement + threshold + steep veto "
+                             f"(per fold: {_fmt(chosen)})", "cv", pf, pooled["ap"],
+                             pooled["far_recall"]))
     models = args.models.split(",")
     if args.train and {"L05+deconv", "L03+deconv-inc"} <= set(models):
         root = _models_dir(out, args)
 
-        def ens_seg(held, h, t, precision="fp32"):
-            return pair_segmenter(root, held, h, t, precision)
+        def ens_seg(held, h, t, a=0, s=0.04, precision="fp32"):
+            return pair_segmenter(root, held, h, t, a, s, precision=precision)
 
         pf, chosen, pooled = refined_per_fold(ens_seg, frames, _grid(REFINE_GRID,
                                                                      THRESHOLD_GRID))
@@ -517,6 +555,12 @@ def main() -> None:
         rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag} + refinement + "
                      f"threshold (per fold: {_fmt(chosen)})", "cv", pf, pooled["ap"],
                      pooled["far_recall"]))
+        if not args.no_steep:
+            pf, chosen, pooled = refined_per_fold(
+                ens_seg, frames, _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
+            rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag} + refinement + "
+                         f"threshold + steep veto (per fold: {_fmt(chosen)})", "cv", pf,
+                         pooled["ap"], pooled["far_recall"]))
         if not args.no_int8:
             # the same fold models in int8 (pcground.cnn.quant), each calibrated on the
             # unlabelled pre-training frames; refinement and threshold chosen per fold again
@@ -524,12 +568,20 @@ def main() -> None:
                 for held in SOURCES:
                     ensure_int8(root / m / f"fold-{held}" / "weights.pt")
 
-            pf, chosen, pooled = refined_per_fold(
-                lambda held, h, t: ens_seg(held, h, t, "int8"), frames,
-                _grid(REFINE_GRID, THRESHOLD_GRID))
+            def int8_seg(held, h, t, a=0, s=0.04):
+                return ens_seg(held, h, t, a, s, precision="int8")
+
+            pf, chosen, pooled = refined_per_fold(int8_seg, frames,
+                                                  _grid(REFINE_GRID, THRESHOLD_GRID))
             rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8 + "
                          f"refinement + threshold (per fold: {_fmt(chosen)})", "cv", pf,
                          pooled["ap"], pooled["far_recall"]))
+            if not args.no_steep:
+                pf, chosen, pooled = refined_per_fold(
+                    int8_seg, frames, _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
+                rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8 + "
+                             f"refinement + threshold + steep veto (per fold: {_fmt(chosen)})",
+                             "cv", pf, pooled["ap"], pooled["far_recall"]))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "
@@ -554,10 +606,14 @@ def main() -> None:
         # L03 first: the shipped L05 averages with the shipped L03
         for model in sorted(models, key=lambda m: m != "L03+deconv-inc"):
             member = None
+            # the CV row of the recipe the installed weights follow (the veto chosen too)
+            steep = "" if args.no_steep else " + steep veto"
             label = next(k for k in table
-                         if k.startswith(f"CV recipe {model} + refinement + threshold"))
+                         if k.startswith(f"CV recipe {model} + refinement + threshold{steep} ("))
             if model == "L05+deconv":
-                both = [k for k in table if k.startswith("CV recipe L05+deconv averaged")]
+                both = [k for k in table if k.startswith(
+                    f"CV recipe L05+deconv averaged with L03+deconv-inc + refinement + "
+                    f"threshold{steep} (")]
                 if both:
                     label, member = both[0], "L03+deconv-inc"
             cv = {k: v for k, v in table[label].items() if k != "chosen_by"}

@@ -48,7 +48,7 @@ from .geometry import rotation_rpy
 from .runtime import run_beside
 from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
 
-__all__ = ["SensorSetup", "DetectionError", "detect_setup", "beam_structure",
+__all__ = ["SensorSetup", "SetupTracker", "DetectionError", "detect_setup", "beam_structure",
            "optical_centre", "fit_ground_plane", "match_profile",
            "roll_pitch_of_normal", "detected_rings",
            "AUTO", "CONE_TOLERANCE_DEG", "PROFILE_MATCH_DEG", "ORIGIN_DEADBAND"]
@@ -244,11 +244,10 @@ def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n:
         return None
     idx, r = fit_idx[ok], r[ok]
     z0, gx, gy = _tilted_cone_fit(xyz, idx, rings, n)
-    p = xyz[idx].astype(np.float64)
-    d = np.hypot(p[:, 0], p[:, 1])
-    el = np.degrees(np.arctan2(p[:, 2] - gx * p[:, 0] - gy * p[:, 1] - z0, d))
     from ._kernels import kernels
 
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
+    el = kernels("mount", "cone_elevations")(xyz, idx, float(z0), float(gx), float(gy))
     # per-ring medians and the spread, in one pass (its numpy reference: tests/test_autodetect.py)
     med, spread = kernels("mount", "ring_medians_spread")(
         el, np.ascontiguousarray(r, dtype=np.int64), int(n), 3)
@@ -728,9 +727,158 @@ def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_
     return top
 
 
+#: Largest median difference (degrees) between a frame's per-ring elevations and those of
+#: the frame a :class:`SetupTracker` remembers, for the remembered sensor to be taken (KITTI
+#: frames of one HDL-64E differ by 0.002-0.042 from their common median; a 0.1 m change of
+#: the optical centre moves the ring structure's spread beyond its limit first).
+TRACK_MEDIAN_DEG = 0.1
+
+
+@dataclass(frozen=True, eq=False)
+class _Tracked:
+    given: str | None  # the given profile's name (None: detected)
+    source: str
+    n: int
+    z0: float
+    tilt: tuple[float, float]
+    medians: np.ndarray
+    prof: SensorProfile
+    top_of_raw: np.ndarray
+    origin_z: float
+    sources: dict[str, str]
+    details: dict[str, Any]
+
+
+class SetupTracker:
+    """What :func:`detect_setup` found about a sensor, kept from frame to frame.
+
+    A segmenter segments a stream of scans from one sensor; searching every frame for its
+    ring structure, matching the beam angles to the profiles and locating the optical centre
+    gives the same answer each time. With a tracker, :func:`detect_setup` remembers that answer
+    (only where it came from an ordered ring structure -- the cloud's ring field, an organised
+    cloud's rows or KITTI scan order, with one ring per profile beam and a built-in or given
+    profile) and, on later frames, takes it after one check of the frame: the same source and
+    ring count, this frame's ring structure about the remembered optical centre within its
+    spread limit (:data:`RECUT_SPREAD_DEG` for scan order, :data:`CONE_TOLERANCE_DEG`
+    otherwise), and its per-ring median elevations within :data:`TRACK_MEDIAN_DEG` (median
+    over the rings) of the remembered ones. A frame that fails is detected in full, and its
+    answer is remembered instead. The rings and the mounting (the ground-plane fit: height,
+    roll, pitch) are always this frame's own.
+
+    Every :class:`pcground.methods.GroundSegmenter` that detects its sensor holds one
+    (``seg.track_setup = False`` turns it off). ``hits`` / ``misses`` count the frames that
+    took the remembered sensor / were detected in full. Safe to share between threads: the
+    remembered answer is replaced whole, never changed in place.
+    """
+
+    def __init__(self) -> None:
+        self._rec: _Tracked | None = None
+        self.hits = 0
+        self.misses = 0
+
+    def reset(self) -> None:
+        """Forget the remembered sensor."""
+        self._rec = None
+
+    @property
+    def sensor(self) -> SensorProfile | None:
+        """The remembered sensor profile (None: nothing remembered)."""
+        rec = self._rec
+        return rec.prof if rec is not None else None
+
+    def current(self, given_prof: SensorProfile | None) -> _Tracked | None:
+        """The remembered answer for a detection with ``given_prof`` given (None: the sensor
+        detected), or None: nothing remembered, or remembered under another given profile."""
+        rec = self._rec
+        if rec is None or rec.given != (given_prof.name if given_prof is not None else None):
+            return None
+        return rec
+
+    def _count(self, hit: bool) -> None:
+        if hit:
+            self.hits += 1
+        else:
+            self.misses += 1
+
+    def _remember(self, st: _Structure, prof: SensorProfile, top_of_raw: np.ndarray,
+                  origin_z: float, given_prof: SensorProfile | None, fits: bool,
+                  sources: dict[str, str], details: dict[str, Any]) -> None:
+        sensor_src = sources.get("sensor", "")
+        ok = (st.ordered and fits and st.n == prof.n_beams
+              and st.source in ("ring_field", "organized", "scan_order")
+              and (sensor_src == "given" or sensor_src.startswith("matched("))
+              and (st.source != "scan_order" or st.spread <= RECUT_SPREAD_DEG))
+        if not ok:
+            self._rec = None
+            return
+        self._rec = _Tracked(
+            given_prof.name if given_prof is not None else None, st.source, st.n, st.z0,
+            st.tilt, np.array(st.medians, dtype=np.float64), prof,
+            np.array(top_of_raw, dtype=np.int64), float(origin_z),
+            {k: sources[k] for k in ("sensor", "origin_z", "rings") if k in sources},
+            {k: details[k] for k in ("profile_error_deg", "cones_tilted_deg", "cone_apex_z")
+             if k in details})
+
+
+def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
+    """The ring structure of ``c`` about the optical centre of ``rec``, or None where ``c``
+    does not verify against it (see :class:`SetupTracker`)."""
+    from ._kernels import kernels
+
+    xyz, valid, n_pts = c.xyz, c.valid, len(c)
+    w, h = c.meta.get("width"), c.meta.get("height")
+    organised = bool(w and h and int(w) * int(h) == n_pts and int(h) >= 2)
+    if rec.source == "ring_field":
+        if c.ring is None or not len(c):
+            return None
+        raw = np.ascontiguousarray(c.ring, dtype=np.int32)
+        n = int(raw.max()) + 1
+    elif rec.source == "organized":
+        if c.ring is not None or not organised or int(h) != rec.n:
+            return None
+        raw = (np.arange(n_pts, dtype=np.int64) // int(w)).astype(np.int32)
+        n = int(h)
+    else:  # scan order, exactly as beam_structure cuts it (at the scan's start)
+        if c.ring is not None or organised or not valid.any():
+            return None
+        first = int(np.argmax(valid))
+        ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
+        raw = kernels("rings", "wrap_rings")(np.ascontiguousarray(xyz),
+                                             np.ascontiguousarray(valid),
+                                             float(np.cos(ref)), float(np.sin(ref)))
+        n = int(raw[-1]) + 1 if raw.size else 0
+        if n != rec.n:
+            return None
+        counts = np.diff(np.searchsorted(raw, np.arange(n + 1, dtype=raw.dtype)))
+        if counts.min() < 0.05 * np.median(counts):  # a splinter ring: the full search
+            return None
+    if n != rec.n:
+        return None
+    fit_idx = _strided(xyz, valid, 4.0, 80.0, _FIT_POINTS)
+    r = raw[fit_idx]
+    ok = (r >= 0) & (r < n)
+    if int(ok.sum()) < 10 * n:
+        return None
+    idx = np.ascontiguousarray(fit_idx[ok], dtype=np.int64)
+    gx, gy = rec.tilt
+    el = kernels("mount", "cone_elevations")(xyz, idx, float(rec.z0), float(gx), float(gy))
+    med, spread = kernels("mount", "ring_medians_spread")(
+        el, np.ascontiguousarray(r[ok], dtype=np.int64), int(n), 3)
+    limit = RECUT_SPREAD_DEG if rec.source == "scan_order" else CONE_TOLERANCE_DEG
+    if not spread <= limit:
+        return None
+    both = np.isfinite(med) & np.isfinite(rec.medians)
+    if int(both.sum()) < max(2, n // 2):
+        return None
+    if not float(np.median(np.abs(med[both] - rec.medians[both]))) <= TRACK_MEDIAN_DEG:
+        return None
+    return _Structure(raw, n, rec.source, rec.z0, med, float(spread), True, rec.tilt)
+
+
 def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                  sensor_height: float | None = None, roll_deg: float | None = None,
-                 pitch_deg: float | None = None, need_rings: bool = True) -> SensorSetup:
+                 pitch_deg: float | None = None, need_rings: bool = True,
+                 tracker: SetupTracker | None = None) -> SensorSetup:
     """Resolve the sensor of one scan: given values win, the rest is detected.
 
     Parameters
@@ -744,6 +892,11 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         Mount rotation, degrees; None detects it (a given one is kept, the other detected).
     need_rings : bool
         Also give top-down rings for every point (``SensorSetup.rings``).
+    tracker : SetupTracker, optional
+        The frames before this one from the same caller (a segmenter): where this scan's
+        ring structure verifies against the sensor found on an earlier frame, the beam
+        structure search, the profile match and the optical centre are taken from there
+        (``details["setup_tracked"]``); the rings and the mounting are always this frame's.
 
     Returns
     -------
@@ -788,13 +941,30 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
     # the ground plane does not depend on the ring structure: fitted on a helper thread
     # beside it where a core is free
     plane_job = run_beside(n_valid, fit_ground_plane, c.xyz, c.valid) if need_plane else None
-    st = beam_structure(c)
+    rec = tracker.current(given_prof) if tracker is not None else None
+    st = _tracked_structure(c, rec) if rec is not None else None
+    if st is None:
+        rec = None
+        st = beam_structure(c)
+    if tracker is not None:
+        tracker._count(rec is not None)
     prof = given_prof
     rings = None
     origin_z = 0.0
     origin = np.zeros(3)
     normal = plane_c = None
-    if st is not None:
+    if st is not None and rec is not None:  # the sensor of an earlier frame, verified
+        details["ring_source"] = st.source
+        details["ring_spread_deg"] = round(st.spread, 4)
+        details["beams_seen"] = int(np.isfinite(st.medians).sum())
+        details.update(rec.details)
+        details["setup_tracked"] = True
+        sources.update(rec.sources)
+        prof, origin_z = rec.prof, rec.origin_z
+        origin = np.array([0.0, 0.0, origin_z])
+        if need_rings:
+            rings = _rings_from_structure(c, st, prof, rec.top_of_raw, None, st.z0)
+    elif st is not None:
         details["ring_source"] = st.source
         details["ring_spread_deg"] = round(st.spread, 4)
         med, n = st.medians, st.n
@@ -834,8 +1004,9 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         if tilt >= 0.05:
             details["cones_tilted_deg"] = round(tilt, 3)
         details["cone_apex_z"] = round(apex, 4)
+        fits = prof.n_beams == n if st.ordered else prof.n_beams >= measured.size
         if need_rings:
-            if prof.n_beams == n if st.ordered else prof.n_beams >= measured.size:
+            if fits:
                 rings = _rings_from_structure(c, st, prof, top_of_raw, place, apex)
                 sources["rings"] = st.source
             else:  # a given profile the structure does not fit
@@ -843,6 +1014,9 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
 
                 rings = rings_of(c, prof)
                 sources["rings"] = "profile"
+        if tracker is not None:
+            tracker._remember(st, prof, top_of_raw, origin_z, given_prof, fits, sources,
+                              details)
     if (need_plane or st is None) and normal is None:
         normal, plane_c, inliers = (plane_job.result() if plane_job is not None
                                     else fit_ground_plane(c.xyz, c.valid))

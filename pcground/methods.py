@@ -185,6 +185,10 @@ class GroundSegmenter:
     detects_sensor: ClassVar[bool] = False
     #: Whether the detected setup must carry rings for every point.
     needs_rings: ClassVar[bool] = False
+    #: Whether the sensor found on one frame is kept for the next ones, verified on each
+    #: (:class:`pcground.autodetect.SetupTracker`; set False on an instance to detect every
+    #: frame in full).
+    track_setup: bool = True
 
     def __init__(self, config: MethodConfig | None = None, **params: Any) -> None:
         if config is not None and params:
@@ -260,11 +264,25 @@ class GroundSegmenter:
 
         t0 = time.perf_counter()
         kw = self._detect_kwargs()
-        setup = detect_setup(c, kw.pop("sensor", None), need_rings=self.needs_rings, **kw)
+        setup = detect_setup(c, kw.pop("sensor", None), need_rings=self.needs_rings,
+                             tracker=self.setup_tracker, **kw)
         if n_valid != len(c):
             setup = setup.subset(valid)
         timings["detect"] = (time.perf_counter() - t0) * 1e3
         return Cloud(sub.xyz, sub.attrs, sub.valid, {**sub.meta, "_setup": setup})
+
+    @property
+    def setup_tracker(self):
+        """The :class:`pcground.autodetect.SetupTracker` of this segmenter's frames (None when
+        ``track_setup`` is False)."""
+        if not self.track_setup:
+            return None
+        tr = self.__dict__.get("_setup_tracker")
+        if tr is None:
+            from .autodetect import SetupTracker
+
+            tr = self.__dict__.setdefault("_setup_tracker", SetupTracker())
+        return tr
 
     def _segment(self, cloud: Cloud, timings: dict[str, float]) -> tuple:
         """(score, mask) or (score, mask, info) for a cloud of valid points; ``info`` (e.g.

@@ -427,3 +427,94 @@ def test_scan_order_rings_are_cut_where_the_sweeps_start():
     assert np.mean(s.rings == true) > 0.99
     assert s.origin_z == pytest.approx(0.8, abs=0.03)
     assert s.height == pytest.approx(detect_setup(cloud).height, abs=0.03)
+
+
+# --------------------------------------------------------------------------------------------
+# SetupTracker: the sensor of earlier frames, verified on each
+
+
+def _same_setup(a, b):
+    assert a.sensor.name == b.sensor.name
+    np.testing.assert_array_equal(a.rings, b.rings)
+    assert (a.origin_z, a.height, a.roll_deg, a.pitch_deg) == \
+        (b.origin_z, b.height, b.roll_deg, b.pitch_deg)
+    assert a.sources == b.sources
+
+
+@pytest.mark.parametrize("ring_field", [True, False])
+def test_a_tracked_stream_detects_what_each_frame_alone_does(ring_field):
+    from pcground.autodetect import SetupTracker
+
+    tr = SetupTracker()
+    for seed in range(4):
+        cloud, _ = sim.scan(sim.scenes.suburban(seed=seed), sensor="HDL-64E", seed=seed)
+        if not ring_field:
+            cloud = as_cloud(cloud.xyz, intensity=cloud.intensity)
+        alone = detect_setup(cloud)
+        tracked = detect_setup(cloud, tracker=tr)
+        _same_setup(alone, tracked)
+        assert tracked.details.get("setup_tracked", False) == (seed > 0)
+        assert "setup_tracked" not in alone.details
+    assert (tr.hits, tr.misses) == (3, 1)
+    assert tr.sensor.name == "HDL-64E"
+
+
+def test_a_tracker_redetects_another_sensor_and_a_moved_optical_centre(kitti_like):
+    from pcground.autodetect import SetupTracker
+
+    cloud, _ = kitti_like
+    scan_order = as_cloud(cloud.xyz, intensity=cloud.intensity)
+    tr = SetupTracker()
+    detect_setup(scan_order, tracker=tr)
+    # the same scan with the ground at z = 0: the cones meet 1.73 m up, not where remembered
+    up = as_cloud(cloud.xyz + np.float32([0, 0, 1.73]), intensity=cloud.intensity)
+    s = detect_setup(up, tracker=tr)
+    assert "setup_tracked" not in s.details and tr.misses == 2
+    assert abs(s.origin_z - 1.73) < 0.05
+    # then a 16-beam sensor: another ring count
+    vlp, _ = sim.scan(sim.scenes.suburban(seed=5), sensor="VLP-16", seed=5)
+    s = detect_setup(as_cloud(vlp.xyz, intensity=vlp.intensity), tracker=tr)
+    assert s.sensor.name == "VLP-16" and tr.misses == 3 and tr.hits == 0
+    # a given profile is another key: what was detected without it is not taken
+    s = detect_setup(scan_order, "HDL-64E", tracker=tr)
+    assert "setup_tracked" not in s.details and tr.misses == 4
+
+
+def test_a_tracker_does_not_remember_a_structure_it_cannot_verify():
+    from pcground.autodetect import SetupTracker
+
+    cloud, _ = sim.scan(sim.scenes.suburban(seed=2), sensor="HDL-64E", seed=2)
+    shuffled = as_cloud(cloud.xyz[np.random.default_rng(0).permutation(len(cloud))])
+    tr = SetupTracker()
+    for _ in range(2):  # no ring structure: the elevation histogram, each frame in full
+        s = detect_setup(shuffled, tracker=tr)
+        assert "setup_tracked" not in s.details
+    assert tr.sensor is None and tr.hits == 0
+
+
+def test_segmenters_track_their_sensor_unless_told_not_to():
+    clouds = [as_cloud(sim.scan(sim.scenes.urban(seed=s), sensor="HDL-64E", seed=s)[0].xyz)
+              for s in range(3)]
+    on = pcground.make_segmenter("ring_breakpoint")
+    off = pcground.make_segmenter("ring_breakpoint")
+    off.track_setup = False
+    for c in clouds:
+        a, b = on.segment(c), off.segment(c)
+        np.testing.assert_array_equal(a.mask, b.mask)
+        np.testing.assert_array_equal(a.score, b.score)
+    assert (on.setup_tracker.hits, on.setup_tracker.misses) == (2, 1)
+    assert off.setup_tracker is None
+    assert pcground.make_segmenter("ring_breakpoint").setup_tracker.hits == 0  # per segmenter
+
+
+def test_real_kitti_frames_tracked_as_detected_alone():
+    from pcground.autodetect import SetupTracker
+
+    from conftest import data_path
+
+    files = sorted(data_path("semantickitti").glob("*.bin"))
+    tr = SetupTracker()
+    for f in files:
+        c = as_cloud(pcground.io.read_kitti_bin(f))
+        _same_setup(detect_setup(c), detect_setup(c, tracker=tr))
+    assert tr.hits == len(files) - 1

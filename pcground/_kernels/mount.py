@@ -265,6 +265,23 @@ def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.
 
 
 @njit(cache=True, nogil=True)
+def cone_elevations(xyz, idx, z0, gx, gy):
+    """Elevation angle (degrees, float64 (M,)) of the points ``idx`` (int64 (M,)) seen from
+    the apex ``z0`` of cones whose axis is tilted by the gradient ``(gx, gy)`` (dz/dx, dz/dy):
+    ``atan2(z - gx x - gy y - z0, hypot(x, y))``."""
+    m = idx.shape[0]
+    out = np.empty(m, dtype=np.float64)
+    to_deg = 180.0 / math.pi
+    for j in range(m):
+        i = idx[j]
+        x = np.float64(xyz[i, 0])
+        y = np.float64(xyz[i, 1])
+        z = np.float64(xyz[i, 2])
+        out[j] = math.atan2(z - gx * x - gy * y - z0, math.hypot(x, y)) * to_deg
+    return out
+
+
+@njit(cache=True, nogil=True)
 def ring_medians_spread(el, r, n, min_count):
     """Median elevation per ring and the ring structure's spread, in one pass.
 

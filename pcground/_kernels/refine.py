@@ -1,6 +1,9 @@
-"""Per-point height above a locally fitted ground surface (the CNN's refinement step)."""
+"""Per-point height above a locally fitted ground surface (the CNN's refinement step), and the
+range image's bins that lie on steep surfaces (its vertical-surface veto)."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -218,4 +221,63 @@ def gate_scores(xyz, score, cell, threshold, height, band, n_cells, min_points, 
             if g < 1.0:
                 s = s * np.float32(max(g, 0.0))
         out[i] = s
+    return out
+
+
+@njit(cache=True, nogil=True)
+def steep_bins(data, valid, height_norm, tan_angle, step, reach):
+    """Bins of a range image that lie on a steep surface: bool (R, C).
+
+    A measured bin (``valid``) is steep when the nearest measured bin above it in its column
+    (within ``reach`` rows; rows top-down, so "above" is a smaller row) rises more than
+    ``step`` metres and more steeply than ``tan_angle`` (rise over horizontal run; a run
+    towards the sensor counts as steep), and the nearest measured bin below it falls to it
+    the same way. Bin heights and ranges come from the image's channels: ``z = data[0] *
+    height_norm`` and ``d = exp(data[1])`` (:func:`pcground.encoding.encode`). A bin without
+    a measured bin on both sides is not steep.
+
+    Parameters
+    ----------
+    data : float32 (3, R, C); valid : bool (R, C)
+    height_norm : float
+    tan_angle : float
+        Tangent of the steepest slope that is not steep.
+    step : float
+        Metres.
+    reach : int
+        Rows searched on each side for a measured bin.
+    """
+    n_rows = valid.shape[0]
+    cols = valid.shape[1]
+    out = np.zeros((n_rows, cols), dtype=np.bool_)
+    for r in range(n_rows):
+        for c in range(cols):
+            if not valid[r, c]:
+                continue
+            up = -1
+            for k in range(1, reach + 1):
+                if r - k < 0:
+                    break
+                if valid[r - k, c]:
+                    up = r - k
+                    break
+            if up < 0:
+                continue
+            dn = -1
+            for k in range(1, reach + 1):
+                if r + k >= n_rows:
+                    break
+                if valid[r + k, c]:
+                    dn = r + k
+                    break
+            if dn < 0:
+                continue
+            z = np.float64(data[0, r, c]) * height_norm
+            d = math.exp(np.float64(data[1, r, c]))
+            rise = np.float64(data[0, up, c]) * height_norm - z
+            if not (rise > step and rise > tan_angle * (math.exp(np.float64(data[1, up, c])) - d)):
+                continue
+            fall = z - np.float64(data[0, dn, c]) * height_norm
+            if fall > step and fall > tan_angle * (d - math.exp(np.float64(data[1, dn, c]))):
+                out[r, c] = True
     return out

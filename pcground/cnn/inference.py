@@ -25,7 +25,8 @@ from ..encoding import RangeImage, backproject, encode
 from ..sensors import SensorProfile
 
 __all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores",
-           "export_onnx", "resolve_precision", "choose_precision", "refine_scores", "ONNX_INPUT",
+           "export_onnx", "resolve_precision", "choose_precision", "refine_scores", "steep_bins",
+           "ONNX_INPUT",
            "ONNX_OUTPUT", "ONNX_LOG_ODDS", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
@@ -476,12 +477,42 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
                        30, 0.15, REFINE_ITERATIONS)
 
 
+#: Rows searched above and below a bin for a measured one (:func:`steep_bins`).
+STEEP_REACH = 2
+
+
+def steep_bins(img: RangeImage, angle_deg: float, step: float) -> np.ndarray:
+    """The bins of ``img`` on a steep surface (bool (R, C)): a measured bin whose nearest
+    measured bins above and below in its column (within :data:`STEEP_REACH` rows) both differ
+    from it in height by more than ``step`` metres at a slope steeper than ``angle_deg``
+    degrees from horizontal -- a wall, a fence, a vehicle's side, wherever it meets the
+    ground. The CNN's vertical-surface veto (``CNNConfig.steep_deg``) scores them 0.
+
+    Raises
+    ------
+    ValueError
+        ``angle_deg`` outside (0, 90) or ``step`` not a finite number >= 0.
+    """
+    from .._kernels import kernels
+
+    if not (np.isfinite(angle_deg) and 0.0 < angle_deg < 90.0):
+        raise ValueError(f"steep angle must be in (0, 90) degrees, got {angle_deg!r}")
+    if not (np.isfinite(step) and step >= 0.0):
+        raise ValueError(f"steep step must be a finite number >= 0 metres, got {step!r}")
+    return kernels("refine", "steep_bins")(
+        np.ascontiguousarray(img.data, dtype=np.float32),
+        np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
+        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH)
+
+
 def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
                   sensor: str | SensorProfile, height_norm: float = 3.0,
                   what: str = "the weights", timings: dict | None = None,
-                  fill: str = "ring") -> list[np.ndarray]:
+                  fill: str = "ring", steep: tuple[float, float] | None = None,
+                  ) -> list[np.ndarray]:
     """Per-point ground probability of each cloud (valid points only): encode each, run the
-    network once on the batch, back-project (points without a bin score 0).
+    network once on the batch, back-project (points without a bin score 0); with ``steep``
+    (angle in degrees, step in metres), the bins of :func:`steep_bins` score 0.
 
     Parameters
     ----------
@@ -502,6 +533,9 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     t1 = time.perf_counter()
     probs = engine(np.stack([im.data for im in imgs]))
     t2 = time.perf_counter()
+    if steep is not None:
+        probs = [np.where(steep_bins(im, *steep), np.float32(0.0), p)
+                 for p, im in zip(probs, imgs)]
     out = [backproject(p, im, fill=0.0) for p, im in zip(probs, imgs)]
     if timings is not None:
         timings.update(encode=(t1 - t0) * 1e3, infer=(t2 - t1) * 1e3,

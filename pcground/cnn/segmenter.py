@@ -89,6 +89,15 @@ class CNNConfig(MethodConfig):
         ground plane fitted locally to the network's ground points is not ground, whatever its
         bin says (:func:`pcground.cnn.inference.refine_scores`). None takes the value stored
         with the weights (``meta["refine_height"]``; off when absent), 0 switches it off.
+    steep_deg : float or None
+        Vertical-surface veto, degrees: a range-image bin whose nearest measured bins above and
+        below in its column both differ from it in height by more than ``steep_step`` at a
+        slope steeper than this (the foot of a wall, a fence, a vehicle's side) scores 0 before
+        the refinement (:func:`pcground.cnn.inference.steep_bins`). None takes the value stored
+        with the weights (``meta["steep_deg"]``; off when absent), 0 switches it off.
+    steep_step : float or None
+        The veto's smallest height difference, metres; None takes the weights'
+        (``meta["steep_step"]``), else 0.04.
     ensemble : sequence of str or None
         More networks whose ground probabilities are averaged with this one's before the
         refinement and the threshold: ``"MODEL"`` (its shipped weights) or ``"MODEL=PATH"``.
@@ -107,6 +116,8 @@ class CNNConfig(MethodConfig):
     backend: str = "torch"
     precision: str = "auto"
     refine_height: float | None = None
+    steep_deg: float | None = None
+    steep_step: float | None = None
     ensemble: tuple[str, ...] | None = None
     sensor_height: float | None = None
     roll_deg: float | None = None
@@ -154,6 +165,17 @@ class CNNConfig(MethodConfig):
                         and 0.0 <= float(self.refine_height) < 10.0,
                         "must be None (the weights' value), 0 (off) or a height in (0, 10) "
                         "metres")
+        if self.steep_deg is not None:
+            self._check("steep_deg", isinstance(self.steep_deg, (int, float))
+                        and not isinstance(self.steep_deg, bool)
+                        and 0.0 <= float(self.steep_deg) < 90.0,
+                        "must be None (the weights' value), 0 (off) or an angle in (0, 90) "
+                        "degrees")
+        if self.steep_step is not None:
+            self._check("steep_step", isinstance(self.steep_step, (int, float))
+                        and not isinstance(self.steep_step, bool)
+                        and 0.0 <= float(self.steep_step) < 10.0,
+                        "must be None (the weights' value) or a height in [0, 10) metres")
         if self.threads is not None:
             self._check("threads", isinstance(self.threads, int) and self.threads > 0,
                         "must be a positive integer")
@@ -363,7 +385,22 @@ class CNNSegmenter(GroundSegmenter):
     def _scores(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
         """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
         only) sets the rows."""
-        return ground_scores(self.engine, clouds, timings=timings, **self._encoding(sensor))
+        return ground_scores(self.engine, clouds, timings=timings, steep=self.steep,
+                             **self._encoding(sensor))
+
+    @property
+    def steep(self) -> tuple[float, float] | None:
+        """The vertical-surface veto in force: (angle in degrees, step in metres), or None
+        (off)."""
+        a = self.config.steep_deg
+        if a is None:
+            a = self.meta.get("steep_deg")
+        if not a:
+            return None
+        step = self.config.steep_step
+        if step is None:
+            step = self.meta.get("steep_step", 0.04)
+        return float(a), float(step)
 
     @property
     def refine_height(self) -> float | None:
@@ -450,6 +487,8 @@ class CNNSegmenter(GroundSegmenter):
                                              precision=cfg.precision, threads=cfg.threads,
                                              ensemble=(), anybeam=None, fallback=None,
                                              refine_height=cfg.refine_height,
+                                             steep_deg=cfg.steep_deg,
+                                             steep_step=cfg.steep_step,
                                              threshold=cfg.threshold)
             if not self._anybeam_seg.meta.get("any_beams"):
                 raise ValueError(f"{path} holds weights for {self._anybeam_seg.n_rings} rings "

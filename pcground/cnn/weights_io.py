@@ -113,12 +113,34 @@ def check_meta(path, meta: dict) -> None:
         raise ValueError(f"{path}: weights meta sensor = {meta['sensor']!r}, expected a name")
 
 
+def _plain(obj: Any, where: str = "meta") -> Any:
+    """``obj`` with NumPy scalars as Python numbers and NumPy arrays as lists: what
+    ``torch.load(weights_only=True)`` reads back. Anything else that is not a str, int,
+    float, bool or None raises ``TypeError`` naming where it is."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _plain(v, f"{where}[{k!r}]") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(v, f"{where}[{i}]") for i, v in enumerate(obj))
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist(), where)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if obj is None or isinstance(obj, (str, int, float, bool)):
+        return obj
+    raise TypeError(f"weights {where}: {type(obj).__name__} cannot be stored (plain numbers, "
+                    "strings, lists and dicts only)")
+
+
 def save_weights(path: str | os.PathLike, model_name: str, state_dict: dict,
                  meta: dict[str, Any], *, half_above: int = 1_000_000) -> Path:
     """Write a weights file atomically.
 
-    Nets with more than ``half_above`` parameters are stored in float16 (``meta
-    ["stored_dtype"]``) to keep the shipped files small; loading casts back to float32.
+    ``meta`` is stored as plain Python values (NumPy numbers become floats and ints, arrays
+    lists), so that the file loads with ``weights_only=True``. Nets with more than
+    ``half_above`` parameters are stored in float16 (``meta["stored_dtype"]``) to keep the
+    shipped files small; loading casts back to float32.
     """
     import io
 
@@ -130,7 +152,7 @@ def save_weights(path: str | os.PathLike, model_name: str, state_dict: dict,
     half = n > half_above
     sd = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu())
           .contiguous() for k, v in state_dict.items()}
-    meta = {**meta, "stored_dtype": "float16" if half else "float32"}
+    meta = _plain({**meta, "stored_dtype": "float16" if half else "float32"})
     buf = io.BytesIO()
     torch.save({"format": FORMAT, "model": model_name, "state_dict": sd, "meta": meta}, buf)
     return atomic_write_bytes(path, buf.getvalue())

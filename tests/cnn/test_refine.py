@@ -104,3 +104,106 @@ def test_cnn_ensemble_parameter(urban_scan):
     for bad in ("L03+deconv-inc", ("L99",), (3,)):
         with pytest.raises(ValueError, match="ensemble"):
             pcground.make_segmenter("cnn", ensemble=bad)
+
+
+# --------------------------------------------------------------------------------------------
+# the vertical-surface veto (steep bins)
+
+
+def _image(z, d, valid=None, h_norm=3.0):
+    from pcground.encoding import RangeImage
+
+    z, d = np.asarray(z, np.float64), np.asarray(d, np.float64)
+    data = np.stack([z / h_norm, np.log(d), np.zeros_like(z)]).astype(np.float32)
+    valid = np.ones(z.shape, bool) if valid is None else valid
+    return RangeImage(data, valid, valid.astype(np.int32), np.zeros(0, np.int32),
+                      np.zeros(0, np.int32), h_norm)
+
+
+def _steep_reference(img, angle_deg, step, reach=2):
+    """Loops over the bins, as the docstring of steep_bins says."""
+    z = img.data[0].astype(np.float64) * img.height_norm
+    d = np.exp(img.data[1].astype(np.float64))
+    t = np.tan(np.radians(angle_deg))
+    rows, cols = img.valid.shape
+    out = np.zeros((rows, cols), bool)
+    for r in range(rows):
+        for c in range(cols):
+            if not img.valid[r, c]:
+                continue
+            up = next((q for q in range(r - 1, max(r - reach, 0) - 1, -1) if img.valid[q, c]),
+                      None)
+            dn = next((q for q in range(r + 1, min(r + reach, rows - 1) + 1)
+                       if img.valid[q, c]), None)
+            if up is None or dn is None:
+                continue
+            rise, fall = z[up, c] - z[r, c], z[r, c] - z[dn, c]
+            out[r, c] = (rise > step and rise > t * (d[up, c] - d[r, c])
+                         and fall > step and fall > t * (d[r, c] - d[dn, c]))
+    return out
+
+
+def test_steep_bins_find_a_wall_and_leave_the_ground():
+    from pcground.cnn.inference import steep_bins
+
+    # one column, rows top-down: 12 rows on a wall at 10 m (0.2 m apart), then ground
+    # rows ever nearer at z = -1.7
+    wall_z = -1.7 + 0.2 * np.arange(12, 0, -1)
+    ground_d = np.linspace(9.0, 4.0, 8)
+    z = np.r_[wall_z, np.full(8, -1.7)][:, None]
+    d = np.r_[np.full(12, 10.0), ground_d][:, None]
+    s = steep_bins(_image(z, d), 30.0, 0.04)[:, 0]
+    assert s[1:11].all()           # the wall between its top and bottom rows
+    assert not s[0]                # the top row: nothing above it
+    assert not s[12:].any()        # the ground, its first row at the wall's foot included
+    np.testing.assert_array_equal(s, _steep_reference(_image(z, d), 30.0, 0.04)[:, 0])
+    # a step lower than the veto's: not steep
+    assert not steep_bins(_image(z, d), 30.0, 0.25).any()
+
+
+def test_steep_bins_match_their_reference_with_gaps():
+    from pcground.cnn.inference import steep_bins
+
+    rng = np.random.default_rng(4)
+    z = rng.normal(-1.0, 0.8, (16, 40))
+    d = rng.uniform(2.0, 40.0, (16, 40))
+    valid = rng.uniform(size=(16, 40)) > 0.3
+    img = _image(z, d, valid)
+    for angle, step in ((20.0, 0.04), (45.0, 0.0), (80.0, 0.5)):
+        got = steep_bins(img, angle, step)
+        assert got.dtype == bool and got.shape == (16, 40)
+        assert not got[~valid].any()
+        np.testing.assert_array_equal(got, _steep_reference(img, angle, step))
+    for bad in ((0.0, 0.04), (90.0, 0.04), (float("nan"), 0.04), (30.0, -0.1)):
+        with pytest.raises(ValueError, match="steep"):
+            steep_bins(img, *bad)
+
+
+def test_cnn_steep_parameters(urban_scan):
+    pytest.importorskip("torch")
+    import pcground
+    from pcground.cnn.inference import steep_bins
+
+    cloud = urban_scan[0]
+    default = pcground.make_segmenter("cnn", precision="fp32")
+    meta_deg = default.meta.get("steep_deg")
+    assert default.steep == ((float(meta_deg), float(default.meta.get("steep_step", 0.04)))
+                             if meta_deg else None)
+    off = pcground.make_segmenter("cnn", precision="fp32", refine_height=0, steep_deg=0)
+    on = pcground.make_segmenter("cnn", precision="fp32", refine_height=0, steep_deg=30,
+                                 steep_step=0.05)
+    assert off.steep is None and on.steep == (30.0, 0.05)
+    assert on.params["steep_deg"] == 30
+    a, b = off.segment(cloud), on.segment(cloud)
+    # the vetoed bins' points score 0, every other point as without the veto
+    img = on.network_input(cloud)
+    flat = steep_bins(img, 30.0, 0.05).reshape(-1)
+    vetoed = np.zeros(len(img.index), bool)
+    vetoed[img.index >= 0] = flat[img.index[img.index >= 0]]
+    sub_a, sub_b = a.score[a.valid], b.score[b.valid]
+    assert vetoed.any() and (sub_b[vetoed] == 0).all()
+    np.testing.assert_array_equal(sub_b[~vetoed], sub_a[~vetoed])
+    for bad in ({"steep_deg": -1}, {"steep_deg": 90}, {"steep_deg": True},
+                {"steep_step": -0.1}, {"steep_step": "0.04"}):
+        with pytest.raises(ValueError, match="steep"):
+            pcground.make_segmenter("cnn", **bad)

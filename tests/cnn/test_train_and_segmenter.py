@@ -224,3 +224,21 @@ def test_range_weighted_loss():
     assert _loss(ce, good, target, x, 1.0) > _loss(ce, good, target, x, 0.0)
     with pytest.raises(ValueError, match="range_weight"):
         TrainConfig(range_weight=-1.0)
+
+
+def test_weights_meta_is_stored_as_plain_values(tiny_run, tmp_path):
+    """NumPy numbers in the metadata (e.g. CV figures) must not make a file that
+    ``weights_only`` loading refuses."""
+    from pcground.cnn.weights_io import load_weights, save_weights
+
+    out, *_ = tiny_run
+    blob = load_weights(out / "weights.pt")
+    meta = {**blob["meta"], "cv": {"mean": np.float64(0.98), "n": np.int64(3),
+                                   "folds": np.array([0.97, 0.99]), "pair": (1, 2)}}
+    dest = save_weights(tmp_path / "w.pt", blob["model"], blob["state_dict"], meta)
+    back = load_weights(dest)["meta"]["cv"]
+    assert back == {"mean": 0.98, "n": 3, "folds": [0.97, 0.99], "pair": (1, 2)}
+    assert type(back["mean"]) is float and type(back["n"]) is int
+    with pytest.raises(TypeError, match=r"meta\['bad'\]"):
+        save_weights(tmp_path / "x.pt", blob["model"], blob["state_dict"], {"bad": object()})
+    assert not (tmp_path / "x.pt").exists()
