@@ -161,10 +161,18 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
     given = float(np.median([median_ms(lambda c=c: detect_setup(
         c, "HDL-64E", sensor_height=1.73, roll_deg=0.0, pitch_deg=0.0), repeat)
         for c in sample]))
+    from pcground.autodetect import SetupTracker
+
+    tracker = SetupTracker()   # as a segmenter runs it on a stream: the sensor kept, checked
+    tracked = float(np.median([median_ms(lambda c=c: detect_setup(c, tracker=tracker), repeat)
+                               for c in sample]))
     print(f"sensor detection (rings, optical centre, profile, mounting) {det:.2f} ms = "
-          f"{det / pw:.3f}x; with sensor, sensor_height, roll_deg, pitch_deg given {given:.2f} "
-          f"ms = {given / pw:.3f}x; detection + encode + back-projection "
-          f"{det + around - ring_ms:.2f} ms = {(det + around - ring_ms) / pw:.3f}x Patchwork++")
+          f"{det / pw:.3f}x; tracked from frame to frame (SetupTracker, as segmenters run it; "
+          f"{tracker.hits} of {tracker.hits + tracker.misses} calls took the kept sensor) "
+          f"{tracked:.2f} ms = {tracked / pw:.3f}x; with sensor, sensor_height, roll_deg, "
+          f"pitch_deg given {given:.2f} ms = {given / pw:.3f}x; detection + encode + "
+          f"back-projection {det + around - ring_ms:.2f} ms = "
+          f"{(det + around - ring_ms) / pw:.3f}x Patchwork++")
     note = " (onnxruntime uses the CPU's full ISA)" if info.onednn_limit else ""
     print(f"precision='auto' (the default) runs "
           f"{pcground.make_segmenter('cnn', device='cpu').precision} here")

@@ -36,7 +36,8 @@ pooled recall of ground points beyond 20 m.
      (``--no-int8`` skips it); ``--install`` writes the shipped weights' calibrations too.
 
   Variants (rows tagged in brackets, models in ``models-<variant>``): ``--range-weight W``
-  (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone),
+  (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone;
+  ``vote-steep``: the vote with its ground in steep bins relabelled not ground),
   ``--columns C`` (range images of C columns instead of 360), ``--self-train teacher`` /
   ``teacher+peers`` (300 more steps per fold on the unlabelled frames labelled by the fold's
   default pair, plus the peers' vote where the pair does not object).
@@ -121,7 +122,12 @@ def fold_scores(per_frame: dict, frames) -> dict:
 #: ``vote-auto``: the same vote with the peers' default, the mounting detected per frame.
 LABELLERS = {"vote": (("patchworkpp", "linefit"), True),
              "patchworkpp": (("patchworkpp",), True),
-             "vote-auto": (("patchworkpp", "linefit"), False)}
+             "vote-auto": (("patchworkpp", "linefit"), False),
+             "vote-steep": (("patchworkpp", "linefit"), True)}
+#: ``--labeller vote-steep``: the vote's labels, with its ground points in the range-image bins
+#: of the vertical-surface veto (this angle and step; the shipped default's, chosen on all six
+#: labelled frames) relabelled not ground.
+LABEL_STEEP = (30.0, 0.04)
 
 
 def _variant(args) -> str:
@@ -151,6 +157,8 @@ def peer_labels(out: Path, labeller: str = "vote"):
     from pcground.cnn.train import Frame
     from pcground.rings import with_rings
 
+    if labeller == "vote-steep":
+        return _steep_relabelled(peer_labels(out, "vote"))
     methods, published = LABELLERS[labeller]
     lab = AutoLabeler(methods=methods,
                       params={m: PUBLISHED[m] for m in methods} if published else {})
@@ -172,6 +180,32 @@ def peer_labels(out: Path, labeller: str = "vote"):
                                lambda c=cloud: lab.label(c))
         frames.append(Frame(f"{p.parent.name}/{p.name}", cloud, labels, "heuristic"))
     return frames
+
+
+def _steep_relabelled(frames):
+    """The frames with their ground labels in steep bins (:data:`LABEL_STEEP`) set to not
+    ground."""
+    from pcground.cnn.inference import steep_bins
+    from pcground.cnn.train import Frame
+    from pcground.encoding import encode
+
+    out, flipped, ground = [], 0, 0
+    for fr in frames:
+        img = encode(fr.cloud, 360, "HDL-64E")
+        flat = steep_bins(img, *LABEL_STEEP).reshape(-1)
+        steep = np.zeros(len(fr.labels), bool)
+        ok = img.index >= 0
+        steep[ok] = flat[img.index[ok]]
+        labels = np.array(fr.labels, dtype=np.int8)
+        hit = steep & (labels == 1)
+        flipped += int(hit.sum())
+        ground += int((labels == 1).sum())
+        labels[hit] = 0
+        out.append(Frame(fr.name, fr.cloud, labels, fr.source, fr.n_rings))
+    print(f"vote-steep labels: {flipped} of {ground} ground labels "
+          f"({100.0 * flipped / max(ground, 1):.2f} %) in steep bins set to not ground",
+          flush=True)
+    return out
 
 
 def calibration_frames():
@@ -442,8 +476,9 @@ def main() -> None:
                     help="train a variant with the range-aware loss (TrainConfig.range_weight)")
     ap.add_argument("--labeller", choices=sorted(LABELLERS), default="vote",
                     help="pre-training labels: the Patchwork++ AND LineFit vote (default), the "
-                         "same vote with the mounting detected (vote-auto) or "
-                         "Patchwork++ alone")
+                         "same vote with the mounting detected (vote-auto), the vote with its "
+                         "ground in the vertical-surface veto's bins set to not ground "
+                         "(vote-steep) or Patchwork++ alone")
     ap.add_argument("--columns", type=int, default=360,
                     help="train a variant with range images of this many columns (360: the "
                          "paper's)")

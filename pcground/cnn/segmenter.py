@@ -159,23 +159,15 @@ class CNNConfig(MethodConfig):
                     "must be 'auto', 'cpu' or 'cuda'")
         if self.threshold is not None:
             self._check("threshold", 0.0 < self.threshold < 1.0, "must be in (0, 1)")
-        if self.refine_height is not None:
-            self._check("refine_height", isinstance(self.refine_height, (int, float))
-                        and not isinstance(self.refine_height, bool)
-                        and 0.0 <= float(self.refine_height) < 10.0,
-                        "must be None (the weights' value), 0 (off) or a height in (0, 10) "
-                        "metres")
-        if self.steep_deg is not None:
-            self._check("steep_deg", isinstance(self.steep_deg, (int, float))
-                        and not isinstance(self.steep_deg, bool)
-                        and 0.0 <= float(self.steep_deg) < 90.0,
-                        "must be None (the weights' value), 0 (off) or an angle in (0, 90) "
-                        "degrees")
-        if self.steep_step is not None:
-            self._check("steep_step", isinstance(self.steep_step, (int, float))
-                        and not isinstance(self.steep_step, bool)
-                        and 0.0 <= float(self.steep_step) < 10.0,
-                        "must be None (the weights' value) or a height in [0, 10) metres")
+        for name, hi, what in (
+                ("refine_height", 10.0, "0 (off) or a height in (0, 10) metres"),
+                ("steep_deg", 90.0, "0 (off) or an angle in (0, 90) degrees"),
+                ("steep_step", 10.0, "a height in [0, 10) metres")):
+            v = getattr(self, name)
+            if v is not None:
+                self._check(name, isinstance(v, (int, float)) and not isinstance(v, bool)
+                            and 0.0 <= float(v) < hi, f"must be None (the weights' value) or "
+                            f"{what}")
         if self.threads is not None:
             self._check("threads", isinstance(self.threads, int) and self.threads > 0,
                         "must be a positive integer")
