@@ -108,6 +108,26 @@ def test_input_not_mutated_and_deterministic(method, scan):
         np.testing.assert_array_equal(r1.score, r2.score)
 
 
+def test_a_used_segmenter_segments_like_a_fresh_one(method, scan):
+    """What a segmenter keeps from frame to frame (the tracked sensor, adaptive state of a
+    ``cacheable`` method) must not change the next frame's result: a frame of another scene,
+    then this one with NaN rows, as a fresh segmenter segments it."""
+    from pcground import sim
+
+    s = _seg(method)
+    if not s.cacheable:
+        pytest.skip(f"{method} carries state from frame to frame by design")
+    other, _ = sim.scan(sim.scenes.suburban(seed=8), sensor="HDL-64E", seed=8)
+    pts, _ = scan
+    bad = pts.copy()
+    bad[::101, :3] = np.nan
+    s.segment(other.to_numpy(("intensity",)))
+    used, fresh = s.segment(bad), _seg(method).segment(bad)
+    _assert_same_mask(s, used.mask, fresh.mask)
+    if s.deterministic:
+        np.testing.assert_array_equal(used.score, fresh.score)
+
+
 def test_mask_follows_input_order(method, scan):
     pts, _ = scan
     s = _seg(method)
