@@ -187,15 +187,12 @@ def _steep_relabelled(frames):
     ground."""
     from pcground.cnn.inference import steep_bins
     from pcground.cnn.train import Frame
-    from pcground.encoding import encode
+    from pcground.encoding import backproject, encode
 
     out, flipped, ground = [], 0, 0
     for fr in frames:
         img = encode(fr.cloud, 360, "HDL-64E")
-        flat = steep_bins(img, *LABEL_STEEP).reshape(-1)
-        steep = np.zeros(len(fr.labels), bool)
-        ok = img.index >= 0
-        steep[ok] = flat[img.index[ok]]
+        steep = backproject(steep_bins(img, *LABEL_STEEP).astype(np.float32), img, fill=0.0) > 0
         labels = np.array(fr.labels, dtype=np.int8)
         hit = steep & (labels == 1)
         flipped += int(hit.sum())
@@ -411,7 +408,8 @@ def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
     return per_frame, chosen, {"ap": acc.pooled()["ap"], "far_recall": far[0] / max(far[1], 1)}
 
 
-def install(model: str, frames, out: Path, cv: dict, member: str | None = None) -> str:
+def install(model: str, frames, out: Path, cv: dict, member: str | None = None,
+            steeps=STEEP_GRID) -> str:
     """Ship the final weights of ``model``: the refinement height and threshold chosen on all
     three sources (the same grid and rule as in each fold) go into the weights' metadata with
     the CV figures ``cv`` of the recipe; the .pt is written into the package and exported to ONNX.
@@ -421,7 +419,7 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None) 
     from pcground.cnn.weights_io import WEIGHTS_DIR, load_weights, save_weights
 
     final = out / "models" / model / "final" / "weights.pt"
-    grid = _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID)
+    grid = _grid(REFINE_GRID, THRESHOLD_GRID, steeps)
     ens = (f"{member}={out / 'models' / member / 'final' / 'weights.pt'}",) if member else ()
     fits = {g: _fit_f1(pcground.make_segmenter("cnn", model=model, weights=str(final),
                                                precision="fp32", refine_height=g[0],
@@ -551,32 +549,32 @@ def main() -> None:
                 refine_height=h, threshold=t), frames)
             rows.append((f"authors' L05 run03 + refinement (per fold: {_fmt(chosen)})",
                          "authors", pf, pooled["ap"], pooled["far_recall"]))
+    def cv_row(label, factory, grid=None, settings=True):
+        pf, chosen, pooled = refined_per_fold(factory, frames, grid)
+        rows.append((label + (f" (per fold: {_fmt(chosen)})" if settings else ""), "cv", pf,
+                     pooled["ap"], pooled["far_recall"]))
+
+    def tuned_rows(label, factory):
+        """The rows with the refinement and the threshold chosen per fold, and (unless
+        --no-steep) with the vertical-surface veto chosen too."""
+        cv_row(f"{label} + refinement + threshold", factory, _grid(REFINE_GRID, THRESHOLD_GRID))
+        if not args.no_steep:
+            cv_row(f"{label} + refinement + threshold + steep veto", factory,
+                   _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
+
+    tag = f" [{_variant(args)}]" if _variant(args) else ""
     if args.train:
         for model in args.models.split(","):
             root = run_training(model, frames, out, args)
-            tag = f" [{_variant(args)}]" if _variant(args) else ""
 
             def fold_seg(held, h, t, a=0, s=0.04, m=model, root=root):
                 return pcground.make_segmenter(
                     "cnn", model=m, precision="fp32", refine_height=h, threshold=t,
                     steep_deg=a, steep_step=s, weights=str(root / f"fold-{held}" / "weights.pt"))
 
-            pf, _, pooled = refined_per_fold(fold_seg, frames, [(0, 0.5)])
-            rows.append((f"CV recipe {model}{tag}", "cv", pf, pooled["ap"],
-                         pooled["far_recall"]))
-            pf, chosen, pooled = refined_per_fold(fold_seg, frames)
-            rows.append((f"CV recipe {model}{tag} + refinement (per fold: {_fmt(chosen)})", "cv",
-                         pf, pooled["ap"], pooled["far_recall"]))
-            pf, chosen, pooled = refined_per_fold(fold_seg, frames,
-                                                  _grid(REFINE_GRID, THRESHOLD_GRID))
-            rows.append((f"CV recipe {model}{tag} + refinement + threshold (per fold: "
-                         f"{_fmt(chosen)})", "cv", pf, pooled["ap"], pooled["far_recall"]))
-            if not args.no_steep:
-                pf, chosen, pooled = refined_per_fold(
-                    fold_seg, frames, _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
-                rows.append((f"CV recipe {model}{tag} + refinement + threshold + steep veto "
-                             f"(per fold: {_fmt(chosen)})", "cv", pf, pooled["ap"],
-                             pooled["far_recall"]))
+            cv_row(f"CV recipe {model}{tag}", fold_seg, [(0, 0.5)], settings=False)
+            cv_row(f"CV recipe {model}{tag} + refinement", fold_seg)
+            tuned_rows(f"CV recipe {model}{tag}", fold_seg)
     models = args.models.split(",")
     if args.train and {"L05+deconv", "L03+deconv-inc"} <= set(models):
         root = _models_dir(out, args)
@@ -584,21 +582,10 @@ def main() -> None:
         def ens_seg(held, h, t, a=0, s=0.04, precision="fp32"):
             return pair_segmenter(root, held, h, t, a, s, precision=precision)
 
-        pf, chosen, pooled = refined_per_fold(ens_seg, frames, _grid(REFINE_GRID,
-                                                                     THRESHOLD_GRID))
-        tag = f" [{_variant(args)}]" if _variant(args) else ""
-        rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag} + refinement + "
-                     f"threshold (per fold: {_fmt(chosen)})", "cv", pf, pooled["ap"],
-                     pooled["far_recall"]))
-        if not args.no_steep:
-            pf, chosen, pooled = refined_per_fold(
-                ens_seg, frames, _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
-            rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag} + refinement + "
-                         f"threshold + steep veto (per fold: {_fmt(chosen)})", "cv", pf,
-                         pooled["ap"], pooled["far_recall"]))
+        tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}", ens_seg)
         if not args.no_int8:
             # the same fold models in int8 (pcground.cnn.quant), each calibrated on the
-            # unlabelled pre-training frames; refinement and threshold chosen per fold again
+            # unlabelled pre-training frames; the settings chosen per fold again
             for m in ("L05+deconv", "L03+deconv-inc"):
                 for held in SOURCES:
                     ensure_int8(root / m / f"fold-{held}" / "weights.pt")
@@ -606,17 +593,7 @@ def main() -> None:
             def int8_seg(held, h, t, a=0, s=0.04):
                 return ens_seg(held, h, t, a, s, precision="int8")
 
-            pf, chosen, pooled = refined_per_fold(int8_seg, frames,
-                                                  _grid(REFINE_GRID, THRESHOLD_GRID))
-            rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8 + "
-                         f"refinement + threshold (per fold: {_fmt(chosen)})", "cv", pf,
-                         pooled["ap"], pooled["far_recall"]))
-            if not args.no_steep:
-                pf, chosen, pooled = refined_per_fold(
-                    int8_seg, frames, _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
-                rows.append((f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8 + "
-                             f"refinement + threshold + steep veto (per fold: {_fmt(chosen)})",
-                             "cv", pf, pooled["ap"], pooled["far_recall"]))
+            tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8", int8_seg)
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "
@@ -655,7 +632,8 @@ def main() -> None:
             cv["protocol"] = ("leave-one-source-out over seq00 / ssc / p3d, Patchwork++-paper "
                               "protocol; fold models fine-tuned without the held-out source")
             cv["row"] = label
-            print(install(model, frames, out, cv, member))
+            print(install(model, frames, out, cv, member,
+                          STEEP_GRID[:1] if args.no_steep else STEEP_GRID))
     text = "\n".join(lines)
     print()
     print(text)

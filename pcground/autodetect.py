@@ -244,14 +244,54 @@ def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n:
         return None
     idx, r = fit_idx[ok], r[ok]
     z0, gx, gy = _tilted_cone_fit(xyz, idx, rings, n)
+    med, spread = _ring_medians(xyz, idx, r, n, z0, (gx, gy))
+    return _Structure(rings, n, source, z0, med, spread, ordered, (gx, gy))
+
+
+def _ring_medians(xyz: np.ndarray, idx: np.ndarray, r: np.ndarray, n: int, z0: float,
+                  tilt: tuple[float, float]) -> tuple[np.ndarray, float]:
+    """Median elevation of each of the ``n`` rings (``r``: the ring of each point ``idx``)
+    seen from the apex ``z0`` of cones tilted by ``tilt``, and the structure's spread, in one
+    pass (its numpy reference: tests/test_autodetect.py)."""
     from ._kernels import kernels
 
-    idx = np.ascontiguousarray(idx, dtype=np.int64)
-    el = kernels("mount", "cone_elevations")(xyz, idx, float(z0), float(gx), float(gy))
-    # per-ring medians and the spread, in one pass (its numpy reference: tests/test_autodetect.py)
+    el = kernels("mount", "cone_elevations")(xyz, np.ascontiguousarray(idx, dtype=np.int64),
+                                             float(z0), float(tilt[0]), float(tilt[1]))
     med, spread = kernels("mount", "ring_medians_spread")(
         el, np.ascontiguousarray(r, dtype=np.int64), int(n), 3)
-    return _Structure(rings, n, source, z0, med, float(spread), ordered, (gx, gy))
+    return med, float(spread)
+
+
+def _organised_rows(c: Cloud) -> np.ndarray | None:
+    """Row of every point of an organised cloud (``meta`` width x height, two rows or more),
+    int32, or None."""
+    w, h = c.meta.get("width"), c.meta.get("height")
+    if not (w and h and int(w) * int(h) == len(c) and int(h) >= 2):
+        return None
+    return (np.arange(len(c), dtype=np.int64) // int(w)).astype(np.int32)
+
+
+def _scan_start(xyz: np.ndarray, valid: np.ndarray) -> float:
+    """Where scan-order rings are cut: the first valid point's azimuth less 0.3 deg, radians
+    (a cloud rotated about z keeps its rings)."""
+    first = int(np.argmax(valid))
+    return float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
+
+
+def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float) -> tuple[np.ndarray, int, bool]:
+    """Scan-order ring of every point, cut across the direction ``ref`` (radians); the ring
+    count; whether a ring is a splinter (under 5 % of the median ring's points: a stray
+    point)."""
+    from ._kernels import kernels
+
+    scan = kernels("rings", "wrap_rings")(np.ascontiguousarray(xyz),
+                                          np.ascontiguousarray(valid),
+                                          float(np.cos(ref)), float(np.sin(ref)))
+    # the wrap counter never goes down: ring r's points are the run between the first
+    # positions of r and r + 1 (a search, not a pass over the points)
+    n_scan = int(scan[-1]) + 1 if scan.size else 0
+    counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
+    return scan, n_scan, bool(n_scan and counts.min() < 0.05 * np.median(counts))
 
 
 def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,
@@ -299,16 +339,13 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
         if s is not None:
             return s  # the sensor's own rings: trusted
     candidates: list[_Structure] = []
-    w, h = cloud.meta.get("width"), cloud.meta.get("height")
-    if w and h and int(w) * int(h) == n_pts and int(h) >= 2:
-        rows = (np.arange(n_pts, dtype=np.int64) // int(w)).astype(np.int32)
-        s = _score_structure(xyz, fit_idx, rows, int(h), "organized", True)
+    rows = _organised_rows(cloud)
+    if rows is not None:
+        s = _score_structure(xyz, fit_idx, rows, int(rows[-1]) + 1, "organized", True)
         if s is not None and s.spread <= CONE_TOLERANCE_DEG:
             return s
-    # azimuth wraps from the scan's own start (the first valid point's azimuth, less 0.3 deg),
-    # not crossings of straight ahead: a cloud rotated about z keeps its rings
-    first = int(np.argmax(valid))
-    ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
+    # azimuth wraps from the scan's own start, not crossings of straight ahead
+    ref = _scan_start(xyz, valid)
     s = _scan_order_structure(xyz, valid, fit_idx, ref)
     if s is not None and s.spread > RECUT_SPREAD_DEG:
         # the first valid point need not be where the lasers' sweeps start (the top laser
@@ -345,18 +382,10 @@ RECUT_SPREAD_DEG = 0.15
 def _scan_order_structure(xyz: np.ndarray, valid: np.ndarray, fit_idx: np.ndarray,
                           ref: float) -> _Structure | None:
     """The ring structure of azimuth wraps across the direction ``ref`` (radians)."""
-    from ._kernels import kernels
-    wrap_rings = kernels("rings", "wrap_rings")
-
-    scan = wrap_rings(np.ascontiguousarray(xyz), np.ascontiguousarray(valid),
-                      float(np.cos(ref)), float(np.sin(ref)))
-    # the wrap counter never goes down: ring r's points are the run between the first
-    # positions of r and r + 1 (a search, not a pass over the points)
-    n_scan = int(scan[-1]) + 1 if scan.size else 0
+    scan, n_scan, splinter = _wrap(xyz, valid, ref)
     if not 8 <= n_scan <= 600:
         return None
-    counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
-    if counts.min() < 0.05 * np.median(counts):  # a stray point made a splinter ring
+    if splinter:  # a stray point made a splinter ring
         from .rings import _merge_splinters
 
         scan, n_scan = _merge_splinters(scan, valid, n_scan)
@@ -823,34 +852,24 @@ class SetupTracker:
 def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     """The ring structure of ``c`` about the optical centre of ``rec``, or None where ``c``
     does not verify against it (see :class:`SetupTracker`)."""
-    from ._kernels import kernels
-
-    xyz, valid, n_pts = c.xyz, c.valid, len(c)
-    w, h = c.meta.get("width"), c.meta.get("height")
-    organised = bool(w and h and int(w) * int(h) == n_pts and int(h) >= 2)
+    xyz, valid = c.xyz, c.valid
+    if not valid.any():
+        return None
+    rows = _organised_rows(c)
     if rec.source == "ring_field":
-        if c.ring is None or not len(c):
+        if c.ring is None:
             return None
         raw = np.ascontiguousarray(c.ring, dtype=np.int32)
         n = int(raw.max()) + 1
     elif rec.source == "organized":
-        if c.ring is not None or not organised or int(h) != rec.n:
+        if c.ring is not None or rows is None:
             return None
-        raw = (np.arange(n_pts, dtype=np.int64) // int(w)).astype(np.int32)
-        n = int(h)
-    else:  # scan order, exactly as beam_structure cuts it (at the scan's start)
-        if c.ring is not None or organised or not valid.any():
+        raw, n = rows, int(rows[-1]) + 1
+    else:  # scan order, cut as beam_structure cuts it (at the scan's start)
+        if c.ring is not None or rows is not None:
             return None
-        first = int(np.argmax(valid))
-        ref = float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
-        raw = kernels("rings", "wrap_rings")(np.ascontiguousarray(xyz),
-                                             np.ascontiguousarray(valid),
-                                             float(np.cos(ref)), float(np.sin(ref)))
-        n = int(raw[-1]) + 1 if raw.size else 0
-        if n != rec.n:
-            return None
-        counts = np.diff(np.searchsorted(raw, np.arange(n + 1, dtype=raw.dtype)))
-        if counts.min() < 0.05 * np.median(counts):  # a splinter ring: the full search
+        raw, n, splinter = _wrap(xyz, valid, _scan_start(xyz, valid))
+        if splinter:  # the full search merges it
             return None
     if n != rec.n:
         return None
@@ -859,11 +878,7 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     ok = (r >= 0) & (r < n)
     if int(ok.sum()) < 10 * n:
         return None
-    idx = np.ascontiguousarray(fit_idx[ok], dtype=np.int64)
-    gx, gy = rec.tilt
-    el = kernels("mount", "cone_elevations")(xyz, idx, float(rec.z0), float(gx), float(gy))
-    med, spread = kernels("mount", "ring_medians_spread")(
-        el, np.ascontiguousarray(r[ok], dtype=np.int64), int(n), 3)
+    med, spread = _ring_medians(xyz, fit_idx[ok], r[ok], n, rec.z0, rec.tilt)
     limit = RECUT_SPREAD_DEG if rec.source == "scan_order" else CONE_TOLERANCE_DEG
     if not spread <= limit:
         return None
@@ -872,7 +887,7 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
         return None
     if not float(np.median(np.abs(med[both] - rec.medians[both]))) <= TRACK_MEDIAN_DEG:
         return None
-    return _Structure(raw, n, rec.source, rec.z0, med, float(spread), True, rec.tilt)
+    return _Structure(raw, n, rec.source, rec.z0, med, spread, True, rec.tilt)
 
 
 def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
@@ -953,10 +968,11 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
     origin_z = 0.0
     origin = np.zeros(3)
     normal = plane_c = None
-    if st is not None and rec is not None:  # the sensor of an earlier frame, verified
+    if st is not None:
         details["ring_source"] = st.source
         details["ring_spread_deg"] = round(st.spread, 4)
         details["beams_seen"] = int(np.isfinite(st.medians).sum())
+    if st is not None and rec is not None:  # the sensor of an earlier frame, verified
         details.update(rec.details)
         details["setup_tracked"] = True
         sources.update(rec.sources)
@@ -965,11 +981,8 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         if need_rings:
             rings = _rings_from_structure(c, st, prof, rec.top_of_raw, None, st.z0)
     elif st is not None:
-        details["ring_source"] = st.source
-        details["ring_spread_deg"] = round(st.spread, 4)
         med, n = st.medians, st.n
         present = np.flatnonzero(np.isfinite(med))
-        details["beams_seen"] = int(present.size)
         place = None
         if st.ordered:
             falling = present.size < 2 or np.polyfit(present, med[present], 1)[0] < 0
