@@ -28,9 +28,14 @@ pooled recall of ground points beyond 20 m.
   4. per fold, the refinement height and the decision threshold with the best mean F1 on the
      training sources; the default averages L05+deconv with L03+deconv-inc (``ensemble``);
      the "+ steep veto" rows choose the vertical-surface veto (``CNNConfig.steep_deg``, off
-     or one of :data:`STEEP_GRID`) with them (``--no-steep`` skips those rows);
+     or one of :data:`STEEP_GRID`) with them (``--no-steep`` skips those rows), and the
+     "+ far gain" rows the far-range calibration as well (``CNNConfig.far_gain``, off or one
+     of :data:`FAR_GRID`; ``--no-far`` skips them). The grid's segmenters share the fold's
+     loaded networks and their outputs (:func:`sweeping`);
   5. the final weights: the same fine-tuning on all three sources, the settings chosen the
      same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
+     ``--install`` gives a model the far-range calibration only where its "+ far gain" CV row
+     has at least the mean of the row without it (:func:`install_row`);
   6. the default pair once more in int8 (``pcground.cnn.quant``): every fold model calibrated
      on the unlabelled frames with intensity, the settings chosen per fold again
      (``--no-int8`` skips it); ``--install`` writes the shipped weights' calibrations too.
@@ -357,21 +362,62 @@ THRESHOLD_GRID = (0.5, 0.4, 0.3, 0.2)
 #: steep_step), off first.
 STEEP_GRID = ((0, 0.04), (20, 0.04), (30, 0.04), (45, 0.04))
 
+#: The far-range calibration's options (CNNConfig.far_gain: log-odds per 10 m beyond 20 m),
+#: off first.
+FAR_GRID = (0.0, 0.25, 0.5, 1.0, 2.0)
 
-def _grid(heights, thresholds, steeps=None):
+
+def _grid(heights, thresholds, steeps=None, fars=None):
     if steeps is None:
         return [(h, t) for t in thresholds for h in heights]
-    return [(h, t, a, s) for a, s in steeps for t in thresholds for h in heights]
+    if fars is None:
+        return [(h, t, a, s) for a, s in steeps for t in thresholds for h in heights]
+    return [(h, t, a, s, f) for f in fars for a, s in steeps for t in thresholds
+            for h in heights]
 
 
 def _best(grid, fits):
-    """The grid point with the best fit; ties go to the larger threshold, the smaller height
-    and the veto off (then the smaller angle)."""
+    """The grid point with the best fit; ties go to the larger threshold, the smaller height,
+    the veto off (then the smaller angle) and the smaller far gain."""
     def key(g):
         k = (fits[g], g[1], -g[0])
-        return k + ((-(g[2] > 0), -g[2]) if len(g) > 2 else ())
+        k += (-(g[2] > 0), -g[2]) if len(g) > 2 else ()
+        return k + ((-g[4],) if len(g) > 4 else ())
 
     return max(grid, key=key)
+
+
+class _MemoEngine:
+    """An engine that runs each distinct batch once: the grid of post-network settings reuses
+    the network's output (the settings act after it)."""
+
+    def __init__(self, engine) -> None:
+        self.engine, self._seen = engine, {}
+
+    def __call__(self, batch):
+        import hashlib
+
+        key = hashlib.blake2b(np.ascontiguousarray(batch).tobytes(), digest_size=16).digest()
+        if key not in self._seen:
+            self._seen[key] = self.engine(batch)
+        return self._seen[key]
+
+
+def sweeping(make):
+    """``factory(held, h, t[, a, s[, f]])`` for :func:`refined_per_fold` from ``make(held)``, a
+    fold's segmenter: the grid's segmenters share its loaded networks and their outputs
+    (``CNNSegmenter.with_params``)."""
+    bases = {}
+
+    def factory(held, h, t, a=0, s=0.04, f=0.0):
+        if held not in bases:
+            base = make(held)
+            base.engine = _MemoEngine(base.engine)
+            bases[held] = base
+        return bases[held].with_params(refine_height=h, threshold=t, steep_deg=a,
+                                       steep_step=s, far_gain=f)
+
+    return factory
 
 
 def _fit_f1(seg, frames) -> float:
@@ -409,7 +455,7 @@ def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
 
 
 def install(model: str, frames, out: Path, cv: dict, member: str | None = None,
-            steeps=STEEP_GRID) -> str:
+            steeps=STEEP_GRID, fars=FAR_GRID) -> str:
     """Ship the final weights of ``model``: the refinement height and threshold chosen on all
     three sources (the same grid and rule as in each fold) go into the weights' metadata with
     the CV figures ``cv`` of the recipe; the .pt is written into the package and exported to ONNX.
@@ -419,23 +465,22 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None,
     from pcground.cnn.weights_io import WEIGHTS_DIR, load_weights, save_weights
 
     final = out / "models" / model / "final" / "weights.pt"
-    grid = _grid(REFINE_GRID, THRESHOLD_GRID, steeps)
+    grid = _grid(REFINE_GRID, THRESHOLD_GRID, steeps, fars)
     ens = (f"{member}={out / 'models' / member / 'final' / 'weights.pt'}",) if member else ()
-    fits = {g: _fit_f1(pcground.make_segmenter("cnn", model=model, weights=str(final),
-                                               precision="fp32", refine_height=g[0],
-                                               threshold=g[1], steep_deg=g[2],
-                                               steep_step=g[3], ensemble=ens), frames)
-            for g in grid}
+    factory = sweeping(lambda _: pcground.make_segmenter(
+        "cnn", model=model, weights=str(final), precision="fp32", ensemble=ens))
+    fits = {g: _fit_f1(factory("all", *g), frames) for g in grid}
     best = _best(grid, fits)
     blob = load_weights(final)
     meta = {**blob["meta"], "refine_height": float(best[0]) if best[0] else None,
             "threshold": float(best[1]), "ensemble": [member] if member else [],
             "steep_deg": float(best[2]) if best[2] else None,
-            "steep_step": float(best[3]) if best[2] else None}
+            "steep_step": float(best[3]) if best[2] else None,
+            "far_gain": float(best[4]) if best[4] else None}
     meta["training"] = {**meta["training"], "recipe": "benchmarks/bench_cv.py --train "
                         "--install (leave-one-source-out CV; docs/cnn.md)"}
     meta["metrics"] = {**meta.get("metrics", {}), "cv": cv,
-                       "train_f1_by_refine_height_threshold_steep": {
+                       "train_f1_by_refine_height_threshold_steep_far": {
                            " ".join(map(str, g)): v for g, v in fits.items()}}
     dest = WEIGHTS_DIR / f"{model}.pt"
     save_weights(dest, model, blob["state_dict"], meta)
@@ -447,8 +492,37 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None,
             raise SystemExit(f"export-onnx failed for {model}")
     return (f"{model}: installed {dest.name}: ensemble {member or 'none'}, refine_height "
             f"{best[0] or 'off'}, threshold "
-            f"{best[1]}, steep veto {f'{best[2]} deg / {best[3]} m' if best[2] else 'off'} "
+            f"{best[1]}, steep veto {f'{best[2]} deg / {best[3]} m' if best[2] else 'off'}, "
+            f"far gain {best[4] or 'off'} "
             f"(F1 {fits[best]:.4f} on the six frames it was fine-tuned on)")
+
+
+def install_row(table: dict, model: str, args) -> tuple[str, str | None, bool]:
+    """(the CV row the installed weights of ``model`` follow, the ensemble member or None,
+    whether they get the far-range calibration). L05+deconv installs as the default pair
+    (with L03+deconv-inc) where that row exists. The far gain is installed only where its CV
+    row's mean is at least the mean of the row without it (``--no-far``: never)."""
+    steep = "" if args.no_steep else " + steep veto"
+    member = None
+
+    def row(suffix):
+        if model == "L05+deconv":
+            both = [k for k in table if k.startswith(
+                f"CV recipe L05+deconv averaged with L03+deconv-inc + refinement + "
+                f"threshold{suffix} (")]
+            if both:
+                return both[0], "L03+deconv-inc"
+        return next((k for k in table if k.startswith(
+            f"CV recipe {model} + refinement + threshold{suffix} (")), None), None
+
+    label, member = row(steep)
+    if label is None:
+        raise SystemExit(f"no CV row of {model} to install from")
+    if not args.no_far:
+        far_label, _ = row(steep + " + far gain")
+        if far_label is not None and table[far_label]["mean"] >= table[label]["mean"]:
+            return far_label, member, True
+    return label, member, False
 
 
 def _fmt(chosen: dict) -> str:
@@ -457,6 +531,8 @@ def _fmt(chosen: dict) -> str:
         txt = f"h {h or 'off'}" + ("" if t == 0.5 else f" t {t}")
         if len(g) > 2:
             txt += f" s {g[2]}/{g[3]}" if g[2] else " s off"
+        if len(g) > 4:
+            txt += f" f {g[4]}" if g[4] else " f off"
         return txt
 
     return ", ".join(f"{k}: {one(v)}" for k, v in chosen.items())
@@ -490,6 +566,9 @@ def main() -> None:
     ap.add_argument("--no-steep", action="store_true",
                     help="skip the rows with the vertical-surface veto (CNNConfig.steep_deg) "
                          "and install without it")
+    ap.add_argument("--no-far", action="store_true",
+                    help="skip the rows with the far-range calibration (CNNConfig.far_gain) and "
+                         "install without it")
     ap.add_argument("--compare-weights", nargs="*", default=[], metavar="MODEL=PATH",
                     help="other weights files to score as fixed methods, e.g. round one's "
                          "(git show <commit>:pcground/cnn/weights/L05+deconv.pt > f.pt)")
@@ -544,9 +623,8 @@ def main() -> None:
                 "cnn", model=m, weights=p, precision="fp32"))
         l05 = pw / "L05-deconv_run03-fake-pretrained.caffemodel"
         if l05.is_file():
-            pf, chosen, pooled = refined_per_fold(lambda held, h, t: pcground.make_segmenter(
-                "cnn", model="L05+deconv", weights=str(l05), precision="fp32",
-                refine_height=h, threshold=t), frames)
+            pf, chosen, pooled = refined_per_fold(sweeping(lambda held: pcground.make_segmenter(
+                "cnn", model="L05+deconv", weights=str(l05), precision="fp32")), frames)
             rows.append((f"authors' L05 run03 + refinement (per fold: {_fmt(chosen)})",
                          "authors", pf, pooled["ap"], pooled["far_recall"]))
     def cv_row(label, factory, grid=None, settings=True):
@@ -556,21 +634,27 @@ def main() -> None:
 
     def tuned_rows(label, factory):
         """The rows with the refinement and the threshold chosen per fold, and (unless
-        --no-steep) with the vertical-surface veto chosen too."""
+        --no-steep) with the vertical-surface veto chosen too, and (unless --no-far) the
+        far-range calibration as well."""
         cv_row(f"{label} + refinement + threshold", factory, _grid(REFINE_GRID, THRESHOLD_GRID))
         if not args.no_steep:
             cv_row(f"{label} + refinement + threshold + steep veto", factory,
                    _grid(REFINE_GRID, THRESHOLD_GRID, STEEP_GRID))
+        if not args.no_far:
+            cv_row(f"{label} + refinement + threshold{steep_tag} + far gain", factory,
+                   _grid(REFINE_GRID, THRESHOLD_GRID, steeps, FAR_GRID))
+
+    steeps = STEEP_GRID[:1] if args.no_steep else STEEP_GRID
+    steep_tag = "" if args.no_steep else " + steep veto"
 
     tag = f" [{_variant(args)}]" if _variant(args) else ""
     if args.train:
         for model in args.models.split(","):
             root = run_training(model, frames, out, args)
 
-            def fold_seg(held, h, t, a=0, s=0.04, m=model, root=root):
-                return pcground.make_segmenter(
-                    "cnn", model=m, precision="fp32", refine_height=h, threshold=t,
-                    steep_deg=a, steep_step=s, weights=str(root / f"fold-{held}" / "weights.pt"))
+            fold_seg = sweeping(lambda held, m=model, root=root: pcground.make_segmenter(
+                "cnn", model=m, precision="fp32", weights=str(root / f"fold-{held}" /
+                                                               "weights.pt")))
 
             cv_row(f"CV recipe {model}{tag}", fold_seg, [(0, 0.5)], settings=False)
             cv_row(f"CV recipe {model}{tag} + refinement", fold_seg)
@@ -579,10 +663,8 @@ def main() -> None:
     if args.train and {"L05+deconv", "L03+deconv-inc"} <= set(models):
         root = _models_dir(out, args)
 
-        def ens_seg(held, h, t, a=0, s=0.04, precision="fp32"):
-            return pair_segmenter(root, held, h, t, a, s, precision=precision)
-
-        tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}", ens_seg)
+        tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}",
+                   sweeping(lambda held: pair_segmenter(root, held, 0, 0.5)))
         if not args.no_int8:
             # the same fold models in int8 (pcground.cnn.quant), each calibrated on the
             # unlabelled pre-training frames; the settings chosen per fold again
@@ -590,10 +672,9 @@ def main() -> None:
                 for held in SOURCES:
                     ensure_int8(root / m / f"fold-{held}" / "weights.pt")
 
-            def int8_seg(held, h, t, a=0, s=0.04):
-                return ens_seg(held, h, t, a, s, precision="int8")
-
-            tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8", int8_seg)
+            tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8",
+                       sweeping(lambda held: pair_segmenter(root, held, 0, 0.5,
+                                                            precision="int8")))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "
@@ -617,23 +698,13 @@ def main() -> None:
                              "--labeller")
         # L03 first: the shipped L05 averages with the shipped L03
         for model in sorted(models, key=lambda m: m != "L03+deconv-inc"):
-            member = None
-            # the CV row of the recipe the installed weights follow (the veto chosen too)
-            steep = "" if args.no_steep else " + steep veto"
-            label = next(k for k in table
-                         if k.startswith(f"CV recipe {model} + refinement + threshold{steep} ("))
-            if model == "L05+deconv":
-                both = [k for k in table if k.startswith(
-                    f"CV recipe L05+deconv averaged with L03+deconv-inc + refinement + "
-                    f"threshold{steep} (")]
-                if both:
-                    label, member = both[0], "L03+deconv-inc"
+            label, member, far = install_row(table, model, args)
             cv = {k: v for k, v in table[label].items() if k != "chosen_by"}
             cv["protocol"] = ("leave-one-source-out over seq00 / ssc / p3d, Patchwork++-paper "
                               "protocol; fold models fine-tuned without the held-out source")
             cv["row"] = label
-            print(install(model, frames, out, cv, member,
-                          STEEP_GRID[:1] if args.no_steep else STEEP_GRID))
+            print(install(model, frames, out, cv, member, steeps,
+                          FAR_GRID if far else FAR_GRID[:1]))
     text = "\n".join(lines)
     print()
     print(text)

@@ -272,12 +272,16 @@ def steep_bins(data, valid, height_norm, tan_angle, step, reach):
                     break
             if dn < 0:
                 continue
+            # the height steps first: most bins (flat ground) fail them without an exp
             z = np.float64(data[0, r, c]) * height_norm
-            d = math.exp(np.float64(data[1, r, c]))
             rise = np.float64(data[0, up, c]) * height_norm - z
-            if not (rise > step and rise > tan_angle * (math.exp(np.float64(data[1, up, c])) - d)):
+            if not rise > step:
                 continue
             fall = z - np.float64(data[0, dn, c]) * height_norm
-            if fall > step and fall > tan_angle * (d - math.exp(np.float64(data[1, dn, c]))):
+            if not fall > step:
+                continue
+            d = math.exp(np.float64(data[1, r, c]))
+            if (rise > tan_angle * (math.exp(np.float64(data[1, up, c])) - d)
+                    and fall > tan_angle * (d - math.exp(np.float64(data[1, dn, c])))):
                 out[r, c] = True
     return out

@@ -26,8 +26,7 @@ from ..sensors import SensorProfile
 
 __all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores",
            "export_onnx", "resolve_precision", "choose_precision", "refine_scores", "steep_bins",
-           "ONNX_INPUT",
-           "ONNX_OUTPUT", "ONNX_LOG_ODDS", "ONNX_META_KEY"]
+           "far_boost", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_LOG_ODDS", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
 #: Output of an export of the nets' inference form: (B, R, C) ground log-odds ``l0 - l1``.
@@ -505,14 +504,57 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float) -> np.ndarray:
         float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH)
 
 
+#: Horizontal range (metres) beyond which :func:`far_boost` raises the ground odds.
+FAR_FROM = 20.0
+
+
+def far_boost(prob: np.ndarray, img: RangeImage, gain: float) -> np.ndarray:
+    """Far-range calibration of bin probabilities: the ground log-odds of a bin rise by
+    ``gain`` per 10 m of its mean horizontal range beyond :data:`FAR_FROM` (20 m), i.e.
+    ``p' = p g / (p g + 1 - p)`` with ``g = exp(gain * max(0, d - 20) / 10)``; 0 and 1 stay.
+
+    The networks are under-confident far out, where a ring's points are sparse: on the
+    held-out folds of ``benchmarks/bench_cv.py`` most missed ground beyond 30 m scored 0.1-0.4
+    (docs/cnn.md). ``CNNConfig.far_gain`` sets ``gain``.
+
+    Parameters
+    ----------
+    prob : float32 (R, C)
+        Ground probabilities of ``img``'s bins.
+    img : RangeImage
+        Its channel ``log_range`` gives each bin's range (empty bins: interpolated).
+    gain : float
+        Log-odds per 10 m, finite and >= 0 (0: ``prob`` unchanged).
+
+    Returns
+    -------
+    float32 (R, C)
+    """
+    if not (np.isfinite(gain) and gain >= 0.0):
+        raise ValueError(f"far gain must be a finite number >= 0 (log-odds per 10 m), "
+                         f"got {gain!r}")
+    p = np.asarray(prob, dtype=np.float32)
+    if p.shape != img.shape:
+        raise ValueError(f"probabilities of shape {p.shape} for a range image of {img.shape}")
+    if gain == 0.0:
+        return p
+    far = img.data[1] > np.float32(np.log(FAR_FROM))   # log range: only the far bins' exp
+    out = p.copy()
+    beyond = np.exp(img.data[1][far].astype(np.float64)) - FAR_FROM
+    pg = p[far] * np.exp(np.minimum(gain * beyond / 10.0, 60.0))
+    out[far] = pg / (pg + (1.0 - p[far]))
+    return out
+
+
 def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
                   sensor: str | SensorProfile, height_norm: float = 3.0,
                   what: str = "the weights", timings: dict | None = None,
                   fill: str = "ring", steep: tuple[float, float] | None = None,
-                  ) -> list[np.ndarray]:
+                  far_gain: float = 0.0) -> list[np.ndarray]:
     """Per-point ground probability of each cloud (valid points only): encode each, run the
     network once on the batch, back-project (points without a bin score 0); with ``steep``
-    (angle in degrees, step in metres), the bins of :func:`steep_bins` score 0.
+    (angle in degrees, step in metres), the bins of :func:`steep_bins` score 0; with
+    ``far_gain`` > 0, far bins are raised first (:func:`far_boost`).
 
     Parameters
     ----------
@@ -533,6 +575,8 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     t1 = time.perf_counter()
     probs = engine(np.stack([im.data for im in imgs]))
     t2 = time.perf_counter()
+    if far_gain:
+        probs = [far_boost(p, im, far_gain) for p, im in zip(probs, imgs)]
     if steep is not None:
         probs = [np.where(steep_bins(im, *steep), np.float32(0.0), p)
                  for p, im in zip(probs, imgs)]

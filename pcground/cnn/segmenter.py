@@ -98,6 +98,12 @@ class CNNConfig(MethodConfig):
     steep_step : float or None
         The veto's smallest height difference, metres; None takes the weights'
         (``meta["steep_step"]``), else 0.04.
+    far_gain : float or None
+        Far-range calibration, log-odds per 10 m: the ground log-odds of a bin rise by this
+        much per 10 m of its range beyond 20 m, before the veto, the refinement and the
+        threshold (:func:`pcground.cnn.inference.far_boost`; the networks are under-confident
+        far out). None takes the value stored with the weights (``meta["far_gain"]``; off when
+        absent), 0 switches it off.
     ensemble : sequence of str or None
         More networks whose ground probabilities are averaged with this one's before the
         refinement and the threshold: ``"MODEL"`` (its shipped weights) or ``"MODEL=PATH"``.
@@ -118,6 +124,7 @@ class CNNConfig(MethodConfig):
     refine_height: float | None = None
     steep_deg: float | None = None
     steep_step: float | None = None
+    far_gain: float | None = None
     ensemble: tuple[str, ...] | None = None
     sensor_height: float | None = None
     roll_deg: float | None = None
@@ -162,7 +169,8 @@ class CNNConfig(MethodConfig):
         for name, hi, what in (
                 ("refine_height", 10.0, "0 (off) or a height in (0, 10) metres"),
                 ("steep_deg", 90.0, "0 (off) or an angle in (0, 90) degrees"),
-                ("steep_step", 10.0, "a height in [0, 10) metres")):
+                ("steep_step", 10.0, "a height in [0, 10) metres"),
+                ("far_gain", 10.0, "0 (off) or log-odds per 10 m in (0, 10)")):
             v = getattr(self, name)
             if v is not None:
                 self._check(name, isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -347,6 +355,37 @@ class CNNSegmenter(GroundSegmenter):
         self.device, self.precision, self.net = self.engine.device, self.engine.precision, \
             self.engine.net
 
+    #: The fields :meth:`with_params` may change: they act after the network.
+    POST_NETWORK = ("threshold", "refine_height", "steep_deg", "steep_step", "far_gain")
+
+    def with_params(self, **changes) -> CNNSegmenter:
+        """A segmenter with other post-network settings (:data:`POST_NETWORK`: threshold,
+        refinement, veto, far-range calibration) that shares this one's loaded networks, e.g.
+        to sweep a threshold without loading the weights again.
+
+        Raises
+        ------
+        ValueError
+            A field that is not in :data:`POST_NETWORK` (it would need the weights loaded
+            again: make a new segmenter), or an invalid value (the config's own checks).
+        """
+        import dataclasses
+
+        bad = sorted(set(changes) - set(self.POST_NETWORK))
+        if bad:
+            raise ValueError(f"with_params changes only {', '.join(self.POST_NETWORK)}; "
+                             f"{', '.join(bad)} needs a new segmenter (make_segmenter)")
+        other = object.__new__(type(self))   # not copy.copy: __reduce__ rebuilds from config
+        other.__dict__.update(self.__dict__)
+        other.config = dataclasses.replace(self.config, **changes)
+        cfg = other.config
+        other.threshold = float(cfg.threshold if cfg.threshold is not None
+                                else self.meta.get("threshold", 0.5))
+        for k in ("_setup_tracker", "_anybeam_seg", "_fallback_seg"):
+            other.__dict__.pop(k, None)   # per-segmenter state: built again on first use
+        other._warned_fallback = False
+        return other
+
     def _infer(self, batch: np.ndarray) -> np.ndarray:
         """(B, C, R, W) range images -> (B, R, W) ground probabilities."""
         return self.engine(batch)
@@ -378,7 +417,15 @@ class CNNSegmenter(GroundSegmenter):
         """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
         only) sets the rows."""
         return ground_scores(self.engine, clouds, timings=timings, steep=self.steep,
-                             **self._encoding(sensor))
+                             far_gain=self.far_gain, **self._encoding(sensor))
+
+    @property
+    def far_gain(self) -> float:
+        """The far-range calibration in force, log-odds per 10 m beyond 20 m (0: off)."""
+        g = self.config.far_gain
+        if g is None:
+            g = self.meta.get("far_gain")
+        return float(g or 0.0)
 
     @property
     def steep(self) -> tuple[float, float] | None:
@@ -481,6 +528,7 @@ class CNNSegmenter(GroundSegmenter):
                                              refine_height=cfg.refine_height,
                                              steep_deg=cfg.steep_deg,
                                              steep_step=cfg.steep_step,
+                                             far_gain=cfg.far_gain,
                                              threshold=cfg.threshold)
             if not self._anybeam_seg.meta.get("any_beams"):
                 raise ValueError(f"{path} holds weights for {self._anybeam_seg.n_rings} rings "

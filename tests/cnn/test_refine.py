@@ -89,11 +89,11 @@ def test_cnn_ensemble_parameter(urban_scan):
     import pcground
 
     cloud = urban_scan[0]
-    both = pcground.make_segmenter("cnn", precision="fp32", refine_height=0,
-                                   ensemble=("L03+deconv-inc",))
-    alone = pcground.make_segmenter("cnn", precision="fp32", refine_height=0, ensemble=())
-    member = pcground.make_segmenter("cnn", model="L03+deconv-inc", precision="fp32",
-                                     refine_height=0)
+    # the post-network settings off in all three (each weights file stores its own)
+    off = dict(precision="fp32", refine_height=0, steep_deg=0, far_gain=0)
+    both = pcground.make_segmenter("cnn", ensemble=("L03+deconv-inc",), **off)
+    alone = pcground.make_segmenter("cnn", ensemble=(), **off)
+    member = pcground.make_segmenter("cnn", model="L03+deconv-inc", **off)
     np.testing.assert_allclose(both.segment(cloud).score,
                                (alone.segment(cloud).score + member.segment(cloud).score) / 2,
                                atol=1e-6)
@@ -207,3 +207,79 @@ def test_cnn_steep_parameters(urban_scan):
                 {"steep_step": -0.1}, {"steep_step": "0.04"}):
         with pytest.raises(ValueError, match="steep"):
             pcground.make_segmenter("cnn", **bad)
+
+
+def test_far_boost_raises_far_bins_only():
+    from pcground.cnn.inference import FAR_FROM, far_boost
+
+    d = np.array([[5.0, 19.9, 20.0, 30.0, 40.0, 60.0]])
+    img = _image(np.zeros_like(d), d)
+    p = np.array([[0.3, 0.3, 0.3, 0.3, 0.3, 0.3]], np.float32)
+    got = far_boost(p, img, 1.0)
+    assert got.dtype == np.float32 and got.shape == p.shape
+    np.testing.assert_array_equal(got[0, :3], p[0, :3])     # up to 20 m: unchanged
+    logit = np.log(got / (1 - got))
+    want = np.log(0.3 / 0.7) + (d - FAR_FROM).clip(0) / 10.0
+    np.testing.assert_allclose(logit[0, 3:], want[0, 3:], atol=1e-5)
+    assert (np.diff(got[0]) >= 0).all()
+    # certain bins stay certain, a gain of 0 changes nothing
+    ends = np.array([[0.0, 1.0, 0.0, 1.0, 0.0, 1.0]], np.float32)
+    np.testing.assert_array_equal(far_boost(ends, img, 2.0), ends)
+    np.testing.assert_array_equal(far_boost(p, img, 0.0), p)
+    for bad in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="far gain"):
+            far_boost(p, img, bad)
+    with pytest.raises(ValueError, match="shape"):
+        far_boost(p[:, :3], img, 1.0)
+
+
+def test_cnn_far_gain_parameter(urban_scan):
+    pytest.importorskip("torch")
+    import pcground
+    from pcground.cnn.inference import far_boost
+    from pcground.geometry import horizontal_range
+
+    cloud = urban_scan[0]
+    off = pcground.make_segmenter("cnn", precision="fp32", refine_height=0, steep_deg=0,
+                                  far_gain=0)
+    on = off.with_params(far_gain=1.5)
+    assert off.far_gain == 0.0 and on.far_gain == 1.5 and on.params["far_gain"] == 1.5
+    assert on.engine is off.engine               # the loaded networks are shared
+    a, b = off.segment(cloud), on.segment(cloud)
+    sa, sb = a.score[a.valid], b.score[b.valid]
+    r = horizontal_range(pcground.as_cloud(cloud).xyz[a.valid])
+    img = on.network_input(cloud)
+    assert (r > 25).any() and (img.index >= 0).all()
+    # points of bins within 20 m as without the gain (a bin's range is its points' mean); the
+    # far ones raised, as far_boost raises their bins
+    near = np.exp(img.data[1]).reshape(-1)[img.index] < 20.0
+    np.testing.assert_array_equal(sb[near], sa[near])
+    assert (sb >= sa - 1e-6).all() and (sb[r > 25] > sa[r > 25]).mean() > 0.9
+    img_p = np.zeros(img.shape, np.float32)
+    img_p.reshape(-1)[img.index] = sa
+    np.testing.assert_allclose(sb, far_boost(img_p, img, 1.5).reshape(-1)[img.index], atol=1e-6)
+    for bad in ({"far_gain": -1}, {"far_gain": 10}, {"far_gain": "1"}):
+        with pytest.raises(ValueError, match="far_gain"):
+            pcground.make_segmenter("cnn", **bad)
+
+
+def test_cnn_with_params_shares_the_networks_and_checks_its_fields(small_cloud):
+    pytest.importorskip("torch")
+    import pcground
+
+    seg = pcground.make_segmenter("cnn", precision="fp32")
+    other = seg.with_params(threshold=0.3, refine_height=0.2, steep_deg=30, steep_step=0.05)
+    assert other.threshold == 0.3 and other.refine_height == 0.2
+    assert other.steep == (30.0, 0.05) and seg.config.threshold is None
+    assert other.engine is seg.engine and other.setup_tracker is not seg.setup_tracker
+    fresh = pcground.make_segmenter("cnn", precision="fp32", threshold=0.3, refine_height=0.2,
+                                    steep_deg=30, steep_step=0.05)
+    ra, rb = other.segment(small_cloud), fresh.segment(small_cloud)
+    np.testing.assert_array_equal(ra.score, rb.score)
+    np.testing.assert_array_equal(ra.mask, rb.mask)
+    # back to the weights' threshold when None
+    assert seg.with_params(threshold=None).threshold == seg.threshold
+    with pytest.raises(ValueError, match="model.*needs a new segmenter"):
+        seg.with_params(model="L03+deconv-inc")
+    with pytest.raises(ValueError, match="threshold"):
+        seg.with_params(threshold=1.5)
