@@ -168,18 +168,28 @@ def available_cores() -> int:
     return max(1, n)
 
 
+def _read_proc(path: str) -> bytes:
+    """The first 512 bytes of a small /proc file (plain os calls: this runs before every
+    inference, and pathlib's text reading cost about three times as much)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        return os.read(fd, 512)
+    finally:
+        os.close(fd)
+
+
 def _own_running_threads() -> int:
     """Threads of this process in state R (running or runnable) now."""
     n = 0
     try:
         for tid in os.listdir("/proc/self/task"):
             try:
-                stat = Path(f"/proc/self/task/{tid}/stat").read_text()
+                stat = _read_proc(f"/proc/self/task/{tid}/stat")
             except OSError:
                 continue
             # state is the field after the parenthesised command name
-            end = stat.rfind(")")
-            if stat[end + 2: end + 3] == "R":
+            end = stat.rfind(b")")
+            if stat[end + 2: end + 3] == b"R":
                 n += 1
     except OSError:  # pragma: no cover - no procfs
         return 1
@@ -195,7 +205,7 @@ def free_cores(cores: int | None = None) -> int:
     """
     total = available_cores() if cores is None else int(cores)
     try:
-        running = int(Path("/proc/loadavg").read_text().split()[3].split("/")[0])
+        running = int(_read_proc("/proc/loadavg").split()[3].split(b"/")[0])
     except (OSError, ValueError, IndexError):
         return max(1, total)
     others = max(0, running - _own_running_threads())
