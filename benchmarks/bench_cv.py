@@ -46,6 +46,9 @@ pooled recall of ground points beyond 20 m.
   ``--columns C`` (range images of C columns instead of 360), ``--self-train teacher`` /
   ``teacher+peers`` (300 more steps per fold on the unlabelled frames labelled by the fold's
   default pair, plus the peers' vote where the pair does not object).
+  Other ``--pretrain-steps`` / ``--finetune-steps`` / ``--sim`` values than the recipe's
+  (800 / 300 / 24) are variants too (e.g. ``models-pt1600``): the cache never hands out runs
+  trained with other settings.
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
@@ -135,6 +138,11 @@ LABELLERS = {"vote": (("patchworkpp", "linefit"), True),
 LABEL_STEEP = (30.0, 0.04)
 
 
+#: The recipe's pre-training and fine-tuning steps and its simulated scans (other values are a
+#: variant, with its own runs).
+PRETRAIN_STEPS, FINETUNE_STEPS, SIM_SCANS = 800, 300, 24
+
+
 def _variant(args) -> str:
     """Folder suffix and row tag of a recipe variant ('' for the default recipe)."""
     parts = []
@@ -146,6 +154,11 @@ def _variant(args) -> str:
         parts.append(f"c{args.columns}")
     if args.self_train != "none":
         parts.append(f"st-{args.self_train}")
+    # the cache holds finished runs: other step counts or simulated scans are other runs
+    for flag, default, tag in (("pretrain_steps", PRETRAIN_STEPS, "pt"),
+                               ("finetune_steps", FINETUNE_STEPS, "ft"), ("sim", SIM_SCANS, "sim")):
+        if getattr(args, flag) != default:
+            parts.append(f"{tag}{getattr(args, flag)}")
     return "-".join(parts)
 
 
@@ -543,9 +556,9 @@ def main() -> None:
     ap.add_argument("--train", action="store_true", help="run the training recipe per fold")
     ap.add_argument("--models", default="L05+deconv,L04-conv-dec,L03+deconv-inc")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results/cv"))
-    ap.add_argument("--pretrain-steps", type=int, default=800)
-    ap.add_argument("--finetune-steps", type=int, default=300)
-    ap.add_argument("--sim", type=int, default=24)
+    ap.add_argument("--pretrain-steps", type=int, default=PRETRAIN_STEPS)
+    ap.add_argument("--finetune-steps", type=int, default=FINETUNE_STEPS)
+    ap.add_argument("--sim", type=int, default=SIM_SCANS)
     ap.add_argument("--range-weight", type=float, default=0.0,
                     help="train a variant with the range-aware loss (TrainConfig.range_weight)")
     ap.add_argument("--labeller", choices=sorted(LABELLERS), default="vote",
@@ -694,8 +707,8 @@ def main() -> None:
                         "per_frame": per_frame, "chosen_by": CHOSE[kind]}
     if args.train and args.install:
         if _variant(args):
-            raise SystemExit("--install ships the default recipe: drop --range-weight / "
-                             "--labeller")
+            raise SystemExit(f"--install ships the default recipe, not the variant "
+                             f"{_variant(args)!r}")
         # L03 first: the shipped L05 averages with the shipped L03
         for model in sorted(models, key=lambda m: m != "L03+deconv-inc"):
             label, member, far = install_row(table, model, args)
