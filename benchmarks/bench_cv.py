@@ -253,15 +253,14 @@ def human_frames(frames, sources):
     return load_frames([f["path"] for f in frames if f["source"] in sources])
 
 
-def pair_segmenter(root: Path, held: str, h, t, a=0, s=0.04, precision: str = "fp32"):
+def pair_segmenter(root: Path, held: str, precision: str = "fp32"):
     """The default pair of one fold: ``root``'s L05+deconv fold weights averaged with its
-    L03+deconv-inc fold weights, refinement height ``h``, threshold ``t``, vertical-surface
-    veto angle ``a`` (degrees, 0: off) and step ``s`` (metres)."""
+    L03+deconv-inc fold weights (the post-network settings: ``with_params`` /
+    :func:`sweeping`)."""
     fold = {m: root / m / f"fold-{held}" / "weights.pt" for m in ("L05+deconv",
                                                                   "L03+deconv-inc")}
     return pcground.make_segmenter(
-        "cnn", model="L05+deconv", precision=precision, refine_height=h, threshold=t,
-        steep_deg=a, steep_step=s, weights=str(fold["L05+deconv"]),
+        "cnn", model="L05+deconv", precision=precision, weights=str(fold["L05+deconv"]),
         ensemble=(f"L03+deconv-inc={fold['L03+deconv-inc']}",))
 
 
@@ -278,9 +277,7 @@ def teacher_frames(held: str, frames, out: Path, args):
     ground and the teacher's score is at least half its threshold."""
     import dataclasses
 
-    def seg(h, t):
-        return pair_segmenter(out / "models", held, h, t)
-
+    seg = sweeping(lambda held: pair_segmenter(out / "models", held))
     grid = _grid(REFINE_GRID, THRESHOLD_GRID)
     train_frames = [f for f in frames if f["source"] != held]
     folder = out / f"labels-st-{args.self_train}" / f"fold-{held}"
@@ -289,11 +286,11 @@ def teacher_frames(held: str, frames, out: Path, args):
     if choice.is_file():
         h, t = json.loads(choice.read_text())["refine_height_threshold"]
     else:
-        fits = {g: _fit_f1(seg(*g), train_frames) for g in grid}
-        h, t = max(grid, key=lambda g: (fits[g], g[1], -g[0]))
+        fits = {g: _fit_f1(seg(held, *g), train_frames) for g in grid}
+        h, t = _best(grid, fits)
         choice.write_text(json.dumps({"refine_height_threshold": [h, t],
                                       "ground_at": ST_GROUND, "not_ground_at": ST_NOT}) + "\n")
-    teacher = seg(h, t)
+    teacher = seg(held, h, t)
     out_frames = []
     for fr in peer_labels(out, "vote"):
         def label(fr=fr):
@@ -516,7 +513,6 @@ def install_row(table: dict, model: str, args) -> tuple[str, str | None, bool]:
     (with L03+deconv-inc) where that row exists. The far gain is installed only where its CV
     row's mean is at least the mean of the row without it (``--no-far``: never)."""
     steep = "" if args.no_steep else " + steep veto"
-    member = None
 
     def row(suffix):
         if model == "L05+deconv":
@@ -645,6 +641,9 @@ def main() -> None:
         rows.append((label + (f" (per fold: {_fmt(chosen)})" if settings else ""), "cv", pf,
                      pooled["ap"], pooled["far_recall"]))
 
+    steeps = STEEP_GRID[:1] if args.no_steep else STEEP_GRID
+    steep_tag = "" if args.no_steep else " + steep veto"
+
     def tuned_rows(label, factory):
         """The rows with the refinement and the threshold chosen per fold, and (unless
         --no-steep) with the vertical-surface veto chosen too, and (unless --no-far) the
@@ -656,9 +655,6 @@ def main() -> None:
         if not args.no_far:
             cv_row(f"{label} + refinement + threshold{steep_tag} + far gain", factory,
                    _grid(REFINE_GRID, THRESHOLD_GRID, steeps, FAR_GRID))
-
-    steeps = STEEP_GRID[:1] if args.no_steep else STEEP_GRID
-    steep_tag = "" if args.no_steep else " + steep veto"
 
     tag = f" [{_variant(args)}]" if _variant(args) else ""
     if args.train:
@@ -677,7 +673,7 @@ def main() -> None:
         root = _models_dir(out, args)
 
         tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}",
-                   sweeping(lambda held: pair_segmenter(root, held, 0, 0.5)))
+                   sweeping(lambda held: pair_segmenter(root, held)))
         if not args.no_int8:
             # the same fold models in int8 (pcground.cnn.quant), each calibrated on the
             # unlabelled pre-training frames; the settings chosen per fold again
@@ -686,8 +682,7 @@ def main() -> None:
                     ensure_int8(root / m / f"fold-{held}" / "weights.pt")
 
             tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8",
-                       sweeping(lambda held: pair_segmenter(root, held, 0, 0.5,
-                                                            precision="int8")))
+                       sweeping(lambda held: pair_segmenter(root, held, precision="int8")))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "

@@ -288,8 +288,7 @@ class CNNSegmenter(GroundSegmenter):
         self._warned_fallback = False
         self.columns = int(meta["columns"])
         self.n_rings = int(meta["n_rings"])
-        self.threshold = float(cfg.threshold if cfg.threshold is not None
-                               else meta.get("threshold", 0.5))
+        self.threshold = float(self._setting("threshold", 0.5))
         self.weights_path = str(path)
 
     def _init_onnx(self, path: Path) -> None:
@@ -378,9 +377,7 @@ class CNNSegmenter(GroundSegmenter):
         other = object.__new__(type(self))   # not copy.copy: __reduce__ rebuilds from config
         other.__dict__.update(self.__dict__)
         other.config = dataclasses.replace(self.config, **changes)
-        cfg = other.config
-        other.threshold = float(cfg.threshold if cfg.threshold is not None
-                                else self.meta.get("threshold", 0.5))
+        other.threshold = float(other._setting("threshold", 0.5))
         for k in ("_setup_tracker", "_anybeam_seg", "_fallback_seg"):
             other.__dict__.pop(k, None)   # per-segmenter state: built again on first use
         other._warned_fallback = False
@@ -419,34 +416,32 @@ class CNNSegmenter(GroundSegmenter):
         return ground_scores(self.engine, clouds, timings=timings, steep=self.steep,
                              far_gain=self.far_gain, **self._encoding(sensor))
 
+    def _setting(self, name: str, default=None):
+        """A post-network setting in force: the config's value, or where that is None the
+        weights' (``meta[name]``), else ``default``."""
+        v = getattr(self.config, name)
+        if v is None:
+            v = self.meta.get(name)
+        return default if v is None else v
+
     @property
     def far_gain(self) -> float:
         """The far-range calibration in force, log-odds per 10 m beyond 20 m (0: off)."""
-        g = self.config.far_gain
-        if g is None:
-            g = self.meta.get("far_gain")
-        return float(g or 0.0)
+        return float(self._setting("far_gain") or 0.0)
 
     @property
     def steep(self) -> tuple[float, float] | None:
         """The vertical-surface veto in force: (angle in degrees, step in metres), or None
         (off)."""
-        a = self.config.steep_deg
-        if a is None:
-            a = self.meta.get("steep_deg")
+        a = self._setting("steep_deg")
         if not a:
             return None
-        step = self.config.steep_step
-        if step is None:
-            step = self.meta.get("steep_step", 0.04)
-        return float(a), float(step)
+        return float(a), float(self._setting("steep_step", 0.04))
 
     @property
     def refine_height(self) -> float | None:
         """The refinement height in force (None: off)."""
-        h = self.config.refine_height
-        if h is None:
-            h = self.meta.get("refine_height")
+        h = self._setting("refine_height")
         return float(h) if h else None
 
     def _refine(self, cloud, score, cells=None):
