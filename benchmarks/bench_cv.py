@@ -48,7 +48,8 @@ pooled recall of ground points beyond 20 m.
   default pair, plus the peers' vote where the pair does not object).
   Other ``--pretrain-steps`` / ``--finetune-steps`` / ``--sim`` values than the recipe's
   (800 / 300 / 24) are variants too (e.g. ``models-pt1600``): the cache never hands out runs
-  trained with other settings.
+  trained with other settings. A variant that differs only in ``--finetune-steps`` (e.g.
+  ``models-ft600``) fine-tunes from the pre-training of the variant without it.
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
@@ -166,6 +167,15 @@ def _models_dir(out: Path, args) -> Path:
     """Where the recipe (or its variant) keeps its runs."""
     v = _variant(args)
     return out / ("models" + (f"-{v}" if v else ""))
+
+
+def _pretrain_dir(out: Path, args, model: str) -> Path:
+    """The pre-training run of ``model`` for this variant: the fine-tuning steps do not enter
+    pre-training, so a variant that differs from another only in ``--finetune-steps`` starts
+    from that one's pre-training (e.g. ``ft600`` from the recipe's)."""
+    return _models_dir(out, argparse.Namespace(**{**vars(args),
+                                                   "finetune_steps": FINETUNE_STEPS})) \
+        / model / "pretrain"
 
 
 def peer_labels(out: Path, labeller: str = "vote"):
@@ -334,7 +344,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
                 print(f"  {model}: fold {held} self-training {time.time() - t:.0f} s",
                       flush=True)
         return root
-    pre_dir = root / "pretrain"
+    pre_dir = _pretrain_dir(out, args, model)
     if not (pre_dir / "weights.pt").is_file():
         pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
         t = time.time()

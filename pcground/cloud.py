@@ -408,6 +408,19 @@ def as_cloud(
                 )
             if a.dtype.kind not in "fiu":
                 raise ValueError(f"point array has dtype {a.dtype}, expected a real number type")
+            if (a.shape[1] >= 4 and a.dtype == np.float32 and a.shape[0] >= KERNEL_POINTS
+                    and "intensity" not in extra):
+                # x, y, z, intensity and the valid rows in one kernel pass (a KITTI scan)
+                from ._kernels import kernels
+
+                xyz, inten, valid = kernels("cloud", "split_points")(a)
+                out_attrs = {"intensity": _readonly(inten)}
+                if a.shape[1] == 5:
+                    extra.setdefault("ring", a[:, 4])
+                for name, value in extra.items():
+                    out_attrs[name] = _attr_array(name, value, xyz.shape[0])
+                cloud = Cloud(_readonly(xyz), out_attrs, _readonly(valid), dict(meta or {}))
+                return _normalised(cloud) if normalize_intensity else cloud
             xyz = a[:, :3] if a.shape[1] > 3 else a
             if a.shape[1] >= 4:
                 found["intensity"] = a[:, 3]

@@ -70,6 +70,8 @@ def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
     # ... and in no scan order (no ring structure: the detection's elevation-histogram path)
     order = np.random.default_rng(0).permutation(len(bare.xyz))
     shuffled = as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32)[order])
+    # the input boundary's other kernel path: x, y, z as a strided view (copied, then checked)
+    as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32)[:, :3])
     out: dict[str, float] = {}
     for name in names:
         params = {"backend": backend} if name == "cnn" and backend else {}

@@ -64,29 +64,49 @@ def test_nonfinite_and_zero_rows_are_invalid_but_kept():
     np.testing.assert_array_equal(c.valid, [True, False, False, False, True])
 
 
-@pytest.mark.parametrize("columns", [3, 4])
+@pytest.mark.parametrize("columns", [3, 4, 5])
 def test_large_clouds_take_the_kernel_path_with_the_same_result(columns):
-    """From KERNEL_POINTS on, the copy and the validity check are numba kernels: the same
-    coordinates and the same invalid rows (NaN / inf coordinates, all-zero rows, NaN / inf
-    intensity) as the numpy path on a small cloud."""
+    """From KERNEL_POINTS on, the copy and the validity check are numba kernels (x, y, z,
+    intensity and the check in one pass for (N, 4) / (N, 5) float32): the same coordinates,
+    intensities, rings and invalid rows (NaN / inf coordinates, all-zero rows, NaN / inf
+    intensity) as the numpy path on small clouds."""
     from pcground.cloud import KERNEL_POINTS
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(KERNEL_POINTS + 7, columns)).astype(np.float32)
+    if columns == 5:
+        a[:, 4] = np.arange(len(a)) % 64
     bad = {5: (0, np.nan), 6: (1, np.inf), 7: (2, -np.inf)}
     for row, (col, v) in bad.items():
         a[row, col] = v
     a[8, :3] = 0
-    if columns == 4:
+    if columns >= 4:
         a[9, 3] = np.nan
         a[10, 3] = np.inf
     big = as_cloud(a)
     assert big.xyz.flags.c_contiguous and big.xyz.dtype == np.float32
     np.testing.assert_array_equal(big.xyz, a[:, :3])
-    small = np.concatenate([as_cloud(a[i:i + 1000]).valid for i in range(0, len(a), 1000)])
-    np.testing.assert_array_equal(big.valid, small)
-    want = {5, 6, 7, 8} | ({9, 10} if columns == 4 else set())
+    small = [as_cloud(a[i:i + 1000], normalize_intensity=False)
+             for i in range(0, len(a), 1000)]
+    np.testing.assert_array_equal(big.valid, np.concatenate([c.valid for c in small]))
+    want = {5, 6, 7, 8} | ({9, 10} if columns >= 4 else set())
     assert set(np.flatnonzero(~big.valid)) == want
+    if columns >= 4:
+        raw = as_cloud(a, normalize_intensity=False)
+        np.testing.assert_array_equal(raw.intensity, np.concatenate([c.intensity for c in small]))
+        scale = big.meta["intensity_scale"]
+        assert scale == 255.0  # the largest finite value is a few units: the 8-bit rule
+        np.testing.assert_array_equal(big.intensity, a[:, 3] / np.float32(scale))
+        assert not (big.xyz.flags.writeable or big.valid.flags.writeable
+                    or big.intensity.flags.writeable)
+    if columns == 5:
+        np.testing.assert_array_equal(big.ring, np.concatenate([c.ring for c in small]))
+        assert big.ring.dtype == np.int32
+        override = as_cloud(a, ring=np.zeros(len(a), np.int32))  # an explicit ring wins
+        assert not override.ring.any()
+        a[3, 4] = -1
+        with pytest.raises(ValueError, match="'ring'"):
+            as_cloud(a)
 
 
 def test_empty():

@@ -36,3 +36,27 @@ def valid_rows(xyz: np.ndarray, intensity: np.ndarray, use_intensity: bool) -> n
             ok = ok and math.isfinite(intensity[i])
         out[i] = ok
     return out
+
+
+@njit(cache=True, nogil=True)
+def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One pass over a float32 (N, K >= 4) point array (any strides; columns x, y, z,
+    intensity, ...): a C-contiguous float32 (N, 3) copy of x, y, z, a float32 (N,) copy of the
+    intensity, and the valid rows (finite, not all-zero coordinates and a finite intensity,
+    as :func:`valid_rows`): bool (N,)."""
+    n = a.shape[0]
+    xyz = np.empty((n, 3), dtype=np.float32)
+    inten = np.empty(n, dtype=np.float32)
+    valid = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        x = a[i, 0]
+        y = a[i, 1]
+        z = a[i, 2]
+        v = a[i, 3]
+        xyz[i, 0] = x
+        xyz[i, 1] = y
+        xyz[i, 2] = z
+        inten[i] = v
+        valid[i] = (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+                    and (x != 0 or y != 0 or z != 0) and math.isfinite(v))
+    return xyz, inten, valid

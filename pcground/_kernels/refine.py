@@ -53,6 +53,45 @@ def assign_cells(xyz, r_edges, n_sectors):
     return cell
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz"})
+def _plane_sums(px, py, pz, lo, hi, a0, b0, c0, every, inlier):
+    """The least-squares sums (count, x, y, z, xx, xy, yy, xz, yz) of the points ``lo:hi``:
+    all of them when ``every``, else those from 1 m below to ``inlier`` above the plane
+    ``z = a0 + b0 x + c0 y`` (asymmetric: what sits above the plane, objects, goes first, so a
+    fit that an object pulled up walks down to the ground over the iterations).
+
+    Branch-free (a 0 / 1 weight per point) and compiled with reassociation (``fastmath``
+    reassoc, nsz) so that the sums vectorise: their order of addition is the compiler's, the
+    same on every call on one machine. The points are float32 and every sum float64."""
+    m = 0.0
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    sxx = 0.0
+    sxy = 0.0
+    syy = 0.0
+    sxz = 0.0
+    syz = 0.0
+    for j in range(lo, hi):
+        x = np.float64(px[j])
+        y = np.float64(py[j])
+        z = np.float64(pz[j])
+        res = z - (a0 + b0 * x + c0 * y)
+        w = 1.0 if (every or (res <= inlier and res >= -1.0)) else 0.0
+        wx = w * x
+        wy = w * y
+        m += w
+        sx += wx
+        sy += wy
+        sz += w * z
+        sxx += wx * x
+        sxy += wx * y
+        syy += wy * y
+        sxz += wx * z
+        syz += wy * z
+    return m, sx, sy, sz, sxx, sxy, syy, sxz, syz
+
+
 @njit(cache=True, nogil=True)
 def _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier, iterations):
     """The plane ``z = a + b x + c y`` of every cell, fitted to its points scoring at least
@@ -64,14 +103,14 @@ def _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier, iterat
         k = cell[i]
         if k >= 0 and score[i] >= threshold:
             counts[k + 1] += 1
-    # the fitting points, sorted by cell into contiguous float64 columns (counting sort), so
+    # the fitting points, sorted by cell into contiguous columns (counting sort), so
     # that every fit below is a sequential pass with its sums in registers
     for k in range(n_cells):
         counts[k + 1] += counts[k]
     m_all = counts[n_cells]
-    px = np.empty(m_all, dtype=np.float64)
-    py = np.empty(m_all, dtype=np.float64)
-    pz = np.empty(m_all, dtype=np.float64)
+    px = np.empty(m_all, dtype=np.float32)  # float32 as the points are: the sums in float64
+    py = np.empty(m_all, dtype=np.float32)
+    pz = np.empty(m_all, dtype=np.float32)
     fill = counts[:n_cells].copy()
     for i in range(n):
         k = cell[i]
@@ -97,34 +136,8 @@ def _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier, iterat
         prev_sxz = 0.0
         prev_syz = 0.0
         for it in range(iterations + 1):
-            m = 0.0
-            sx = 0.0
-            sy = 0.0
-            sz = 0.0
-            sxx = 0.0
-            sxy = 0.0
-            syy = 0.0
-            sxz = 0.0
-            syz = 0.0
-            for j in range(lo, hi):
-                x = px[j]
-                y = py[j]
-                z = pz[j]
-                if it > 0:
-                    res = z - (a0 + b0 * x + c0 * y)
-                    # asymmetric: what sits above the plane (objects) goes first, so a fit
-                    # that an object pulled up walks down to the ground over the iterations
-                    if res > inlier or res < -1.0:
-                        continue
-                m += 1.0
-                sx += x
-                sy += y
-                sz += z
-                sxx += x * x
-                sxy += x * y
-                syy += y * y
-                sxz += x * z
-                syz += y * z
+            m, sx, sy, sz, sxx, sxy, syy, sxz, syz = _plane_sums(px, py, pz, lo, hi, a0, b0,
+                                                                 c0, it == 0, inlier)
             if m < min_points:
                 ok = False
                 break
