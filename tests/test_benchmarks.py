@@ -63,3 +63,17 @@ def test_grid_ties_go_to_the_documented_side(bench_cv):
     assert bench_cv._best(grid, fits) == (0, 0.5, 0, 0.04, 0.0)
     fits[(0.2, 0.3, 30, 0.04, 0.5)] = 0.95
     assert bench_cv._best(grid, fits) == (0.2, 0.3, 30, 0.04, 0.5)
+
+
+def test_the_nested_choice_of_the_fine_tuning_length(bench_cv):
+    """benchmarks/cv_nested_steps.py: the best inner mean wins, ties go to the recipe's
+    length, then to the shorter one; its runs live beside bench_cv's."""
+    nested = importlib.import_module("cv_nested_steps")
+    recipe = bench_cv.FINETUNE_STEPS
+    assert nested.pick_steps({150: 0.97, recipe: 0.96}) == 150
+    assert nested.pick_steps({150: 0.96, recipe: 0.96, 600: 0.96}) == recipe
+    assert nested.pick_steps({150: 0.95, 600: 0.95}) == 150
+    args = nested._args(Path("/x"), 150, None)
+    assert bench_cv._models_dir(Path("/x"), args) == Path("/x/models-ft150")
+    assert bench_cv._pretrain_dir(Path("/x"), args, "L05+deconv") == \
+        Path("/x/models/L05+deconv/pretrain")

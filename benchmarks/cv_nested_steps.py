@@ -1,0 +1,179 @@
+"""The fine-tuning length chosen without the held-out source: a nested leave-one-source-out CV.
+
+``bench_cv.py`` fine-tunes every fold for the recipe's 300 steps; ``--finetune-steps`` runs
+other lengths as variants, and comparing their CV means would choose the length on the
+held-out sources, which the protocol forbids. This script chooses it inside each fold:
+
+* **inner folds**: for the outer fold holding out source C, each of the two other sources A
+  fine-tunes (from the recipe's pre-training, the recipe's schedule otherwise) for every
+  candidate length S, its post-network settings (refinement height, threshold, veto, far gain:
+  ``bench_cv``'s grid and tie rule) are chosen on A's frames, and it is scored on the third
+  source B. The inner score of S is the mean F1 over the two (A, B) pairs; the best S wins,
+  ties going to the recipe's length. No frame of C is read for the choice.
+* **outer figure**: the fold model of C fine-tuned for the chosen S on both training sources
+  (the recipe's runs for 300 steps, ``models-ft<S>`` otherwise: ``bench_cv.py --train
+  --finetune-steps S`` trains them; missing ones are trained here), with its settings chosen
+  on the training sources, scored on C.
+
+Configurations: ``L05+deconv`` alone and the default's pair (averaged with L03+deconv-inc,
+each net at the same length). fp32 (the fold models' int8 forms are ``bench_cv.py``'s).
+
+Usage::
+
+    python benchmarks/cv_nested_steps.py --steps 150,300 [--threads 2] [--out results/cv]
+
+Runs are cached like ``bench_cv.py``'s (``<out>/models-nested/<model>/on-<A>-s<S>``); the
+table is printed and written to ``<out>/nested_steps.md`` / ``.json`` (atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import bench_cv as cv
+import numpy as np
+from _common import cpu_caps, machine
+
+from pcground.evaluation import Accumulator
+
+CONFIGS = {"L05+deconv": ("L05+deconv",), "pair": ("L05+deconv", "L03+deconv-inc")}
+
+
+def _args(out: Path, steps: int, threads: int | None) -> argparse.Namespace:
+    """bench_cv's arguments of the recipe fine-tuned for ``steps`` (its variant folders)."""
+    return argparse.Namespace(range_weight=0.0, labeller="vote", columns=360, self_train="none",
+                              pretrain_steps=cv.PRETRAIN_STEPS, finetune_steps=steps,
+                              sim=cv.SIM_SCANS, threads=threads, quiet=True, install=False,
+                              out=str(out))
+
+
+def inner_run(out: Path, model: str, source: str, steps: int, frames, threads) -> Path:
+    """Weights of ``model`` fine-tuned on ``source``'s human labels alone for ``steps`` steps
+    from the recipe's pre-training (trained here once, then cached)."""
+    from pcground.cnn.train import TrainConfig, train
+
+    run = out / "models-nested" / model / f"on-{source}-s{steps}"
+    if not (run / "weights.pt").is_file():
+        pre = cv._pretrain_dir(out, _args(out, steps, threads), model) / "weights.pt"
+        if not pre.is_file():
+            raise SystemExit(f"{pre}: no pre-training run; run bench_cv.py --train first")
+        t = time.time()
+        train(TrainConfig(model=model, pretrain_steps=0, finetune_steps=steps, eval_every=100,
+                          seed=0, threads=threads, notes={"recipe": "cv-nested",
+                                                          "trained_on": source}),
+              run, finetune=cv.human_frames(frames, {source}), init=pre, progress=False)
+        print(f"  {model}: fine-tuned on {source} for {steps} steps in {time.time() - t:.0f} s",
+              flush=True)
+    return run / "weights.pt"
+
+
+def outer_run(out: Path, model: str, held: str, steps: int, frames, threads) -> Path:
+    """The fold model of ``held`` fine-tuned for ``steps`` steps on the two other sources."""
+    args = _args(out, steps, threads)
+    weights = cv._models_dir(out, args) / model / f"fold-{held}" / "weights.pt"
+    if not weights.is_file():
+        cv.run_training(model, frames, out, args)
+    return weights
+
+
+def _segmenter(weights: dict[str, Path]):
+    import pcground
+
+    main, *rest = weights
+    return pcground.make_segmenter(
+        "cnn", model=main, precision="fp32", weights=str(weights[main]),
+        ensemble=tuple(f"{m}={weights[m]}" for m in rest))
+
+
+def chosen_and_scored(weights: dict[str, Path], fit_frames, test_frames, grid):
+    """(settings chosen on ``fit_frames``, mean F1 on ``test_frames``, [far ground found,
+    far ground]) of the segmenter of ``weights``."""
+    factory = cv.sweeping(lambda _: _segmenter(weights))
+    fits = {g: cv._fit_f1(factory("x", *g), fit_frames) for g in grid}
+    best = cv._best(grid, fits)
+    seg = factory("x", *best)
+    f1s, far = [], np.zeros(2, np.int64)
+    for fr in test_frames:
+        r = seg.segment(fr["pts"])
+        f1s.append(Accumulator().add(r, fr["gt"]).f1)
+        far += cv._far_counts(r.mask, fr)
+    return best, float(np.mean(f1s)), far
+
+
+def pick_steps(inner: dict[int, float]) -> int:
+    """The fine-tuning length with the best inner mean F1; ties go to the recipe's length,
+    then to the shorter one."""
+    return max(inner, key=lambda s: (inner[s], s == cv.FINETUNE_STEPS, -s))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", default="150,300", help="candidate fine-tuning lengths")
+    ap.add_argument("--configs", default="L05+deconv,pair",
+                    help=f"which nets ({', '.join(CONFIGS)})")
+    ap.add_argument("--no-far", action="store_true", help="the grid without the far gain")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results/cv"))
+    args = ap.parse_args()
+    steps = [int(s) for s in args.steps.split(",")]
+    if cv.FINETUNE_STEPS not in steps:
+        raise SystemExit(f"--steps must include the recipe's {cv.FINETUNE_STEPS}")
+    configs = args.configs.split(",")
+    unknown = sorted(set(configs) - set(CONFIGS))
+    if unknown:
+        raise SystemExit(f"unknown config(s) {unknown}; valid: {', '.join(CONFIGS)}")
+    out = Path(args.out)
+    frames = cv.labelled_frames()
+    grid = cv._grid(cv.REFINE_GRID, cv.THRESHOLD_GRID, cv.STEEP_GRID,
+                    None if args.no_far else cv.FAR_GRID)
+    print(f"machine: {machine()}; CPU: {cpu_caps()}; candidates {steps} steps; "
+          f"{len(grid)} post-network settings", flush=True)
+    by_source = {s: [f for f in frames if f["source"] == s] for s in cv.SOURCES}
+    result = {}
+    for name in configs:
+        models = CONFIGS[name]
+        rows, far = {}, np.zeros(2, np.int64)
+        for held in cv.SOURCES:
+            train_sources = [s for s in cv.SOURCES if s != held]
+            inner = {}
+            for s_len in steps:
+                scores = []
+                for a in train_sources:
+                    b = next(s for s in train_sources if s != a)
+                    w = {m: inner_run(out, m, a, s_len, frames, args.threads) for m in models}
+                    scores.append(chosen_and_scored(w, by_source[a], by_source[b], grid)[1])
+                inner[s_len] = float(np.mean(scores))
+            pick = pick_steps(inner)
+            w = {m: outer_run(out, m, held, pick, frames, args.threads) for m in models}
+            fit = [f for f in frames if f["source"] != held]
+            best, f1, far_k = chosen_and_scored(w, fit, by_source[held], grid)
+            far += far_k
+            rows[held] = {"inner_f1_by_steps": inner, "steps": pick, "settings": list(best),
+                          "f1": f1}
+            print(f"{name}, held out {held}: inner F1 "
+                  + ", ".join(f"{s} steps {v:.4f}" for s, v in inner.items())
+                  + f" -> {pick} steps; held-out F1 {f1:.4f}", flush=True)
+        mean = float(np.mean([rows[h]["f1"] for h in cv.SOURCES]))
+        result[name] = {"folds": rows, "mean": mean, "far_recall": far[0] / max(far[1], 1)}
+    lines = ["| nets (fp32, settings per fold" + (")" if args.no_far else ", far gain in the grid)")
+             + " | steps chosen (seq00 / ssc / p3d) | held out seq00 | held out ssc | held out "
+             "p3d | mean of folds | recall > 20 m |", "|---|---|---:|---:|---:|---:|---:|"]
+    for name, r in result.items():
+        f = r["folds"]
+        lines.append(f"| {name} | {' / '.join(str(f[h]['steps']) for h in cv.SOURCES)} | "
+                     + " | ".join(f"{f[h]['f1']:.4f}" for h in cv.SOURCES)
+                     + f" | {r['mean']:.4f} | {r['far_recall']:.4f} |")
+    table = "\n".join(lines)
+    print("\n" + table + f"\n\n(run {time.strftime('%Y-%m-%d %H:%M')})")
+    from pcground.io import atomic_write_text
+
+    atomic_write_text(out / "nested_steps.md", table + "\n")
+    atomic_write_text(out / "nested_steps.json", json.dumps(result, indent=2, default=float)
+                      + "\n")
+
+
+if __name__ == "__main__":
+    main()
