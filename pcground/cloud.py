@@ -388,6 +388,7 @@ def as_cloud(
         return _normalised(cloud) if normalize_intensity and "intensity" in extra else cloud
 
     found: dict[str, np.ndarray] = {}
+    valid = None  # the valid rows, where a kernel found them with the copy
     if kind == "o3d_legacy":
         xyz, found = _from_o3d_legacy(obj)
     elif kind == "o3d_tensor":
@@ -413,17 +414,11 @@ def as_cloud(
                 # x, y, z, intensity and the valid rows in one kernel pass (a KITTI scan)
                 from ._kernels import kernels
 
-                xyz, inten, valid = kernels("cloud", "split_points")(a)
-                out_attrs = {"intensity": _readonly(inten)}
-                if a.shape[1] == 5:
-                    extra.setdefault("ring", a[:, 4])
-                for name, value in extra.items():
-                    out_attrs[name] = _attr_array(name, value, xyz.shape[0])
-                cloud = Cloud(_readonly(xyz), out_attrs, _readonly(valid), dict(meta or {}))
-                return _normalised(cloud) if normalize_intensity else cloud
-            xyz = a[:, :3] if a.shape[1] > 3 else a
-            if a.shape[1] >= 4:
-                found["intensity"] = a[:, 3]
+                xyz, found["intensity"], valid = kernels("cloud", "split_points")(a)
+            else:
+                xyz = a[:, :3] if a.shape[1] > 3 else a
+                if a.shape[1] >= 4:
+                    found["intensity"] = a[:, 3]
             if a.shape[1] == 5:
                 found["ring"] = a[:, 4]
     else:
@@ -441,7 +436,7 @@ def as_cloud(
     out_attrs: dict[str, np.ndarray] = {}
     for name, value in found.items():
         out_attrs[name] = _attr_array(name, value, n)
-    cloud = Cloud(xyz, out_attrs, None, dict(meta or {}))
+    cloud = Cloud(xyz, out_attrs, None if valid is None else _readonly(valid), dict(meta or {}))
     return _normalised(cloud) if normalize_intensity else cloud
 
 

@@ -66,12 +66,13 @@ def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
 
     cloud, _ = sim.scan(sim.scenes.urban(seed=0), sensor="HDL-64E", seed=0)
     # the same scan without its ring field: the ring-recovery kernels run too
-    bare = as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32))
+    points = np.c_[cloud.xyz, cloud.intensity].astype(np.float32)
+    bare = as_cloud(points)
     # ... and in no scan order (no ring structure: the detection's elevation-histogram path)
     order = np.random.default_rng(0).permutation(len(bare.xyz))
-    shuffled = as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32)[order])
+    shuffled = as_cloud(points[order])
     # the input boundary's other kernel path: x, y, z as a strided view (copied, then checked)
-    as_cloud(np.c_[cloud.xyz, cloud.intensity].astype(np.float32)[:, :3])
+    as_cloud(points[:, :3])
     out: dict[str, float] = {}
     for name in names:
         params = {"backend": backend} if name == "cnn" and backend else {}
