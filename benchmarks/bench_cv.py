@@ -24,9 +24,12 @@ pooled recall of ground points beyond 20 m.
   2. one pre-training per topology on those labels plus simulated scans (shared by the folds:
      it uses no labelled frame);
   3. per fold, fine-tuning on the human labels of the two training sources, a fixed number of
-     steps, threshold 0.5, the last step's weights (the held-out frames are only recorded);
+     steps (:data:`FINETUNE_STEPS`, 150: chosen by ``cv_nested_steps.py``), threshold 0.5,
+     the last step's weights (the held-out frames are only recorded);
   4. per fold, the refinement height and the decision threshold with the best mean F1 on the
-     training sources; the default averages L05+deconv with L03+deconv-inc (``ensemble``);
+     training sources; the "averaged with" rows average L05+deconv's ground probability with
+     L03+deconv-inc's (``ensemble``; scored, not shipped: the default is one net,
+     :data:`DEFAULT_NETS`);
      the "+ steep veto" rows choose the vertical-surface veto (``CNNConfig.steep_deg``, off
      or one of :data:`STEEP_GRID`) with them (``--no-steep`` skips those rows), and the
      "+ far gain" rows the far-range calibration as well (``CNNConfig.far_gain``, off or one
@@ -36,20 +39,21 @@ pooled recall of ground points beyond 20 m.
      same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
      ``--install`` gives a model the far-range calibration only where its "+ far gain" CV row
      has at least the mean of the row without it (:func:`install_row`);
-  6. the default pair once more in int8 (``pcground.cnn.quant``): every fold model calibrated
-     on the unlabelled frames with intensity, the settings chosen per fold again
-     (``--no-int8`` skips it); ``--install`` writes the shipped weights' calibrations too.
+  6. the default (:data:`DEFAULT_NETS`) once more in int8 (``pcground.cnn.quant``): every
+     fold model calibrated on the unlabelled frames with intensity, the settings chosen per
+     fold again (``--no-int8`` skips it); ``--install`` writes the shipped weights'
+     calibrations too.
 
   Variants (rows tagged in brackets, models in ``models-<variant>``): ``--range-weight W``
   (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone;
   ``vote-steep``: the vote with its ground in steep bins relabelled not ground),
   ``--columns C`` (range images of C columns instead of 360), ``--self-train teacher`` /
-  ``teacher+peers`` (300 more steps per fold on the unlabelled frames labelled by the fold's
+  ``teacher+peers`` (more steps per fold on the unlabelled frames labelled by the fold's
   default pair, plus the peers' vote where the pair does not object).
   Other ``--pretrain-steps`` / ``--finetune-steps`` / ``--sim`` values than the recipe's
-  (800 / 300 / 24) are variants too (e.g. ``models-pt1600``): the cache never hands out runs
+  (800 / 150 / 24) are variants too (e.g. ``models-pt1600``): the cache never hands out runs
   trained with other settings. A variant that differs only in ``--finetune-steps`` (e.g.
-  ``models-ft600``) fine-tunes from the pre-training of the variant without it.
+  ``models-ft300``) fine-tunes from the pre-training of the variant without it.
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
@@ -140,8 +144,18 @@ LABEL_STEEP = (30.0, 0.04)
 
 
 #: The recipe's pre-training and fine-tuning steps and its simulated scans (other values are a
-#: variant, with its own runs).
-PRETRAIN_STEPS, FINETUNE_STEPS, SIM_SCANS = 800, 300, 24
+#: variant, with its own runs). 150 fine-tuning steps: the length that the nested selection of
+#: ``cv_nested_steps.py`` (inner folds over each fold's two training sources, candidates 150 and
+#: 300) chose in every fold, for L05+deconv alone and for its pair with L03+deconv-inc
+#: (docs/cnn.md); the recipe's length before that was 300.
+PRETRAIN_STEPS, FINETUNE_STEPS, SIM_SCANS = 800, 150, 24
+
+#: The shipped default: L04-conv-dec alone (``CNNConfig.model``, ``ensemble=()``), chosen by
+#: ``cv_nested_steps.py``'s rule (the fastest configuration within 0.002 of the best held-out
+#: mean F1) over L03+deconv-inc, L04-conv-dec, L05+deconv and L05+deconv's pair with
+#: L03+deconv-inc at the recipe's length. The pair is scored as a row ("averaged with"), not
+#: shipped (docs/cnn.md).
+DEFAULT_NETS = ("L04-conv-dec",)
 
 
 def _variant(args) -> str:
@@ -519,29 +533,24 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None,
 
 def install_row(table: dict, model: str, args) -> tuple[str, str | None, bool]:
     """(the CV row the installed weights of ``model`` follow, the ensemble member or None,
-    whether they get the far-range calibration). L05+deconv installs as the default pair
-    (with L03+deconv-inc) where that row exists. The far gain is installed only where its CV
-    row's mean is at least the mean of the row without it (``--no-far``: never)."""
+    whether they get the far-range calibration). Every model installs alone (the default is
+    one net, :data:`DEFAULT_NETS`; the pair with L03+deconv-inc is scored as a row, not
+    shipped). The far gain is installed only where its CV row's mean is at least
+    the mean of the row without it (``--no-far``: never)."""
     steep = "" if args.no_steep else " + steep veto"
 
     def row(suffix):
-        if model == "L05+deconv":
-            both = [k for k in table if k.startswith(
-                f"CV recipe L05+deconv averaged with L03+deconv-inc + refinement + "
-                f"threshold{suffix} (")]
-            if both:
-                return both[0], "L03+deconv-inc"
         return next((k for k in table if k.startswith(
-            f"CV recipe {model} + refinement + threshold{suffix} (")), None), None
+            f"CV recipe {model} + refinement + threshold{suffix} (")), None)
 
-    label, member = row(steep)
+    label = row(steep)
     if label is None:
         raise SystemExit(f"no CV row of {model} to install from")
     if not args.no_far:
-        far_label, _ = row(steep + " + far gain")
+        far_label = row(steep + " + far gain")
         if far_label is not None and table[far_label]["mean"] >= table[label]["mean"]:
-            return far_label, member, True
-    return label, member, False
+            return far_label, None, True
+    return label, None, False
 
 
 def _fmt(chosen: dict) -> str:
@@ -592,7 +601,7 @@ def main() -> None:
                     help="other weights files to score as fixed methods, e.g. round one's "
                          "(git show <commit>:pcground/cnn/weights/L05+deconv.pt > f.pt)")
     ap.add_argument("--no-int8", action="store_true",
-                    help="skip the int8 row (the default pair's fold models quantised)")
+                    help="skip the int8 rows (the default's fold models quantised)")
     ap.add_argument("--install", action="store_true",
                     help="with --train: ship the final weights into pcground/cnn/weights")
     ap.add_argument("--quiet", "-q", action="store_true")
@@ -681,18 +690,18 @@ def main() -> None:
     models = args.models.split(",")
     if args.train and {"L05+deconv", "L03+deconv-inc"} <= set(models):
         root = _models_dir(out, args)
-
         tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}",
                    sweeping(lambda held: pair_segmenter(root, held)))
-        if not args.no_int8:
-            # the same fold models in int8 (pcground.cnn.quant), each calibrated on the
-            # unlabelled pre-training frames; the settings chosen per fold again
-            for m in ("L05+deconv", "L03+deconv-inc"):
-                for held in SOURCES:
-                    ensure_int8(root / m / f"fold-{held}" / "weights.pt")
-
-            tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}, int8",
-                       sweeping(lambda held: pair_segmenter(root, held, precision="int8")))
+    if args.train and DEFAULT_NETS[0] in models and not args.no_int8:
+        # the default's fold models in int8 (pcground.cnn.quant), each calibrated on the
+        # unlabelled pre-training frames; the settings chosen per fold again
+        root = _models_dir(out, args) / DEFAULT_NETS[0]
+        for held in SOURCES:
+            ensure_int8(root / f"fold-{held}" / "weights.pt")
+        tuned_rows(f"CV recipe {DEFAULT_NETS[0]}{tag}, int8",
+                   sweeping(lambda held: pcground.make_segmenter(
+                       "cnn", model=DEFAULT_NETS[0], precision="int8", ensemble=(),
+                       weights=str(root / f"fold-{held}" / "weights.pt"))))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
              + " | mean of folds | AP | recall > 20 m | >= PW++ in every fold | "

@@ -70,10 +70,68 @@ def test_the_nested_choice_of_the_fine_tuning_length(bench_cv):
     length, then to the shorter one; its runs live beside bench_cv's."""
     nested = importlib.import_module("cv_nested_steps")
     recipe = bench_cv.FINETUNE_STEPS
-    assert nested.pick_steps({150: 0.97, recipe: 0.96}) == 150
-    assert nested.pick_steps({150: 0.96, recipe: 0.96, 600: 0.96}) == recipe
-    assert nested.pick_steps({150: 0.95, 600: 0.95}) == 150
-    args = nested._args(Path("/x"), 150, None)
-    assert bench_cv._models_dir(Path("/x"), args) == Path("/x/models-ft150")
+    shorter, longer, longest = recipe // 2, recipe * 2, recipe * 4
+    assert nested.pick_steps({shorter: 0.97, recipe: 0.96}) == shorter
+    assert nested.pick_steps({longer: 0.97, recipe: 0.96}) == longer
+    assert nested.pick_steps({shorter: 0.96, recipe: 0.96, longer: 0.96}) == recipe
+    assert nested.pick_steps({longest: 0.95, longer: 0.95}) == longer
+    args = nested._args(Path("/x"), longer, None)
+    assert bench_cv._models_dir(Path("/x"), args) == Path(f"/x/models-ft{longer}")
+    assert bench_cv._models_dir(Path("/x"), nested._args(Path("/x"), recipe, None)) == \
+        Path("/x/models")
     assert bench_cv._pretrain_dir(Path("/x"), args, "L05+deconv") == \
         Path("/x/models/L05+deconv/pretrain")
+
+
+def test_the_nested_choice_of_the_nets_takes_the_fastest_within_the_margin(bench_cv):
+    """pick_config: the fastest configuration whose mean F1 is within MARGIN (0.002) of the
+    best; a slower one only where it beats every faster one by more than that."""
+    nested = importlib.import_module("cv_nested_steps")
+    assert nested.MARGIN == 0.002
+    assert list(nested.CONFIGS)[:3] == ["L03+deconv-inc", "L04-conv-dec", "L05+deconv"]
+    assert nested.CONFIGS["pair"] == ("L05+deconv", "L03+deconv-inc")
+    scores = {"L03+deconv-inc": 0.9843, "L04-conv-dec": 0.9887, "L05+deconv": 0.9878,
+              "pair": 0.9864}
+    assert nested.pick_config(scores) == "L04-conv-dec"
+    assert nested.pick_config({**scores, "L03+deconv-inc": 0.9868}) == "L03+deconv-inc"
+    assert nested.pick_config({**scores, "pair": 0.9908}) == "pair"
+    assert nested.pick_config({"L05+deconv": 0.97, "pair": 0.9719}) == "L05+deconv"
+    assert nested.pick_config({"pair": 0.95}) == "pair"
+
+
+def test_the_nested_cache_keeps_every_evaluation(tmp_path, bench_cv):
+    """A rerun repeats no evaluation: the cache reads back what it saved, and a cache made with
+    another grid is not used."""
+    nested = importlib.import_module("cv_nested_steps")
+    c = nested._Cache(tmp_path / "c.json", 400)
+    c.inner[c.key("L04-conv-dec", "ssc", 150)] = 0.98
+    c.outer[c.key("L04-conv-dec", "ssc", 150)] = [[0.15, 0.3, 20, 0.04, 0.0], 0.99, [5, 7]]
+    c.save()
+    back = nested._Cache(tmp_path / "c.json", 400)
+    assert back.inner == {"L04-conv-dec|ssc|150": 0.98}
+    assert back.outer["L04-conv-dec|ssc|150"][2] == [5, 7]
+    assert nested._Cache(tmp_path / "c.json", 80).inner == {}
+
+
+def test_every_model_installs_alone_with_the_far_gain_only_where_it_helps(bench_cv):
+    """The shipped nets install alone: the pair's row is never installed, even when it scores
+    higher; the far-range calibration comes with the weights only where its row's mean is
+    at least the row's without it, and never with --no-far."""
+    base = "CV recipe L05+deconv + refinement + threshold + steep veto"
+    table = {f"{base} (per fold: a)": {"mean": 0.980},
+             f"{base} + far gain (per fold: b)": {"mean": 0.981},
+             "CV recipe L05+deconv averaged with L03+deconv-inc + refinement + threshold + "
+             "steep veto (per fold: c)": {"mean": 0.99},
+             "CV recipe L05+deconv, int8 + refinement + threshold + steep veto (d)": {"mean": 1.0}}
+    args = argparse.Namespace(no_steep=False, no_far=False)
+    assert bench_cv.install_row(table, "L05+deconv", args) == \
+        (f"{base} + far gain (per fold: b)", None, True)
+    table[f"{base} + far gain (per fold: b)"]["mean"] = 0.979
+    assert bench_cv.install_row(table, "L05+deconv", args) == (f"{base} (per fold: a)", None,
+                                                              False)
+    table[f"{base} + far gain (per fold: b)"]["mean"] = 0.99
+    assert bench_cv.install_row(table, "L05+deconv", argparse.Namespace(
+        no_steep=False, no_far=True)) == (f"{base} (per fold: a)", None, False)
+    with pytest.raises(SystemExit, match="L04-conv-dec"):
+        bench_cv.install_row(table, "L04-conv-dec", args)
+    assert bench_cv.DEFAULT_NETS == ("L04-conv-dec",)

@@ -32,7 +32,8 @@ class CNNConfig(MethodConfig):
     Attributes
     ----------
     model : str
-        One of :data:`pcground.cnn.MODEL_NAMES` (default ``"L05+deconv"``).
+        One of :data:`pcground.cnn.MODEL_NAMES` (default ``"L04-conv-dec"``: the
+        cross-validation recipe's choice, docs/cnn.md).
     weights : str or None
         Weights file; None takes the weights shipped for ``model``. A ``.pt`` file of
         ``pcground train``; an ``.onnx`` file of ``pcground export-onnx`` (with
@@ -60,7 +61,8 @@ class CNNConfig(MethodConfig):
     anybeam : str or None
         Weights for the sensors the main weights do not cover, trained on every beam count
         (16 to 128 rings, without intensity; ``benchmarks/train_anybeam.py``): ``"shipped"``
-        (the ones shipped for ``model``: ``L05+deconv-anybeam.pt``), a ``.pt`` path, or None
+        (the ones shipped for ``model``, else the shipped ``L05+deconv-anybeam.pt``, which
+        then runs as L05+deconv), a ``.pt`` path, or None
         (default: straight to ``fallback``). Opt-in because on the one labelled real frame of
         another sensor (RELLIS-3D OS1-64) they score F1 0.938 against ``polar_grid``'s 0.950,
         although they beat it on simulated scans of every profile (docs/sensors.md). The
@@ -109,11 +111,11 @@ class CNNConfig(MethodConfig):
         refinement and the threshold: ``"MODEL"`` (its shipped weights) or ``"MODEL=PATH"``.
         They run on the same range image, with the same backend, device and precision, and
         must take the same sensor, rings, columns and fill. None takes the weights' value
-        (``meta["ensemble"]``: the shipped L05+deconv averages with L03+deconv-inc), ``()``
-        runs this network alone.
+        (``meta["ensemble"]``; the shipped weights run alone), ``()`` runs this network
+        alone, e.g. ``("L03+deconv-inc",)`` averages the default with the shipped L03.
     """
 
-    model: str = "L05+deconv"
+    model: str = "L04-conv-dec"
     weights: str | None = None
     device: str = "auto"
     threshold: float | None = None
@@ -507,16 +509,22 @@ class CNNSegmenter(GroundSegmenter):
         if cfg.anybeam is None:
             return None
         if getattr(self, "_anybeam_seg", None) is None:
-            from .weights_io import shipped_anybeam
+            from .weights_io import ANYBEAM_MODEL, shipped_anybeam
 
-            path = shipped_anybeam(cfg.model) if cfg.anybeam == "shipped" else Path(cfg.anybeam)
+            model = cfg.model
+            if cfg.anybeam == "shipped":
+                if not shipped_anybeam(model).is_file():
+                    model = ANYBEAM_MODEL   # the one topology with any-beam weights shipped
+                path = shipped_anybeam(model)
+            else:
+                path = Path(cfg.anybeam)
             if not path.is_file():
                 if cfg.anybeam != "shipped":
                     raise FileNotFoundError(f"anybeam weights {path}: no such file")
                 self._anybeam_seg = False
                 return None
             backend = "torch"  # the any-beam net runs on every row count: torch only
-            self._anybeam_seg = CNNSegmenter(model=cfg.model, weights=str(path),
+            self._anybeam_seg = CNNSegmenter(model=model, weights=str(path),
                                              device=cfg.device, backend=backend,
                                              precision=cfg.precision, threads=cfg.threads,
                                              ensemble=(), anybeam=None, fallback=None,

@@ -16,15 +16,19 @@ from typing import Any
 FORMAT = "pcground-cnn/1"
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
-__all__ = ["FORMAT", "WEIGHTS_DIR", "shipped_weights", "shipped_onnx", "shipped_anybeam",
-           "check_meta",
-           "load_weights", "save_weights"]
+__all__ = ["ANYBEAM_MODEL", "FORMAT", "WEIGHTS_DIR", "shipped_weights", "shipped_onnx",
+           "shipped_anybeam", "check_meta", "load_weights", "save_weights"]
 
 
 def shipped_onnx(model: str) -> Path:
     """Path of the ONNX export shipped for ``model`` (``weights/<model>.onnx``, made from the
     ``.pt`` by ``make weights``; runs with ``backend="onnxruntime"`` without torch)."""
     return WEIGHTS_DIR / f"{model}.onnx"
+
+
+#: The topology whose any-beam-count weights are shipped (``anybeam="shipped"`` runs them
+#: whatever the main model, where that model has none of its own).
+ANYBEAM_MODEL = "L05+deconv"
 
 
 def shipped_anybeam(model: str) -> Path:

@@ -44,7 +44,7 @@ def test_onnxruntime_backend_runs_without_torch():
             "seg = pcground.make_segmenter('cnn', backend='onnxruntime')\n"
             "r = seg.segment(np.array([[10, 0, -1.73, .3], [5, 1, .5, .3]], np.float32))\n"
             "assert r.score.dtype == np.float32 and len(r) == 2\n"
-            "assert seg.weights_path.endswith('L05+deconv.onnx'), seg.weights_path\n"
+            "assert seg.weights_path.endswith('L04-conv-dec.onnx'), seg.weights_path\n"
             "print('torch' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr

@@ -60,12 +60,12 @@ def _labelled():
 
 
 def test_recorded_cv_of_the_default_beats_patchworkpp_measured_now():
-    """The CV record of the shipped L05 against Patchwork++'s per-source F1 computed now,
-    and the shipped net on the frames it was fine-tuned on (a sanity floor, not a test
-    figure)."""
+    """The CV record of the default's shipped weights against Patchwork++'s per-source F1
+    computed now, and the shipped net on the frames it was fine-tuned on (a sanity floor, not a
+    test figure)."""
     from pcground.evaluation import evaluate
 
-    seg = pcground.make_segmenter("cnn", model="L05+deconv")
+    seg = pcground.make_segmenter("cnn")
     cv = seg.meta["metrics"]["cv"]
     pw = {s: [] for s in SOURCES}
     fitted = []
@@ -76,7 +76,10 @@ def test_recorded_cv_of_the_default_beats_patchworkpp_measured_now():
     assert cv["mean"] >= pw_mean + 0.01
     for s in SOURCES:
         assert cv["folds"][s] >= np.mean(pw[s]), s
-    assert seg.ensemble == ("L03+deconv-inc",) and "averaged" in cv["row"]
+    # the default is one net (the recipe's choice): no ensemble, its own CV row
+    assert seg.config.model == "L04-conv-dec"
+    assert seg.ensemble == () and "averaged" not in cv["row"]
+    assert cv["row"].startswith("CV recipe L04-conv-dec + refinement + threshold + steep veto")
     assert min(fitted) > 0.98
     with pytest.raises(ValueError, match="threshold"):
         pcground.make_segmenter("cnn", threshold=1.5)
