@@ -29,7 +29,7 @@ pooled recall of ground points beyond 20 m.
   4. per fold, the refinement height and the decision threshold with the best mean F1 on the
      training sources; the "averaged with" rows average L05+deconv's ground probability with
      L03+deconv-inc's (``ensemble``; scored, not shipped: the default is one net,
-     :data:`DEFAULT_NETS`);
+     :data:`DEFAULT_MODEL`);
      the "+ steep veto" rows choose the vertical-surface veto (``CNNConfig.steep_deg``, off
      or one of :data:`STEEP_GRID`) with them (``--no-steep`` skips those rows), and the
      "+ far gain" rows the far-range calibration as well (``CNNConfig.far_gain``, off or one
@@ -39,7 +39,7 @@ pooled recall of ground points beyond 20 m.
      same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
      ``--install`` gives a model the far-range calibration only where its "+ far gain" CV row
      has at least the mean of the row without it (:func:`install_row`);
-  6. the default (:data:`DEFAULT_NETS`) once more in int8 (``pcground.cnn.quant``): every
+  6. the default (:data:`DEFAULT_MODEL`) once more in int8 (``pcground.cnn.quant``): every
      fold model calibrated on the unlabelled frames with intensity, the settings chosen per
      fold again (``--no-int8`` skips it); ``--install`` writes the shipped weights'
      calibrations too.
@@ -71,6 +71,7 @@ from _common import DATA, cached_labels, cpu_caps, machine
 
 import pcground
 from pcground import io
+from pcground.cnn.segmenter import CNNConfig
 from pcground.evaluation import Accumulator, semantickitti_gt
 from pcground.geometry import horizontal_range
 from pcground.peers import PUBLISHED
@@ -150,12 +151,12 @@ LABEL_STEEP = (30.0, 0.04)
 #: (docs/cnn.md); the recipe's length before that was 300.
 PRETRAIN_STEPS, FINETUNE_STEPS, SIM_SCANS = 800, 150, 24
 
-#: The shipped default: L04-conv-dec alone (``CNNConfig.model``, ``ensemble=()``), chosen by
+#: The shipped default, ``CNNConfig.model`` (L04-conv-dec, alone), chosen by
 #: ``cv_nested_steps.py``'s rule (the fastest configuration within 0.002 of the best held-out
 #: mean F1) over L03+deconv-inc, L04-conv-dec, L05+deconv and L05+deconv's pair with
 #: L03+deconv-inc at the recipe's length. The pair is scored as a row ("averaged with"), not
 #: shipped (docs/cnn.md).
-DEFAULT_NETS = ("L04-conv-dec",)
+DEFAULT_MODEL = CNNConfig.model
 
 
 def _variant(args) -> str:
@@ -488,26 +489,22 @@ def refined_per_fold(factory, frames, grid=None) -> tuple[dict, dict, dict]:
     return per_frame, chosen, {"ap": acc.pooled()["ap"], "far_recall": far[0] / max(far[1], 1)}
 
 
-def install(model: str, frames, out: Path, cv: dict, member: str | None = None,
-            steeps=STEEP_GRID, fars=FAR_GRID) -> str:
+def install(model: str, frames, out: Path, cv: dict, steeps=STEEP_GRID, fars=FAR_GRID) -> str:
     """Ship the final weights of ``model``: the refinement height and threshold chosen on all
     three sources (the same grid and rule as in each fold) go into the weights' metadata with
     the CV figures ``cv`` of the recipe; the .pt is written into the package and exported to ONNX.
-    With ``member`` (a model name), the shipped net averages with that member's shipped
-    weights (``meta["ensemble"]``) and the pair is chosen with the member's final weights.
-    Returns a one-line summary."""
+    The shipped net runs alone (``meta["ensemble"]`` empty). Returns a one-line summary."""
     from pcground.cnn.weights_io import WEIGHTS_DIR, load_weights, save_weights
 
     final = out / "models" / model / "final" / "weights.pt"
     grid = _grid(REFINE_GRID, THRESHOLD_GRID, steeps, fars)
-    ens = (f"{member}={out / 'models' / member / 'final' / 'weights.pt'}",) if member else ()
     factory = sweeping(lambda _: pcground.make_segmenter(
-        "cnn", model=model, weights=str(final), precision="fp32", ensemble=ens))
+        "cnn", model=model, weights=str(final), precision="fp32", ensemble=()))
     fits = {g: _fit_f1(factory("all", *g), frames) for g in grid}
     best = _best(grid, fits)
     blob = load_weights(final)
     meta = {**blob["meta"], "refine_height": float(best[0]) if best[0] else None,
-            "threshold": float(best[1]), "ensemble": [member] if member else [],
+            "threshold": float(best[1]), "ensemble": [],
             "steep_deg": float(best[2]) if best[2] else None,
             "steep_step": float(best[3]) if best[2] else None,
             "far_gain": float(best[4]) if best[4] else None}
@@ -524,19 +521,19 @@ def install(model: str, frames, out: Path, cv: dict, member: str | None = None,
 
         if cli(["export-onnx", "--model", model, "-o", str(WEIGHTS_DIR / f"{model}.onnx")]):
             raise SystemExit(f"export-onnx failed for {model}")
-    return (f"{model}: installed {dest.name}: ensemble {member or 'none'}, refine_height "
+    return (f"{model}: installed {dest.name}: refine_height "
             f"{best[0] or 'off'}, threshold "
             f"{best[1]}, steep veto {f'{best[2]} deg / {best[3]} m' if best[2] else 'off'}, "
             f"far gain {best[4] or 'off'} "
             f"(F1 {fits[best]:.4f} on the six frames it was fine-tuned on)")
 
 
-def install_row(table: dict, model: str, args) -> tuple[str, str | None, bool]:
-    """(the CV row the installed weights of ``model`` follow, the ensemble member or None,
-    whether they get the far-range calibration). Every model installs alone (the default is
-    one net, :data:`DEFAULT_NETS`; the pair with L03+deconv-inc is scored as a row, not
-    shipped). The far gain is installed only where its CV row's mean is at least
-    the mean of the row without it (``--no-far``: never)."""
+def install_row(table: dict, model: str, args) -> tuple[str, bool]:
+    """(the CV row the installed weights of ``model`` follow, whether they get the far-range
+    calibration). Every model installs alone (the default is one net, :data:`DEFAULT_MODEL`;
+    the pair with L03+deconv-inc is scored as a row, not shipped). The far gain is installed
+    only where its CV row's mean is at least the mean of the row without it (``--no-far``:
+    never)."""
     steep = "" if args.no_steep else " + steep veto"
 
     def row(suffix):
@@ -549,8 +546,8 @@ def install_row(table: dict, model: str, args) -> tuple[str, str | None, bool]:
     if not args.no_far:
         far_label = row(steep + " + far gain")
         if far_label is not None and table[far_label]["mean"] >= table[label]["mean"]:
-            return far_label, None, True
-    return label, None, False
+            return far_label, True
+    return label, False
 
 
 def _fmt(chosen: dict) -> str:
@@ -692,15 +689,15 @@ def main() -> None:
         root = _models_dir(out, args)
         tuned_rows(f"CV recipe L05+deconv averaged with L03+deconv-inc{tag}",
                    sweeping(lambda held: pair_segmenter(root, held)))
-    if args.train and DEFAULT_NETS[0] in models and not args.no_int8:
+    if args.train and DEFAULT_MODEL in models and not args.no_int8:
         # the default's fold models in int8 (pcground.cnn.quant), each calibrated on the
         # unlabelled pre-training frames; the settings chosen per fold again
-        root = _models_dir(out, args) / DEFAULT_NETS[0]
+        root = _models_dir(out, args) / DEFAULT_MODEL
         for held in SOURCES:
             ensure_int8(root / f"fold-{held}" / "weights.pt")
-        tuned_rows(f"CV recipe {DEFAULT_NETS[0]}{tag}, int8",
+        tuned_rows(f"CV recipe {DEFAULT_MODEL}{tag}, int8",
                    sweeping(lambda held: pcground.make_segmenter(
-                       "cnn", model=DEFAULT_NETS[0], precision="int8", ensemble=(),
+                       "cnn", model=DEFAULT_MODEL, precision="int8", ensemble=(),
                        weights=str(root / f"fold-{held}" / "weights.pt"))))
     ref = next((fold_scores(r[2], frames) for r in rows if r[0] == "Patchwork++"), None)
     lines = ["| method | " + " | ".join(f"held out {s}" for s in SOURCES)
@@ -723,15 +720,13 @@ def main() -> None:
         if _variant(args):
             raise SystemExit(f"--install ships the default recipe, not the variant "
                              f"{_variant(args)!r}")
-        # L03 first: the shipped L05 averages with the shipped L03
-        for model in sorted(models, key=lambda m: m != "L03+deconv-inc"):
-            label, member, far = install_row(table, model, args)
+        for model in models:
+            label, far = install_row(table, model, args)
             cv = {k: v for k, v in table[label].items() if k != "chosen_by"}
             cv["protocol"] = ("leave-one-source-out over seq00 / ssc / p3d, Patchwork++-paper "
                               "protocol; fold models fine-tuned without the held-out source")
             cv["row"] = label
-            print(install(model, frames, out, cv, member, steeps,
-                          FAR_GRID if far else FAR_GRID[:1]))
+            print(install(model, frames, out, cv, steeps, FAR_GRID if far else FAR_GRID[:1]))
     text = "\n".join(lines)
     print()
     print(text)

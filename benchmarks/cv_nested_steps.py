@@ -49,6 +49,7 @@ import numpy as np
 from _common import cpu_caps, machine
 
 from pcground.evaluation import Accumulator
+from pcground.io import atomic_write_text
 
 #: name -> nets (averaged when more than one), fastest first: the order of the CPU-speed issue's
 #: measurement on a 2-core AVX2 EPYC (L03+deconv-inc 11.8, L04-conv-dec 17.9, L05+deconv 51.6 ms
@@ -153,8 +154,6 @@ class _Cache:
         return f"{name}|{held}|{steps}"
 
     def save(self) -> None:
-        from pcground.io import atomic_write_text
-
         atomic_write_text(self.path, json.dumps({"grid_size": self.grid_size,
                                                  "inner": self.inner, "outer": self.outer},
                                                 indent=1, default=float) + "\n")
@@ -220,8 +219,7 @@ def main() -> None:
         for held, (name, s_len, inner) in picks.items():
             best, f1, far_k = outer(name, held, s_len)
             far += far_k
-            rows[held] = {"inner_f1": {f"{k[0]} {k[1]}" if isinstance(k, tuple) else str(k): v
-                                       for k, v in inner.items()},
+            rows[held] = {"inner_f1": {str(k): v for k, v in inner.items()},
                           "nets": name, "steps": s_len, "settings": list(best), "f1": f1}
             print(f"{label}, held out {held}: inner F1 "
                   + ", ".join(f"{k} {v:.4f}" for k, v in rows[held]["inner_f1"].items())
@@ -249,9 +247,6 @@ def main() -> None:
                  for name in configs}
         final = pick_config(means)
         result["on all three sources"] = {"mean_by_nets": means, "chosen": final}
-        print(f"on all three sources ({recipe} steps): "
-              + ", ".join(f"{k} {v:.4f}" for k, v in means.items())
-              + f" -> {final} (the fastest within {MARGIN} of the best)", flush=True)
     lines = ["| nets (fp32, settings per fold" + (")" if args.no_far else ", far gain in the grid)")
              + " | chosen (seq00 / ssc / p3d) | held out seq00 | held out ssc | held out "
              "p3d | mean of folds | recall > 20 m |", "|---|---|---:|---:|---:|---:|---:|"]
@@ -268,11 +263,11 @@ def main() -> None:
         r = result["on all three sources"]
         lines.append(f"\nOn all three sources ({recipe} steps, mean of the folds): "
                      + ", ".join(f"{k} {v:.4f}" for k, v in r["mean_by_nets"].items())
-                     + f"; the rule chooses {r['chosen']}.")
+                     + f"; the rule (the fastest within {MARGIN} of the best) chooses "
+                     f"{r['chosen']}.")
     table = "\n".join(lines)
     print("\n" + table + f"\n\n(run {time.strftime('%Y-%m-%d %H:%M')}; {machine()}; "
           f"{cpu_caps()})")
-    from pcground.io import atomic_write_text
 
     atomic_write_text(out / "nested_steps.md", table + "\n")
     atomic_write_text(out / "nested_steps.json", json.dumps(result, indent=2, default=float)

@@ -125,13 +125,12 @@ def test_every_model_installs_alone_with_the_far_gain_only_where_it_helps(bench_
              "CV recipe L05+deconv, int8 + refinement + threshold + steep veto (d)": {"mean": 1.0}}
     args = argparse.Namespace(no_steep=False, no_far=False)
     assert bench_cv.install_row(table, "L05+deconv", args) == \
-        (f"{base} + far gain (per fold: b)", None, True)
+        (f"{base} + far gain (per fold: b)", True)
     table[f"{base} + far gain (per fold: b)"]["mean"] = 0.979
-    assert bench_cv.install_row(table, "L05+deconv", args) == (f"{base} (per fold: a)", None,
-                                                              False)
+    assert bench_cv.install_row(table, "L05+deconv", args) == (f"{base} (per fold: a)", False)
     table[f"{base} + far gain (per fold: b)"]["mean"] = 0.99
     assert bench_cv.install_row(table, "L05+deconv", argparse.Namespace(
-        no_steep=False, no_far=True)) == (f"{base} (per fold: a)", None, False)
+        no_steep=False, no_far=True)) == (f"{base} (per fold: a)", False)
     with pytest.raises(SystemExit, match="L04-conv-dec"):
         bench_cv.install_row(table, "L04-conv-dec", args)
-    assert bench_cv.DEFAULT_NETS == ("L04-conv-dec",)
+    assert bench_cv.DEFAULT_MODEL == "L04-conv-dec"
