@@ -10,11 +10,13 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
   network + back-projection; ring recovery and detection also alone), every backend x
   precision x threads, batch 1 (and batch 4 with adaptive threads), network-only time, and
   the pipeline around the network, all as ratios to Patchwork++ measured in the same process;
-  then each model's default (precision and threads auto) timed alternately with Patchwork++,
+  then each model's default (backend, precision and threads auto; and with
+  ``backend="torch"`` where the default is onnxruntime) timed alternately with Patchwork++,
   frame by frame (the median of the per-pair ratios: robust to a machine whose speed drifts
   between the rows).
 * ``load``: the same with one busy process started beside it: the default method's slowdown
-  against Patchwork++'s slowdown (and a fixed all-cores thread count, the old behaviour).
+  against Patchwork++'s slowdown (and the torch backend with adaptive and with a fixed
+  all-cores thread count, the old behaviour), the methods taken in turn frame by frame.
 * ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, for
   each backend: numba's JIT with an empty cache (cold) and a filled one (warm), and the kernels
   compiled ahead of time (``pcground warmup --aot``, built here into a temporary folder for the
@@ -48,7 +50,6 @@ from pcground.evaluation import semantickitti_gt
 
 AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
             "NUMBA_CPU_NAME": "haswell"}
-DEFAULT = "L05+deconv"
 
 
 def pw_mask(pts):
@@ -119,7 +120,8 @@ def _engines(model: str, ncores: int, info):
     for prec in precisions:
         for th in (1, ncores, None):
             out.append((f"torch {prec} threads={th or 'auto'}",
-                        dict(model=model, device="cpu", precision=prec, threads=th)))
+                        dict(model=model, device="cpu", backend="torch", precision=prec,
+                             threads=th)))
     try:
         import onnxruntime  # noqa: F401
 
@@ -174,8 +176,10 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
           f"back-projection {det + around - ring_ms:.2f} ms = "
           f"{(det + around - ring_ms) / pw:.3f}x Patchwork++")
     note = " (onnxruntime uses the CPU's full ISA)" if info.onednn_limit else ""
-    print(f"precision='auto' (the default) runs "
-          f"{pcground.make_segmenter('cnn', device='cpu').precision} here")
+    eng = pcground.make_segmenter('cnn', device='cpu').engine_info
+    torch_auto = pcground.make_segmenter('cnn', device='cpu', backend='torch').precision
+    print(f"the default (backend='auto', precision='auto') runs {eng['backend']} "
+          f"{eng['precision']} here; backend='torch' with precision='auto' runs {torch_auto}")
     print("| model | engine | pipeline b1 ms | x PW++ | network ms | b4 ms/frame | x PW++ |")
     print("|---|---|---:|---:|---:|---:|---:|")
     res = {"pw": pw, "around": around, "rows": {}}
@@ -201,17 +205,23 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
 
 
 def interleaved(models: list[str], clouds, rounds: int) -> dict:
-    """The default of each model (precision and threads auto) timed alternately with
-    Patchwork++: per round and frame, Patchwork++ then each model on the same frame; the median
-    of those per-pair ratios. Both sides of a ratio see the same phase of a noisy machine,
-    which the per-engine medians above (taken one engine after another) do not."""
-    segs = {m: pcground.make_segmenter("cnn", model=m, device="cpu") for m in models}
+    """The default of each model (backend, precision and threads auto), and each with
+    ``backend="torch"`` (precision auto) where that is another engine, timed alternately with
+    Patchwork++: per round and frame, Patchwork++ then each segmenter on the same frame; the
+    median of those per-pair ratios. Both sides of a ratio see the same phase of a noisy
+    machine, which the per-engine medians above (taken one engine after another) do not."""
+    segs = {}
+    for m in models:
+        segs[m] = pcground.make_segmenter("cnn", model=m, device="cpu")
+        if segs[m].backend != "torch":
+            segs[f"{m}, backend=torch"] = pcground.make_segmenter("cnn", model=m, device="cpu",
+                                                                  backend="torch")
     arrays = [c.to_numpy() for c in clouds]
     for a in arrays:  # warm-up
         pw_mask(a)
         for s in segs.values():
             s.segment(a)
-    ratios: dict[str, list[float]] = {m: [] for m in models}
+    ratios: dict[str, list[float]] = {m: [] for m in segs}
     pw_t: list[float] = []
     for _ in range(rounds):
         for a in arrays:
@@ -226,7 +236,8 @@ def interleaved(models: list[str], clouds, rounds: int) -> dict:
     out = {m: float(np.median(v)) for m, v in ratios.items()}
     print(f"interleaved with Patchwork++ ({rounds} rounds x {len(arrays)} frames, Patchwork++ "
           f"{np.median(pw_t) * 1e3:.2f} ms): " + "; ".join(
-              f"{m} ({segs[m].precision}, threads auto) {v:.2f}x" for m, v in out.items())
+              f"{m} ({segs[m].backend} {segs[m].precision}, threads auto) {v:.2f}x"
+              for m, v in out.items())
           + " (median of per-pair ratios)", flush=True)
     return out
 
@@ -237,18 +248,35 @@ def load(clouds, repeat: int, tag: str) -> None:
 
     sample = clouds[:2]
     ncores = available_cores()
-    segs = {"default (threads=auto)": pcground.make_segmenter("cnn", device="cpu"),
-            f"default, threads={ncores} fixed": pcground.make_segmenter(
-                "cnn", device="cpu", threads=ncores),
+    default = pcground.make_segmenter("cnn", device="cpu")
+    segs = {f"default ({default.backend}, threads=auto)": default,
+            "default model, backend=torch (threads=auto)": pcground.make_segmenter(
+                "cnn", device="cpu", backend="torch"),
+            f"default model, backend=torch, threads={ncores} fixed": pcground.make_segmenter(
+                "cnn", device="cpu", backend="torch", threads=ncores),
             "L03+deconv-inc (threads=auto)": pcground.make_segmenter(
                 "cnn", model="L03+deconv-inc", device="cpu")}
 
+    arrays = [c.to_numpy() for c in sample]
+    runs = {"Patchwork++": pw_mask, **{k: s.segment for k, s in segs.items()}}
+
     def measure():
-        out = {"Patchwork++": pw_ms(sample, repeat)}
-        for k, s in segs.items():
-            out[k] = float(np.median([median_ms(lambda c=c, s=s: s.segment(c), repeat)
-                                      for c in sample]))
-        return out
+        """Median ms per method, the methods taken in turn on each frame (round-robin, the
+        order reversed every round): each sees the same phases of the busy neighbour, which
+        one method after another would not (the first after the start of the busy process
+        came out slower than the same engine measured later)."""
+        times = {k: [] for k in runs}
+        for a in arrays:      # warm-up
+            for fn in runs.values():
+                fn(a)
+        order = list(runs)
+        for r in range(repeat):
+            for a in arrays:
+                for k in (order if r % 2 == 0 else order[::-1]):
+                    t = time.perf_counter()
+                    runs[k](a)
+                    times[k].append((time.perf_counter() - t) * 1e3)
+        return {k: float(np.median(v)) for k, v in times.items()}
 
     idle = measure()
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -312,13 +340,15 @@ def first_call(frame: Path, tag: str) -> None:
     (warm), and the kernels compiled ahead (``pcground warmup --aot``) with an empty cache."""
     print(f"\n## first call ({tag}): fresh process, `import pcground` then "
           "`segment_ground(frame)` (file read excluded)")
-    variants = [("torch (default)", {})]
-    try:
-        import onnxruntime  # noqa: F401
-
-        variants.append(("onnxruntime", {"backend": "onnxruntime"}))
-    except ImportError:
-        pass
+    default = pcground.make_segmenter("cnn").backend
+    variants = [(f"default (auto: {default})", {})]
+    variants.append(("torch", {"backend": "torch"}) if default != "torch" else
+                    ("onnxruntime", {"backend": "onnxruntime"}))
+    if variants[-1][0] == "onnxruntime":
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            variants.pop()
     with tempfile.TemporaryDirectory() as lib:
         how = _aot_library(lib)
         print(f"(compiled-ahead library for target {os.environ.get('NUMBA_CPU_NAME') or 'host'}: "

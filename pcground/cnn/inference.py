@@ -143,9 +143,15 @@ class OnnxEngine:
         The serialised model (input ``range_image``; output ``log_odds`` (B, R, C) or
         ``logits`` (B, 2, R, C), :func:`export_onnx`).
     threads : int, optional
-        Intra-op threads per call; None sizes them before every call to the cores free at that
-        moment (:class:`pcground.runtime.ThreadPolicy`). One session is kept per thread count;
-        no session busy-waits between calls.
+        Intra-op threads per call; None: every usable core
+        (:func:`pcground.runtime.available_cores`), also beside busy processes.
+        onnxruntime's parallel loops are split into small tasks that idle threads take over,
+        so a thread that shares a core with a busy process holds the others up little (unlike
+        torch's OpenMP, whose engine sizes its threads to the free cores): measured on a 2-core
+        AVX2 EPYC, L04-conv-dec took 9.6-10.9 / 11.5-11.8 / 15.4-17.3 ms per KITTI frame with
+        2 threads beside 0 / 1 / 2 busy processes, against 12.4-13.2 / 13.5 / 21.7-23.6 ms
+        with 1 thread (docs/speed.md). One session is kept per thread count; no session
+        busy-waits between calls.
     source : str
         Names the model in error messages.
 
@@ -160,7 +166,7 @@ class OnnxEngine:
 
     def __init__(self, onnx: bytes, *, threads: int | None = None,
                  source: str = "the ONNX model") -> None:
-        from ..runtime import ThreadPolicy
+        from ..runtime import ThreadPolicy, available_cores
 
         try:
             import onnxruntime  # noqa: F401
@@ -169,7 +175,7 @@ class OnnxEngine:
                              "pip install 'pcground[onnx]'") from None
         self._onnx = bytes(onnx)
         self.source = source
-        self.policy = ThreadPolicy(threads)
+        self.policy = ThreadPolicy(threads if threads is not None else available_cores())
         self.last_threads: int | None = None
         self._ort: dict[int, object] = {}
         sess = self._session(self.policy.next())
@@ -241,11 +247,11 @@ class Engine:
         docs/speed.md).
     backend : {"torch", "onnxruntime"}
     threads : int, optional
-        CPU threads per inference; None sizes them before every call to the cores free at that
-        moment (:class:`pcground.runtime.ThreadPolicy`), so a busy neighbour process never
-        shares a core with one of the network's threads. For torch the count is set
+        CPU threads per inference; None (torch) sizes them before every call to the cores
+        free at that moment (:class:`pcground.runtime.ThreadPolicy`), so a busy neighbour
+        process never shares a core with one of the network's threads; the count is set
         process-wide (``torch.set_num_threads``) before each call and changed only when it
-        differs; onnxruntime keeps one session per thread count.
+        differs. onnxruntime: see :class:`OnnxEngine` (None: every usable core).
     shape : (in_channels, n_rings, columns)
         Input shape, for the ONNX export.
     fast : bool

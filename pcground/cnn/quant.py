@@ -43,6 +43,7 @@ import torch
 from torch import nn
 
 from .fastnet import InferenceNet, _PhaseDeconv, fit_size
+from .weights_io import calibration_path
 
 __all__ = ["calibrate", "quantized_net", "QuantizedNet", "CALIBRATION_FORMAT",
            "check_calibration", "calibration_path", "load_calibration", "write_calibration"]
@@ -291,12 +292,6 @@ def quantized_net(net: InferenceNet, cal: dict[str, Any], *,
     """The int8 form of ``net`` with the calibration ``cal`` (:func:`calibrate`);
     ``reduce_range`` limits the weights to 7 bits."""
     return QuantizedNet(net, cal, reduce_range=bool(reduce_range)).eval()
-
-
-def calibration_path(weights: str | os.PathLike) -> Path:
-    """Where the int8 calibration of a weights file lives: beside it, ``<stem>.int8.json``."""
-    p = Path(weights)
-    return p.with_name(p.stem + ".int8.json")
 
 
 def _sha256(path: Path) -> str:

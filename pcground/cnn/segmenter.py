@@ -19,8 +19,8 @@ from ..methods import GroundSegmenter, MethodConfig
 from . import MODEL_NAMES
 from .inference import Engine, choose_precision, encode_frame, ground_scores, resolve_precision
 
-__all__ = ["CNNConfig", "CNNSegmenter", "network_cloud", "calibrate_weights", "HEIGHT_ENVELOPE",
-           "TILT_ENVELOPE"]
+__all__ = ["CNNConfig", "CNNSegmenter", "network_cloud", "calibrate_weights", "resolve_backend",
+           "INT8_FIRST", "HEIGHT_ENVELOPE", "TILT_ENVELOPE"]
 
 log = logging.getLogger(__name__)
 
@@ -68,17 +68,30 @@ class CNNConfig(MethodConfig):
         although they beat it on simulated scans of every profile (docs/sensors.md). The
         result's ``params["weights_used"]`` says when they ran.
     threads : int or None
-        CPU threads per inference. None (default): before every call, the cores free at that
-        moment (:class:`pcground.runtime.ThreadPolicy`; all usable cores on an idle machine,
-        fewer beside busy processes, so threads never share a core). An int fixes the count;
-        torch's count is process-wide (``torch.set_num_threads``).
-    backend : {"torch", "onnxruntime"}
-        Inference engine on the CPU: torch (``inference_mode``), or the network exported to
-        ONNX in memory and run by onnxruntime (``pip install pcground[onnx]``).
+        CPU threads per inference. None (default): with torch, before every call, the cores
+        free at that moment (:class:`pcground.runtime.ThreadPolicy`; all usable cores on an
+        idle machine, fewer beside busy processes, so threads never share a core: torch's
+        OpenMP threads collapse when they do); with onnxruntime every usable core, whose
+        work-stealing pool runs faster with them beside busy processes too
+        (:class:`pcground.cnn.inference.OnnxEngine`). An int fixes the count; torch's count is
+        process-wide (``torch.set_num_threads``).
+    backend : {"auto", "torch", "onnxruntime"}
+        Inference engine. ``onnxruntime`` runs the weights' ONNX form on the CPU (the shipped
+        ``.onnx`` file, an ``.onnx`` weights file, or ``.pt`` weights exported in memory) in
+        fp32; with an ONNX file torch is never imported. ``torch`` runs them with torch
+        (``inference_mode``; CPU or CUDA; fp32, bf16 or int8). ``auto`` (default): onnxruntime
+        where it is installed and the weights come as an ONNX file (the shipped weights, an
+        ``.onnx`` path) and nothing asks for torch (``device="cuda"``, or ``"auto"`` on a
+        machine with an NVIDIA driver; ``precision="int8"`` or ``"bf16"``; a model of
+        :data:`INT8_FIRST` where ``precision="auto"`` runs int8), else torch. The reason is
+        the first call: ``import torch`` alone takes 1.1-1.9 s, onnxruntime 0.1 s, and per
+        frame the small nets run as fast in either (docs/speed.md).
+        :attr:`CNNSegmenter.backend` is the one in force.
     precision : {"auto", "fp32", "bf16", "int8"}
-        Arithmetic of the torch backend. ``int8`` (CPU) runs the calibrated static
-        quantisation of :mod:`pcground.cnn.quant` (the first and last layers in fp32, the
-        others in int8 with oneDNN); it needs the calibration file beside the weights
+        Arithmetic of the torch backend (onnxruntime runs fp32; ``auto`` with it is fp32).
+        ``int8`` (CPU) runs the calibrated static quantisation of :mod:`pcground.cnn.quant`
+        (the first and last layers in fp32, the others in int8 with oneDNN); it needs the
+        calibration file beside the weights
         (``<stem>.int8.json``, ``pcground calibrate-int8``; shipped for the shipped weights).
         Its cross-validated F1 equals fp32's to 1e-4 (docs/cnn.md). ``bf16`` runs the
         convolutions in bfloat16 (torch autocast, channels-last; fast where the CPU has AMX or
@@ -121,7 +134,7 @@ class CNNConfig(MethodConfig):
     threshold: float | None = None
     sensor: str | None = None
     threads: int | None = None
-    backend: str = "torch"
+    backend: str = "auto"
     precision: str = "auto"
     refine_height: float | None = None
     steep_deg: float | None = None
@@ -158,10 +171,10 @@ class CNNConfig(MethodConfig):
             object.__setattr__(self, "ensemble", tuple(self.ensemble))
         self._check("precision", self.precision in ("auto", "fp32", "bf16", "int8"),
                     "must be 'auto', 'fp32', 'bf16' or 'int8'")
-        self._check("backend", self.backend in ("torch", "onnxruntime"),
-                    "must be 'torch' or 'onnxruntime'")
+        self._check("backend", self.backend in ("auto", "torch", "onnxruntime"),
+                    "must be 'auto', 'torch' or 'onnxruntime'")
         if self.precision == "int8":
-            self._check("precision", self.backend == "torch" and self.device != "cuda",
+            self._check("precision", self.backend != "onnxruntime" and self.device != "cuda",
                         "'int8' runs with backend='torch' on the CPU")
         self._check("model", self.model in MODEL_NAMES, f"must be one of {MODEL_NAMES}")
         self._check("device", self.device in ("auto", "cpu", "cuda"),
@@ -211,6 +224,69 @@ def network_cloud(cloud, setup, train_height: float, ignore_intensity: bool = Fa
     return Cloud(xyz, attrs, cloud.valid, meta)
 
 
+def _cuda_possible() -> bool:
+    """Whether torch might see a CUDA device, answered without importing torch: torch's own
+    answer where it is imported already, else whether an NVIDIA driver is installed."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        return bool(torch.cuda.is_available())
+    if sys.platform.startswith("linux"):
+        return os.path.exists("/proc/driver/nvidia/version") or os.path.exists("/dev/nvidiactl")
+    if sys.platform == "win32":
+        import ctypes.util
+
+        return ctypes.util.find_library("nvcuda") is not None
+    return False
+
+
+def _onnxruntime_installed() -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("onnxruntime") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+#: Topologies whose calibrated int8 torch engine runs a frame clearly faster than
+#: onnxruntime's fp32 (``backend="auto"`` takes torch for them where ``precision="auto"``
+#: would run int8): L05+deconv's network is large enough for int8 to pay, 17.2 against 22.2 ms
+#: per KITTI frame (0.87x against 1.12x Patchwork++, alternating, 2-core AVX2 EPYC,
+#: docs/speed.md); for L04-conv-dec and L03+deconv-inc the two were within 2-4 %.
+INT8_FIRST = ("L05+deconv",)
+
+
+def resolve_backend(cfg: CNNConfig) -> tuple[str, str]:
+    """The backend ``cfg`` runs (``"torch"`` or ``"onnxruntime"``) and why, for
+    ``backend="auto"`` (see :class:`CNNConfig`); a named backend is taken as it is."""
+    from ..runtime import cpu_info
+    from .weights_io import calibration_path, shipped_onnx, shipped_weights
+
+    if cfg.backend != "auto":
+        return cfg.backend, "given"
+    if cfg.device == "cuda":
+        return "torch", "device='cuda'"
+    if cfg.precision in ("int8", "bf16"):
+        return "torch", f"precision={cfg.precision!r}"
+    w = cfg.weights
+    if w is not None and not str(w).lower().endswith(".onnx"):
+        return "torch", f"{Path(w).suffix or 'the'} weights file (no ONNX form)"
+    if w is None and not shipped_onnx(cfg.model).is_file():
+        return "torch", f"no ONNX file shipped for {cfg.model}"
+    if w is not None and not _onnxruntime_installed():
+        return "onnxruntime", "an .onnx weights file"   # OnnxEngine says what to install
+    if not _onnxruntime_installed():
+        return "torch", "onnxruntime is not installed"
+    if cfg.device == "auto" and _cuda_possible():
+        return "torch", "device='auto' on a machine with an NVIDIA driver"
+    if (w is None and cfg.model in INT8_FIRST and cfg.precision == "auto"
+            and cpu_info().fast_int8 and calibration_path(shipped_weights(cfg.model)).is_file()):
+        return "torch", f"int8 with torch runs {cfg.model} faster than onnxruntime's fp32"
+    return "onnxruntime", "the ONNX form on the CPU (no torch import)"
+
+
 #: Deprecated alias of :func:`pcground.cnn.inference.resolve_precision`.
 _resolve_precision = resolve_precision
 
@@ -229,8 +305,14 @@ class CNNSegmenter(GroundSegmenter):
         from .weights_io import shipped_onnx, shipped_weights
 
         cfg: CNNConfig = self.config
+        self.backend, why = resolve_backend(cfg)
+        if cfg.backend == "auto":
+            log.info("backend='auto' -> %s (%s)", self.backend, why)
+        if self.backend == "onnxruntime" and cfg.device == "cuda":
+            raise ValueError("backend='onnxruntime' runs on the CPU: use device='cpu' or "
+                             "backend='torch'")
         onnx_path = None
-        if cfg.backend == "onnxruntime" and cfg.device != "cuda":
+        if self.backend == "onnxruntime":
             if cfg.weights is not None and str(cfg.weights).lower().endswith(".onnx"):
                 onnx_path = Path(cfg.weights)
             elif cfg.weights is None and shipped_onnx(cfg.model).is_file():
@@ -266,7 +348,7 @@ class CNNSegmenter(GroundSegmenter):
                 raise ValueError(f"ensemble member {spec!r}: unknown model {model!r}; valid: "
                                  f"{', '.join(MODEL_NAMES)}")
             sub = CNNSegmenter(model=model, weights=path or None, device=cfg.device,
-                               backend=cfg.backend, precision=cfg.precision,
+                               backend=self.backend, precision=cfg.precision,
                                threads=cfg.threads, ensemble=(), refine_height=0)
             for key in ("n_rings", "columns", "sensor", "height_norm", "in_channels", "fill"):
                 mine, theirs = self.meta.get(key), sub.meta.get(key)
@@ -335,13 +417,13 @@ class CNNSegmenter(GroundSegmenter):
             dev = cfg.device
             if dev == "cuda" and not torch.cuda.is_available():
                 raise ValueError("device='cuda' but torch sees no CUDA device")
-        if cfg.backend == "onnxruntime":
+        if self.backend == "onnxruntime":
             dev = "cpu"
-        precision, cal = (choose_precision(cfg.precision, dev, path) if cfg.backend == "torch"
+        precision, cal = (choose_precision(cfg.precision, dev, path) if self.backend == "torch"
                           else ("fp32", None))
         shape = (int(meta["in_channels"]), self.n_rings, self.columns)
         try:
-            self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
+            self.engine = Engine(net, device=dev, precision=precision, backend=self.backend,
                                  threads=cfg.threads, shape=shape, int8_calibration=cal)
         except (RuntimeError, NotImplementedError, AttributeError) as err:
             if not (precision == "int8" and cfg.precision == "auto"):
@@ -351,7 +433,7 @@ class CNNSegmenter(GroundSegmenter):
             precision = resolve_precision("auto", dev)
             log.warning("precision='auto': int8 unavailable in this torch build (%s: %s); "
                         "running %s", type(err).__name__, err, precision)
-            self.engine = Engine(net, device=dev, precision=precision, backend=cfg.backend,
+            self.engine = Engine(net, device=dev, precision=precision, backend=self.backend,
                                  threads=cfg.threads, shape=shape)
         self.device, self.precision, self.net = self.engine.device, self.engine.precision, \
             self.engine.net
@@ -566,11 +648,20 @@ class CNNSegmenter(GroundSegmenter):
             score = net._refine(net_cloud, net._scores([net_cloud], timings,
                                                        sensor=setup.sensor)[0], cells)
             return score, score >= net.threshold, {
-                "detected": setup.to_dict(),
+                "detected": setup.to_dict(), "engine": net.engine_info,
                 "weights_used": {"anybeam": net.weights_path, "reason": self._coverage(setup)}}
         cells = self._cells_beside(net_cloud)
         score = self._refine(net_cloud, self._scores([net_cloud], timings)[0], cells)
-        return score, score >= self.threshold, {"detected": setup.to_dict()}
+        return score, score >= self.threshold, {"detected": setup.to_dict(),
+                                                "engine": self.engine_info}
+
+    @property
+    def engine_info(self) -> dict[str, str]:
+        """What runs the network: ``{"backend", "precision", "device"}`` (the choices of
+        ``backend="auto"`` and ``precision="auto"`` made); results carry it as
+        ``params["engine"]``."""
+        return {"backend": self.backend, "precision": str(self.precision),
+                "device": str(self.device)}
 
     def segment_batch(self, clouds) -> list:
         """Segment several frames in one network pass (the paper's batch of 4). Frames the
@@ -604,7 +695,8 @@ class CNNSegmenter(GroundSegmenter):
                 s = np.zeros(len(c), np.float32)
                 s[c.valid] = sub_score
                 out[i] = GroundResult(s >= self.threshold, s, np.array(c.valid), self.name,
-                                      {**self.params, "detected": setup.to_dict()},
+                                      {**self.params, "detected": setup.to_dict(),
+                                       "engine": self.engine_info},
                                       {"total": total / len(batch)})
         return out
 

@@ -17,7 +17,7 @@ FORMAT = "pcground-cnn/1"
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 __all__ = ["ANYBEAM_MODEL", "FORMAT", "WEIGHTS_DIR", "shipped_weights", "shipped_onnx",
-           "shipped_anybeam", "check_meta", "load_weights", "save_weights"]
+           "shipped_anybeam", "calibration_path", "check_meta", "load_weights", "save_weights"]
 
 
 def shipped_onnx(model: str) -> Path:
@@ -35,6 +35,13 @@ def shipped_anybeam(model: str) -> Path:
     """Path of the any-beam-count weights shipped for ``model`` (``weights/<model>-anybeam.pt``,
     made by ``benchmarks/train_anybeam.py --install``; may be absent)."""
     return WEIGHTS_DIR / f"{model}-anybeam.pt"
+
+
+def calibration_path(weights: str | os.PathLike) -> Path:
+    """Where the int8 calibration of a weights file lives: beside it, ``<stem>.int8.json``
+    (:mod:`pcground.cnn.quant`)."""
+    p = Path(weights)
+    return p.with_name(p.stem + ".int8.json")
 
 
 def shipped_weights(model: str) -> Path:

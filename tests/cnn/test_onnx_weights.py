@@ -51,10 +51,90 @@ def test_onnxruntime_backend_runs_without_torch():
     assert out.stdout.strip() == "False"
 
 
+def test_the_default_runs_without_torch():
+    """backend='auto' (the default) takes the shipped ONNX file on a CPU machine: the first
+    call does not pay for ``import torch`` (the first-call target of docs/speed.md)."""
+    code = ("import sys, pcground\n"
+            "from pcground import sim\n"
+            "cloud = sim.scan(sim.scenes.urban(seed=3), sensor='HDL-64E', seed=3)[0]\n"
+            "r = pcground.segment_ground(cloud)\n"
+            "print(r.params['engine']['backend'], 'torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    from pcground.cnn.segmenter import _cuda_possible
+
+    if _cuda_possible():
+        pytest.skip("an NVIDIA driver is installed: backend='auto' takes torch (CUDA)")
+    assert out.stdout.split() == ["onnxruntime", "False"]
+
+
+def test_auto_backend_takes_torch_where_asked_or_needed(tmp_path):
+    from pcground.cnn.segmenter import CNNConfig, resolve_backend
+
+    def pick(**kw):
+        return resolve_backend(CNNConfig(**kw))[0]
+
+    assert pick(backend="torch") == "torch"
+    assert pick(backend="onnxruntime") == "onnxruntime"
+    assert pick(device="cpu") == "onnxruntime"
+    assert pick(device="cuda") == "torch"
+    assert pick(device="cpu", precision="int8") == "torch"
+    assert pick(device="cpu", precision="bf16") == "torch"
+    assert pick(device="cpu", precision="fp32") == "onnxruntime"
+    # a .pt file has no ONNX form (torch loads it anyway); an .onnx file has only that
+    assert pick(device="cpu", weights=str(tmp_path / "w.pt")) == "torch"
+    assert pick(device="cpu", weights=str(tmp_path / "w.onnx")) == "onnxruntime"
+    # no ONNX file is shipped for the multi-channel net
+    assert pick(device="cpu", model="L03+deconv-inc-multich") == "torch"
+    # L05+deconv runs faster in int8 with torch, where the CPU runs int8
+    from pcground.runtime import cpu_info
+
+    assert pick(device="cpu", model="L05+deconv") == ("torch" if cpu_info().fast_int8
+                                                      else "onnxruntime")
+    assert pick(device="cpu", model="L05+deconv", precision="fp32") == "onnxruntime"
+    seg = pcground.make_segmenter("cnn", device="cpu", precision="int8")
+    assert seg.engine_info == {"backend": "torch", "precision": "int8", "device": "cpu"}
+
+
+def test_auto_backend_without_onnxruntime_is_torch(monkeypatch):
+    from pcground.cnn import segmenter as sm
+
+    monkeypatch.setattr(sm, "_onnxruntime_installed", lambda: False)
+    assert sm.resolve_backend(sm.CNNConfig(device="cpu")) == ("torch",
+                                                               "onnxruntime is not installed")
+    # an .onnx file still goes to onnxruntime, whose absence then names the package
+    assert sm.resolve_backend(sm.CNNConfig(device="cpu", weights="m.onnx"))[0] == "onnxruntime"
+
+
+def test_auto_backend_for_l05_follows_the_cpu(monkeypatch):
+    from pcground import runtime
+    from pcground.cnn import segmenter as sm
+
+    cpu = runtime.cpu_info()
+    monkeypatch.setattr(runtime, "cpu_info",
+                        lambda: runtime.CpuInfo(cpu.model, True, False, False, False))
+    assert sm.resolve_backend(sm.CNNConfig(device="cpu", model="L05+deconv"))[0] == "torch"
+    monkeypatch.setattr(runtime, "cpu_info",
+                        lambda: runtime.CpuInfo(cpu.model, False, False, False, False))
+    assert sm.resolve_backend(sm.CNNConfig(device="cpu", model="L05+deconv"))[0] \
+        == "onnxruntime"   # no int8 on a CPU without AVX2: the fast start
+
+
+def test_auto_backend_on_a_machine_with_a_gpu_driver_is_torch(monkeypatch):
+    from pcground.cnn import segmenter as sm
+
+    monkeypatch.setattr(sm, "_cuda_possible", lambda: True)
+    assert sm.resolve_backend(sm.CNNConfig())[0] == "torch"
+    assert sm.resolve_backend(sm.CNNConfig(device="cpu"))[0] == "onnxruntime"
+
+
 def test_onnx_and_torch_segment_alike(sim_cloud):
     pytest.importorskip("torch")
     a = pcground.make_segmenter("cnn", backend="onnxruntime").segment(sim_cloud)
-    b = pcground.make_segmenter("cnn", device="cpu", precision="fp32").segment(sim_cloud)
+    b = pcground.make_segmenter("cnn", device="cpu", precision="fp32",
+                                backend="torch").segment(sim_cloud)
+    assert a.params["engine"]["backend"] == "onnxruntime"
+    assert b.params["engine"] == {"backend": "torch", "precision": "fp32", "device": "cpu"}
     np.testing.assert_allclose(a.score, b.score, atol=1e-4)
     assert np.mean(a.mask != b.mask) < 1e-3
 
@@ -81,7 +161,9 @@ def test_onnx_weights_errors(tmp_path):
         pcground.make_segmenter("cnn", model="L03+deconv-inc", backend="onnxruntime",
                                 weights=str(shipped_onnx("L05+deconv")))
     with pytest.raises(ValueError, match="backend='onnxruntime'"):
-        pcground.make_segmenter("cnn", weights=str(shipped_onnx("L05+deconv")))
+        pcground.make_segmenter("cnn", backend="torch", weights=str(shipped_onnx("L05+deconv")))
+    with pytest.raises(ValueError, match="runs on the CPU"):
+        pcground.make_segmenter("cnn", backend="onnxruntime", device="cuda")
 
 
 def test_engines_record_their_thread_count(sim_cloud):
@@ -90,9 +172,29 @@ def test_engines_record_their_thread_count(sim_cloud):
     assert seg.engine.last_threads == 1
     auto = pcground.make_segmenter("cnn", backend="onnxruntime")
     auto.segment(sim_cloud)
-    from pcground.runtime import available_cores
+    from pcground import runtime
 
-    assert 1 <= auto.engine.last_threads <= available_cores()
+    assert auto.engine.last_threads == runtime.available_cores()
+
+
+def test_onnxruntime_keeps_every_core_beside_busy_processes(sim_cloud, monkeypatch):
+    """onnxruntime's work-stealing pool is not sized down to the free cores (docs/speed.md:
+    fewer threads were slower beside busy processes); torch's is."""
+    from pcground import runtime
+
+    monkeypatch.setattr(runtime, "available_cores", lambda: 4)
+    monkeypatch.setattr(runtime, "free_cores", lambda cores=None: 1)
+    ort_seg = pcground.make_segmenter("cnn", backend="onnxruntime")
+    ort_seg.segment(sim_cloud)
+    assert ort_seg.engine.last_threads == 4
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    try:
+        torch_seg = pcground.make_segmenter("cnn", backend="torch", device="cpu")
+        torch_seg.segment(sim_cloud)
+        assert torch_seg.engine.last_threads == 1
+    finally:
+        torch.set_num_threads(before)   # the count is process-wide
 
 
 @pytest.mark.parametrize("name", ["L05+deconv", "L04-conv-dec", "L03+deconv-inc"])

@@ -40,7 +40,7 @@ def sim_scans():
 
 def _fp32(model, **kw):
     return pcground.make_segmenter("cnn", model=model, device="cpu", precision="fp32",
-                                   ensemble=(), **kw)
+                                   backend="torch", ensemble=(), **kw)
 
 
 @pytest.mark.parametrize("model", SHIPPED)
@@ -97,7 +97,7 @@ def test_calibration_file_is_bound_to_its_weights(tmp_path, sim_scans):
         pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(w), precision="int8")
     # auto without a calibration: not int8, and no error
     auto = pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(w), device="cpu")
-    assert auto.precision in ("fp32", "bf16")
+    assert auto.precision in ("fp32", "bf16") and auto.backend == "torch"   # a .pt: torch
     out = calibrate_weights(w, sim_scans)
     assert out == calibration_path(w) == tmp_path / "my.int8.json"
     assert not list(tmp_path.glob(".*.tmp"))           # written atomically
@@ -211,7 +211,8 @@ def test_auto_goes_on_without_int8_where_torch_cannot_quantise(monkeypatch, capl
         pytest.skip("auto picks int8 only with AVX2 or more")
     monkeypatch.setattr(quant, "_supported_engines", lambda: ["qnnpack"])   # no oneDNN
     with caplog.at_level("WARNING"):
-        seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", device="cpu")
+        seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", device="cpu",
+                                      backend="torch")
     assert seg.precision in ("fp32", "bf16")
     assert "int8 unavailable" in caplog.text and "onednn" in caplog.text
     with pytest.raises(RuntimeError, match="onednn"):
