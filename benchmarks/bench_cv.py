@@ -170,6 +170,8 @@ def _variant(args) -> str:
         parts.append(f"c{args.columns}")
     if args.self_train != "none":
         parts.append(f"st-{args.self_train}")
+    if getattr(args, "seed", 0):
+        parts.append(f"seed{args.seed}")
     # the cache holds finished runs: other step counts or simulated scans are other runs
     for flag, default, tag in (("pretrain_steps", PRETRAIN_STEPS, "pt"),
                                ("finetune_steps", FINETUNE_STEPS, "ft"), ("sim", SIM_SCANS, "sim")):
@@ -339,7 +341,8 @@ def run_training(model: str, frames, out: Path, args) -> Path:
     from pcground.cnn.train import TrainConfig, simulated_frames, train
 
     root = _models_dir(out, args) / model
-    common = dict(model=model, eval_every=100, seed=0, threads=args.threads,
+    common = dict(model=model, eval_every=100, seed=getattr(args, "seed", 0),
+                  threads=args.threads,
                   range_weight=args.range_weight, columns=args.columns)
     if args.self_train != "none":
         # from the base recipe's fold weights: the fold's human labels (four copies) and its
@@ -586,6 +589,9 @@ def main() -> None:
                     help="a variant fine-tuned further on the unlabelled frames labelled by the "
                          "fold's default pair (teacher+peers: plus the peers' vote where the "
                          "teacher does not object)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="training seed (the recipe's is 0; another makes a variant with its "
+                         "own runs, models-seedN: the spread of retraining)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--skip-fixed", action="store_true", help="only the trained rows")
     ap.add_argument("--no-steep", action="store_true",

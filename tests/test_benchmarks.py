@@ -35,6 +35,11 @@ def test_variants_name_every_setting_that_differs_from_the_recipe(bench_cv):
     assert bench_cv._variant(_args(bench_cv, columns=720, sim=0)) == "c720-sim0"
     assert bench_cv._variant(_args(bench_cv, labeller="patchworkpp",
                                    range_weight=1.0)) == "rw1-lab-patchworkpp"
+    assert bench_cv._variant(_args(bench_cv, seed=0)) == ""
+    assert bench_cv._variant(_args(bench_cv, seed=1)) == "seed1"
+    # another seed pre-trains anew (the seed enters pre-training)
+    assert bench_cv._pretrain_dir(Path("o"), _args(bench_cv, seed=1), "L04-conv-dec") == \
+        Path("o/models-seed1/L04-conv-dec/pretrain")
 
 
 def test_a_finetuning_variant_starts_from_the_pretraining_without_it(tmp_path, bench_cv):

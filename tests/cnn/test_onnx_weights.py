@@ -39,33 +39,38 @@ def test_shipped_onnx_matches_the_shipped_weights(model):
     np.testing.assert_allclose(eng(x), want, atol=1e-4)
 
 
-def test_onnxruntime_backend_runs_without_torch():
-    code = ("import sys, numpy as np, pcground\n"
-            "seg = pcground.make_segmenter('cnn', backend='onnxruntime')\n"
-            "r = seg.segment(np.array([[10, 0, -1.73, .3], [5, 1, .5, .3]], np.float32))\n"
-            "assert r.score.dtype == np.float32 and len(r) == 2\n"
-            "assert seg.weights_path.endswith('L04-conv-dec.onnx'), seg.weights_path\n"
-            "print('torch' in sys.modules)\n")
+def _fresh_process(code: str) -> str:
+    """stdout of ``code`` run in a fresh interpreter (asserting it succeeded)."""
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
+    return out.stdout
+
+
+def test_onnxruntime_backend_runs_without_torch():
+    out = _fresh_process(
+        "import sys, numpy as np, pcground\n"
+        "seg = pcground.make_segmenter('cnn', backend='onnxruntime')\n"
+        "r = seg.segment(np.array([[10, 0, -1.73, .3], [5, 1, .5, .3]], np.float32))\n"
+        "assert r.score.dtype == np.float32 and len(r) == 2\n"
+        "assert seg.weights_path.endswith('L04-conv-dec.onnx'), seg.weights_path\n"
+        "print('torch' in sys.modules)\n")
+    assert out.strip() == "False"
 
 
 def test_the_default_runs_without_torch():
     """backend='auto' (the default) takes the shipped ONNX file on a CPU machine: the first
     call does not pay for ``import torch`` (the first-call target of docs/speed.md)."""
-    code = ("import sys, pcground\n"
-            "from pcground import sim\n"
-            "cloud = sim.scan(sim.scenes.urban(seed=3), sensor='HDL-64E', seed=3)[0]\n"
-            "r = pcground.segment_ground(cloud)\n"
-            "print(r.params['engine']['backend'], 'torch' in sys.modules)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
+    out = _fresh_process(
+        "import sys, pcground\n"
+        "from pcground import sim\n"
+        "cloud = sim.scan(sim.scenes.urban(seed=3), sensor='HDL-64E', seed=3)[0]\n"
+        "r = pcground.segment_ground(cloud)\n"
+        "print(r.params['engine']['backend'], 'torch' in sys.modules)\n")
     from pcground.cnn.segmenter import _cuda_possible
 
     if _cuda_possible():
         pytest.skip("an NVIDIA driver is installed: backend='auto' takes torch (CUDA)")
-    assert out.stdout.split() == ["onnxruntime", "False"]
+    assert out.split() == ["onnxruntime", "False"]
 
 
 def test_auto_backend_takes_torch_where_asked_or_needed(tmp_path):
