@@ -242,12 +242,14 @@ def _cuda_possible() -> bool:
 
 
 def _onnxruntime_installed() -> bool:
-    import importlib.util
-
+    """Whether onnxruntime imports (a broken install, e.g. a missing system library, counts as
+    not installed: ``backend="auto"`` then runs torch)."""
     try:
-        return importlib.util.find_spec("onnxruntime") is not None
-    except (ImportError, ValueError):
+        import onnxruntime  # noqa: F401
+    except Exception as err:  # noqa: BLE001 - any failure to import means: not usable here
+        log.debug("onnxruntime does not import: %s: %s", type(err).__name__, err)
         return False
+    return True
 
 
 #: Topologies whose calibrated int8 torch engine runs a frame clearly faster than
@@ -275,15 +277,16 @@ def resolve_backend(cfg: CNNConfig) -> tuple[str, str]:
         return "torch", f"{Path(w).suffix or 'the'} weights file (no ONNX form)"
     if w is None and not shipped_onnx(cfg.model).is_file():
         return "torch", f"no ONNX file shipped for {cfg.model}"
-    if w is not None and not _onnxruntime_installed():
-        return "onnxruntime", "an .onnx weights file"   # OnnxEngine says what to install
-    if not _onnxruntime_installed():
-        return "torch", "onnxruntime is not installed"
+    if w is not None:
+        # an .onnx file runs only under onnxruntime (OnnxEngine says what to install)
+        return "onnxruntime", "an .onnx weights file"
     if cfg.device == "auto" and _cuda_possible():
         return "torch", "device='auto' on a machine with an NVIDIA driver"
-    if (w is None and cfg.model in INT8_FIRST and cfg.precision == "auto"
-            and cpu_info().fast_int8 and calibration_path(shipped_weights(cfg.model)).is_file()):
+    if (cfg.model in INT8_FIRST and cfg.precision == "auto" and cpu_info().fast_int8
+            and calibration_path(shipped_weights(cfg.model)).is_file()):
         return "torch", f"int8 with torch runs {cfg.model} faster than onnxruntime's fp32"
+    if not _onnxruntime_installed():   # last: it imports onnxruntime (about 0.1 s)
+        return "torch", "onnxruntime is not installed (or does not import)"
     return "onnxruntime", "the ONNX form on the CPU (no torch import)"
 
 

@@ -105,8 +105,9 @@ def test_auto_backend_without_onnxruntime_is_torch(monkeypatch):
     from pcground.cnn import segmenter as sm
 
     monkeypatch.setattr(sm, "_onnxruntime_installed", lambda: False)
-    assert sm.resolve_backend(sm.CNNConfig(device="cpu")) == ("torch",
-                                                               "onnxruntime is not installed")
+    assert sm.resolve_backend(sm.CNNConfig(device="cpu")) == (
+        "torch", "onnxruntime is not installed (or does not import)")
+    assert pcground.make_segmenter("cnn", device="cpu").backend == "torch"
     # an .onnx file still goes to onnxruntime, whose absence then names the package
     assert sm.resolve_backend(sm.CNNConfig(device="cpu", weights="m.onnx"))[0] == "onnxruntime"
 
@@ -123,6 +124,23 @@ def test_auto_backend_for_l05_follows_the_cpu(monkeypatch):
                         lambda: runtime.CpuInfo(cpu.model, False, False, False, False))
     assert sm.resolve_backend(sm.CNNConfig(device="cpu", model="L05+deconv"))[0] \
         == "onnxruntime"   # no int8 on a CPU without AVX2: the fast start
+
+
+def test_a_broken_onnxruntime_counts_as_absent(monkeypatch):
+    import builtins
+
+    from pcground.cnn import segmenter as sm
+
+    real = builtins.__import__
+
+    def fake(name, *a, **kw):
+        if name == "onnxruntime":
+            raise OSError("libonnxruntime.so: cannot open shared object file")
+        return real(name, *a, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", fake)
+    assert sm._onnxruntime_installed() is False
+    assert sm.resolve_backend(sm.CNNConfig(device="cpu"))[0] == "torch"
 
 
 def test_auto_backend_on_a_machine_with_a_gpu_driver_is_torch(monkeypatch):
