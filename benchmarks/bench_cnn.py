@@ -340,15 +340,13 @@ def first_call(frame: Path, tag: str) -> None:
     (warm), and the kernels compiled ahead (``pcground warmup --aot``) with an empty cache."""
     print(f"\n## first call ({tag}): fresh process, `import pcground` then "
           "`segment_ground(frame)` (file read excluded)")
+    import importlib.util
+
     default = pcground.make_segmenter("cnn").backend
+    other = "onnxruntime" if default == "torch" else "torch"
     variants = [(f"default (auto: {default})", {})]
-    variants.append(("torch", {"backend": "torch"}) if default != "torch" else
-                    ("onnxruntime", {"backend": "onnxruntime"}))
-    if variants[-1][0] == "onnxruntime":
-        try:
-            import onnxruntime  # noqa: F401
-        except ImportError:
-            variants.pop()
+    if other == "torch" or importlib.util.find_spec("onnxruntime") is not None:
+        variants.append((other, {"backend": other}))
     with tempfile.TemporaryDirectory() as lib:
         how = _aot_library(lib)
         print(f"(compiled-ahead library for target {os.environ.get('NUMBA_CPU_NAME') or 'host'}: "

@@ -176,6 +176,8 @@ class CNNConfig(MethodConfig):
         if self.precision == "int8":
             self._check("precision", self.backend != "onnxruntime" and self.device != "cuda",
                         "'int8' runs with backend='torch' on the CPU")
+        self._check("backend", not (self.backend == "onnxruntime" and self.device == "cuda"),
+                    "'onnxruntime' runs on the CPU: use device='cpu' or backend='torch'")
         self._check("model", self.model in MODEL_NAMES, f"must be one of {MODEL_NAMES}")
         self._check("device", self.device in ("auto", "cpu", "cuda"),
                     "must be 'auto', 'cpu' or 'cuda'")
@@ -260,11 +262,22 @@ def _onnxruntime_installed() -> bool:
 INT8_FIRST = ("L05+deconv",)
 
 
+def _onnx_file(cfg: CNNConfig) -> Path | None:
+    """The ONNX file ``cfg``'s weights come as: an ``.onnx`` weights path, or for the shipped
+    weights the ``.onnx`` shipped beside them; None where there is none."""
+    from .weights_io import shipped_onnx
+
+    if cfg.weights is not None:
+        return Path(cfg.weights) if str(cfg.weights).lower().endswith(".onnx") else None
+    path = shipped_onnx(cfg.model)
+    return path if path.is_file() else None
+
+
 def resolve_backend(cfg: CNNConfig) -> tuple[str, str]:
     """The backend ``cfg`` runs (``"torch"`` or ``"onnxruntime"``) and why, for
     ``backend="auto"`` (see :class:`CNNConfig`); a named backend is taken as it is."""
     from ..runtime import cpu_info
-    from .weights_io import calibration_path, shipped_onnx, shipped_weights
+    from .weights_io import calibration_path, shipped_weights
 
     if cfg.backend != "auto":
         return cfg.backend, "given"
@@ -272,12 +285,9 @@ def resolve_backend(cfg: CNNConfig) -> tuple[str, str]:
         return "torch", "device='cuda'"
     if cfg.precision in ("int8", "bf16"):
         return "torch", f"precision={cfg.precision!r}"
-    w = cfg.weights
-    if w is not None and not str(w).lower().endswith(".onnx"):
-        return "torch", f"{Path(w).suffix or 'the'} weights file (no ONNX form)"
-    if w is None and not shipped_onnx(cfg.model).is_file():
-        return "torch", f"no ONNX file shipped for {cfg.model}"
-    if w is not None:
+    if _onnx_file(cfg) is None:
+        return "torch", f"no ONNX form of {cfg.weights or f'the shipped {cfg.model}'}"
+    if cfg.weights is not None:
         # an .onnx file runs only under onnxruntime (OnnxEngine says what to install)
         return "onnxruntime", "an .onnx weights file"
     if cfg.device == "auto" and _cuda_possible():
@@ -305,24 +315,18 @@ class CNNSegmenter(GroundSegmenter):
 
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)
-        from .weights_io import shipped_onnx, shipped_weights
+        from .weights_io import shipped_weights
 
         cfg: CNNConfig = self.config
         self.backend, why = resolve_backend(cfg)
         if cfg.backend == "auto":
             log.info("backend='auto' -> %s (%s)", self.backend, why)
-        if self.backend == "onnxruntime" and cfg.device == "cuda":
-            raise ValueError("backend='onnxruntime' runs on the CPU: use device='cpu' or "
-                             "backend='torch'")
-        onnx_path = None
-        if self.backend == "onnxruntime":
-            if cfg.weights is not None and str(cfg.weights).lower().endswith(".onnx"):
-                onnx_path = Path(cfg.weights)
-            elif cfg.weights is None and shipped_onnx(cfg.model).is_file():
-                onnx_path = shipped_onnx(cfg.model)
-        elif cfg.weights is not None and str(cfg.weights).lower().endswith(".onnx"):
-            raise ValueError(f"{cfg.weights} is an ONNX file: run it with "
-                             "backend='onnxruntime' (device 'cpu')")
+        onnx_path = _onnx_file(cfg)
+        if self.backend != "onnxruntime":
+            if cfg.weights is not None and onnx_path is not None:
+                raise ValueError(f"{cfg.weights} is an ONNX file: run it with "
+                                 "backend='onnxruntime' (device 'cpu')")
+            onnx_path = None
         if onnx_path is not None:
             self._init_onnx(onnx_path)
         else:
