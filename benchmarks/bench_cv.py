@@ -33,12 +33,13 @@ pooled recall of ground points beyond 20 m.
      the "+ steep veto" rows choose the vertical-surface veto (``CNNConfig.steep_deg``, off
      or one of :data:`STEEP_GRID`) with them (``--no-steep`` skips those rows), and the
      "+ far gain" rows the far-range calibration as well (``CNNConfig.far_gain``, off or one
-     of :data:`FAR_GRID`; ``--no-far`` skips them). The grid's segmenters share the fold's
+     of :data:`FAR_GRID`, a larger gain winning among the settings within :data:`FAR_TIE`
+     of the best fit; ``--no-far`` skips them). The grid's segmenters share the fold's
      loaded networks and their outputs (:func:`sweeping`);
   5. the final weights: the same fine-tuning on all three sources, the settings chosen the
      same way on all six frames. Their expected accuracy on unseen sources is the CV mean.
      ``--install`` gives a model the far-range calibration only where its "+ far gain" CV row
-     has at least the mean of the row without it (:func:`install_row`);
+     comes within :data:`FAR_TIE` of the mean of the row without it (:func:`install_row`);
   6. the default (:data:`DEFAULT_MODEL`) once more in int8 (``pcground.cnn.quant``): every
      fold model calibrated on the unlabelled frames with intensity, the settings chosen per
      fold again (``--no-int8`` skips it); ``--install`` writes the shipped weights'
@@ -172,6 +173,8 @@ def _variant(args) -> str:
         parts.append(f"st-{args.self_train}")
     if getattr(args, "seed", 0):
         parts.append(f"seed{args.seed}")
+    if getattr(args, "average_last", 0.0):
+        parts.append(f"avg{args.average_last:g}")
     # the cache holds finished runs: other step counts or simulated scans are other runs
     for flag, default, tag in (("pretrain_steps", PRETRAIN_STEPS, "pt"),
                                ("finetune_steps", FINETUNE_STEPS, "ft"), ("sim", SIM_SCANS, "sim")):
@@ -191,7 +194,8 @@ def _pretrain_dir(out: Path, args, model: str) -> Path:
     pre-training, so a variant that differs from another only in ``--finetune-steps`` starts
     from that one's pre-training (e.g. ``ft600`` from the recipe's)."""
     return _models_dir(out, argparse.Namespace(**{**vars(args),
-                                                   "finetune_steps": FINETUNE_STEPS})) \
+                                                   "finetune_steps": FINETUNE_STEPS,
+                                                   "average_last": 0.0})) \
         / model / "pretrain"
 
 
@@ -378,6 +382,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
         if not (fold_dir / "weights.pt").is_file():
             t = time.time()
             train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
+                              average_last=getattr(args, "average_last", 0.0),
                               notes={"recipe": "cv", "held_out": held}),
                   fold_dir, finetune=human_frames(frames, set(SOURCES) - {held}),
                   val=human_frames(frames, {held}), init=pre_dir / "weights.pt",
@@ -386,6 +391,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
     final_dir = root / "final"
     if not (final_dir / "weights.pt").is_file() and (args.install or not _variant(args)):
         train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
+                          average_last=getattr(args, "average_last", 0.0),
                           notes={"recipe": "cv", "final": True}),
               final_dir, finetune=human_frames(frames, set(SOURCES)),
               init=pre_dir / "weights.pt", progress=not args.quiet)
@@ -414,15 +420,29 @@ def _grid(heights, thresholds, steeps=None, fars=None):
             for h in heights]
 
 
-def _best(grid, fits):
+#: The far gain's tie margin (mean F1 on the fitting frames): among the grid points within it
+#: of the best one, the largest far gain wins. 0.001 is how far retraining the same recipe on
+#: another CPU moved the figures (docs/cnn.md), so smaller differences do not separate two
+#: settings, and the accuracy issue asks for Patchwork++'s recall beyond 20 m.
+FAR_TIE = 0.001
+
+
+def _best(grid, fits, far_tie: float = FAR_TIE):
     """The grid point with the best fit; ties go to the larger threshold, the smaller height,
-    the veto off (then the smaller angle) and the smaller far gain."""
+    the veto off (then the smaller angle) and, with ``far_tie=0``, the smaller far gain. With
+    a far gain in the grid, the points within ``far_tie`` of the best fit count as tied in the
+    far gain: the largest gain among them wins, then the rule above among that gain's points."""
     def key(g):
         k = (fits[g], g[1], -g[0])
         k += (-(g[2] > 0), -g[2]) if len(g) > 2 else ()
         return k + ((-g[4],) if len(g) > 4 else ())
 
-    return max(grid, key=key)
+    best = max(grid, key=key)
+    if far_tie > 0 and len(best) > 4:
+        near = [g for g in grid if fits[g] >= fits[best] - far_tie]
+        gain = max(g[4] for g in near)
+        best = max((g for g in near if g[4] == gain), key=key)
+    return best
 
 
 class _MemoEngine:
@@ -535,8 +555,8 @@ def install_row(table: dict, model: str, args) -> tuple[str, bool]:
     """(the CV row the installed weights of ``model`` follow, whether they get the far-range
     calibration). Every model installs alone (the default is one net, :data:`DEFAULT_MODEL`;
     the pair with L03+deconv-inc is scored as a row, not shipped). The far gain is installed
-    only where its CV row's mean is at least the mean of the row without it (``--no-far``:
-    never)."""
+    only where its CV row's mean is within :data:`FAR_TIE` of the mean of the row without it,
+    the margin by which each fold chose it (``--no-far``: never)."""
     steep = "" if args.no_steep else " + steep veto"
 
     def row(suffix):
@@ -548,7 +568,8 @@ def install_row(table: dict, model: str, args) -> tuple[str, bool]:
         raise SystemExit(f"no CV row of {model} to install from")
     if not args.no_far:
         far_label = row(steep + " + far gain")
-        if far_label is not None and table[far_label]["mean"] >= table[label]["mean"]:
+        if far_label is not None and (table[far_label]["mean"]
+                                      >= table[label]["mean"] - FAR_TIE):
             return far_label, True
     return label, False
 
@@ -589,6 +610,10 @@ def main() -> None:
                     help="a variant fine-tuned further on the unlabelled frames labelled by the "
                          "fold's default pair (teacher+peers: plus the peers' vote where the "
                          "teacher does not object)")
+    ap.add_argument("--average-last", type=float, default=0.0, metavar="F",
+                    help="average the weights over the last fraction F of the fine-tuning "
+                    "steps (TrainConfig.average_last; a variant with its own fine-tuning runs, "
+                    "from the recipe's pre-training)")
     ap.add_argument("--seed", type=int, default=0,
                     help="training seed (the recipe's is 0; another makes a variant with its "
                          "own runs, models-seedN: the spread of retraining)")

@@ -37,6 +37,7 @@ def test_variants_name_every_setting_that_differs_from_the_recipe(bench_cv):
                                    range_weight=1.0)) == "rw1-lab-patchworkpp"
     assert bench_cv._variant(_args(bench_cv, seed=0)) == ""
     assert bench_cv._variant(_args(bench_cv, seed=1)) == "seed1"
+    assert bench_cv._variant(_args(bench_cv, seed=1, average_last=0.33)) == "seed1-avg0.33"
     # another seed pre-trains anew (the seed enters pre-training)
     assert bench_cv._pretrain_dir(Path("o"), _args(bench_cv, seed=1), "L04-conv-dec") == \
         Path("o/models-seed1/L04-conv-dec/pretrain")
@@ -58,16 +59,42 @@ def test_a_finetuning_variant_starts_from_the_pretraining_without_it(tmp_path, b
     assert bench_cv._pretrain_dir(out, _args(bench_cv, sim=48), "L05+deconv") == \
         out / "models-sim48/L05+deconv/pretrain"
     assert ft.finetune_steps == 600  # the caller's arguments are not changed
+    # weight averaging acts on the fine-tuning only: the recipe's (or the seed's) pre-training
+    avg = _args(bench_cv, average_last=0.33)
+    assert bench_cv._models_dir(out, avg) == out / "models-avg0.33"
+    assert bench_cv._pretrain_dir(out, avg, "L04-conv-dec") == out / "models/L04-conv-dec/pretrain"
+    assert bench_cv._pretrain_dir(out, _args(bench_cv, average_last=0.33, seed=1),
+                                  "L04-conv-dec") == out / "models-seed1/L04-conv-dec/pretrain"
 
 
 def test_grid_ties_go_to_the_documented_side(bench_cv):
     grid = bench_cv._grid((0, 0.2), (0.5, 0.3), ((0, 0.04), (30, 0.04)), (0.0, 0.5))
     assert len(grid) == 16
     fits = dict.fromkeys(grid, 0.9)
-    # everything tied: the larger threshold, the smaller height, the veto off, no gain
-    assert bench_cv._best(grid, fits) == (0, 0.5, 0, 0.04, 0.0)
+    # everything tied: the larger far gain (FAR_TIE), then the larger threshold, the smaller
+    # height, the veto off; without the margin the smaller gain
+    assert bench_cv._best(grid, fits) == (0, 0.5, 0, 0.04, 0.5)
+    assert bench_cv._best(grid, fits, far_tie=0.0) == (0, 0.5, 0, 0.04, 0.0)
     fits[(0.2, 0.3, 30, 0.04, 0.5)] = 0.95
     assert bench_cv._best(grid, fits) == (0.2, 0.3, 30, 0.04, 0.5)
+    # a larger far gain within FAR_TIE of the best fit wins; outside it, the best fit does
+    tie = bench_cv.FAR_TIE
+    fits = dict.fromkeys(grid, 0.9)
+    fits[(0.2, 0.3, 0, 0.04, 0.0)] = 0.95
+    fits[(0, 0.5, 30, 0.04, 0.5)] = 0.95 - 0.5 * tie
+    assert bench_cv._best(grid, fits) == (0, 0.5, 30, 0.04, 0.5)
+    assert bench_cv._best(grid, fits, far_tie=0.0) == (0.2, 0.3, 0, 0.04, 0.0)
+    fits[(0, 0.5, 30, 0.04, 0.5)] = 0.95 - 2 * tie
+    assert bench_cv._best(grid, fits) == (0.2, 0.3, 0, 0.04, 0.0)
+    # among the tied points of the largest gain, the usual rule
+    fits[(0.2, 0.5, 0, 0.04, 0.5)] = 0.95 - 0.2 * tie
+    fits[(0.2, 0.3, 0, 0.04, 0.5)] = 0.95 - 0.1 * tie
+    assert bench_cv._best(grid, fits) == (0.2, 0.3, 0, 0.04, 0.5)
+    # without a far gain in the grid there is no margin
+    small = bench_cv._grid((0, 0.2), (0.5, 0.3))
+    sfits = dict.fromkeys(small, 0.9)
+    sfits[(0.2, 0.3)] = 0.9 + 0.5 * tie
+    assert bench_cv._best(small, sfits) == (0.2, 0.3)
 
 
 def test_the_nested_choice_of_the_fine_tuning_length(bench_cv):
@@ -121,7 +148,7 @@ def test_the_nested_cache_keeps_every_evaluation(tmp_path, bench_cv):
 def test_every_model_installs_alone_with_the_far_gain_only_where_it_helps(bench_cv):
     """The shipped nets install alone: the pair's row is never installed, even when it scores
     higher; the far-range calibration comes with the weights only where its row's mean is
-    at least the row's without it, and never with --no-far."""
+    within FAR_TIE of the row's without it, and never with --no-far."""
     base = "CV recipe L05+deconv + refinement + threshold + steep veto"
     table = {f"{base} (per fold: a)": {"mean": 0.980},
              f"{base} + far gain (per fold: b)": {"mean": 0.981},
@@ -131,7 +158,10 @@ def test_every_model_installs_alone_with_the_far_gain_only_where_it_helps(bench_
     args = argparse.Namespace(no_steep=False, no_far=False)
     assert bench_cv.install_row(table, "L05+deconv", args) == \
         (f"{base} + far gain (per fold: b)", True)
-    table[f"{base} + far gain (per fold: b)"]["mean"] = 0.979
+    table[f"{base} + far gain (per fold: b)"]["mean"] = 0.980 - 0.5 * bench_cv.FAR_TIE
+    assert bench_cv.install_row(table, "L05+deconv", args) == \
+        (f"{base} + far gain (per fold: b)", True)
+    table[f"{base} + far gain (per fold: b)"]["mean"] = 0.980 - 2 * bench_cv.FAR_TIE
     assert bench_cv.install_row(table, "L05+deconv", args) == (f"{base} (per fold: a)", False)
     table[f"{base} + far gain (per fold: b)"]["mean"] = 0.99
     assert bench_cv.install_row(table, "L05+deconv", argparse.Namespace(

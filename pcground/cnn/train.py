@@ -105,6 +105,7 @@ class TrainConfig:
     tilt_deg: float = 2.0
     beam_subsample: int = 1
     range_weight: float = 0.0
+    average_last: float = 0.0
     threads: int | None = None
     notes: dict = field(default_factory=dict, hash=False)
 
@@ -124,6 +125,8 @@ class TrainConfig:
             raise ValueError("range_weight must be in [0, 100]")
         if self.beam_subsample < 1:
             raise ValueError("beam_subsample must be >= 1")
+        if not 0.0 <= self.average_last < 1.0:
+            raise ValueError(f"average_last must be in [0, 1), got {self.average_last!r}")
         get_sensor(self.sensor)
 
     @property
@@ -367,6 +370,13 @@ def train(
                    disable=not progress, initial=first, total=steps)
         run_loss = None
         rows = np.array([f.n_rings or n_rings for f in frames])
+        # weight averaging: the running mean of the iterates after the steps > avg_from
+        avg_from = (steps - int(round(cfg.average_last * steps))
+                    if pname == "finetune" and cfg.average_last > 0 else steps)
+        average: dict | None = None
+        n_avg = 0
+        if state is not None and pi == start_phase and state.get("average") is not None:
+            average, n_avg = state["average"]["weights"], int(state["average"]["n"])
         for step in bar:
             net.train()
             first_i = int(rng.integers(0, len(frames)))  # one row count per batch
@@ -384,6 +394,14 @@ def train(
             loss.backward()
             opt.step()
             sched.step()
+            if step + 1 > avg_from:
+                n_avg += 1
+                with torch.no_grad():
+                    if average is None:
+                        average = {k: v.detach().clone() for k, v in net.state_dict().items()}
+                    else:
+                        for k, v in net.state_dict().items():
+                            average[k] += (v.detach() - average[k]) / n_avg
             lv = float(loss.detach())
             run_loss = lv if run_loss is None else 0.95 * run_loss + 0.05 * lv
             bar.set_postfix(loss=f"{run_loss:.4f}")
@@ -405,8 +423,13 @@ def train(
                                 "scheduler": sched.state_dict(), "phase": pi, "step": done,
                                 "phase_steps": steps,
                                 "history": history, "rng": rng.bit_generator.state,
-                                "torch_rng": torch.get_rng_state()}, fh)
+                                "torch_rng": torch.get_rng_state(),
+                                "average": None if average is None else
+                                {"weights": average, "n": n_avg}}, fh)
         bar.close()
+        if average is not None:  # the phase's result is the mean of its last iterates
+            net.load_state_dict(average)
+            log.info("%s: weights averaged over the last %d steps", pname, n_avg)
         state = None
     final = evaluate_model(net, val, cfg, dev) if val else {}
     final_near = evaluate_model(net, val, cfg, dev, max_range=60.0) if val else {}

@@ -60,22 +60,29 @@ def _labelled():
 
 
 def test_recorded_cv_of_the_default_beats_patchworkpp_measured_now():
-    """The CV record of the default's shipped weights against Patchwork++'s per-source F1
-    computed now, and the shipped net on the frames it was fine-tuned on (a sanity floor, not a
-    test figure)."""
+    """The CV record of the default's shipped weights against Patchwork++'s per-source F1 and
+    its recall of the ground beyond 20 m computed now, and the shipped net on the frames it was
+    fine-tuned on (a sanity floor, not a test figure)."""
     from pcground.evaluation import evaluate
+    from pcground.geometry import horizontal_range
 
     seg = pcground.make_segmenter("cnn")
     cv = seg.meta["metrics"]["cv"]
     pw = {s: [] for s in SOURCES}
     fitted = []
+    far = np.zeros(2, np.int64)
     for name, pts, gt in _labelled():
-        pw[name.split("_")[0]].append(evaluate(patchworkpp_mask(pts), gt).f1)
+        m = patchworkpp_mask(pts)
+        pw[name.split("_")[0]].append(evaluate(m, gt).f1)
+        beyond = (gt == 1) & (horizontal_range(pts[:, :3]) > 20.0)
+        far += (np.count_nonzero(m[beyond]), np.count_nonzero(beyond))
         fitted.append(evaluate(seg.segment(pts), gt).f1)
     pw_mean = np.mean([np.mean(v) for v in pw.values()])
     assert cv["mean"] >= pw_mean + 0.01
     for s in SOURCES:
         assert cv["folds"][s] >= np.mean(pw[s]), s
+    # the accuracy issue's far-range target: at least Patchwork++'s recall beyond 20 m
+    assert cv["far_recall"] >= far[0] / far[1]
     # the default is one net (the recipe's choice): no ensemble, its own CV row
     assert seg.config.model == "L04-conv-dec"
     assert seg.ensemble == () and "averaged" not in cv["row"]

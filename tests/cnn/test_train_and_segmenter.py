@@ -242,3 +242,60 @@ def test_weights_meta_is_stored_as_plain_values(tiny_run, tmp_path):
     with pytest.raises(TypeError, match=r"meta\['bad'\]"):
         save_weights(tmp_path / "x.pt", blob["model"], blob["state_dict"], {"bad": object()})
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_weight_averaging(tiny_run, tmp_path, monkeypatch):
+    """average_last: the saved weights are the mean of the iterates after the last steps of
+    the fine-tuning (recorded here after every optimiser step), and a resumed run restores the
+    running mean from the checkpoint."""
+    import pcground.cnn.train as tr
+    from pcground.cnn.weights_io import load_weights
+
+    out, _, _, frames, val = tiny_run
+    iterates = []
+    make = tr._optimizer
+
+    def recording(net, cfg, steps):
+        opt, sched = make(net, cfg, steps)
+        step = opt.step
+
+        def stepped(*a, **k):
+            r = step(*a, **k)
+            iterates.append({k: v.detach().clone() for k, v in net.state_dict().items()})
+            return r
+
+        opt.step = stepped
+        return opt, sched
+
+    monkeypatch.setattr(tr, "_optimizer", recording)
+    cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=0, finetune_steps=8,
+                      eval_every=4, seed=3, average_last=0.5, threads=2)
+    train(cfg, tmp_path / "avg", init=out / "weights.pt", finetune=frames[3:], val=val,
+          progress=False)
+    assert len(iterates) == 8
+    got = load_weights(tmp_path / "avg" / "weights.pt")["state_dict"]
+    for k in got:
+        want = torch.stack([it[k] for it in iterates[4:]]).mean(0)
+        torch.testing.assert_close(got[k], want, rtol=1e-5, atol=1e-6)
+        assert not torch.equal(got[k], iterates[-1][k]) or not got[k].any()
+    assert load_weights(tmp_path / "avg" / "weights.pt")["meta"]["training"][
+        "average_last"] == 0.5
+    # without averaging the same run ends on the last iterate
+    iterates.clear()
+    last = TrainConfig(model="L03+deconv-inc", pretrain_steps=0, finetune_steps=8,
+                       eval_every=4, seed=3, threads=2)
+    train(last, tmp_path / "last", init=out / "weights.pt", finetune=frames[3:],
+          progress=False)
+    plain = load_weights(tmp_path / "last" / "weights.pt")["state_dict"]
+    for k in plain:
+        torch.testing.assert_close(plain[k], iterates[-1][k])
+    # a finished run resumed: the average comes back from the checkpoint
+    iterates.clear()
+    train(cfg, tmp_path / "avg", init=out / "weights.pt", finetune=frames[3:], resume=True,
+          progress=False)
+    assert iterates == []
+    again = load_weights(tmp_path / "avg" / "weights.pt")["state_dict"]
+    for k in got:
+        torch.testing.assert_close(again[k], got[k])
+    with pytest.raises(ValueError, match="average_last"):
+        TrainConfig(average_last=1.0)
