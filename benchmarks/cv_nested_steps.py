@@ -138,14 +138,19 @@ def pick_config(inner: dict[str, float]) -> str:
 
 class _Cache:
     """The inner and outer evaluations of earlier runs (``<out>/nested_cache.json``, written
-    atomically after each new one): a rerun with more configurations repeats none of them."""
+    atomically after each new one): a rerun with more configurations repeats none of them. A
+    cache made with another grid or another choice rule (``rule``: the settings of
+    ``bench_cv._best``, e.g. its far-gain tie margin) is not used."""
 
-    def __init__(self, path: Path, grid_size: int) -> None:
+    def __init__(self, path: Path, grid_size: int, rule: dict | None = None) -> None:
         self.path, self.grid_size = path, grid_size
+        self.rule = dict(rule if rule is not None else {"far_tie": cv.FAR_TIE})
         self.inner, self.outer = {}, {}
         if path.is_file():
             blob = json.loads(path.read_text())
-            if blob.get("grid_size") == grid_size:
+            # caches written before the far-gain tie margin chose without one
+            if blob.get("grid_size") == grid_size and blob.get("rule", {"far_tie": 0.0}) \
+                    == self.rule:
                 self.inner = blob.get("inner", {})
                 self.outer = blob.get("outer", {})
 
@@ -155,6 +160,7 @@ class _Cache:
 
     def save(self) -> None:
         atomic_write_text(self.path, json.dumps({"grid_size": self.grid_size,
+                                                 "rule": self.rule,
                                                  "inner": self.inner, "outer": self.outer},
                                                 indent=1, default=float) + "\n")
 

@@ -143,6 +143,9 @@ def test_the_nested_cache_keeps_every_evaluation(tmp_path, bench_cv):
     assert back.inner == {"L04-conv-dec|ssc|150": 0.98}
     assert back.outer["L04-conv-dec|ssc|150"][2] == [5, 7]
     assert nested._Cache(tmp_path / "c.json", 80).inner == {}
+    # another choice rule (the far-gain tie margin) chooses other settings: not used either
+    assert back.rule == {"far_tie": bench_cv.FAR_TIE}
+    assert nested._Cache(tmp_path / "c.json", 400, {"far_tie": 0.0}).inner == {}
 
 
 def test_every_model_installs_alone_with_the_far_gain_only_where_it_helps(bench_cv):
