@@ -367,6 +367,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
                       flush=True)
         return root
     pre_dir = _pretrain_dir(out, args, model)
+    average_last = getattr(args, "average_last", 0.0)   # fine-tuning only
     if not (pre_dir / "weights.pt").is_file():
         pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
         t = time.time()
@@ -382,7 +383,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
         if not (fold_dir / "weights.pt").is_file():
             t = time.time()
             train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
-                              average_last=getattr(args, "average_last", 0.0),
+                              average_last=average_last,
                               notes={"recipe": "cv", "held_out": held}),
                   fold_dir, finetune=human_frames(frames, set(SOURCES) - {held}),
                   val=human_frames(frames, {held}), init=pre_dir / "weights.pt",
@@ -391,7 +392,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
     final_dir = root / "final"
     if not (final_dir / "weights.pt").is_file() and (args.install or not _variant(args)):
         train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
-                          average_last=getattr(args, "average_last", 0.0),
+                          average_last=average_last,
                           notes={"recipe": "cv", "final": True}),
               final_dir, finetune=human_frames(frames, set(SOURCES)),
               init=pre_dir / "weights.pt", progress=not args.quiet)

@@ -394,14 +394,13 @@ def train(
             loss.backward()
             opt.step()
             sched.step()
-            if step + 1 > avg_from:
+            if step + 1 > avg_from:  # state_dict() tensors are detached already
                 n_avg += 1
-                with torch.no_grad():
-                    if average is None:
-                        average = {k: v.detach().clone() for k, v in net.state_dict().items()}
-                    else:
-                        for k, v in net.state_dict().items():
-                            average[k] += (v.detach() - average[k]) / n_avg
+                if average is None:
+                    average = {k: v.clone() for k, v in net.state_dict().items()}
+                else:
+                    for k, v in net.state_dict().items():
+                        average[k] += (v - average[k]) / n_avg
             lv = float(loss.detach())
             run_loss = lv if run_loss is None else 0.95 * run_loss + 0.05 * lv
             bar.set_postfix(loss=f"{run_loss:.4f}")
