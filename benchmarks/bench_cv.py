@@ -57,7 +57,9 @@ pooled recall of ground points beyond 20 m.
   ``models-ft300``) fine-tunes from the pre-training of the variant without it.
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
-  Runs are cached under ``--out`` (a finished run is not repeated: the job resumes).
+  Runs are cached under ``--out`` (a finished run is not repeated: the job resumes). The
+  table goes to ``--out``'s ``cv.md`` / ``cv.json`` (a variant's to ``cv-<variant>.*``, a run
+  with rows left out to ``cv-partial.*``: :func:`table_paths`).
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ from pcground import io
 from pcground.cnn.segmenter import CNNConfig
 from pcground.evaluation import Accumulator, semantickitti_gt
 from pcground.geometry import horizontal_range
+from pcground.io._atomic import atomic_write_text
 from pcground.peers import PUBLISHED
 
 SOURCES = ("seq00", "ssc", "p3d")
@@ -158,6 +161,9 @@ PRETRAIN_STEPS, FINETUNE_STEPS, SIM_SCANS = 800, 150, 24
 #: L03+deconv-inc at the recipe's length. The pair is scored as a row ("averaged with"), not
 #: shipped (docs/cnn.md).
 DEFAULT_MODEL = CNNConfig.model
+
+#: The nets a run scores by default (``--models``); a run with fewer writes a partial table.
+RECIPE_MODELS = ("L05+deconv", "L04-conv-dec", "L03+deconv-inc")
 
 
 def _variant(args) -> str:
@@ -591,7 +597,7 @@ def _fmt(chosen: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--train", action="store_true", help="run the training recipe per fold")
-    ap.add_argument("--models", default="L05+deconv,L04-conv-dec,L03+deconv-inc")
+    ap.add_argument("--models", default=",".join(RECIPE_MODELS))
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results/cv"))
     ap.add_argument("--pretrain-steps", type=int, default=PRETRAIN_STEPS)
     ap.add_argument("--finetune-steps", type=int, default=FINETUNE_STEPS)
@@ -764,8 +770,23 @@ def main() -> None:
     print(text)
     stamp = time.strftime("%Y-%m-%d %H:%M")
     print(f"\n(run {stamp})")
-    (out / "cv.md").write_text(text + f"\n\n(run {stamp}; {machine()}; {cpu_caps()})\n")
-    (out / "cv.json").write_text(json.dumps(table, indent=2, default=float) + "\n")
+    md, js = table_paths(out, args)
+    atomic_write_text(md, text + f"\n\n(run {stamp}; {machine()}; {cpu_caps()})\n")
+    atomic_write_text(js, json.dumps(table, indent=2, default=float) + "\n")
+    print(f"written: {md}, {js}")
+
+
+def table_paths(out: Path, args) -> tuple[Path, Path]:
+    """Where a run writes its table (markdown, JSON): ``cv.md`` / ``cv.json`` for the recipe,
+    ``cv-<variant>.*`` for a variant (it never replaces the recipe's table), ``cv-partial.*``
+    for the recipe run with rows left out (``--skip-fixed``, ``--no-steep``, ``--no-far``,
+    ``--no-int8``, or ``--models`` without one of :data:`RECIPE_MODELS`)."""
+    v = _variant(args)
+    if not v and (args.skip_fixed or args.no_steep or args.no_far or args.no_int8
+                  or not set(RECIPE_MODELS) <= set(args.models.split(","))):
+        v = "partial"
+    stem = "cv" + (f"-{v}" if v else "")
+    return out / f"{stem}.md", out / f"{stem}.json"
 
 
 if __name__ == "__main__":

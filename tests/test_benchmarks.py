@@ -172,3 +172,29 @@ def test_every_model_installs_alone_with_the_far_gain_only_where_it_helps(bench_
     with pytest.raises(SystemExit, match="L04-conv-dec"):
         bench_cv.install_row(table, "L04-conv-dec", args)
     assert bench_cv.DEFAULT_MODEL == "L04-conv-dec"
+
+
+def test_a_variant_or_partial_run_never_replaces_the_recipes_table(bench_cv):
+    """``cv.md`` / ``cv.json`` hold the full recipe's table (what the shipped weights follow);
+    a variant writes ``cv-<variant>.*`` and a recipe run with rows left out ``cv-partial.*``."""
+    skips = dict(skip_fixed=False, no_steep=False, no_far=False, no_int8=False,
+                 models=",".join(bench_cv.RECIPE_MODELS))
+    out = Path("o")
+    assert bench_cv.table_paths(out, _args(bench_cv, **skips)) == (out / "cv.md",
+                                                                   out / "cv.json")
+    assert bench_cv.table_paths(out, _args(bench_cv, **{**skips, "sim": 0})) == (
+        out / "cv-sim0.md", out / "cv-sim0.json")
+    for flag in ("skip_fixed", "no_steep", "no_far", "no_int8"):
+        md, js = bench_cv.table_paths(out, _args(bench_cv, **{**skips, flag: True}))
+        assert (md.name, js.name) == ("cv-partial.md", "cv-partial.json"), flag
+    for models in ("L04-conv-dec", "L05+deconv,L03+deconv-inc"):
+        assert bench_cv.table_paths(out, _args(bench_cv, **{**skips, "models": models}))[
+            0].name == "cv-partial.md", models
+    # more nets than the recipe's: the recipe's table, with the extra rows
+    more = ",".join(bench_cv.RECIPE_MODELS) + ",L03+deconv-inc-multich"
+    assert bench_cv.table_paths(out, _args(bench_cv, **{**skips, "models": more}))[0].name == \
+        "cv.md"
+    # a variant with rows left out keeps its variant's name
+    assert bench_cv.table_paths(out, _args(bench_cv, **{**skips, "seed": 1,
+                                                       "no_int8": True}))[0].name == \
+        "cv-seed1.md"
