@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # Open3D bundles an old TBB: keep numba off it.
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup browser demo test lint fuzz bench results weights weights-multich onnx-weights int8-weights clean
+.PHONY: setup browser demo test lint fuzz bench results weights onnx-weights int8-weights clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -67,32 +67,16 @@ results: setup
 	$(VENV)/bin/pcground compare $(DATA)/semantickitti --methods all --out docs/results/all -q
 	$(VENV)/bin/pcground compare $(DATA)/semantickitti --methods all --max-range 60 --out docs/results/near60 -q
 
-# The shipped CNN weights. L05+deconv, L04-conv-dec, L03+deconv-inc: the leave-one-source-out
-# recipe of benchmarks/bench_cv.py (heuristic labels from Patchwork++ AND LineFit, one
-# pre-training, fine-tuning on the human labels of all three sources, the refinement height
-# chosen as in each fold), which also prints the CV table. L03+deconv-inc-multich: round
-# one's recipe (labels of the classical baselines, fine-tuning on seq00 0-2). See docs/cnn.md.
+# The shipped CNN weights of all four topologies: the leave-one-source-out recipe of
+# benchmarks/bench_cv.py (heuristic labels from Patchwork++ AND LineFit, one pre-training per
+# net, fine-tuning on the human labels of all three sources, the post-network settings chosen
+# as in each fold), which also prints the CV table (results/weights/cv/cv.md). See docs/cnn.md.
 WORK ?= results/weights
-SK := $(DATA)/semantickitti
 KU := $(DATA)/kitti_unlabeled
-CV_MODELS := L05+deconv,L04-conv-dec,L03+deconv-inc
-TRAIN_ARGS ?= --sim 24 --pretrain-steps 800 --finetune-steps 300 --eval-every 100 --threads 2 --seed 0
+CV_MODELS := L05+deconv,L04-conv-dec,L03+deconv-inc,L03+deconv-inc-multich
 weights: setup
 	cd benchmarks && PCGROUND_DATA=$(abspath $(DATA)) ../$(PY) bench_cv.py --train --install \
 	  --models $(CV_MODELS) --threads 2 --out $(abspath $(WORK))/cv
-	$(MAKE) weights-multich
-
-weights-multich: setup
-	$(VENV)/bin/pcground label $(KU) --out $(WORK)/labels/kitti_top --workers 2 -q --resume
-	$(VENV)/bin/pcground label $(KU)/raw_pcd --out $(WORK)/labels/raw_pcd --workers 2 -q --resume
-	$(VENV)/bin/pcground label $(KU)/raw_bin --out $(WORK)/labels/raw_bin --workers 2 -q --resume
-	$(VENV)/bin/pcground label $(KU)/xyz_only --out $(WORK)/labels/xyz_only --xyz-only --workers 2 -q --resume
-	$(VENV)/bin/pcground train --model L03+deconv-inc-multich $(TRAIN_ARGS) -q \
-	  --pretrain $(WORK)/labels/kitti_top $(WORK)/labels/raw_pcd $(WORK)/labels/raw_bin $(WORK)/labels/xyz_only \
-	  --finetune $(SK)/seq00_000000.bin $(SK)/seq00_000001.bin $(SK)/seq00_000002.bin \
-	  --val $(SK)/ssc_000720.bin $(SK)/ssc_001500.bin $(SK)/p3d_000056.bin \
-	  --out $(WORK)/L03+deconv-inc-multich
-	cp $(WORK)/L03+deconv-inc-multich/weights.pt pcground/cnn/weights/L03+deconv-inc-multich.pt
 
 # ONNX exports of the shipped weights (metadata included), for backend="onnxruntime" without
 # torch; the 2.9M-parameter multich net is exported in memory when asked for instead.
@@ -106,7 +90,7 @@ onnx-weights: setup
 # runs int8 with them, docs/cnn.md): the unlabelled KITTI frames with intensity that the
 # pre-training uses (not the seq00 ones beside the labelled frames). bench_cv.py --install
 # writes them too.
-INT8_MODELS := L05+deconv L04-conv-dec L03+deconv-inc
+INT8_MODELS := L05+deconv L04-conv-dec L03+deconv-inc L03+deconv-inc-multich
 INT8_FRAMES = $(filter-out $(KU)/seq00%,$(wildcard $(KU)/*.bin)) $(KU)/raw_bin $(KU)/raw_pcd
 int8-weights: setup
 	for m in $(INT8_MODELS); do \

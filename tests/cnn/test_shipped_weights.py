@@ -12,7 +12,6 @@ from pcground.cnn.weights_io import load_weights, shipped_weights  # noqa: E402
 
 from conftest import data_path, patchworkpp_mask  # noqa: E402
 
-CV_MODELS = ("L05+deconv", "L04-conv-dec", "L03+deconv-inc")
 SOURCES = ("seq00", "ssc", "p3d")
 
 
@@ -27,18 +26,14 @@ def test_shipped_weights_load_and_record_their_training(model):
     assert (meta["n_rings"], meta["columns"], meta["in_channels"]) == (64, 360, 3)
     tr = meta["training"]
     assert tr["model"] == model and tr["pretrain_frames"]
-    if model in CV_MODELS:
-        # trained on all three labelled sources; the honest figure is the CV record
-        assert "bench_cv.py" in tr["recipe"] and len(tr["finetune_frames"]) == 6
-        cv = meta["metrics"]["cv"]
-        assert set(cv["folds"]) == set(SOURCES) and cv["mean"] > 0.97 and cv["ap"] > 0.99
-        assert not any(f.startswith(SOURCES) for f in tr["pretrain_frames"])
-        assert 0.0 < meta["threshold"] < 1.0
-    else:
-        assert tr["val_frames"]
-        assert not (set(tr["pretrain_frames"]) | set(tr["finetune_frames"])) & set(
-            tr["val_frames"])
-        assert meta["metrics"]["val"]["mean"]["f1"] > 0.9
+    # every topology: the CV recipe's final weights, trained on all three labelled sources;
+    # the honest figure is the CV record (its row is this topology's)
+    assert "bench_cv.py" in tr["recipe"] and len(tr["finetune_frames"]) == 6
+    cv = meta["metrics"]["cv"]
+    assert cv["row"].startswith(f"CV recipe {model} + ")
+    assert set(cv["folds"]) == set(SOURCES) and cv["mean"] > 0.97 and cv["ap"] > 0.99
+    assert not any(f.startswith(SOURCES) for f in tr["pretrain_frames"])
+    assert 0.0 < meta["threshold"] < 1.0
     seg = pcground.make_segmenter("cnn", model=model)
     res = seg.segment(np.array([[10.0, 0.0, -1.73, 0.3], [5.0, 1.0, 0.5, 0.3]], np.float32))
     assert res.score.dtype == np.float32 and len(res) == 2
