@@ -50,11 +50,13 @@ pooled recall of ground points beyond 20 m.
   ``vote-steep``: the vote with its ground in steep bins relabelled not ground),
   ``--columns C`` (range images of C columns instead of 360), ``--self-train teacher`` /
   ``teacher+peers`` (more steps per fold on the unlabelled frames labelled by the fold's
-  default pair, plus the peers' vote where the pair does not object).
+  default pair, plus the peers' vote where the pair does not object), ``--balance-sources``
+  (fine-tuning with every labelled source equally likely: :func:`balanced`).
   Other ``--pretrain-steps`` / ``--finetune-steps`` / ``--sim`` values than the recipe's
   (800 / 150 / 24) are variants too (e.g. ``models-pt1600``): the cache never hands out runs
-  trained with other settings. A variant that differs only in ``--finetune-steps`` (e.g.
-  ``models-ft300``) fine-tunes from the pre-training of the variant without it.
+  trained with other settings. A variant that differs only in ``--finetune-steps``,
+  ``--average-last`` or ``--balance-sources`` (e.g. ``models-ft300``) fine-tunes from the
+  pre-training of the variant without it.
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes). The
@@ -181,6 +183,8 @@ def _variant(args) -> str:
         parts.append(f"seed{args.seed}")
     if getattr(args, "average_last", 0.0):
         parts.append(f"avg{args.average_last:g}")
+    if getattr(args, "balance_sources", False):
+        parts.append("bal")
     # the cache holds finished runs: other step counts or simulated scans are other runs
     for flag, default, tag in (("pretrain_steps", PRETRAIN_STEPS, "pt"),
                                ("finetune_steps", FINETUNE_STEPS, "ft"), ("sim", SIM_SCANS, "sim")):
@@ -201,7 +205,8 @@ def _pretrain_dir(out: Path, args, model: str) -> Path:
     from that one's pre-training (e.g. ``ft600`` from the recipe's)."""
     return _models_dir(out, argparse.Namespace(**{**vars(args),
                                                    "finetune_steps": FINETUNE_STEPS,
-                                                   "average_last": 0.0})) \
+                                                   "average_last": 0.0,
+                                                   "balance_sources": False})) \
         / model / "pretrain"
 
 
@@ -290,6 +295,20 @@ def human_frames(frames, sources):
     return load_frames([f["path"] for f in frames if f["source"] in sources])
 
 
+def balanced(fine):
+    """The fine-tuning frames with every source equally likely (``--balance-sources``): each
+    source's frames repeated so that every source has the same number of entries (the least
+    common multiple of the sources' frame counts). Training draws frames uniformly, so
+    without it a source's weight is its frame count (seq00: 3 near-identical frames)."""
+    import math
+
+    by: dict[str, list] = {}
+    for fr in fine:
+        by.setdefault(Path(fr.name).name.split("_")[0], []).append(fr)
+    lcm = math.lcm(*(len(v) for v in by.values())) if by else 1
+    return [fr for v in by.values() for fr in v * (lcm // len(v))]
+
+
 def pair_segmenter(root: Path, held: str, precision: str = "fp32"):
     """The default pair of one fold: ``root``'s L05+deconv fold weights averaged with its
     L03+deconv-inc fold weights (the post-network settings: ``with_params`` /
@@ -374,6 +393,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
         return root
     pre_dir = _pretrain_dir(out, args, model)
     average_last = getattr(args, "average_last", 0.0)   # fine-tuning only
+    fine_of = balanced if getattr(args, "balance_sources", False) else (lambda f: f)
     if not (pre_dir / "weights.pt").is_file():
         pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
         t = time.time()
@@ -391,7 +411,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
             train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
                               average_last=average_last,
                               notes={"recipe": "cv", "held_out": held}),
-                  fold_dir, finetune=human_frames(frames, set(SOURCES) - {held}),
+                  fold_dir, finetune=fine_of(human_frames(frames, set(SOURCES) - {held})),
                   val=human_frames(frames, {held}), init=pre_dir / "weights.pt",
                   progress=not args.quiet)
             print(f"  {model}: fold {held} fine-tuning {time.time() - t:.0f} s", flush=True)
@@ -400,7 +420,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
         train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
                           average_last=average_last,
                           notes={"recipe": "cv", "final": True}),
-              final_dir, finetune=human_frames(frames, set(SOURCES)),
+              final_dir, finetune=fine_of(human_frames(frames, set(SOURCES))),
               init=pre_dir / "weights.pt", progress=not args.quiet)
     return root
 
@@ -617,6 +637,10 @@ def main() -> None:
                     help="a variant fine-tuned further on the unlabelled frames labelled by the "
                          "fold's default pair (teacher+peers: plus the peers' vote where the "
                          "teacher does not object)")
+    ap.add_argument("--balance-sources", action="store_true",
+                    help="fine-tune with every labelled source equally likely (balanced(); a "
+                         "variant with its own fine-tuning runs, from the recipe's "
+                         "pre-training)")
     ap.add_argument("--average-last", type=float, default=0.0, metavar="F",
                     help="average the weights over the last fraction F of the fine-tuning "
                     "steps (TrainConfig.average_last; a variant with its own fine-tuning runs, "

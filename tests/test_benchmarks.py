@@ -198,3 +198,25 @@ def test_a_variant_or_partial_run_never_replaces_the_recipes_table(bench_cv):
     assert bench_cv.table_paths(out, _args(bench_cv, **{**skips, "seed": 1,
                                                        "no_int8": True}))[0].name == \
         "cv-seed1.md"
+
+
+def test_balanced_fine_tuning_weighs_every_source_equally(bench_cv):
+    """``--balance-sources`` repeats each source's frames up to the least common multiple of
+    the sources' frame counts (training draws frames uniformly), and reuses the recipe's
+    pre-training (a fine-tuning variant)."""
+    from collections import Counter
+    from types import SimpleNamespace
+
+    fine = [SimpleNamespace(name=n) for n in ("seq00_000000.bin", "seq00_000001.bin",
+                                              "seq00_000002.bin", "ssc_000720.bin",
+                                              "ssc_001500.bin", "p3d_000056.bin")]
+    out = bench_cv.balanced(fine)
+    per_source = Counter(f.name.split("_")[0] for f in out)
+    assert per_source == {"seq00": 6, "ssc": 6, "p3d": 6}
+    assert Counter(f.name for f in out)["seq00_000001.bin"] == 2
+    assert Counter(f.name for f in out)["p3d_000056.bin"] == 6
+    assert bench_cv.balanced(fine[:3]) == fine[:3]     # one source: unchanged
+    args = _args(bench_cv, balance_sources=True)
+    assert bench_cv._variant(args) == "bal"
+    assert bench_cv._pretrain_dir(Path("o"), args, "L04-conv-dec") == \
+        Path("o/models/L04-conv-dec/pretrain")
