@@ -99,12 +99,17 @@ CHOSE = {"peer": "published defaults (no frame here)",
          "cv": "CV recipe: nothing chosen on the held-out source"}
 
 
+def source_of(name: str) -> str:
+    """The source of a labelled frame from its file name (``seq00_000000.bin`` -> ``seq00``)."""
+    return Path(name).name.split("_")[0]
+
+
 def labelled_frames():
     out = []
     for p in sorted((DATA / "semantickitti").glob("*.bin")):
         pts = io.read_kitti_bin(p)
         gt = semantickitti_gt(io.read_label(p.with_suffix(".label"), len(pts)))
-        out.append({"name": p.name, "source": p.name.split("_")[0], "pts": pts, "gt": gt,
+        out.append({"name": p.name, "source": source_of(p.name), "pts": pts, "gt": gt,
                     "path": p})
     if not out:
         raise SystemExit(f"no labelled frames under {DATA}/semantickitti")
@@ -199,14 +204,16 @@ def _models_dir(out: Path, args) -> Path:
     return out / ("models" + (f"-{v}" if v else ""))
 
 
+#: The settings that act on the fine-tuning only, at the recipe's values: a variant that differs
+#: from another only in these starts from that one's pre-training (:func:`_pretrain_dir`).
+FINETUNE_ONLY = {"finetune_steps": FINETUNE_STEPS, "average_last": 0.0, "balance_sources": False}
+
+
 def _pretrain_dir(out: Path, args, model: str) -> Path:
-    """The pre-training run of ``model`` for this variant: the fine-tuning steps do not enter
-    pre-training, so a variant that differs from another only in ``--finetune-steps`` starts
-    from that one's pre-training (e.g. ``ft600`` from the recipe's)."""
-    return _models_dir(out, argparse.Namespace(**{**vars(args),
-                                                   "finetune_steps": FINETUNE_STEPS,
-                                                   "average_last": 0.0,
-                                                   "balance_sources": False})) \
+    """The pre-training run of ``model`` for this variant: the fine-tuning settings
+    (:data:`FINETUNE_ONLY`) do not enter pre-training, so a variant that differs from another
+    only in them starts from that one's pre-training (e.g. ``ft600`` from the recipe's)."""
+    return _models_dir(out, argparse.Namespace(**{**vars(args), **FINETUNE_ONLY})) \
         / model / "pretrain"
 
 
@@ -304,7 +311,7 @@ def balanced(fine):
 
     by: dict[str, list] = {}
     for fr in fine:
-        by.setdefault(Path(fr.name).name.split("_")[0], []).append(fr)
+        by.setdefault(source_of(fr.name), []).append(fr)
     lcm = math.lcm(*(len(v) for v in by.values())) if by else 1
     return [fr for v in by.values() for fr in v * (lcm // len(v))]
 
