@@ -672,6 +672,9 @@ def main() -> None:
                     help="with --train: ship the final weights into pcground/cnn/weights")
     ap.add_argument("--quiet", "-q", action="store_true")
     args = ap.parse_args()
+    if args.self_train != "none" and (args.balance_sources or args.average_last):
+        # self-training continues from the recipe's fold weights with its own frame mix
+        ap.error("--self-train takes neither --balance-sources nor --average-last")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     frames = labelled_frames()

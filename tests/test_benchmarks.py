@@ -220,3 +220,16 @@ def test_balanced_fine_tuning_weighs_every_source_equally(bench_cv):
     assert bench_cv._variant(args) == "bal"
     assert bench_cv._pretrain_dir(Path("o"), args, "L04-conv-dec") == \
         Path("o/models/L04-conv-dec/pretrain")
+
+
+@pytest.mark.parametrize("flag", (["--balance-sources"], ["--average-last", "0.33"]))
+def test_self_training_refuses_the_fine_tuning_variants(bench_cv, monkeypatch, capsys, flag):
+    """Self-training continues from the recipe's fold weights with its own frame mix: a
+    fine-tuning variant flag with it would name runs it did not make, so it is refused before
+    anything is read or trained."""
+    monkeypatch.setattr(sys, "argv", ["bench_cv.py", "--train", "--self-train", "teacher",
+                                      *flag])
+    with pytest.raises(SystemExit) as err:
+        bench_cv.main()
+    assert err.value.code == 2
+    assert "--self-train takes neither" in capsys.readouterr().err
