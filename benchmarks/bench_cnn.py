@@ -12,8 +12,8 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
   the pipeline around the network, all as ratios to Patchwork++ measured in the same process;
   then each model's default (backend, precision and threads auto; and with
   ``backend="torch"`` where the default is onnxruntime) timed alternately with Patchwork++,
-  frame by frame (the median of the per-pair ratios: robust to a machine whose speed drifts
-  between the rows).
+  frame by frame, each engine on its own (the median of the per-pair ratios: robust to a
+  machine whose speed drifts between the rows).
 * ``load``: the same with one busy process started beside it: the default method's slowdown
   against Patchwork++'s slowdown (and the torch backend with adaptive and with a fixed
   all-cores thread count, the old behaviour), the methods taken in turn frame by frame.
@@ -204,12 +204,41 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
     return res
 
 
+def alternate(runs: dict, reference, arrays, rounds: int) -> tuple[dict, float]:
+    """Each of ``runs`` (name -> callable on a frame) timed alternately with ``reference``:
+    per engine, ``rounds`` rounds over ``arrays`` of the reference then the engine on the same
+    frame; returns the median of each engine's per-pair ratios and the reference's median ms.
+
+    The engines take their turns one after another, never mixed within a round: no engine's
+    time includes another engine's after-effects. torch's OpenMP threads keep spinning for
+    milliseconds after a call; in one round-robin over every engine, the onnxruntime rows timed
+    right after a torch row came out up to 40 % slower than alone (docs/speed.md, 2026-12-20).
+    """
+    ratios: dict[str, list[float]] = {}
+    ref_t: list[float] = []
+    for name, fn in runs.items():
+        for a in arrays:  # warm-up, in the timed order
+            reference(a)
+            fn(a)
+        ratios[name] = []
+        for _ in range(rounds):
+            for a in arrays:
+                t = time.perf_counter()
+                reference(a)
+                tp = time.perf_counter() - t
+                ref_t.append(tp)
+                t = time.perf_counter()
+                fn(a)
+                ratios[name].append((time.perf_counter() - t) / tp)
+    return {m: float(np.median(v)) for m, v in ratios.items()}, float(np.median(ref_t)) * 1e3
+
+
 def interleaved(models: list[str], clouds, rounds: int) -> dict:
     """The default of each model (backend, precision and threads auto), and each with
     ``backend="torch"`` (precision auto) where that is another engine, timed alternately with
-    Patchwork++: per round and frame, Patchwork++ then each segmenter on the same frame; the
-    median of those per-pair ratios. Both sides of a ratio see the same phase of a noisy
-    machine, which the per-engine medians above (taken one engine after another) do not."""
+    Patchwork++ frame by frame (:func:`alternate`): the median of the per-pair ratios. Both
+    sides of a ratio see the same phase of a noisy machine, which the per-engine medians above
+    (taken one engine after another) do not."""
     segs = {}
     for m in models:
         segs[m] = pcground.make_segmenter("cnn", model=m, device="cpu")
@@ -217,25 +246,9 @@ def interleaved(models: list[str], clouds, rounds: int) -> dict:
             segs[f"{m}, backend=torch"] = pcground.make_segmenter("cnn", model=m, device="cpu",
                                                                   backend="torch")
     arrays = [c.to_numpy() for c in clouds]
-    for a in arrays:  # warm-up
-        pw_mask(a)
-        for s in segs.values():
-            s.segment(a)
-    ratios: dict[str, list[float]] = {m: [] for m in segs}
-    pw_t: list[float] = []
-    for _ in range(rounds):
-        for a in arrays:
-            t = time.perf_counter()
-            pw_mask(a)
-            tp = time.perf_counter() - t
-            pw_t.append(tp)
-            for m, s in segs.items():
-                t = time.perf_counter()
-                s.segment(a)
-                ratios[m].append((time.perf_counter() - t) / tp)
-    out = {m: float(np.median(v)) for m, v in ratios.items()}
-    print(f"interleaved with Patchwork++ ({rounds} rounds x {len(arrays)} frames, Patchwork++ "
-          f"{np.median(pw_t) * 1e3:.2f} ms): " + "; ".join(
+    out, pw = alternate({m: s.segment for m, s in segs.items()}, pw_mask, arrays, rounds)
+    print(f"interleaved with Patchwork++ ({rounds} rounds x {len(arrays)} frames per engine, "
+          f"each engine on its own; Patchwork++ {pw:.2f} ms): " + "; ".join(
               f"{m} ({segs[m].backend} {segs[m].precision}, threads auto) {v:.2f}x"
               for m, v in out.items())
           + " (median of per-pair ratios)", flush=True)

@@ -233,3 +233,30 @@ def test_self_training_refuses_the_fine_tuning_variants(bench_cv, monkeypatch, c
         bench_cv.main()
     assert err.value.code == 2
     assert "--self-train takes neither" in capsys.readouterr().err
+
+
+def test_each_engine_alternates_with_the_reference_on_its_own():
+    """bench_cnn's interleaved timing: every timed call of an engine comes right after the
+    reference on the same frame, and an engine's calls are never mixed with another's (torch's
+    spinning threads would slow whatever runs next)."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        bench_cnn = importlib.import_module("bench_cnn")
+    finally:
+        sys.path.remove(str(BENCH))
+    calls = []
+
+    def fn(name):
+        return lambda a: calls.append((name, a))
+
+    frames = ["f0", "f1", "f2"]
+    ratios, ref_ms = bench_cnn.alternate({"a": fn("a"), "b": fn("b")}, fn("ref"), frames, 2)
+    assert set(ratios) == {"a", "b"} and all(v > 0 for v in ratios.values()) and ref_ms > 0
+    names = [c[0] for c in calls]
+    # per engine: warm-up + rounds, each a (reference, engine) pair on the same frame
+    per_engine = 2 * len(frames) * (1 + 2)
+    assert len(calls) == 2 * per_engine
+    assert names[:per_engine] == ["ref", "a"] * (per_engine // 2)
+    assert names[per_engine:] == ["ref", "b"] * (per_engine // 2)
+    for (r, fa), (e, fb) in zip(calls[::2], calls[1::2]):
+        assert r == "ref" and e in "ab" and fa == fb
