@@ -48,7 +48,8 @@ pooled recall of ground points beyond 20 m.
   Variants (rows tagged in brackets, models in ``models-<variant>``): ``--range-weight W``
   (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone;
   ``vote-steep``: the vote with its ground in steep bins relabelled not ground),
-  ``--columns C`` (range images of C columns instead of 360), ``--self-train teacher`` /
+  ``--columns C`` (range images of C columns instead of 360), ``--fill column`` (empty bins
+  filled per column across rings, the authors' convention), ``--self-train teacher`` /
   ``teacher+peers`` (more steps per fold on the unlabelled frames labelled by the fold's
   default pair, plus the peers' vote where the pair does not object), ``--balance-sources``
   (fine-tuning with every labelled source equally likely: :func:`balanced`).
@@ -182,6 +183,8 @@ def _variant(args) -> str:
         parts.append(f"lab-{args.labeller}")
     if args.columns != 360:
         parts.append(f"c{args.columns}")
+    if getattr(args, "fill", "ring") != "ring":
+        parts.append(f"fill-{args.fill}")
     if args.self_train != "none":
         parts.append(f"st-{args.self_train}")
     if getattr(args, "seed", 0):
@@ -379,7 +382,8 @@ def run_training(model: str, frames, out: Path, args) -> Path:
     root = _models_dir(out, args) / model
     common = dict(model=model, eval_every=100, seed=getattr(args, "seed", 0),
                   threads=args.threads,
-                  range_weight=args.range_weight, columns=args.columns)
+                  range_weight=args.range_weight, columns=args.columns,
+                  fill=getattr(args, "fill", "ring"))
     if args.self_train != "none":
         # from the base recipe's fold weights: the fold's human labels (four copies) and its
         # teacher's labels of the unlabelled frames, the same steps
@@ -639,6 +643,10 @@ def main() -> None:
     ap.add_argument("--columns", type=int, default=360,
                     help="train a variant with range images of this many columns (360: the "
                          "paper's)")
+    ap.add_argument("--fill", choices=("ring", "column"), default="ring",
+                    help="train a variant whose range images fill empty bins per column "
+                         "across rings (column: the authors' convention, TrainConfig.fill) "
+                         "instead of along the ring")
     ap.add_argument("--self-train", choices=("none", "teacher", "teacher+peers"),
                     default="none",
                     help="a variant fine-tuned further on the unlabelled frames labelled by the "
@@ -672,9 +680,11 @@ def main() -> None:
                     help="with --train: ship the final weights into pcground/cnn/weights")
     ap.add_argument("--quiet", "-q", action="store_true")
     args = ap.parse_args()
-    if args.self_train != "none" and (args.balance_sources or args.average_last):
+    if args.self_train != "none" and (args.balance_sources or args.average_last
+                                      or args.fill != "ring"):
         # self-training continues from the recipe's fold weights with its own frame mix
-        ap.error("--self-train takes neither --balance-sources nor --average-last")
+        ap.error("--self-train takes neither --balance-sources, --average-last nor --fill "
+                 "column")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     frames = labelled_frames()

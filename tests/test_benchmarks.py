@@ -33,6 +33,8 @@ def test_variants_name_every_setting_that_differs_from_the_recipe(bench_cv):
     assert bench_cv._variant(_args(bench_cv, pretrain_steps=1600)) == "pt1600"
     assert bench_cv._variant(_args(bench_cv, finetune_steps=600)) == "ft600"
     assert bench_cv._variant(_args(bench_cv, columns=720, sim=0)) == "c720-sim0"
+    assert bench_cv._variant(_args(bench_cv, fill="column")) == "fill-column"
+    assert bench_cv._variant(_args(bench_cv, fill="ring")) == ""
     assert bench_cv._variant(_args(bench_cv, labeller="patchworkpp",
                                    range_weight=1.0)) == "rw1-lab-patchworkpp"
     assert bench_cv._variant(_args(bench_cv, seed=0)) == ""
@@ -222,7 +224,8 @@ def test_balanced_fine_tuning_weighs_every_source_equally(bench_cv):
         Path("o/models/L04-conv-dec/pretrain")
 
 
-@pytest.mark.parametrize("flag", (["--balance-sources"], ["--average-last", "0.33"]))
+@pytest.mark.parametrize("flag", (["--balance-sources"], ["--average-last", "0.33"],
+                                  ["--fill", "column"]))
 def test_self_training_refuses_the_fine_tuning_variants(bench_cv, monkeypatch, capsys, flag):
     """Self-training continues from the recipe's fold weights with its own frame mix: a
     fine-tuning variant flag with it would name runs it did not make, so it is refused before

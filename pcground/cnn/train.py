@@ -86,6 +86,12 @@ class TrainConfig:
     range_weight : float
         Range-aware loss: a bin's loss weighs ``1 + range_weight * min(d, 60 m) / 20 m`` (d its
         horizontal range), so distant ground counts more; 0 (default): every bin alike.
+    fill : {"ring", "column"}
+        How empty bins of the range images are filled (:func:`pcground.cnn.inference.
+        encode_frame`): ``"ring"`` (default) along the ring, as :func:`pcground.encoding.encode`
+        does; ``"column"`` per column across rings only, leading and trailing gaps 0 (the
+        authors' convention). Recorded in the weights (``meta["fill"]``), so the segmenter
+        encodes the same way.
     threads : int or None
         torch CPU threads.
     """
@@ -106,6 +112,7 @@ class TrainConfig:
     beam_subsample: int = 1
     range_weight: float = 0.0
     average_last: float = 0.0
+    fill: str = "ring"
     threads: int | None = None
     notes: dict = field(default_factory=dict, hash=False)
 
@@ -127,6 +134,8 @@ class TrainConfig:
             raise ValueError("beam_subsample must be >= 1")
         if not 0.0 <= self.average_last < 1.0:
             raise ValueError(f"average_last must be in [0, 1), got {self.average_last!r}")
+        if self.fill not in ("ring", "column"):
+            raise ValueError(f"fill must be 'ring' or 'column', got {self.fill!r}")
         get_sensor(self.sensor)
 
     @property
@@ -212,6 +221,10 @@ def _sample(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, n_rings: i
     cloud, labels = _augment(frame, cfg, rng, subsample)
     rows = n_rings // subsample
     img = encode(cloud, cfg.columns, sensor=cfg.sensor, n_rings=rows)
+    if cfg.fill == "column":
+        from .._kernels import kernels
+
+        kernels("encoding", "fill_columns")(img.data, np.ascontiguousarray(img.valid))
     t = bin_targets(img.index, labels, rows * cfg.columns).reshape(rows, cfg.columns)
     t[~img.valid] = IGNORE
     return img.data, t
@@ -233,7 +246,8 @@ def evaluate_model(net, frames: Sequence[Frame], cfg: TrainConfig, device,
         sub = fr.cloud if fr.cloud.all_valid else fr.cloud.subset(fr.cloud.valid)
         score = np.zeros(len(fr.cloud), np.float32)
         score[fr.cloud.valid] = ground_scores(engine, [sub], columns=cfg.columns,
-                                              n_rings=n_rings, sensor=cfg.sensor)[0]
+                                              n_rings=n_rings, sensor=cfg.sensor,
+                                              fill=cfg.fill)[0]
         acc.add(score >= 0.5, fr.labels, valid=fr.cloud.valid, score=score,
                 xyz=fr.cloud.xyz, max_range=max_range)
     return {"mean": acc.mean(), "pooled": acc.pooled(),
@@ -434,7 +448,7 @@ def train(
     final_near = evaluate_model(net, val, cfg, dev, max_range=60.0) if val else {}
     all_rows = sorted({f.n_rings or n_rings for _, fr, _ in phases for f in fr})
     meta = {"in_channels": 3, "n_rings": n_rings, "columns": cfg.columns, "sensor": cfg.sensor,
-            "height_norm": 3.0, "threshold": float(threshold),
+            "height_norm": 3.0, "threshold": float(threshold), "fill": cfg.fill,
             **({"any_beams": True, "trained_rows": all_rows} if all_rows != [n_rings] else {}),
             "training": {**{k: v for k, v in asdict(cfg).items() if k != "notes"},
                          "notes": cfg.notes,

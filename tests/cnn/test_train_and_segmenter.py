@@ -299,3 +299,37 @@ def test_weight_averaging(tiny_run, tmp_path, monkeypatch):
         torch.testing.assert_close(again[k], got[k])
     with pytest.raises(ValueError, match="average_last"):
         TrainConfig(average_last=1.0)
+
+
+def test_column_fill_is_trained_recorded_and_reproduced(tiny_run, tmp_path):
+    """TrainConfig.fill="column": the training images fill empty bins per column across rings
+    (as encode_frame does for the authors' nets), the weights record it and the segmenter
+    encodes the same way; the ring fill stays the default."""
+    import pcground.cnn.train as tr
+    from pcground.cnn.inference import encode_frame
+    from pcground.cnn.weights_io import load_weights
+
+    out, _, _, frames, val = tiny_run
+    with pytest.raises(ValueError, match="fill must be 'ring' or 'column'"):
+        TrainConfig(model="L03+deconv-inc", fill="rows")
+    fr = frames[0]
+    plain = TrainConfig(model="L03+deconv-inc", augment=False)
+    col = TrainConfig(model="L03+deconv-inc", augment=False, fill="column")
+    rng = np.random.default_rng(0)
+    ring_img, t_ring = tr._sample(fr, plain, rng, 64)
+    col_img, t_col = tr._sample(fr, col, rng, 64)
+    want = encode_frame(fr.cloud, columns=360, n_rings=64, sensor="HDL-64E", fill="column")
+    np.testing.assert_array_equal(col_img, want.data)
+    np.testing.assert_array_equal(t_ring, t_col)          # the targets do not move
+    assert not np.array_equal(ring_img, col_img)          # the simulated scan has empty bins
+    np.testing.assert_array_equal(col_img[:, want.valid], ring_img[:, want.valid])
+    cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=0, finetune_steps=4,
+                      eval_every=4, seed=3, fill="column", threads=2)
+    train(cfg, tmp_path / "col", init=out / "weights.pt", finetune=frames[3:], val=val,
+          progress=False)
+    meta = load_weights(tmp_path / "col" / "weights.pt")["meta"]
+    assert meta["fill"] == "column" and meta["training"]["fill"] == "column"
+    assert load_weights(out / "weights.pt")["meta"]["fill"] == "ring"
+    seg = pcground.make_segmenter("cnn", model="L03+deconv-inc",
+                                  weights=str(tmp_path / "col" / "weights.pt"), device="cpu")
+    np.testing.assert_array_equal(seg.network_input(fr.cloud).data, want.data)
