@@ -121,7 +121,12 @@ def _load() -> tuple[Any, dict, str]:
             return _state[target]
         _state[target] = res = _try_load(target)
         if res[0] is None:
-            log.debug("compiled kernels not used: %s", res[2])
+            if res[2] == "PCGROUND_AOT=0" or res[2].startswith("no compiled library"):
+                log.debug("compiled kernels not used: %s", res[2])
+            else:  # a library was built but cannot be used: say so once, with the way out
+                fix = "" if "warmup --aot" in res[2] else "; pcground warmup --aot rebuilds it"
+                log.warning("compiled kernels not used: %s%s; numba compiles the kernels on "
+                            "first use instead (seconds each with an empty cache)", res[2], fix)
         return res
 
 

@@ -181,22 +181,30 @@ def _write(dst: Path, rec: dict) -> None:
     (lambda r: r.update(library="nothing-here.so"), "library file missing"),
 ])
 def test_a_library_that_may_not_be_current_is_refused(full_library, tmp_path, isolated, change,
-                                                      reason):
+                                                      reason, caplog):
     rec = _copy_library(full_library, tmp_path)
     change(rec)
     _write(tmp_path, rec)
     _use(isolated, tmp_path)
-    st = aot.status()
+    with caplog.at_level("WARNING", logger="pcground._kernels.aot"):
+        st = aot.status()
+        aot.status()
     assert not st["used"] and reason in st["reason"], st
+    # a library that was built but cannot be used is said once, with the way out
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1 and reason in warned[0] and "pcground warmup --aot" in warned[0]
     k = aot.kernels("encoding", "backproject_1")
     assert not isinstance(k, aot._Kernel)  # the JIT dispatcher itself
     np.testing.assert_array_equal(
         k(np.arange(3, dtype=np.float32), np.array([2, -1], np.int32), np.float32(0)), [2, 0])
 
 
-def test_missing_unreadable_disabled_or_other_target(full_library, tmp_path, isolated):
+def test_missing_unreadable_disabled_or_other_target(full_library, tmp_path, isolated, caplog):
     _use(isolated, tmp_path / "none")
-    assert "no compiled library" in aot.status()["reason"]
+    with caplog.at_level("DEBUG", logger="pcground._kernels.aot"):
+        assert "no compiled library" in aot.status()["reason"]
+    # no library at all is the JIT's ordinary state: logged, not warned
+    assert [r.levelname for r in caplog.records] == ["DEBUG"]
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "_pcground_kernels_host.json").write_text("{not json")
     _use(isolated, tmp_path / "bad")
