@@ -33,6 +33,10 @@ def add_parsers(sub) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-augment", action="store_true")
     s.add_argument("--beam-subsample", type=int, default=1)
+    s.add_argument("--fill", choices=("ring", "column"), default="ring",
+                   help="empty bins of the range images: filled along the ring (default) or "
+                        "per column across rings (the authors' convention); recorded in the "
+                        "weights")
     s.add_argument("--threads", type=int, default=None)
     s.add_argument("--device", default="auto", help="auto, cpu or cuda")
     s.add_argument("--resume", action="store_true", help="continue from out/checkpoint.pt")
@@ -70,6 +74,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                           finetune_steps=args.finetune_steps, batch=args.batch, lr=args.lr,
                           eval_every=args.eval_every, seed=args.seed,
                           augment=not args.no_augment, beam_subsample=args.beam_subsample,
+                          fill=args.fill,
                           threads=args.threads,
                           notes={"pretrain": args.pretrain, "sim": args.sim,
                                  "finetune": args.finetune, "val": args.val,

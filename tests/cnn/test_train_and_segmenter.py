@@ -1,3 +1,4 @@
+import importlib.util
 import json
 
 import numpy as np
@@ -132,8 +133,10 @@ def test_cli_train_and_export(tiny_run, tmp_path, capsys):
     frames = sorted(data.glob("*.bin"))
     assert main(["train", "--model", "L03+deconv-inc", "--finetune", str(frames[0]),
                  "--val", str(frames[1]), "--pretrain-steps", "0", "--finetune-steps", "5",
-                 "--eval-every", "5", "--out", str(tmp_path / "t"), "-q"]) == 0
+                 "--eval-every", "5", "--fill", "column", "--out", str(tmp_path / "t"),
+                 "-q"]) == 0
     assert "validation: F1" in capsys.readouterr().out
+    assert json.loads((tmp_path / "t" / "train_config.json").read_text())["fill"] == "column"
     assert main(["train", "--model", "L03+deconv-inc", "--finetune", str(frames[0]),
                  "--val", str(frames[0]), "--out", str(tmp_path / "t2"), "-q"]) == 2
     assert "also used for training" in capsys.readouterr().err
@@ -333,3 +336,10 @@ def test_column_fill_is_trained_recorded_and_reproduced(tiny_run, tmp_path):
     seg = pcground.make_segmenter("cnn", model="L03+deconv-inc",
                                   weights=str(tmp_path / "col" / "weights.pt"), device="cpu")
     np.testing.assert_array_equal(seg.network_input(fr.cloud).data, want.data)
+    if importlib.util.find_spec("onnxruntime") is not None:  # the fill travels with the export
+        assert main(["export-onnx", "--model", "L03+deconv-inc", "--weights",
+                     str(tmp_path / "col" / "weights.pt"), "-o", str(tmp_path / "c.onnx")]) == 0
+        onnx_seg = pcground.make_segmenter("cnn", model="L03+deconv-inc",
+                                           weights=str(tmp_path / "c.onnx"), device="cpu")
+        assert onnx_seg.backend == "onnxruntime"
+        np.testing.assert_array_equal(onnx_seg.network_input(fr.cloud).data, want.data)
