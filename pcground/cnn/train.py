@@ -299,11 +299,11 @@ def train(
 ) -> dict:
     """Pre-train, fine-tune and validate; write weights, history, curve and config into ``out``.
 
-    ``init`` starts from a weights file of the same topology (e.g. a shared pre-training run,
-    whose frames are then recorded as this run's pre-training frames too); ``threshold`` is
-    the decision threshold stored with the weights. Validation frames are only recorded (the
-    history, the curve, the final metrics): nothing is chosen on them, and the weights are the
-    last step's.
+    ``init`` starts from a weights file of the same topology and ``fill`` (e.g. a shared
+    pre-training run, whose frames are then recorded as this run's pre-training frames too);
+    ``threshold`` is the decision threshold stored with the weights. Validation frames are
+    only recorded (the history, the curve, the final metrics): nothing is chosen on them, and
+    the weights are the last step's.
 
     Returns the final validation metrics (empty without validation frames).
     """
@@ -330,6 +330,11 @@ def train(
         blob = load_weights(init)
         if blob["model"] != cfg.model:
             raise ValueError(f"init weights {init} are {blob['model']!r}, not {cfg.model!r}")
+        init_fill = str(blob["meta"].get("fill", "ring"))
+        if init_fill != cfg.fill:
+            raise ValueError(f"init weights {init} were trained on fill={init_fill!r} range "
+                             f"images, this run encodes with fill={cfg.fill!r}; train every "
+                             "phase with one fill (TrainConfig.fill)")
         net.load_state_dict(blob["state_dict"])
         init_training = dict(blob["meta"].get("training") or {})
     if not 0.0 < threshold < 1.0:

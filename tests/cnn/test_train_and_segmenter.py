@@ -1,3 +1,4 @@
+import dataclasses
 import importlib.util
 import json
 
@@ -328,8 +329,12 @@ def test_column_fill_is_trained_recorded_and_reproduced(tiny_run, tmp_path):
     np.testing.assert_array_equal(col_img[:, want.valid], ring_img[:, want.valid])
     cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=0, finetune_steps=4,
                       eval_every=4, seed=3, fill="column", threads=2)
-    train(cfg, tmp_path / "col", init=out / "weights.pt", finetune=frames[3:], val=val,
-          progress=False)
+    # fine-tuning on another fill than the pre-training's is refused, naming both
+    with pytest.raises(ValueError, match="fill='ring'.*fill='column'"):
+        train(cfg, tmp_path / "mixed", init=out / "weights.pt", finetune=frames[3:],
+              progress=False)
+    train(dataclasses.replace(cfg, pretrain_steps=4, finetune_steps=0), tmp_path / "col",
+          pretrain=frames[:3], val=val, progress=False)
     meta = load_weights(tmp_path / "col" / "weights.pt")["meta"]
     assert meta["fill"] == "column" and meta["training"]["fill"] == "column"
     assert load_weights(out / "weights.pt")["meta"]["fill"] == "ring"
