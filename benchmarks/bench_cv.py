@@ -77,6 +77,7 @@ from _common import DATA, cached_labels, cpu_caps, machine
 
 import pcground
 from pcground import io
+from pcground.cnn.inference import FILLS
 from pcground.cnn.segmenter import CNNConfig
 from pcground.evaluation import Accumulator, semantickitti_gt
 from pcground.geometry import horizontal_range
@@ -643,7 +644,7 @@ def main() -> None:
     ap.add_argument("--columns", type=int, default=360,
                     help="train a variant with range images of this many columns (360: the "
                          "paper's)")
-    ap.add_argument("--fill", choices=("ring", "column"), default="ring",
+    ap.add_argument("--fill", choices=FILLS, default="ring",
                     help="train a variant whose range images fill empty bins per column "
                          "across rings (column: the authors' convention, TrainConfig.fill) "
                          "instead of along the ring")

@@ -3,6 +3,7 @@ is, where its runs are cached and which grid point it installs. The scripts' fig
 running them (docs/); these tests keep their caches from handing out the wrong runs."""
 
 import argparse
+import contextlib
 import importlib
 import sys
 from pathlib import Path
@@ -12,13 +13,20 @@ import pytest
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-@pytest.fixture(scope="module")
-def bench_cv():
+@contextlib.contextmanager
+def _benchmarks_on_path():
+    """``benchmarks/`` on the import path meanwhile (the scripts import one another)."""
     sys.path.insert(0, str(BENCH))
     try:
-        yield importlib.import_module("bench_cv")
+        yield
     finally:
         sys.path.remove(str(BENCH))
+
+
+@pytest.fixture(scope="module")
+def bench_cv():
+    with _benchmarks_on_path():
+        yield importlib.import_module("bench_cv")
 
 
 def _args(bench_cv, **changes):
@@ -242,11 +250,8 @@ def test_each_engine_alternates_with_the_reference_on_its_own():
     """bench_cnn's interleaved timing: every timed call of an engine comes right after the
     reference on the same frame, and an engine's calls are never mixed with another's (torch's
     spinning threads would slow whatever runs next)."""
-    sys.path.insert(0, str(BENCH))
-    try:
+    with _benchmarks_on_path():
         bench_cnn = importlib.import_module("bench_cnn")
-    finally:
-        sys.path.remove(str(BENCH))
     calls = []
 
     def fn(name):

@@ -110,6 +110,9 @@ def _environment() -> dict:
 
 # --------------------------------------------------------------------------------- loading
 _lock = threading.Lock()
+#: Why no library is used where none was meant to be: the JIT's ordinary state, not a warning.
+_OFF = "PCGROUND_AOT=0"
+_NONE = "no compiled library in"
 _state: dict[str, Any] = {}
 
 
@@ -121,7 +124,7 @@ def _load() -> tuple[Any, dict, str]:
             return _state[target]
         _state[target] = res = _try_load(target)
         if res[0] is None:
-            if res[2] == "PCGROUND_AOT=0" or res[2].startswith("no compiled library"):
+            if res[2].startswith((_OFF, _NONE)):
                 log.debug("compiled kernels not used: %s", res[2])
             else:  # a library was built but cannot be used: say so once, with the way out
                 fix = "" if "warmup --aot" in res[2] else "; pcground warmup --aot rebuilds it"
@@ -132,14 +135,14 @@ def _load() -> tuple[Any, dict, str]:
 
 def _try_load(target: str) -> tuple[Any, dict, str]:
     if os.environ.get("PCGROUND_AOT", "1").strip().lower() in ("0", "false", "no", "off"):
-        return None, {}, "PCGROUND_AOT=0"
+        return None, {}, _OFF
     name = _module_name(target)
     folder = aot_dir()
     rec_path = folder / f"{name}.json"
     try:
         record = json.loads(rec_path.read_text())
     except FileNotFoundError:
-        return None, {}, f"no compiled library in {folder} (pcground warmup --aot builds it)"
+        return None, {}, f"{_NONE} {folder} (pcground warmup --aot builds it)"
     except (OSError, ValueError) as exc:
         return None, {}, f"unreadable record {rec_path}: {exc}"
     if not isinstance(record, dict) or record.get("format") != FORMAT:

@@ -10,6 +10,7 @@ from ._common import CLIError, user_errors
 
 def add_parsers(sub) -> None:
     from ..cnn import MODEL_NAMES
+    from ..cnn.inference import FILLS
 
     s = sub.add_parser("train", help="train one of the paper's CNNs (pre-train, fine-tune)")
     s.add_argument("--model", required=True, choices=MODEL_NAMES)
@@ -33,7 +34,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-augment", action="store_true")
     s.add_argument("--beam-subsample", type=int, default=1)
-    s.add_argument("--fill", choices=("ring", "column"), default="ring",
+    s.add_argument("--fill", choices=FILLS, default="ring",
                    help="empty bins of the range images: filled along the ring (default) or "
                         "per column across rings (the authors' convention); recorded in the "
                         "weights")

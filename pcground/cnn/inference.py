@@ -31,6 +31,8 @@ __all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_sco
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
 #: Output of an export of the nets' inference form: (B, R, C) ground log-odds ``l0 - l1``.
 ONNX_LOG_ODDS = "log_odds"
+#: How the empty bins of a range image are filled (:func:`encode_frame`, ``TrainConfig.fill``).
+FILLS = ("ring", "column")
 ONNX_META_KEY = "pcground"
 
 log = logging.getLogger(__name__)
@@ -375,6 +377,16 @@ class EnsembleEngine:
         return out
 
 
+def refill(img: RangeImage, fill: str) -> RangeImage:
+    """``img`` (as :func:`pcground.encoding.encode` made it, empty bins filled along the ring)
+    with its empty bins filled the ``fill`` way (:data:`FILLS`); in place, returned."""
+    if fill == "column":
+        from .._kernels import kernels
+
+        kernels("encoding", "fill_columns")(img.data, np.ascontiguousarray(img.valid))
+    return img
+
+
 def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfile,
                  height_norm: float = 3.0, what: str = "the weights",
                  fill: str = "ring") -> RangeImage:
@@ -400,14 +412,10 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
                 f"the cloud has {n_own} rings but {what} were trained for {prof.name} "
                 f"({n_rings} rings); use a classical method (e.g. method='polar_grid', "
                 "sensor=...) or weights for this sensor")
-    if fill not in ("ring", "column"):
+    if fill not in FILLS:
         raise ValueError(f"fill must be 'ring' or 'column', got {fill!r}")
-    img = encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm)
-    if fill == "column":
-        from .._kernels import kernels
-        fill_columns = kernels("encoding", "fill_columns")
-
-        fill_columns(img.data, np.ascontiguousarray(img.valid))
+    img = refill(encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm),
+                 fill)
     if img.rings.size and int(img.rings.max()) >= n_rings:
         raise ValueError(f"cloud has ring ids up to {int(img.rings.max())} but {what} take "
                          f"{n_rings} rings ({prof.name})")

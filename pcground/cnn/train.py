@@ -31,6 +31,7 @@ from ..encoding import encode
 from ..geometry import rotation_rpy
 from ..rings import with_rings
 from ..sensors import get_sensor
+from .inference import FILLS, refill
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +135,7 @@ class TrainConfig:
             raise ValueError("beam_subsample must be >= 1")
         if not 0.0 <= self.average_last < 1.0:
             raise ValueError(f"average_last must be in [0, 1), got {self.average_last!r}")
-        if self.fill not in ("ring", "column"):
+        if self.fill not in FILLS:
             raise ValueError(f"fill must be 'ring' or 'column', got {self.fill!r}")
         get_sensor(self.sensor)
 
@@ -220,11 +221,7 @@ def _sample(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, n_rings: i
             subsample: int = 1):
     cloud, labels = _augment(frame, cfg, rng, subsample)
     rows = n_rings // subsample
-    img = encode(cloud, cfg.columns, sensor=cfg.sensor, n_rings=rows)
-    if cfg.fill == "column":
-        from .._kernels import kernels
-
-        kernels("encoding", "fill_columns")(img.data, np.ascontiguousarray(img.valid))
+    img = refill(encode(cloud, cfg.columns, sensor=cfg.sensor, n_rings=rows), cfg.fill)
     t = bin_targets(img.index, labels, rows * cfg.columns).reshape(rows, cfg.columns)
     t[~img.valid] = IGNORE
     return img.data, t
