@@ -246,13 +246,35 @@ def interleaved(models: list[str], clouds, rounds: int) -> dict:
             segs[f"{m}, backend=torch"] = pcground.make_segmenter("cnn", model=m, device="cpu",
                                                                   backend="torch")
     arrays = [c.to_numpy() for c in clouds]
-    out, pw = alternate({m: s.segment for m, s in segs.items()}, pw_mask, arrays, rounds)
+    stages: dict[str, dict[str, list[float]]] = {m: {} for m in segs}
+
+    def timed(seg, acc):
+        def run(a):
+            for k, v in seg.segment(a).timings.items():
+                acc.setdefault(k, []).append(v)
+        return run
+
+    out, pw = alternate({m: timed(s, stages[m]) for m, s in segs.items()}, pw_mask, arrays,
+                        rounds)
     print(f"interleaved with Patchwork++ ({rounds} rounds x {len(arrays)} frames per engine, "
           f"each engine on its own; Patchwork++ {pw:.2f} ms): " + "; ".join(
               f"{m} ({segs[m].backend} {segs[m].precision}, threads auto) {v:.2f}x"
               for m, v in out.items())
           + " (median of per-pair ratios)", flush=True)
+    for m, acc in stages.items():
+        print(f"  {m}: {stage_line(acc, pw)}", flush=True)
     return out
+
+
+def stage_line(acc: dict[str, list[float]], pw: float) -> str:
+    """The median ms of every stage of ``GroundResult.timings`` (``acc``: stage -> ms per call,
+    warm-up calls included) and its share of Patchwork++'s ``pw`` ms; ``other`` is what the
+    stages leave of the total (the wrapper, result assembly)."""
+    med = {k: float(np.median(v)) for k, v in acc.items()}
+    total = med.pop("total")
+    med["other"] = max(0.0, total - sum(med.values()))
+    return "stages, median ms (x Patchwork++): " + ", ".join(
+        f"{k} {v:.2f} ({v / pw:.3f}x)" for k, v in med.items()) + f"; total {total:.2f} ms"
 
 
 def load(clouds, repeat: int, tag: str) -> None:

@@ -97,7 +97,12 @@ class GroundResult:
         used for this frame (profile, optical centre, sensor height, roll, pitch, intensity
         scale) and where each came from (``"given"`` or how it was detected).
     timings : dict of str to float
-        Milliseconds per stage; ``"total"`` always present.
+        Milliseconds per stage; ``"total"`` always present (the whole call, the input's
+        reading and conversion included). Methods add their own stages, e.g. ``"input"``
+        (:func:`pcground.as_cloud`, and reading a file given as a path), ``"detect"`` (the
+        sensor detection) and, for ``cnn``, ``"encode"``, ``"infer"``, ``"calibrate"`` (the
+        far-range calibration and the vertical-surface veto on the bins), ``"backproject"``
+        and ``"refine"`` (the per-point refinement).
     """
 
     mask: np.ndarray
@@ -221,10 +226,10 @@ class GroundSegmenter:
 
             cloud = read_cloud(cloud)
         c = as_cloud(cloud)
+        timings: dict[str, float] = {"input": (time.perf_counter() - t0) * 1e3}
         n = len(c)
         mask = np.zeros(n, dtype=bool)
         score = np.zeros(n, dtype=np.float32)
-        timings: dict[str, float] = {}
         valid = c.valid
         n_valid = int(np.count_nonzero(valid))
         info: dict[str, Any] = {}

@@ -268,3 +268,15 @@ def test_each_engine_alternates_with_the_reference_on_its_own():
     assert names[per_engine:] == ["ref", "b"] * (per_engine // 2)
     for (r, fa), (e, fb) in zip(calls[::2], calls[1::2]):
         assert r == "ref" and e in "ab" and fa == fb
+
+
+def test_stage_line_reads_the_stages_and_what_they_leave():
+    """bench_cnn's per-stage row: each stage's median ms and share of the reference, and
+    ``other`` = the total's median less the stages' medians (never negative)."""
+    with _benchmarks_on_path():
+        bench_cnn = importlib.import_module("bench_cnn")
+    acc = {"detect": [1.0, 3.0, 2.0], "infer": [4.0, 4.0, 4.0], "total": [8.0, 9.0, 10.0]}
+    line = bench_cnn.stage_line(acc, 20.0)
+    assert "detect 2.00 (0.100x)" in line and "infer 4.00 (0.200x)" in line
+    assert "other 3.00 (0.150x)" in line and line.endswith("total 9.00 ms")
+    assert "other 0.00" in bench_cnn.stage_line({"a": [5.0], "total": [4.0]}, 10.0)

@@ -41,6 +41,7 @@ def _check_result(res, n):
     assert np.isfinite(res.score).all() and (res.score >= 0).all() and (res.score <= 1).all()
     assert not res.mask[~res.valid].any()
     assert res.timings["total"] >= 0
+    assert 0 <= res.timings["input"] <= res.timings["total"]
 
 
 def test_empty_cloud(method):

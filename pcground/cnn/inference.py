@@ -577,7 +577,8 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     clouds : sequence of Cloud
         All points valid (callers pass ``cloud.subset(cloud.valid)``).
     timings : dict, optional
-        Receives ``encode`` / ``infer`` / ``backproject`` milliseconds.
+        Receives ``encode`` / ``infer`` / ``calibrate`` (the far gain and the veto) /
+        ``backproject`` milliseconds.
     """
     import time
 
@@ -594,8 +595,10 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     if steep is not None:
         probs = [np.where(steep_bins(im, *steep), np.float32(0.0), p)
                  for p, im in zip(probs, imgs)]
+    t3 = time.perf_counter()
     out = [backproject(p, im, fill=0.0) for p, im in zip(probs, imgs)]
     if timings is not None:
         timings.update(encode=(t1 - t0) * 1e3, infer=(t2 - t1) * 1e3,
-                       backproject=(time.perf_counter() - t2) * 1e3)
+                       calibrate=(t3 - t2) * 1e3,
+                       backproject=(time.perf_counter() - t3) * 1e3)
     return out

@@ -535,14 +535,21 @@ class CNNSegmenter(GroundSegmenter):
         h = self._setting("refine_height")
         return float(h) if h else None
 
-    def _refine(self, cloud, score, cells=None):
+    def _refine(self, cloud, score, cells=None, timings=None):
+        """``score`` after the per-point refinement (as it is where that is off); ``cells``: a
+        :meth:`_cells_beside` job; ``timings`` receives ``refine`` (ms, waiting for the cells
+        included)."""
         h = self.refine_height
         if h is None:
             return score
         from .inference import refine_scores
 
-        return refine_scores(cloud.xyz, score, self.threshold, float(h),
-                             cells=cells.result() if cells is not None else None)
+        t0 = time.perf_counter()
+        out = refine_scores(cloud.xyz, score, self.threshold, float(h),
+                            cells=cells.result() if cells is not None else None)
+        if timings is not None:
+            timings["refine"] = (time.perf_counter() - t0) * 1e3
+        return out
 
     def _cells_beside(self, cloud):
         """The refinement's cells of ``cloud`` started on a helper thread (beside the encoding
@@ -653,12 +660,12 @@ class CNNSegmenter(GroundSegmenter):
             net = self._anybeam()
             cells = net._cells_beside(net_cloud)
             score = net._refine(net_cloud, net._scores([net_cloud], timings,
-                                                       sensor=setup.sensor)[0], cells)
+                                                       sensor=setup.sensor)[0], cells, timings)
             return score, score >= net.threshold, {
                 "detected": setup.to_dict(), "engine": net.engine_info,
                 "weights_used": {"anybeam": net.weights_path, "reason": self._coverage(setup)}}
         cells = self._cells_beside(net_cloud)
-        score = self._refine(net_cloud, self._scores([net_cloud], timings)[0], cells)
+        score = self._refine(net_cloud, self._scores([net_cloud], timings)[0], cells, timings)
         return score, score >= self.threshold, {"detected": setup.to_dict(),
                                                 "engine": self.engine_info}
 

@@ -39,6 +39,23 @@ def test_shipped_weights_load_and_record_their_training(model):
     assert res.score.dtype == np.float32 and len(res) == 2
 
 
+def test_default_reports_the_time_of_every_stage():
+    """The default's ``timings``: every stage of its pipeline, none negative, adding up to no
+    more than the whole call (what bench_cnn.py's per-stage rows read)."""
+    from pcground import sim
+
+    seg = pcground.make_segmenter("cnn")
+    assert seg.refine_height and seg.steep  # the stages below all run
+    cloud, _ = sim.scan(sim.scenes.urban(seed=3), seed=3)
+    res = seg.segment(cloud)
+    stages = ("input", "detect", "encode", "infer", "calibrate", "backproject", "refine")
+    assert set(res.timings) == {*stages, "total"}
+    assert all(res.timings[k] >= 0 for k in stages)
+    assert sum(res.timings[k] for k in stages) <= res.timings["total"]
+    off = pcground.make_segmenter("cnn", refine_height=0).segment(cloud)
+    assert "refine" not in off.timings and "encode" in off.timings
+
+
 def test_cnn_is_the_default():
     assert pcground.default_method() == "cnn"
     assert pcground.make_segmenter().name == "cnn"
