@@ -20,7 +20,9 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
 * ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, for
   each backend: numba's JIT with an empty cache (cold) and a filled one (warm), and the kernels
   compiled ahead of time (``pcground warmup --aot``, built here into a temporary folder for the
-  process's target) with an empty numba cache.
+  process's target) with an empty numba cache; then one more cold process with the helper thread
+  off, whose kernels compile one after another, naming the kernels numba compiled and the
+  slowest to compile.
 
 ``--isa both`` (default) runs the speed parts natively and, on a CPU with AVX-512 / AMX, once
 more as an AVX2-only CPU (``ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2
@@ -339,14 +341,58 @@ import pcground
 from pcground import io
 t1 = time.perf_counter()
 pts = io.read_kitti_bin(sys.argv[1])
+if sys.argv[4:] == ["serial"]:  # every kernel compiled on the calling thread, one at a time
+    from pcground import runtime
+    runtime.set_kernel_threads(1)
 t2 = time.perf_counter()
 res = pcground.segment_ground(pts, **json.loads(sys.argv[2]))
 t3 = time.perf_counter()
 res = pcground.segment_ground(pts, **json.loads(sys.argv[2]))
 t4 = time.perf_counter()
+numba = "numba" in sys.modules
+sys.path.insert(0, sys.argv[3])  # benchmarks/: after the timed calls
+from bench_cnn import kernel_compile_times
 print(json.dumps({"import": t1 - t0, "first": t3 - t2, "second": t4 - t3,
-                  "torch": "torch" in sys.modules, "numba": "numba" in sys.modules}))
+                  "torch": "torch" in sys.modules, "numba": numba,
+                  "compile": kernel_compile_times()}))
 """
+
+
+def kernel_compile_times() -> dict[str, float]:
+    """Seconds numba spent compiling each pcground kernel in this process, by ``module.name``:
+    its compiler-lock timer summed over the signatures compiled here (the kernels it calls
+    counted in its time too). Kernels loaded from numba's cache or run compiled ahead have
+    none; without numba imported, nothing (numba is not imported for the asking)."""
+    if "numba" not in sys.modules:
+        return {}
+    from numba.core.registry import CPUDispatcher
+
+    out: dict[str, float] = {}
+    for modname, mod in list(sys.modules.items()):
+        if mod is None or not modname.startswith("pcground._kernels."):
+            continue
+        for name, disp in list(vars(mod).items()):
+            if not (isinstance(disp, CPUDispatcher)
+                    and getattr(disp.py_func, "__module__", None) == modname):
+                continue
+            for sig in disp.signatures:
+                md = disp.get_metadata(sig)
+                sec = (md or {}).get("timers", {}).get("compiler_lock")
+                if sec:
+                    key = f"{modname.rsplit('.', 1)[-1]}.{name}"
+                    out[key] = out.get(key, 0.0) + float(sec)
+    return out
+
+
+def compile_line(times: dict[str, float], top: int = 6) -> str:
+    """One line on a cold call's compilation: how many kernels numba compiled and the ``top``
+    slowest (seconds, nested kernels also counted in their callers; a kernel compiled while
+    another thread held numba's compiler lock counts the wait too)."""
+    if not times:
+        return "no kernel compiled in the process"
+    slow = sorted(times.items(), key=lambda kv: (-kv[1], kv[0]))[:top]
+    return (f"{len(times)} kernels compiled; the slowest (s, a kernel's callees counted in it "
+            "too): " + ", ".join(f"{k} {v:.2f}" for k, v in slow))
 
 
 def _kernel_kind() -> str:
@@ -397,15 +443,28 @@ def first_call(frame: Path, tag: str) -> None:
                 for kern, state, extra in runs:
                     env = dict(os.environ, NUMBA_CACHE_DIR=empty if state == "empty" else cache,
                                **extra)
-                    out = subprocess.run([sys.executable, "-c", _FIRST, str(frame),
-                                          json.dumps(params)], env=env, capture_output=True,
-                                         text=True, check=True)
-                    r = json.loads(out.stdout.strip().splitlines()[-1])
+                    r = _first_child(frame, params, env)
                     print(f"| {label} | {kern} | {state} | {r['import']:.2f} | {r['first']:.2f} | "
                           f"{r['import'] + r['first']:.2f} | {1e3 * r['second']:.1f} | "
                           f"{'yes' if r['numba'] else 'no'} | {'yes' if r['torch'] else 'no'} |",
                           flush=True)
+    # where a cold call's time goes: numba's compile timers include waiting for its compiler
+    # lock, so the kernels are compiled one after another here (the helper thread off)
+    with tempfile.TemporaryDirectory() as cache:
+        r = _first_child(frame, {}, dict(os.environ, NUMBA_CACHE_DIR=cache, PCGROUND_AOT="0"),
+                         serial=True)
+    print(f"cold JIT, the default, helper thread off (a process of its own; import + first "
+          f"{r['import'] + r['first']:.2f} s): {compile_line(r['compile'])}")
     print("(targets: <= 1.5 s warm, <= 5 s cold)")
+
+
+def _first_child(frame: Path, params: dict, env: dict, serial: bool = False) -> dict:
+    """One fresh process timing ``import pcground`` and two ``segment_ground`` calls
+    (``_FIRST``); ``serial``: with the helper thread off."""
+    out = subprocess.run([sys.executable, "-c", _FIRST, str(frame), json.dumps(params),
+                          str(Path(__file__).parent)] + (["serial"] if serial else []),
+                         env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:

@@ -359,6 +359,23 @@ def test_ring_medians_spread_equals_the_numpy_reference():
     assert np.isnan(none).all() and inf == np.inf
 
 
+def test_median_selection_equals_numpy_median():
+    """The kernels' selection gives np.median exactly: odd and even counts, ties, sorted,
+    reversed and constant runs, one value, none (NaN); it reorders only its own input."""
+    from pcground._kernels.mount import _median_of
+
+    rng = np.random.default_rng(11)
+    cases = [np.arange(n, dtype=np.float64) for n in (1, 2, 3, 10, 11)]
+    cases += [np.arange(20, 0, -1, dtype=np.float64), np.full(9, 2.5), np.full(8, -1.0)]
+    cases += [np.round(rng.normal(0, 3, rng.integers(1, 400)), rng.integers(0, 3))
+              for _ in range(300)]
+    for a in cases:
+        b = a.copy()
+        assert _median_of(b) == np.median(a), a
+        assert np.array_equal(np.sort(b), np.sort(a))  # the same values, reordered
+    assert np.isnan(_median_of(np.zeros(0)))
+
+
 def test_ransac_plane_and_moments():
     from pcground._kernels.mount import plane_moments, ransac_plane
 

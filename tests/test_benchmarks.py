@@ -280,3 +280,29 @@ def test_stage_line_reads_the_stages_and_what_they_leave():
     assert "detect 2.00 (0.100x)" in line and "infer 4.00 (0.200x)" in line
     assert "other 3.00 (0.150x)" in line and line.endswith("total 9.00 ms")
     assert "other 0.00" in bench_cnn.stage_line({"a": [5.0], "total": [4.0]}, 10.0)
+
+
+def test_the_cold_call_names_the_kernels_compiled_and_the_slowest(monkeypatch):
+    """bench_cnn's first-call part: the kernels numba compiled in the process (found by their
+    compile timers: a kernel compiled here counts, one loaded from the cache does not), and a
+    line naming how many and the slowest."""
+    with _benchmarks_on_path():
+        bench_cnn = importlib.import_module("bench_cnn")
+    assert bench_cnn.compile_line({}) == "no kernel compiled in the process"
+    line = bench_cnn.compile_line({"a.x": 0.5, "b.y": 1.5, "c.z": 1.0}, top=2)
+    assert line.startswith("3 kernels compiled") and line.endswith("b.y 1.50, c.z 1.00")
+
+    import numpy as np
+    from numba import njit
+
+    from pcground._kernels import mount
+
+    def probe(a):
+        return a.sum()
+
+    probe.__module__ = mount.__name__
+    disp = njit(cache=False)(probe)
+    monkeypatch.setattr(mount, "probe_kernel", disp, raising=False)
+    assert "mount.probe_kernel" not in bench_cnn.kernel_compile_times()  # not compiled yet
+    disp(np.arange(3.0))
+    assert bench_cnn.kernel_compile_times()["mount.probe_kernel"] > 0

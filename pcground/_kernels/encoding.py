@@ -159,9 +159,14 @@ def fill_columns(data, valid):
             prev = r
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _fill_gap(out, r, a, b, gap, columns):
-    """Linear interpolation between filled bins a and b = a + gap (mod C) of ring r."""
+    """Linear interpolation between filled bins a and b = a + gap (mod C) of ring r.
+
+    A function of its own, not inlined by numba: ``inline="always"`` made :func:`finish_image`
+    slower to compile (1.0-1.1 against 0.7-0.8 s) and no faster to run (the same 120-190 us on
+    KITTI frames; 190-210 against 120-130 us on a 64 x 360 image with 30 % of its bins empty).
+    LLVM still inlines it where that pays."""
     for j in range(1, gap):
         t = j / gap
         cc = a + j

@@ -282,6 +282,51 @@ def cone_elevations(xyz, idx, z0, gx, gy):
 
 
 @njit(cache=True, nogil=True)
+def _median_of(a):
+    """Median of the float64 values ``a`` (no NaN among them; reordered in place): the middle
+    value, or the mean of the two middle ones, exactly as ``np.median``.
+
+    A selection (Hoare's partition about the middle element, narrowing to the side that holds
+    the middle position) instead of numba's ``np.median``, whose implementation took about 1 s
+    of a cold first call to compile against this one's ~0.1 s (docs/speed.md)."""
+    n = a.shape[0]
+    if n == 0:
+        return np.nan
+    k = n // 2
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        p = a[(lo + hi) // 2]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < p:
+                i += 1
+            while a[j] > p:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:  # j < k < i: a[k] equals the pivot, and everything before it is no larger
+            break
+    v = a[k]
+    if n % 2 == 1:
+        return v
+    below = a[0]  # the largest of a[:k], the other middle value
+    for q in range(1, k):
+        if a[q] > below:
+            below = a[q]
+    return 0.5 * (below + v)
+
+
+@njit(cache=True, nogil=True)
 def ring_medians_spread(el, r, n, min_count):
     """Median elevation per ring and the ring structure's spread, in one pass.
 
@@ -315,8 +360,8 @@ def ring_medians_spread(el, r, n, min_count):
             fill[q] += 1
     med = np.full(n, np.nan)
     for q in range(n):
-        if cnt[q] >= min_count:  # a selection (numba's np.median), not a sort
-            med[q] = np.median(grouped[start[q]:start[q + 1]])
+        if cnt[q] >= min_count:  # a selection, not a sort
+            med[q] = _median_of(grouped[start[q]:start[q + 1]])
     dev = np.empty(m, dtype=np.float64)
     nd = 0
     for j in range(m):
@@ -328,4 +373,4 @@ def ring_medians_spread(el, r, n, min_count):
                 nd += 1
     if nd == 0:
         return med, np.inf
-    return med, np.median(dev[:nd])
+    return med, _median_of(dev[:nd])
