@@ -179,20 +179,22 @@ def label_dataset(
     plan = Outputs(ds, out, (".npy",), resume=resume, config_name="label_config.json")
     plan.prepare({})
     jobs, skipped = [], 0
-    todo = []
+    recorded = []  # frames of recordings (bags, pcaps): labelled here, one pass per recording
     for ref in ds.frames:
         if plan.done(ref):
             skipped += 1
-            continue
-        todo.append(ref)
-        jobs.append((str(ref.path), str(plan.path(ref, ".npy")), config.to_dict(),
-                     ref.xyz_only, plan.protect(ref)))
+        elif ds.source_of(ref) is not None:
+            recorded.append(ref)
+        else:
+            jobs.append((str(ref.path), str(plan.path(ref, ".npy")), config.to_dict(),
+                         ref.xyz_only, plan.protect(ref)))
     stats = {"done": 0, "skipped": skipped, "points": 0, "ground": 0, "abstain": 0,
              "failed": []}
-    bar = tqdm(total=len(jobs), desc="label", unit="frame", disable=not progress)
-    if ds.source is not None:  # a recording: one pass over it, here
+    bar = tqdm(total=len(jobs) + len(recorded), desc="label", unit="frame",
+               disable=not progress)
+    if recorded:
         labeler = AutoLabeler(config)
-        for _, ref, cloud in ds.select(todo).stream():
+        for _, ref, cloud in ds.select(recorded).stream():
             if isinstance(cloud, Exception):
                 _add(stats, (ref.name, 0, 0, 0, str(cloud)))
             else:
@@ -203,7 +205,7 @@ def label_dataset(
                 _add(stats, (ref.name, int(lab.size), int((lab == 1).sum()),
                              int((lab == ABSTAIN).sum()), None))
             bar.update()
-    elif scheduler is not None and jobs:
+    if scheduler is not None and jobs:
         for res in _on_dask(scheduler, jobs):
             _add(stats, res)
             bar.update()
@@ -252,7 +254,10 @@ def _as_dataset(frames, xyz_only: bool | None) -> Dataset:
     if not frames:
         raise ValueError("no frames to label")
     parts = [Dataset(f, xyz_only=xyz_only) for f in frames]
-    return parts[0].select([r for p in parts for r in p.frames])
+    ds = parts[0].select([r for p in parts for r in p.frames])
+    ds.sources = {k: v for p in parts for k, v in p.sources.items()}
+    ds.source = ds.source if len(parts) == 1 else None
+    return ds
 
 
 def _add(stats: dict, res: tuple) -> None:

@@ -8,7 +8,9 @@ go through it. Layouts (detected from the path):
 layout             frames                                  ground truth
 =================  ======================================  ==================================
 ``file``           the file                                beside it (:func:`find_gt`)
-``folder``         the folder's point-cloud files          beside each frame (:func:`find_gt`)
+``folder``         the folder's point-cloud files and the  beside each frame (:func:`find_gt`)
+                   frames of its recordings (pcap, bag,
+                   MCAP files, ROS 2 bag folders)
 ``semantickitti``  ``sequences/XX/velodyne/*``             ``sequences/XX/labels/<stem>.label``
                    (the ``sequences`` folder, one ``XX``
                    folder or its ``velodyne`` folder)
@@ -121,6 +123,39 @@ def find_gt(frame: str | os.PathLike) -> Path | None:
     return None
 
 
+def _recordings(folder: Path, topic: str | None) -> dict[Path, Any]:
+    """The multi-frame sources directly inside ``folder`` (pcap / bag / MCAP files and ROS 2
+    bag folders), opened, by path.
+
+    Raises
+    ------
+    ValueError
+        A recording cannot be opened (a missing package, an unreadable file, a topic
+        problem): the message names it.
+    """
+    from .io import sources
+    from .io.bags import is_bag
+
+    found: dict[Path, Any] = {}
+    for p in sorted(folder.iterdir()):
+        if p.name.startswith("."):
+            continue
+        if p.is_dir():
+            if not is_bag(p):
+                continue
+        elif not p.name.lower().endswith(sources.SOURCE_SUFFIXES) or \
+                (p.name.lower().endswith(".db3") and is_bag(p.parent)):
+            continue
+        try:
+            src = sources.open_source(p, topic=topic if is_bag(p) else None)
+        except (ValueError, OSError) as err:
+            raise ValueError(f"cannot open the recording {p} in the folder {folder}: {err} "
+                             "(move it out of the folder to process the rest)") from None
+        if src is not None:
+            found[p] = src
+    return found
+
+
 def gt_files(folder: str | os.PathLike) -> dict[str, Path]:
     """Ground-truth files of a folder by frame stem (the first in :data:`io.LABEL_SUFFIXES`
     order where several share a stem)."""
@@ -157,7 +192,8 @@ def _semantickitti_frames(path: Path, xyz_only: bool | None) -> list[FrameRef] |
 
 def _label_folder_frames(path: Path):
     """The frames a ``pcground label`` folder was made from, with its labels as ground truth;
-    and the multi-frame source they come from (None for files)."""
+    the multi-frame sources they come from, by path; and the one source of a bag / pcap
+    input (None otherwise)."""
     try:
         info = json.loads((path / LABEL_CONFIG).read_text())
         src = Path(info["input"])
@@ -172,7 +208,7 @@ def _label_folder_frames(path: Path):
         lab = path / (ref.stem + ".npy")
         out.append(replace(ref, gt_path=lab if lab.is_file() else None,
                            gt_format="gt_npy"))
-    return out, inner.source
+    return out, inner.sources, inner.source
 
 
 class Dataset(Sequence):
@@ -207,6 +243,9 @@ class Dataset(Sequence):
         self.protocol = protocol
         self.sensor_height = float(sensor_height)
         self.source = None
+        #: The multi-frame sources the frames come from, by path (a bag or pcap given, or the
+        #: recordings inside a folder); ``source`` is the one source of a bag / pcap layout.
+        self.sources: dict[Path, Any] = {}
         if not self.path.exists():
             raise FileNotFoundError(f"no such file or folder: {self.path}")
         from .io import sources
@@ -215,9 +254,10 @@ class Dataset(Sequence):
         if multi is not None:
             self.layout = multi.layout
             self.source = multi
+            self.sources = {self.path: multi}
             self.frames = [FrameRef(self.path, multi.stem(f), None, None, None, None,
                                     f.index, getattr(f, "topic", None)) for f in multi.frames]
-        elif topic is not None:
+        elif topic is not None and not self.path.is_dir():
             raise ValueError(f"--topic / topic= applies to bags; {self.path} is not one")
         elif self.path.is_file():
             self.layout = "file"
@@ -225,16 +265,34 @@ class Dataset(Sequence):
             self.frames = [FrameRef(f, io.frame_stem(f), find_gt(f), None, self.xyz_only)]
         elif (self.path / LABEL_CONFIG).is_file():
             self.layout = "labels"
-            self.frames, self.source = _label_folder_frames(self.path)
+            self.frames, self.sources, self.source = _label_folder_frames(self.path)
         else:
             sk = _semantickitti_frames(self.path, self.xyz_only)
+            if sk is not None and topic is not None:
+                raise ValueError(f"--topic / topic= applies to bags; {self.path} is a "
+                                 "SemanticKITTI folder")
             if sk is not None:
                 self.layout = "semantickitti"
                 self.frames = sk
             else:
                 self.layout = "folder"
-                self.frames = [FrameRef(f, io.frame_stem(f), find_gt(f), None, self.xyz_only)
-                               for f in io.find_frames(self.path)]
+                frames = [FrameRef(f, io.frame_stem(f), find_gt(f), None, self.xyz_only)
+                          for f in io.find_frames(self.path)]
+                self.sources = _recordings(self.path, topic)
+                if topic is not None and not any(getattr(s, "layout", "") == "bag"
+                                                 for s in self.sources.values()):
+                    raise ValueError(f"--topic / topic= applies to bags; {self.path} holds "
+                                     "none")
+                for rec, src in self.sources.items():
+                    # a bag's frames are named by topic: the bag's name first, since two
+                    # bags of one car share their topics (a pcap's names start with its own)
+                    pre = "" if getattr(src, "layout", "") != "bag" else \
+                        f"{io.frame_stem(rec) if rec.is_file() else rec.name}_"
+                    frames += [FrameRef(rec, pre + src.stem(f), None, None, None, None,
+                                        f.index, getattr(f, "topic", None))
+                               for f in src.frames]
+                # the folder's order: by file name, a recording's frames in their order
+                self.frames = sorted(frames, key=lambda r: (r.path.name, r.index or 0))
         if gt_dir is not None:
             gts = gt_files(gt_dir)
             self.frames = [replace(r, gt_path=gts.get(r.stem), gt_format=None)
@@ -271,28 +329,43 @@ class Dataset(Sequence):
         """False for a ``pcground label`` folder (heuristic labels), True otherwise."""
         return self.layout != "labels"
 
+    def source_of(self, ref: FrameRef):
+        """The multi-frame source that frame ``ref`` comes from, or None for a file."""
+        return self.sources.get(ref.path) if ref.index is not None else None
+
     def read_cloud(self, i: int) -> Cloud:
         """The cloud of frame ``i``."""
         ref = self.frames[i]
-        if self.source is not None:
-            return self.source.read(ref.index)
+        src = self.source_of(ref)
+        if src is not None:
+            return src.read(ref.index)
         return io.read_cloud(ref.path, xyz_only=ref.xyz_only)
 
     def stream(self) -> Iterator[tuple[int, FrameRef, Cloud | Exception]]:
         """(i, frame, cloud) for every frame in order, reading each source once; a frame that
         cannot be read gives the exception in place of its cloud (folder runs list those and
         go on)."""
-        if self.source is not None:
-            pos = {r.index: k for k, r in enumerate(self.frames)}
-            for index, got in self.source.iter_clouds([r.index for r in self.frames]):
-                k = pos[index]
-                yield k, self.frames[k], got
-            return
-        for k, ref in enumerate(self.frames):
-            try:
-                yield k, ref, io.read_cloud(ref.path, xyz_only=ref.xyz_only)
-            except (ValueError, OSError) as err:
-                yield k, ref, err
+        k = 0
+        while k < len(self.frames):
+            ref = self.frames[k]
+            src = self.source_of(ref)
+            if src is None:
+                try:
+                    yield k, ref, io.read_cloud(ref.path, xyz_only=ref.xyz_only)
+                except (ValueError, OSError) as err:
+                    yield k, ref, err
+                k += 1
+                continue
+            # the run of frames from this recording: one pass over it
+            end = k
+            while end < len(self.frames) and self.frames[end].path == ref.path and \
+                    self.frames[end].index is not None:
+                end += 1
+            pos = {self.frames[j].index: j for j in range(k, end)}
+            for index, got in src.iter_clouds([self.frames[j].index for j in range(k, end)]):
+                j = pos[index]
+                yield j, self.frames[j], got
+            k = end
 
     def ground_truth(self, i: int, cloud: Cloud | None = None) -> np.ndarray | None:
         """Ground truth of frame ``i`` as int8 (N,) 1 / 0 / -1, or None without a file."""

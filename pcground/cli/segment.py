@@ -128,24 +128,30 @@ def cmd_segment(args: argparse.Namespace) -> int:
                                              "not_ground": LABEL_NONGROUND,
                                              "invalid": LABEL_INVALID}}}
         plan.prepare(config, config_keys=("method", "params", "format", "scores", "xyz_only"))
-    split_bag = None
-    if ds.layout == "bag":
-        split_bag = plan.out / (ds.path.name.removesuffix(".bag").removesuffix(".mcap")
-                                + "_ground_split")
-        config["output_bag"] = str(split_bag)
-        if split_bag.exists() and not args.resume:
-            raise CLIError(f"{split_bag} exists: a bag is never overwritten; choose another "
-                           "--out")
+    # every bag (given, or in the folder given) gets a copy with its clouds split in two
+    split_bags = {path: plan.out / (path.name.removesuffix(".bag").removesuffix(".mcap")
+                                    + "_ground_split")
+                  for path, src in ds.sources.items() if getattr(src, "layout", "") == "bag"}
+    if len(set(split_bags.values())) < len(split_bags):
+        raise CLIError("two bags of the folder would write the same split bag: "
+                       + ", ".join(sorted(str(p) for p in split_bags)))
+    if split_bags:
+        config["output_bag" if ds.layout == "bag" else "output_bags"] = (
+            str(next(iter(split_bags.values()))) if ds.layout == "bag"
+            else {str(k): str(v) for k, v in split_bags.items()})
+        for split_bag in split_bags.values():
+            if split_bag.exists() and not args.resume:
+                raise CLIError(f"{split_bag} exists: a bag is never overwritten; choose "
+                               "another --out")
     write_config(plan.out, config)
     done = 0
     times = []
     failed: list[tuple[str, str]] = []
-    masks: dict[int, np.ndarray] = {}
+    masks: dict[Path, dict[int, np.ndarray]] = {p: {} for p in split_bags}
     detected: dict[str, dict] = {}
-    todo = [r for r in ds.frames if not plan.done(r)]
+    todo = [r for r in ds.frames if not plan.done(r)
+            and not (r.path in split_bags and split_bags[r.path].exists())]  # a finished bag
     skipped = len(ds.frames) - len(todo)
-    if split_bag is not None and split_bag.exists():
-        todo = []  # resuming a finished bag run
     bar = tqdm(total=len(todo), desc=f"segment[{seg.name}]", unit="frame", disable=args.quiet)
     for _, ref, cloud in ds.select(todo).stream():
         bar.update()
@@ -157,8 +163,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
         except (ValueError, OSError) as err:
             failed.append((ref.name if ref.index is not None else str(ref.path), str(err)))
             continue
-        if split_bag is not None:
-            masks[ref.index] = res.mask
+        if ref.path in masks and ref.index is not None:
+            masks[ref.path][ref.index] = res.mask
         times.append(res.timings["total"])
         if "detected" in res.params:
             detected[ref.name if ref.index is not None else str(ref.path)] = {
@@ -177,12 +183,21 @@ def cmd_segment(args: argparse.Namespace) -> int:
                 np.save(fh, res.score, allow_pickle=False)
         done += 1
     bar.close()
-    if split_bag is not None and masks:
+    for path, split_bag in split_bags.items():
+        if not masks[path] or split_bag.exists():
+            continue
         from ..io.bags import write_split_bag
 
-        write_split_bag(split_bag, ds.source, masks)
-        print(f"wrote {split_bag} ({ds.source.topic}/ground and /nonground, "
-              f"{len(masks)} message(s))")
+        # frames finished by an earlier, interrupted run (--resume): their masks from the
+        # outputs they wrote, so that the split bag holds every message
+        for ref in ds.frames:
+            if ref.path == path and ref.index not in masks[path] and plan.done(ref):
+                masks[path][ref.index] = _written_mask(plan, ref)
+
+        src = ds.sources[path]
+        write_split_bag(split_bag, src, masks[path])
+        print(f"wrote {split_bag} ({src.topic}/ground and /nonground, "
+              f"{len(masks[path])} message(s))")
     if detected:  # what was detected per frame, beside config.json (merged on --resume)
         import json
 
@@ -193,6 +208,17 @@ def cmd_segment(args: argparse.Namespace) -> int:
     print(f"segmented {done} frame(s) with {seg.name} into {plan.out} "
           f"(skipped {skipped} finished; median {med:.1f} ms/frame)")
     return report_failures(failed)
+
+
+def _written_mask(plan, ref):
+    """The ground mask a frame's outputs of an earlier run hold (``.npy`` or ``.label``)."""
+    import numpy as np
+
+    from .. import io
+
+    if ".npy" in plan.suffixes:
+        return np.load(plan.path(ref, ".npy"), allow_pickle=False).astype(bool)
+    return (io.read_label(plan.path(ref, ".label")) & 0xFFFF) == LABEL_GROUND
 
 
 def cmd_label(args: argparse.Namespace) -> int:

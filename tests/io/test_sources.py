@@ -392,3 +392,115 @@ def test_label_a_bag_then_train_from_the_label_folder(tmp_path, scans):
     assert len(cloud) == len(scans[1][0]) and gt.shape == (len(cloud),)
     frames = load_frames([labels], sensor="VLP-16")
     assert len(frames) == 3 and frames[0].source == "heuristic"
+
+
+# --- a folder of recordings ---------------------------------------------------------------------
+
+def _recordings_folder(tmp_path, scans):
+    """Two ROS 2 bags with the same topic, a ROS 1 bag and a frame file in one folder."""
+    folder = tmp_path / "drive"
+    folder.mkdir()
+    _write_bag(folder / "morning", scans, "ouster_like")
+    _write_bag(folder / "noon", scans[:2], "xyzi_f32")
+    _write_bag(folder / "evening.bag", scans[2:], "velodyne_be", version=1)
+    io.write_kitti_bin(folder / "single.bin", scans[0][0].to_numpy(("intensity",)))
+    (folder / "notes").mkdir()  # a plain sub-folder: not a recording, not looked into
+    return folder
+
+
+def test_a_folder_of_bags_and_files(tmp_path, scans):
+    folder = _recordings_folder(tmp_path, scans)
+    ds = Dataset(folder)
+    assert ds.layout == "folder" and len(ds) == 3 + 2 + 1 + 1
+    assert set(ds.sources) == {folder / "morning", folder / "noon", folder / "evening.bag"}
+    stems = [r.stem for r in ds.frames]
+    assert len(set(stems)) == len(stems)  # the bags share a topic; their names keep them apart
+    assert stems[:1] == ["evening_lidar_points_000000"]
+    assert "morning_lidar_points_000002" in stems and "noon_lidar_points_000001" in stems
+    assert "single" in stems
+    assert ds.source_of(ds.by_stem()["single"]) is None
+    # the stream reads each recording once and gives every frame, in the folder's order
+    got = {}
+    for k, ref, cloud in ds.stream():
+        assert ref is ds.frames[k] and not isinstance(cloud, Exception)
+        got[ref.stem] = cloud
+    assert sorted(got) == sorted(stems)
+    one = Dataset(folder / "morning")
+    for _, ref, cloud in one.stream():
+        np.testing.assert_array_equal(got["morning_" + ref.stem].xyz, cloud.xyz)
+        np.testing.assert_array_equal(ds.read_cloud(stems.index("morning_" + ref.stem)).xyz,
+                                      cloud.xyz)
+    assert len(got["single"]) == len(scans[0][0])
+    # a selection keeps the sources: frames of two recordings and the file, out of order
+    sel = ds.select([ds.frames[4], ds.frames[0], ds.frames[-1]])
+    assert [r.stem for _, r, _ in sel.stream()] == [r.stem for r in sel.frames]
+    # the topic applies to the folder's bags; a folder without bags has no use for one
+    assert len(Dataset(folder, topic="/lidar/points")) == len(ds)
+    with pytest.raises(ValueError, match=r"evening\.bag.*topic '/nope' is not"):
+        Dataset(folder, topic="/nope")
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    io.write_kitti_bin(plain / "a.bin", scans[0][0].to_numpy(("intensity",)))
+    with pytest.raises(ValueError, match="applies to bags.*holds none"):
+        Dataset(plain, topic="/lidar/points")
+
+
+def test_an_unreadable_recording_in_a_folder_is_named(tmp_path, scans):
+    pytest.importorskip("velodyne_decoder")
+    folder = tmp_path / "f"
+    folder.mkdir()
+    io.write_kitti_bin(folder / "a.bin", scans[0][0].to_numpy(("intensity",)))
+    (folder / "broken.pcap").write_bytes(b"\x00" * 100)
+    with pytest.raises(ValueError, match=r"cannot open the recording .*broken\.pcap"):
+        Dataset(folder)
+
+
+def test_segment_a_folder_of_bags_splits_each_and_resumes(tmp_path, scans, capsys):
+    folder = _recordings_folder(tmp_path, scans)
+    out = tmp_path / "out"
+    args = ["segment", str(folder), "-o", str(out), "-m", "height", "-p", "sensor=VLP-16",
+            "-q"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("wrote") == 3 and "segmented 7 frame(s)" in printed
+    for name, n in (("morning", 3), ("noon", 2), ("evening", 1)):
+        split = out / f"{name}_ground_split"
+        g = BagSource(split, "/lidar/points/ground")
+        assert len(g) == n
+    assert len(list(out.glob("*.npy"))) == 7
+    # an interrupted run: one split bag not written yet, one frame of its bag not finished
+    import shutil
+
+    shutil.rmtree(out / "morning_ground_split")
+    (out / "morning_lidar_points_000001.npy").unlink()
+    assert main(args + ["--resume"]) == 0
+    printed = capsys.readouterr().out
+    assert "segmented 1 frame(s)" in printed and "skipped 6 finished" in printed
+    g = BagSource(out / "morning_ground_split", "/lidar/points/ground")
+    n = BagSource(out / "morning_ground_split", "/lidar/points/nonground")
+    assert len(g) == len(n) == 3  # every message, the two finished before taken from their .npy
+    for k, cloud in g.iter_clouds():
+        ref = pcground.segment_ground(scans[k][0], method="height", sensor="VLP-16")
+        assert len(cloud) == ref.n_ground and len(cloud) + len(n.read(k)) == len(scans[k][0])
+
+
+def test_label_a_folder_of_bags_and_files(tmp_path, scans):
+    folder = _recordings_folder(tmp_path, scans)
+    labels = tmp_path / "labels"
+    assert main(["label", str(folder), "-o", str(labels), "--methods", "height,polar_grid",
+                 "--sensor", "VLP-16", "--workers", "2", "-q"]) == 0
+    ds = Dataset(labels)
+    assert ds.layout == "labels" and len(ds.with_ground_truth()) == 7
+    assert set(ds.sources) == {folder / "morning", folder / "noon", folder / "evening.bag"}
+    cloud, gt = ds[ds.frames.index(ds.by_stem()["noon_lidar_points_000001"])]
+    assert len(cloud) == len(scans[1][0]) and gt.shape == (len(cloud),) and (gt == 1).any()
+
+
+def test_a_folder_of_ouster_pcaps():
+    pytest.importorskip("ouster.sdk")
+    ds = Dataset(data_path("recordings", "ouster"))
+    assert ds.layout == "folder" and len(ds) == 5 and len(ds.sources) == 3
+    assert [r.stem for r in ds.frames][:2] == ["OS-0-32-U1_v2.2.0_1024x10_000000",
+                                               "OS-1-128_v2.3.0_1024x10_lb_n3_000000"]
+    heights = [cloud.meta["height"] for _, _, cloud in ds.stream()]
+    assert heights == [32, 128, 128, 128, 32]
