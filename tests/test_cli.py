@@ -86,6 +86,39 @@ def test_help(argv, capsys):
     assert main(argv) == 0
 
 
+def test_every_methods_option_has_the_short_form():
+    from pcground.cli import build_parser
+
+    parser = build_parser()
+    for argv in (["compare", "d", "-o", "x"], ["label", "d", "-o", "x"], ["demo"],
+                 ["warmup"]):
+        args = parser.parse_args(argv + ["-m", "height,mrf"])
+        assert args.methods == "height,mrf", argv
+    assert parser.parse_args(["segment", "d", "-o", "x", "-m", "height"]).method == "height"
+
+
+def test_a_warning_during_a_run_prints_above_the_progress_bar(tmp_path):
+    # a VLP-16 scan makes the CNN fall back to polar_grid with a warning, mid-run
+    from pcground import sim
+
+    cloud, _ = sim.scan(sim.scenes.suburban(seed=1), sensor="VLP-16", seed=1)
+    io.write_kitti_bin(tmp_path / "a.bin", cloud.to_numpy(("intensity",)))
+    # a process of its own: the console's log handler is the one main() sets up
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "pcground", "segment", str(tmp_path / "a.bin"),
+                          "-o", str(tmp_path / "out")], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    err = run.stderr
+    warning = [line for line in err.split("\n") if "falls back" in line or
+               "instead (CNNConfig.fallback)" in line]
+    assert warning, err
+    # the bar was cleared before the message: the message starts its own line
+    assert warning[0].lstrip("\r ").startswith("WARNING pcground"), warning[0]
+
+
 def test_warmup_fills_an_empty_kernel_cache(tmp_path):
     """``pcground warmup`` in a fresh process with an empty cache leaves the compiled kernels
     of the CNN pipeline and the baselines there."""

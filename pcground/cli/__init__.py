@@ -68,7 +68,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        return int(args.func(args) or 0)
+        # warnings logged while a progress bar runs print above it instead of through it
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        with logging_redirect_tqdm():
+            return int(args.func(args) or 0)
     except (Exception, KeyboardInterrupt) as err:
         code = exit_code(err)
         if code is None:

@@ -19,7 +19,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--scene", default="urban", help="urban, suburban, hilly, offroad or flat")
     s.add_argument("--seed", type=int, default=0, help="scene and scan seed")
     s.add_argument("--sensor", default="HDL-64E", help="sensor profile")
-    s.add_argument("--methods", default="all", help="comma-separated methods, or 'all'")
+    s.add_argument("--methods", "-m", default="all", help="comma-separated methods, or 'all'")
     s.add_argument("--param", "-p", action="append", metavar="METHOD.NAME=VALUE",
                    help="parameter of one method (JSON value), repeatable")
     s.add_argument("--out", "-o", default="results/demo", help="output folder")
@@ -28,7 +28,7 @@ def add_parsers(sub) -> None:
 
     s = sub.add_parser("warmup", help="compile the numba kernels ahead (fills the per-user "
                                       "cache, so later first calls start warm)")
-    s.add_argument("--methods", default=None,
+    s.add_argument("--methods", "-m", default=None,
                    help="comma-separated methods (default: the CNN and the baselines)")
     s.add_argument("--backend", default=None, help="backend of the cnn method")
     s.add_argument("--aot", action="store_true",

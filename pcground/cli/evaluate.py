@@ -19,7 +19,7 @@ from ._common import (
 def add_parsers(sub) -> None:
     s = sub.add_parser("compare", help="run methods over a labelled dataset; tables and PR plot")
     s.add_argument("data", help="a folder of frames with ground truth beside them")
-    s.add_argument("--methods", default=None,
+    s.add_argument("--methods", "-m", default=None,
                    help="comma-separated methods, or 'all' (default: all, or the config's)")
     add_config_option(s)
     s.add_argument("--protocol", default=None,
@@ -30,8 +30,12 @@ def add_parsers(sub) -> None:
     s.add_argument("--param", "-p", action="append", metavar="METHOD.NAME=VALUE",
                    help="parameter of one method (JSON value), repeatable, e.g. "
                         "-p mrf.iterations=8")
-    s.add_argument("--ref-recall", type=float, default=0.992)
-    s.add_argument("--ref-precision", type=float, default=0.924)
+    s.add_argument("--ref-recall", type=float, default=0.992,
+                   help="recall at which the table gives each method's precision (P@R; "
+                        "default 0.992, the paper's reference point)")
+    s.add_argument("--ref-precision", type=float, default=0.924,
+                   help="precision at which the table gives each method's recall (R@P; "
+                        "default 0.924, the paper's reference point)")
     s.add_argument("--xyz-only", action="store_const", const=True, default=None,
                    help=".bin files hold float32 x 3 (default: detected per file)")
     s.add_argument("--topic", default=None, help="the point-cloud topic of a bag")

@@ -52,7 +52,7 @@ def add_parsers(sub) -> None:
     s = sub.add_parser("label", help="heuristic ground labels for a folder of frames")
     s.add_argument("data", help="a point-cloud file or a folder of them")
     s.add_argument("--out", "-o", required=True, help="output folder (<stem>.npy int8 labels)")
-    s.add_argument("--methods", default=None,
+    s.add_argument("--methods", "-m", default=None,
                    help="comma-separated baselines to combine (default: polar_grid,"
                         "ring_breakpoint,range_diff,mrf)")
     s.add_argument("--ground-min", type=float, default=None,
