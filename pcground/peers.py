@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -99,21 +100,30 @@ def _outputs(mask: np.ndarray, setup, score: np.ndarray | None = None) -> tuple:
     return score, mask, {"detected": setup.to_dict()}
 
 
+#: Serialises :func:`_quiet_stdout`: two threads swapping file descriptor 1 at once could
+#: each save the other's /dev/null and leave the process's stdout silenced for good.
+_STDOUT_LOCK = threading.RLock()
+
+
 @contextlib.contextmanager
 def _quiet_stdout():
-    """Silence C++ code that prints to file descriptor 1 (Patchwork++'s constructor does)."""
-    try:
-        fd = os.dup(1)
-    except OSError:  # pragma: no cover - no stdout
-        yield
-        return
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
+    """Silence C++ code that prints to file descriptor 1 (Patchwork++'s constructor does).
+
+    The descriptor is the process's: whatever another thread writes to it meanwhile is lost
+    too, so keep the block short (a constructor)."""
+    with _STDOUT_LOCK:
+        try:
+            fd = os.dup(1)
+        except OSError:  # pragma: no cover - no stdout
             yield
-    finally:
-        os.dup2(fd, 1)
-        os.close(fd)
+            return
+        try:
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), 1)
+                yield
+        finally:
+            os.dup2(fd, 1)
+            os.close(fd)
 
 
 class _PeerConfig(MethodConfig):
@@ -310,7 +320,9 @@ class _PatchworkBase(GroundSegmenter):
 
     def __init__(self, config=None, **params) -> None:
         super().__init__(config, **params)
-        self._instance = None
+        self._instance = None  # the instance a sequence carries from frame to frame
+        # one frame at a time through the sequence's instance (its state is the frames')
+        self._sequence_lock = threading.Lock()
         # sensor_height="auto": GroundSegmenter.segment resolves the setup on the whole cloud
         self.detects_sensor = self.config._auto_height()
 
@@ -335,16 +347,23 @@ class _PatchworkBase(GroundSegmenter):
     def _segment(self, cloud: Cloud, timings):
         t0 = time.perf_counter()
         setup = _detected_setup(self, cloud)
-        if self._instance is None or not self.config.sequence or setup is not None:
-            self._instance = self._new(setup.height if setup is not None else None)
         pts = np.zeros((len(cloud), 4), dtype=np.float32)
         # levelled, the cloud's own heading kept (the zone model's sectors stay where the
         # published configuration puts them)
         pts[:, :3] = cloud.xyz if setup is None else setup.levelled_xyz(cloud.xyz, turn=False)
         if cloud.intensity is not None:
             pts[:, 3] = cloud.intensity
-        self._instance.estimateGround(pts)
-        idx = np.asarray(self._instance.getGroundIndices(), dtype=np.int64).ravel()
+        height = setup.height if setup is not None else None
+        if self.config.sequence:
+            with self._sequence_lock:
+                if self._instance is None or setup is not None:
+                    self._instance = self._new(height)
+                self._instance.estimateGround(pts)
+                idx = np.asarray(self._instance.getGroundIndices(), dtype=np.int64).ravel()
+        else:  # an instance of this call's own: threads sharing the segmenter never meet
+            inst = self._new(height)
+            inst.estimateGround(pts)
+            idx = np.asarray(inst.getGroundIndices(), dtype=np.int64).ravel()
         mask = np.zeros(len(cloud), dtype=bool)
         idx = idx[(idx >= 0) & (idx < len(cloud))]
         mask[idx] = True
@@ -536,6 +555,7 @@ class LinefitSegmenter(GroundSegmenter):
         if self.detects_sensor and not (self.reference_height and self.reference_height > 0):
             raise ValueError(f"LinefitConfig: the TOML height {self.reference_height!r} is not a "
                              "positive number: sensor_height='auto' needs one to shift to")
+        self._lock = threading.Lock()
         with _quiet_stdout():
             if text is None:
                 self._fn = ground_seg()
@@ -556,7 +576,8 @@ class LinefitSegmenter(GroundSegmenter):
         setup = _detected_setup(self, cloud)
         xyz = cloud.xyz if setup is None else setup.levelled_xyz(
             cloud.xyz, turn=False, ground_below=self.reference_height)
-        lab = np.asarray(self._fn.run(np.ascontiguousarray(xyz, dtype=np.float32))).ravel()
+        with self._lock:  # linefit's segmenter keeps each call's bins in its members
+            lab = np.asarray(self._fn.run(np.ascontiguousarray(xyz, dtype=np.float32))).ravel()
         if lab.shape[0] != len(cloud):
             raise RuntimeError(f"linefit returned {lab.shape[0]} labels for {len(cloud)} points")
         mask = lab.astype(bool)

@@ -196,3 +196,43 @@ def test_segment_ground_reuses_a_cached_segmenter(method, scan, monkeypatch):
     assert len(built) == expected
     _assert_same_mask(seg, a.mask, b.mask)
     _assert_same_mask(seg, a.mask, seg.segment(part).mask)
+
+
+def test_one_segmenter_shared_by_threads(method, scan):
+    """A segmenter used from several threads at once (a ROS node's executor; the cached
+    segmenters of segment_ground) gives every frame the result it gives alone."""
+    import threading
+
+    from pcground import sim
+
+    s = _seg(method)
+    if not s.cacheable:
+        pytest.skip(f"{method} carries state from frame to frame by design")
+    pts, _ = scan
+    other, _ = sim.scan(sim.scenes.suburban(seed=8), sensor="HDL-64E", seed=8)
+    bad = pts.copy()
+    bad[::101, :3] = np.nan
+    frames = [pts, other.to_numpy(("intensity",)), bad]
+    alone = [s.segment(f) for f in frames]
+    got: list[tuple[int, object]] = []
+    errors: list[BaseException] = []
+
+    def work(t):
+        try:
+            for k in range(2 * len(frames)):
+                j = (k + t) % len(frames)
+                got.append((j, s.segment(frames[j])))
+        except BaseException as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not errors, errors
+    assert len(got) == 3 * 2 * len(frames)
+    for j, res in got:
+        _assert_same_mask(s, res.mask, alone[j].mask)
+        if s.deterministic:
+            np.testing.assert_array_equal(res.score, alone[j].score)

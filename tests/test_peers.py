@@ -85,3 +85,28 @@ def test_linefit_auto_with_a_toml_file(tmp_path, vlp16_low):
     bad.write_text("[important]\nheight = -1.0\n")
     with pytest.raises(ValueError, match="positive"):
         pcground.make_segmenter("linefit", config_path=str(bad))
+
+
+def test_quiet_stdout_from_many_threads_leaves_stdout_in_place():
+    """Each thread swaps file descriptor 1 for /dev/null and back; without the lock two
+    threads at once could leave the process writing to /dev/null for good."""
+    import os
+    import threading
+    import time
+
+    from pcground.peers import _quiet_stdout
+
+    before = os.fstat(1)
+
+    def work():
+        for _ in range(20):
+            with _quiet_stdout():
+                time.sleep(0.001)
+
+    threads = [threading.Thread(target=work) for _ in range(6)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    after = os.fstat(1)
+    assert (after.st_dev, after.st_ino) == (before.st_dev, before.st_ino)
