@@ -633,6 +633,23 @@ def roll_pitch_of_normal(normal: np.ndarray) -> tuple[float, float]:
     return float(roll), float(pitch)
 
 
+def _units_hint(xyz: np.ndarray, valid: np.ndarray) -> str:
+    """A hint where the points' ranges say the coordinates are not in metres ('' else)."""
+    v = np.flatnonzero(valid)
+    if v.size == 0:
+        return ""
+    sample = xyz[v[:: max(1, v.size // 2000)]].astype(np.float64)
+    med = float(np.median(np.hypot(sample[:, 0], sample[:, 1])))
+    if med > 500.0:
+        return (f"; the points' median horizontal range is {med:,.0f}: pcground takes "
+                "metres in the sensor's frame (millimetres? divide by 1000; a map frame? "
+                "subtract the sensor's position)")
+    if 0.0 < med < 0.5:
+        return (f"; the points' median horizontal range is {med:.3g}: pcground takes "
+                "metres (scaled or normalised coordinates?)")
+    return ""
+
+
 def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
                      r_max: float = 25.0, max_tilt_deg: float = 20.0, seed: int = 0,
                      ) -> tuple[np.ndarray, float, int]:
@@ -668,7 +685,7 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
         raise DetectionError(
             f"the mounting (sensor height, roll, pitch) could not be detected: only "
             f"{idx.size} points lie {r_min:g}-{r_max:g} m from the sensor; give sensor_height "
-            "(and roll_deg / pitch_deg)")
+            "(and roll_deg / pitch_deg)" + _units_hint(xyz, valid))
     from ._kernels import kernels
     lowest_two = kernels("mount", "lowest_two")
 

@@ -252,7 +252,8 @@ def _xyz_array(a: np.ndarray, what: str) -> np.ndarray:
 
 def input_kind(obj: Any) -> str:
     """Name the kind of point-cloud object: ``'cloud'``, ``'numpy'``, ``'structured'``,
-    ``'o3d_legacy'``, ``'o3d_tensor'`` or ``'unknown'``. Never imports open3d."""
+    ``'o3d_legacy'``, ``'o3d_tensor'``, ``'array_like'`` (another library's array with NumPy's
+    array protocol: a torch tensor, a JAX array) or ``'unknown'``. Never imports open3d."""
     if isinstance(obj, Cloud):
         return "cloud"
     mod = type(obj).__module__ or ""
@@ -261,7 +262,26 @@ def input_kind(obj: Any) -> str:
         return "o3d_tensor" if ".t." in mod or mod.endswith(".t.geometry") else "o3d_legacy"
     if isinstance(obj, np.ndarray):
         return "structured" if obj.dtype.names else "numpy"
+    if not isinstance(obj, (str, bytes)) and (
+            hasattr(type(obj), "__array__") or hasattr(obj, "__array_interface__")):
+        return "array_like"  # a torch / JAX / other array speaking NumPy's array protocol
     return "unknown"
+
+
+def _as_numpy(obj: Any) -> np.ndarray:
+    """An array-protocol object (a torch tensor, a JAX array...) as a NumPy array (no copy
+    where the object allows it)."""
+    try:
+        a = np.asarray(obj)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(
+            f"cannot read a {type(obj).__module__}.{type(obj).__name__} as a point array: "
+            f"{err} (a tensor on a GPU or one that requires grad: pass tensor.detach().cpu())"
+        ) from None
+    if a.dtype == object:
+        raise ValueError(f"a {type(obj).__module__}.{type(obj).__name__} gave an array of "
+                         "Python objects, not numbers")
+    return a
 
 
 def _from_structured(a: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -347,6 +367,8 @@ def as_cloud(
         * ``open3d.geometry.PointCloud`` (xyz only) or ``open3d.t.geometry.PointCloud``
           (``positions`` plus any (N,) or (N, 1) attributes).
         * an existing :class:`Cloud` (returned as is unless attributes are added).
+        * any object of NumPy's array protocol (a CPU torch tensor, a JAX array), read as
+          the array it gives.
     intensity, ring, time : array_like, shape (N,) or (N, 1), optional
         Per-point attributes that override those found in ``obj``.
     attrs : mapping, optional
@@ -375,6 +397,9 @@ def as_cloud(
     (as a read-only view). Rows with NaN/inf coordinates are kept and flagged invalid.
     """
     kind = input_kind(obj)
+    if kind == "array_like":
+        obj = _as_numpy(obj)
+        kind = input_kind(obj)
     extra: dict[str, Any] = dict(attrs or {})
     for name, value in (("intensity", intensity), ("ring", ring), ("time", time)):
         if value is not None:
@@ -424,8 +449,9 @@ def as_cloud(
     else:
         raise TypeError(
             f"cannot make a point cloud from {type(obj).__module__}.{type(obj).__name__}; "
-            "pass an (N,3)/(N,4)/(N,5) array, a structured array with x/y/z fields, "
-            "an open3d PointCloud or a pcground.Cloud"
+            "pass an (N,3)/(N,4)/(N,5) array (or an object of NumPy's array protocol: a "
+            "torch tensor...), a structured array with x/y/z fields, an open3d PointCloud or "
+            "a pcground.Cloud"
         )
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:

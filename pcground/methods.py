@@ -135,7 +135,8 @@ class GroundResult:
 
         The result has the caller's type: numpy arrays (plain or structured) give rows,
         ``open3d.geometry.PointCloud`` and ``open3d.t.geometry.PointCloud`` give the same kind
-        of point cloud, a :class:`~pcground.Cloud` gives a Cloud.
+        of point cloud, a :class:`~pcground.Cloud` gives a Cloud, an array of another library
+        (a torch tensor) its own rows.
         """
         keep = ~self.mask if invert else self.mask
         kind = input_kind(cloud)
@@ -145,6 +146,9 @@ class GroundResult:
             return cloud.subset(keep)
         if kind in ("numpy", "structured"):
             self._check_len(cloud.shape[0], n)
+            return cloud[keep]
+        if kind == "array_like":  # a torch tensor, a JAX array: its own boolean indexing
+            self._check_len(int(cloud.shape[0]), n)
             return cloud[keep]
         if kind == "o3d_legacy":
             self._check_len(len(cloud.points), n)

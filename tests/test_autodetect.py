@@ -110,6 +110,17 @@ def test_detection_failures_name_the_parameter():
         detect_setup(wall.astype(np.float32), "HDL-64E")
     with pytest.raises(ValueError, match="sensor_height"):
         pcground.make_segmenter("height", sensor_height=0.0)
+    # the far points above carry no hint (50 m is a plausible range); a scan in millimetres
+    # or in a map frame, and a normalised one, do
+    with pytest.raises(DetectionError) as err:
+        detect_setup(far.astype(np.float32), "HDL-64E")
+    assert "median horizontal range" not in str(err.value)
+    cloud, _ = sim.scan(sim.scenes.urban(seed=1), sensor="HDL-64E", seed=1)
+    with pytest.raises(DetectionError, match=r"median horizontal range is 8,\d{3}: .*metres.*"
+                                             r"millimetres\? divide by 1000"):
+        pcground.segment_ground((cloud.xyz * 1000).astype(np.float32), method="polar_grid")
+    with pytest.raises(DetectionError, match=r"median horizontal range is 0\.0\d+: .*scaled"):
+        pcground.segment_ground((cloud.xyz / 100).astype(np.float32), method="polar_grid")
 
 
 def test_match_profile_rejects_far_fans():

@@ -155,3 +155,46 @@ def test_cloud_passthrough_and_subset(small_cloud):
     assert len(s) == 10 and s.intensity.shape == (10,)
     assert "Cloud(n=400" in repr(c)
     assert isinstance(c, pcground.Cloud)
+
+
+def test_array_protocol_objects_torch_tensors():
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(0)
+    pts = (rng.normal(size=(500, 4)) * [10, 10, 1, 0.1]).astype(np.float32)
+    pts[:, 3] = np.abs(pts[:, 3])
+    t = torch.from_numpy(pts)
+    c = as_cloud(t)
+    np.testing.assert_array_equal(c.xyz, pts[:, :3])
+    np.testing.assert_array_equal(c.intensity, as_cloud(pts).intensity)
+    xyz = np.ascontiguousarray(pts[:, :3])
+    assert np.shares_memory(as_cloud(torch.from_numpy(xyz)).xyz, xyz)  # no copy, as numpy's
+    res = pcground.segment_ground(t, method="height", sensor_height=1.7)
+    ref = pcground.segment_ground(pts, method="height", sensor_height=1.7)
+    np.testing.assert_array_equal(res.mask, ref.mask)
+    kept = res.select(t, invert=True)  # the caller's type back
+    assert isinstance(kept, torch.Tensor) and kept.shape == (int((~ref.mask).sum()), 4)
+    np.testing.assert_array_equal(kept.numpy(), pts[~ref.mask])
+    with pytest.raises(ValueError, match="cloud has 499 points but the result has 500"):
+        res.select(t[:499])
+    # a tensor that cannot give its memory says what to do
+    with pytest.raises(ValueError, match=r"torch\.Tensor as a point array.*detach\(\)\.cpu\(\)"):
+        as_cloud(t.clone().requires_grad_(True))
+    with pytest.raises(ValueError, match="shape"):
+        as_cloud(t[:, :2])
+
+
+def test_any_array_protocol_object():
+    class Interface:  # an array exporter that is neither numpy nor torch
+        def __init__(self, a):
+            self.__array_interface__ = a.__array_interface__
+            self._keep = a
+
+    pts = np.arange(30, dtype=np.float32).reshape(10, 3)
+    np.testing.assert_array_equal(as_cloud(Interface(pts)).xyz, pts)
+
+    class Objects:
+        def __array__(self, dtype=None, copy=None):
+            return np.array([[object()] * 3], dtype=object)
+
+    with pytest.raises(ValueError, match="Python objects"):
+        as_cloud(Objects())
