@@ -90,13 +90,13 @@ def compare(
     from .registry import applicable_params
 
     datasets = _as_datasets(frames, xyz_only=xyz_only, protocol=protocol)
-    refs = [(ds, i) for ds in datasets for i in range(len(ds))]
-    missing = [ds.frames[i].name for ds, i in refs if ds.frames[i].gt_path is None]
-    refs = [(ds, i) for ds, i in refs if ds.frames[i].gt_path is not None]
+    missing = [r.name for ds in datasets for r in ds.frames if r.gt_path is None]
+    datasets = [ds.with_ground_truth() for ds in datasets]
+    datasets = [ds for ds in datasets if len(ds)]
     if missing:
         log.warning("%d frame(s) without ground truth skipped: %s", len(missing),
                     ", ".join(missing[:5]))
-    if not refs:
+    if not datasets:
         raise ValueError("no frame has ground truth (<stem>.label, <file>.ann or <stem>.gt.npy)")
     params = params or {}
     unknown = sorted(set(params) - set(methods))
@@ -104,22 +104,27 @@ def compare(
         raise ValueError(f"parameters given for methods not compared: {', '.join(unknown)}")
     segs = [make_segmenter(m, **{**applicable_params(m, {"sensor": sensor}),
                                  **params.get(m, {})}) for m in methods]
-    data = [ds.sample(i) for ds, i in refs]
+    paths = [str(r.path) for ds in datasets for r in ds.frames]
     summaries = []
-    total = len(segs) * len(data)
+    total = len(segs) * len(paths)
     bar = tqdm(total=total, desc="compare", unit="run", disable=not progress)
     for seg in segs:
         acc = Accumulator()
         ms, per = [], []
-        seg.segment(data[0].cloud)  # warm-up: compilation, weights
         has_score = True
-        for smp in data:
-            res = seg.segment(smp.cloud)
+        warm = False
+        # one frame in memory at a time (a whole sequence fits any machine), read again for
+        # every method so that each method's frames run back to back as before
+        for cloud, gt, name in _labelled(datasets):
+            if not warm:
+                seg.segment(cloud)  # warm-up: compilation, weights
+                warm = True
+            res = seg.segment(cloud)
             ms.append(res.timings["total"])
             if len(np.unique(res.score[res.valid])) <= 2:
                 has_score = False
-            m = acc.add(res, smp.gt, valid=res.valid, xyz=smp.cloud.xyz, max_range=max_range)
-            per.append((smp.name, m))
+            m = acc.add(res, gt, valid=res.valid, xyz=cloud.xyz, max_range=max_range)
+            per.append((name, m))
             bar.update()
         pooled = acc.pooled(ref_recall, ref_precision)
         if not has_score:
@@ -130,9 +135,19 @@ def compare(
                                        acc.curve() if has_score else None, has_score))
     bar.close()
     if write:
-        _write(summaries, Path(out), data, protocol, max_range, ref_recall, ref_precision,
+        _write(summaries, Path(out), paths, protocol, max_range, ref_recall, ref_precision,
                {s.name: s.params for s in segs})
     return summaries
+
+
+def _labelled(datasets: Sequence[Dataset]):
+    """(cloud, ground truth, frame name) of every frame, one pass over each dataset (a
+    recording read once); a frame that cannot be read raises, naming it."""
+    for ds in datasets:
+        for i, ref, cloud in ds.stream():
+            if isinstance(cloud, Exception):
+                raise ValueError(f"{ref.name}: {cloud}") from cloud
+            yield cloud, ds.ground_truth(i, cloud), ref.name
 
 
 def _as_datasets(frames, *, xyz_only: bool | None, protocol: str) -> list[Dataset]:
@@ -157,13 +172,13 @@ FRAME_COLUMNS = (
 )
 
 
-def _write(summaries, out, data, protocol, max_range, ref_recall, ref_precision, params):
+def _write(summaries, out, paths, protocol, max_range, ref_recall, ref_precision, params):
     from .viz import plot_pr
 
     out.mkdir(parents=True, exist_ok=True)
     rng = "all points" if max_range is None else f"points within {max_range:g} m"
     preamble = [
-        f"# Method comparison: {len(data)} frames, protocol `{protocol}`, {rng}", "",
+        f"# Method comparison: {len(paths)} frames, protocol `{protocol}`, {rng}", "",
         "Precision, recall, F1 and IoU are per-frame means; AP, best F and the reference points "
         f"are pooled over all points (P@R = precision at recall {ref_recall}, R@P = recall at "
         f"precision {ref_precision}); '-' = the method gives no score.",
@@ -184,7 +199,7 @@ def _write(summaries, out, data, protocol, max_range, ref_recall, ref_precision,
     points = {s.name: (s.pooled["precision"], s.pooled["recall"]) for s in summaries
               if s.curve is None}
     plot_pr(curves, out / "pr.png", points=points,
-            title=f"{len(data)} frames, {protocol}, {rng}")
-    write_config(out, {"command": "compare", "frames": [str(smp.ref.path) for smp in data],
+            title=f"{len(paths)} frames, {protocol}, {rng}")
+    write_config(out, {"command": "compare", "frames": paths,
                        "protocol": protocol, "max_range": max_range, "ref_recall": ref_recall,
                        "ref_precision": ref_precision, "methods": params})

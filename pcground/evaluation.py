@@ -27,7 +27,7 @@ from .labels import (
 
 __all__ = ["Metrics", "evaluate", "confusion", "semantickitti_gt", "PROTOCOLS", "pr_curve",
            "precision_at_recall", "recall_at_precision", "best_f", "Accumulator", "find_gt",
-           "load_gt",
+           "load_gt", "EXACT_POINTS", "SCORE_BINS",
            "SEMANTICKITTI_GROUND", "SEMANTICKITTI_IGNORE", "VEGETATION"]
 
 @dataclass(frozen=True)
@@ -200,6 +200,13 @@ def evaluate(
     return _metrics_from_counts(tp, fp, fn, tn, ap, bf, bt)
 
 
+#: Pooled scores are kept point by point up to this many points (the PR curve, AP and best F
+#: exactly as scikit-learn computes them); beyond, in a histogram of :data:`SCORE_BINS` bins.
+EXACT_POINTS = 5_000_000
+#: Bins of the pooled score histogram over [0, 1] (width 2**-20, about 1e-6).
+SCORE_BINS = 1 << 20
+
+
 class Accumulator:
     """Per-frame and pooled metrics over a dataset.
 
@@ -208,12 +215,33 @@ class Accumulator:
     per-frame mean); :meth:`pooled` sums confusion counts over all points ("micro" average) and
     computes AP, best F and the paper's precision / recall at reference points from the pooled
     scores.
+
+    Memory stays bounded on whole sequences: the pooled scores are kept exactly up to
+    ``exact_points`` points (5 bytes each), then folded into a histogram of
+    :data:`SCORE_BINS` score bins per class (16 MiB), where a threshold falls on a bin's lower
+    edge and the scores of one bin count as tied.
+
+    Parameters
+    ----------
+    exact_points : int
+        Pooled points kept exactly (default :data:`EXACT_POINTS`).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, exact_points: int = EXACT_POINTS) -> None:
+        if not (isinstance(exact_points, int) and exact_points >= 0):
+            raise ValueError(f"exact_points must be a non-negative integer, got {exact_points!r}")
+        self.exact_points = exact_points
         self.frames: list[Metrics] = []
         self._scores: list[np.ndarray] = []
         self._gts: list[np.ndarray] = []
+        self._kept = 0  # points in _scores
+        self._scored = 0  # frames whose scores were added
+        self._hist: np.ndarray | None = None  # (2, SCORE_BINS) int64: not ground, ground
+
+    @property
+    def binned(self) -> bool:
+        """Whether the pooled scores are held as a histogram (more than ``exact_points``)."""
+        return self._hist is not None
 
     def add(self, result, gt, *, valid=None, score=None, xyz=None, max_range=None) -> Metrics:
         m = evaluate(result, gt, valid=valid, score=score, xyz=xyz, max_range=max_range)
@@ -225,9 +253,28 @@ class Accumulator:
                 keep &= np.asarray(valid, bool)
             if max_range is not None:
                 keep &= within_range(xyz, max_range)
-            self._scores.append(np.asarray(s, np.float32)[keep])
-            self._gts.append(np.asarray(gt)[keep].astype(bool))
+            sk = np.asarray(s, np.float32)[keep]
+            gk = np.asarray(gt)[keep].astype(bool)
+            if not np.isfinite(sk).all():
+                raise ValueError("score holds NaN or inf values among the scored points")
+            self._scored += 1
+            if self._hist is None and self._kept + sk.size > self.exact_points:
+                self._hist = np.zeros((2, SCORE_BINS), dtype=np.int64)
+                for a, b in zip(self._scores, self._gts):
+                    self._bin(a, b)
+                self._scores, self._gts, self._kept = [], [], 0
+            if self._hist is not None:
+                self._bin(sk, gk)
+            else:
+                self._scores.append(sk)
+                self._gts.append(gk)
+                self._kept += sk.size
         return m
+
+    def _bin(self, s: np.ndarray, g: np.ndarray) -> None:
+        b = np.minimum((np.clip(s, 0.0, 1.0) * SCORE_BINS).astype(np.int64), SCORE_BINS - 1)
+        self._hist[1] += np.bincount(b[g], minlength=SCORE_BINS)
+        self._hist[0] += np.bincount(b[~g], minlength=SCORE_BINS)
 
     def mean(self) -> dict[str, float]:
         """Per-frame mean of every float metric."""
@@ -240,6 +287,35 @@ class Accumulator:
             out[k] = float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
         return out
 
+    def _curve(self):
+        """(precision, recall, thresholds, AP) of the pooled scores as
+        :func:`sklearn.metrics.precision_recall_curve` orders them, or None without scores for
+        every frame or without both classes."""
+        if not self.frames or self._scored != len(self.frames):
+            return None
+        if self._hist is None:
+            if not self._scores:
+                return None
+            s = np.concatenate(self._scores)
+            g = np.concatenate(self._gts)
+            if not g.any() or g.all():
+                return None
+            from sklearn.metrics import average_precision_score
+
+            p, r, t = pr_curve(s, g)
+            return p, r, t, float(average_precision_score(g, s))
+        neg, pos = self._hist
+        n_pos = int(pos.sum())
+        if n_pos == 0 or n_pos == int(neg.sum()) + n_pos:
+            return None
+        nz = np.flatnonzero(neg + pos)  # the thresholds: lower edges of the occupied bins
+        tp = np.cumsum(pos[nz][::-1])[::-1].astype(np.float64)
+        fp = np.cumsum(neg[nz][::-1])[::-1].astype(np.float64)
+        p = np.r_[tp / (tp + fp), 1.0]
+        r = np.r_[tp / n_pos, 0.0]
+        ap = float(-np.sum(np.diff(r) * p[:-1]))  # scikit-learn's step-wise sum
+        return p, r, nz / SCORE_BINS, ap
+
     def pooled(self, ref_recall: float = 0.992, ref_precision: float = 0.924) -> dict:
         """Pooled ("micro") metrics plus, with scores, AP, best F and the reference points."""
         tp = sum(m.tp for m in self.frames)
@@ -248,25 +324,16 @@ class Accumulator:
         tn = sum(m.tn for m in self.frames)
         out = _metrics_from_counts(tp, fp, fn, tn).to_dict()
         out.update(precision_at_recall=float("nan"), recall_at_precision=float("nan"))
-        if self._scores and len(self._scores) == len(self.frames):
-            s = np.concatenate(self._scores)
-            g = np.concatenate(self._gts)
-            if g.any() and not g.all():
-                from sklearn.metrics import average_precision_score
-
-                p, r, t = pr_curve(s, g)
-                out["ap"] = float(average_precision_score(g, s))
-                out["best_f"], out["best_threshold"] = best_f(p, r, t)
-                out["precision_at_recall"] = precision_at_recall(p, r, ref_recall)
-                out["recall_at_precision"] = recall_at_precision(p, r, ref_precision)
+        curve = self._curve()
+        if curve is not None:
+            p, r, t, ap = curve
+            out["ap"] = ap
+            out["best_f"], out["best_threshold"] = best_f(p, r, t)
+            out["precision_at_recall"] = precision_at_recall(p, r, ref_recall)
+            out["recall_at_precision"] = recall_at_precision(p, r, ref_precision)
         return out
 
     def curve(self):
         """Pooled (precision, recall) arrays, or None without scores."""
-        if not self._scores or len(self._scores) != len(self.frames):
-            return None
-        g = np.concatenate(self._gts)
-        if not g.any() or g.all():
-            return None
-        p, r, _ = pr_curve(np.concatenate(self._scores), g)
-        return p, r
+        curve = self._curve()
+        return None if curve is None else (curve[0], curve[1])

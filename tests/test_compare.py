@@ -33,6 +33,39 @@ def test_compare_cli_outputs(sim_data, tmp_path, capsys):
     assert len(per) == 6
 
 
+def test_compare_holds_one_frame_at_a_time(tmp_path, monkeypatch):
+    """A whole sequence must fit: compare reads each frame when a method needs it and lets
+    it go, instead of loading every frame first; the results are those of the frames alone."""
+    import gc
+    import weakref
+
+    from pcground.compare import compare
+    from pcground.datasets import Dataset
+
+    d = tmp_path / "seq"
+    sim.write_dataset(d, 5, scene="suburban", seed=40)
+    alive: list[weakref.ref] = []
+    most = []
+    stream = Dataset.stream
+
+    def counting(self):
+        for k, ref, cloud in stream(self):
+            gc.collect()
+            most.append(sum(r() is not None for r in alive))
+            alive.append(weakref.ref(cloud))
+            yield k, ref, cloud
+
+    monkeypatch.setattr(Dataset, "stream", counting)
+    out = compare(d, ["height", "polar_grid"], tmp_path / "out", progress=False)
+    assert len(most) == 2 * 5 and max(most) <= 1  # at most the previous frame still held
+    for summary, method in zip(out, ("height", "polar_grid")):
+        seg = pcground.make_segmenter(method)
+        for (name, m), ref in zip(summary.per_frame, Dataset(d).frames):
+            cloud, gt = Dataset(d)[Dataset(d).frames.index(ref)]
+            assert name == ref.name
+            assert m.f1 == pcground.evaluation.evaluate(seg.segment(cloud), gt).f1
+
+
 def test_compare_errors(tmp_path, capsys):
     d = tmp_path / "nolabels"
     c, _ = sim.scan(sim.scenes.flat(), seed=0)

@@ -73,3 +73,41 @@ def test_semantickitti_protocols():
         semantickitti_gt(lab, protocol="patchwork")
     with pytest.raises(ValueError, match="unknown protocol"):
         semantickitti_gt(lab, protocol="x")
+
+
+def test_pooled_scores_past_the_exact_limit_fold_into_a_histogram():
+    """A whole sequence's pooled scores stay bounded in memory: past ``exact_points`` they go
+    into a 2**20-bin histogram, whose AP, best F and reference points agree with the exact
+    figures (here to 1e-5 on scores that are not quantised)."""
+    from pcground.evaluation import SCORE_BINS, Accumulator
+
+    rng = np.random.default_rng(3)
+    exact, binned = Accumulator(), Accumulator(exact_points=25_000)
+    for _ in range(8):
+        gt = rng.random(10_000) < 0.45
+        score = np.clip(rng.normal(np.where(gt, 0.7, 0.3), 0.2), 0, 1).astype(np.float32)
+        for acc in (exact, binned):
+            acc.add(score >= 0.5, gt.astype(np.int8), score=score)
+    assert not exact.binned and binned.binned
+    a, b = exact.pooled(), binned.pooled()
+    for k in ("precision", "recall", "f1", "iou", "tp", "fp", "fn", "tn"):
+        assert a[k] == b[k], k  # the confusion counts do not depend on the scores' store
+    for k in ("ap", "best_f", "precision_at_recall", "recall_at_precision"):
+        assert abs(a[k] - b[k]) < 1e-5, (k, a[k], b[k])
+    assert abs(a["best_threshold"] - b["best_threshold"]) <= 1.0 / SCORE_BINS + 1e-7
+    p, r = binned.curve()
+    assert p[-1] == 1.0 and r[-1] == 0.0 and np.all(np.diff(r) <= 0)
+    # scores taking few values (a mask's 0 / 1, bins of a coarse net) are exact either way
+    coarse = Accumulator(exact_points=0)
+    ref = Accumulator()
+    for _ in range(3):
+        gt = rng.random(5_000) < 0.5
+        score = np.round(np.clip(gt * 0.6 + rng.random(5_000) * 0.5, 0, 1), 2).astype(np.float32)
+        coarse.add(score >= 0.5, gt, score=score)
+        ref.add(score >= 0.5, gt, score=score)
+    assert coarse.pooled()["ap"] == pytest.approx(ref.pooled()["ap"], abs=1e-12)
+    with pytest.raises(ValueError, match="NaN"):
+        Accumulator().add(np.ones(3, bool), np.ones(3, np.int8),
+                          score=np.array([0.5, np.nan, 1], np.float32))
+    with pytest.raises(ValueError, match="exact_points"):
+        Accumulator(exact_points=-1)

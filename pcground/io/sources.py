@@ -132,11 +132,18 @@ class VelodynePcapSource(_PcapBase):
         self.include_partial = include_partial
         self._vd = _import("velodyne_decoder", "velodyne", "Velodyne pcap")
         frames = []
+        decoded = 0
         for index, (stamp, pts) in enumerate(self._decode()):
+            decoded += 1
             partial = _coverage(pts[:, :3]) < 0.9
             if partial and not include_partial:
                 continue
             frames.append(PcapFrame(index, int(round(stamp.host * 1e9)), partial))
+        if not decoded:
+            raise FormatError(
+                f"{self.path}: no Velodyne packets in the pcap; an Ouster pcap is read with "
+                f"its sensor metadata beside it ({self.path.with_suffix('.json').name} or "
+                f"{self.path.stem}.metadata.json)")
         if not frames:
             raise FormatError(f"{self.path}: no complete rotation in the pcap (give "
                               "include_partial=True to read partial ones)")

@@ -504,3 +504,15 @@ def test_a_folder_of_ouster_pcaps():
                                                "OS-1-128_v2.3.0_1024x10_lb_n3_000000"]
     heights = [cloud.meta["height"] for _, _, cloud in ds.stream()]
     assert heights == [32, 128, 128, 128, 32]
+
+
+def test_an_ouster_pcap_without_its_metadata_says_so(tmp_path):
+    pytest.importorskip("velodyne_decoder")
+    import shutil
+
+    from pcground.io import FormatError
+
+    src = data_path("recordings", "ouster", "OS-1-32-G_v2.1.1_1024x10.pcap")
+    alone = shutil.copy(src, tmp_path / src.name)
+    with pytest.raises(FormatError, match=r"no Velodyne packets.*OS-1-32-G_v2\.1\.1_1024x10\.json"):
+        Dataset(alone)
