@@ -1,9 +1,11 @@
 """A DATMO-style loop: stream frames, remove the ground, cluster the rest into objects.
 
-    python examples/datmo_loop.py [FRAMES_DIR] [--method polar_grid] [--count 5]
+    python examples/datmo_loop.py [SOURCE] [--method polar_grid] [--count 5]
 
-Per frame it prints the number of objects (DBSCAN clusters of non-ground points within 40 m)
-and the milliseconds of each stage. Without FRAMES_DIR it streams simulated urban frames.
+SOURCE is anything :class:`pcground.datasets.Dataset` opens: a frame file, a folder of frames
+and recordings, a SemanticKITTI sequence, a ROS bag, a Velodyne or Ouster pcap. Per frame it
+prints the number of objects (DBSCAN clusters of non-ground points within 40 m) and the
+milliseconds of each stage. Without SOURCE it streams simulated urban frames.
 """
 
 from __future__ import annotations
@@ -14,13 +16,17 @@ import time
 import numpy as np
 
 import pcground
-from pcground import io, sim
+from pcground import sim
+from pcground.datasets import Dataset
 
 
 def frames_from(path, n):
-    if path:
-        for f in io.find_frames(path)[:n]:
-            yield f.name, io.read_cloud(f)
+    if path:  # one pass over a recording, a frame read when the loop wants it
+        for _, ref, cloud in Dataset(path)[:n].stream():
+            if isinstance(cloud, Exception):
+                print(f"{ref.name}: skipped ({cloud})")
+                continue
+            yield ref.name, cloud
     else:
         scene = sim.scenes.urban(seed=21)
         for k in range(n):
@@ -30,7 +36,8 @@ def frames_from(path, n):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("frames", nargs="?", help="a folder of frames (default: simulated)")
+    ap.add_argument("frames", nargs="?", help="a frame, a folder, a sequence, a bag or a pcap "
+                    "(default: simulated frames)")
     ap.add_argument("--method", default=None, help="ground method (default: best available)")
     ap.add_argument("--count", dest="n", type=int, default=5, help="frames to stream")
     ap.add_argument("--eps", type=float, default=0.6, help="DBSCAN radius, metres")

@@ -44,6 +44,13 @@ def test_examples_on_real_data(tmp_path, capsys):
     if not d.exists():
         pytest.skip(f"real data not available: {d}")
     assert _load("datmo_loop").main([str(d), "--count", "2"]) == 0
+    pcap = DATA / "recordings" / "velodyne_hdl32e_rlu_a.pcap"
+    if pcap.exists():  # a recording streams the same way
+        pytest.importorskip("velodyne_decoder")
+        capsys.readouterr()
+        assert _load("datmo_loop").main([str(pcap), "--count", "3"]) == 0
+        lines = [x for x in capsys.readouterr().out.splitlines() if "objects" in x]
+        assert len(lines) == 3 and lines[0].startswith("velodyne_hdl32e_rlu_a.pcap#")
     assert _load("compare_methods").main([str(d), "--out", str(tmp_path), "--max-range", "60",
                                           "--methods", "polar_grid"]) == 0
     assert "polar_grid" in capsys.readouterr().out
