@@ -35,7 +35,8 @@ from .inference import FILLS, refill
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TrainConfig", "Frame", "load_frames", "train", "bin_targets", "evaluate_model"]
+__all__ = ["TrainConfig", "Frame", "FrameStore", "load_frames", "train", "bin_targets",
+           "evaluate_model", "IN_MEMORY_FRAMES"]
 
 IGNORE = -100
 
@@ -147,25 +148,134 @@ class TrainConfig:
 
 # --- data -------------------------------------------------------------------------------------
 
+#: :func:`load_frames` keeps at most this many frames in memory (about 2.7 MB each for a
+#: KITTI scan); more are read from disk when a training step draws them (:class:`FrameStore`).
+IN_MEMORY_FRAMES = 1000
+
+
+@dataclass(frozen=True)
+class _Stored:
+    """Where a frame of a :class:`FrameStore` is read from."""
+
+    dataset: Dataset
+    index: int
+    name: str
+    source: str
+    sensor: str
+
+
+class FrameStore(Sequence):
+    """Training frames that are read when they are used: a whole sequence of heuristic labels
+    (thousands of frames) trains in bounded memory.
+
+    ``store[i]`` reads frame ``i`` from its dataset (its cloud with rings and its labels, as
+    :func:`load_frames` builds them in memory) and keeps the ``cache`` most recently read;
+    frames given as :class:`Frame` objects stay as they are. ``names`` and ``ring_counts``
+    answer without reading. ``store + frames`` (a list or another store) concatenates.
+    """
+
+    def __init__(self, entries: Sequence[Frame | _Stored], *, cache: int = 64) -> None:
+        from collections import OrderedDict
+
+        self._entries = list(entries)
+        self.cache = int(cache)
+        self._cached: OrderedDict[int, Frame] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return FrameStore(self._entries[i], cache=self.cache)
+        e = self._entries[i]
+        if isinstance(e, Frame):
+            return e
+        k = i % len(self._entries)
+        hit = self._cached.get(k)
+        if hit is not None:
+            self._cached.move_to_end(k)
+            return hit
+        smp = e.dataset.sample(e.index)
+        fr = Frame(e.name, with_rings(smp.cloud, e.sensor), smp.gt.astype(np.int8), e.source)
+        self._cached[k] = fr
+        while len(self._cached) > self.cache:
+            self._cached.popitem(last=False)
+        return fr
+
+    @property
+    def names(self) -> list[str]:
+        """Every frame's name (nothing read)."""
+        return [e.name for e in self._entries]
+
+    @property
+    def ring_counts(self) -> list[int | None]:
+        """Every frame's ``n_rings`` (None: the training sensor's; nothing read)."""
+        return [e.n_rings if isinstance(e, Frame) else None for e in self._entries]
+
+    def __add__(self, other):
+        more = other._entries if isinstance(other, FrameStore) else list(other)
+        return FrameStore(self._entries + more, cache=self.cache)
+
+    def __radd__(self, other):
+        return FrameStore(list(other) + self._entries, cache=self.cache)
+
+    def __repr__(self) -> str:
+        stored = sum(not isinstance(e, Frame) for e in self._entries)
+        return f"FrameStore({len(self)} frames, {stored} read on use, cache {self.cache})"
+
+
+def _names(frames: Sequence[Frame]) -> list[str]:
+    return frames.names if isinstance(frames, FrameStore) else [f.name for f in frames]
+
+
+def _ring_counts(frames: Sequence[Frame]) -> list[int | None]:
+    return frames.ring_counts if isinstance(frames, FrameStore) else [f.n_rings for f in frames]
+
+
 def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "patchworkpp",
-                xyz_only: bool | None = None) -> list[Frame]:
+                xyz_only: bool | None = None, lazy: bool | None = None,
+                ) -> list[Frame] | FrameStore:
     """Frames with labels from files, folders or ``pcground label`` output folders.
 
     Each path is opened as a :class:`~pcground.datasets.Dataset`: a ``pcground label`` folder
     gives its heuristic labels with the frames they were made from (source ``"heuristic"``);
     a frame, a folder or a SemanticKITTI tree gives the human ground truth of its frames
     (source ``"human"``). Frames without labels are skipped.
+
+    Parameters
+    ----------
+    lazy : bool or None
+        Read each frame file when training draws it (a :class:`FrameStore`) instead of all
+        now (a list); None (default): lazily where there are more than
+        :data:`IN_MEMORY_FRAMES`. Frames inside recordings (bags, pcaps) are always read now,
+        in one pass per recording.
     """
-    out: list[Frame] = []
+    entries: list[Frame | _Stored] = []
+    pending = []
     for p in paths:
         ds = Dataset(p, xyz_only=xyz_only, protocol=protocol)
         for ref in ds.frames:
             if ref.gt_path is None:
                 log.warning("no ground truth for %s: skipped", ref.path)
-        for smp in ds.with_ground_truth():
-            out.append(Frame(smp.name, with_rings(smp.cloud, sensor), smp.gt.astype(np.int8),
-                             "human" if ds.has_human_labels else "heuristic"))
-    return out
+        labelled = ds.with_ground_truth()
+        pending.append((labelled, "human" if ds.has_human_labels else "heuristic"))
+    n = sum(len(ds) for ds, _ in pending)
+    lazy = n > IN_MEMORY_FRAMES if lazy is None else bool(lazy)
+    if lazy:
+        log.info("%d labelled frames: read from disk when training draws them", n)
+    for ds, source in pending:
+        now = ds
+        if lazy:  # frame files later; a recording's frames now, in one pass over it
+            for i, ref in enumerate(ds.frames):
+                if ds.source_of(ref) is None:
+                    entries.append(_Stored(ds, i, ref.name, source, sensor))
+            now = ds.select([r for r in ds.frames if ds.source_of(r) is not None])
+        for i, ref, cloud in now.stream():
+            if isinstance(cloud, Exception):
+                raise ValueError(f"{ref.name}: {cloud}") from cloud
+            gt = now.ground_truth(i, cloud)
+            entries.append(Frame(ref.name, with_rings(cloud, sensor), gt.astype(np.int8), source))
+    return FrameStore(entries) if lazy else entries
 
 
 def simulated_frames(n: int, *, sensor: str = "HDL-64E", seed: int = 1000) -> list[Frame]:
@@ -337,8 +447,9 @@ def train(
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
     phases = [(name, frames, steps) for name, frames, steps in
-              (("pretrain", list(pretrain), cfg.pretrain_steps),
-               ("finetune", list(finetune), cfg.finetune_steps)) if frames and steps > 0]
+              (("pretrain", _frames(pretrain), cfg.pretrain_steps),
+               ("finetune", _frames(finetune), cfg.finetune_steps))
+              if len(frames) and steps > 0]
     if not phases and init is None:
         raise ValueError("nothing to train: give pre-training and/or fine-tuning frames "
                          "and a positive number of steps")
@@ -385,7 +496,7 @@ def train(
         bar = tqdm(range(first, steps), desc=f"{cfg.model} {pname}", unit="step",
                    disable=not progress, initial=first, total=steps)
         run_loss = None
-        rows = np.array([f.n_rings or n_rings for f in frames])
+        rows = np.array([r or n_rings for r in _ring_counts(frames)])
         # weight averaging: the running mean of the iterates after the steps > avg_from
         avg_from = (steps - int(round(cfg.average_last * steps))
                     if pname == "finetune" and cfg.average_last > 0 else steps)
@@ -448,7 +559,7 @@ def train(
         state = None
     final = evaluate_model(net, val, cfg, dev) if val else {}
     final_near = evaluate_model(net, val, cfg, dev, max_range=60.0) if val else {}
-    all_rows = sorted({f.n_rings or n_rings for _, fr, _ in phases for f in fr})
+    all_rows = sorted({r or n_rings for _, fr, _ in phases for r in _ring_counts(fr)})
     meta = {"in_channels": 3, "n_rings": n_rings, "columns": cfg.columns, "sensor": cfg.sensor,
             "height_norm": 3.0, "threshold": float(threshold), "fill": cfg.fill,
             **({"any_beams": True, "trained_rows": all_rows} if all_rows != [n_rings] else {}),
@@ -459,9 +570,9 @@ def train(
                                         ("pretrain_steps", "finetune_steps")} if init else None,
                          "pretrain_frames": list(init_training.get("pretrain_frames", []))
                          + list(init_training.get("finetune_frames", []))
-                         + [f.name for f in pretrain],
-                         "finetune_frames": [f.name for f in finetune],
-                         "val_frames": [f.name for f in val],
+                         + _names(pretrain),
+                         "finetune_frames": _names(finetune),
+                         "val_frames": _names(val),
                          "seconds": time.time() - t_start},
             "metrics": {"val": _jsonable(final), "val_60m": _jsonable(final_near)}}
     save_weights(out / "weights.pt", cfg.model, net.state_dict(), meta)
@@ -472,6 +583,11 @@ def train(
     atomic_write_text(out / "history.csv", "\n".join(lines) + "\n")
     _plot_curve(history, out / "curve.png", cfg.model)
     return final
+
+
+def _frames(frames) -> Sequence[Frame]:
+    """A phase's frames: a :class:`FrameStore` as it is (read on use), anything else listed."""
+    return frames if isinstance(frames, FrameStore) else list(frames)
 
 
 def _jsonable(d):

@@ -348,3 +348,42 @@ def test_column_fill_is_trained_recorded_and_reproduced(tiny_run, tmp_path):
                                            weights=str(tmp_path / "c.onnx"), device="cpu")
         assert onnx_seg.backend == "onnxruntime"
         np.testing.assert_array_equal(onnx_seg.network_input(fr.cloud).data, want.data)
+
+
+def test_frames_read_on_use_train_as_frames_in_memory(tmp_path, monkeypatch):
+    """A whole sequence of labels must train in bounded memory: past IN_MEMORY_FRAMES (or with
+    lazy=True) load_frames hands out a FrameStore that reads a frame when a step draws it,
+    and training on it is the training on the same frames in memory, bit for bit."""
+    import pcground.cnn.train as tr
+
+    d = tmp_path / "seq"
+    sim.write_dataset(d, 4, scene="urban", seed=70)
+    eager = tr.load_frames([d])
+    assert isinstance(eager, list) and len(eager) == 4
+    monkeypatch.setattr(tr, "IN_MEMORY_FRAMES", 3)
+    store = tr.load_frames([d])
+    assert isinstance(store, tr.FrameStore) and len(store) == 4
+    assert store.names == [f.name for f in eager] and store.ring_counts == [None] * 4
+    store.cache = 2
+    for a, b in zip(eager, store):
+        np.testing.assert_array_equal(a.cloud.xyz, b.cloud.xyz)
+        np.testing.assert_array_equal(a.cloud.ring, b.cloud.ring)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert a.source == b.source == "human"
+    assert len(store._cached) == 2  # no more kept than the cache holds
+    assert store[1] is store[1]  # a cached frame is not read again
+    extra = simulated_frames(1, seed=901)
+    both, both_eager = store + extra, eager + extra
+    assert isinstance(both, tr.FrameStore) and len(both) == 5 and both[4] is extra[0]
+    assert (extra + store).names[0] == extra[0].name
+    cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=6, finetune_steps=0,
+                      eval_every=6, seed=4, threads=2, batch=2)
+    train(cfg, tmp_path / "lazy", pretrain=both, progress=False)
+    train(cfg, tmp_path / "eager", pretrain=both_eager, progress=False)
+    a = torch.load(tmp_path / "lazy" / "weights.pt", weights_only=True)
+    b = torch.load(tmp_path / "eager" / "weights.pt", weights_only=True)
+    for k in a["state_dict"]:
+        torch.testing.assert_close(a["state_dict"][k], b["state_dict"][k], rtol=0, atol=0)
+    assert a["meta"]["training"]["pretrain_frames"] == [f.name for f in both_eager]
+    assert tr.load_frames([d], lazy=False) and isinstance(tr.load_frames([d], lazy=True),
+                                                          tr.FrameStore)
