@@ -189,7 +189,7 @@ def label_dataset(
             jobs.append((str(ref.path), str(plan.path(ref, ".npy")), config.to_dict(),
                          ref.xyz_only, plan.protect(ref)))
     stats = {"done": 0, "skipped": skipped, "points": 0, "ground": 0, "abstain": 0,
-             "failed": []}
+             "failed": [(str(p), why) for p, why in ds.unopened]}
     bar = tqdm(total=len(jobs) + len(recorded), desc="label", unit="frame",
                disable=not progress)
     if recorded:
@@ -256,6 +256,7 @@ def _as_dataset(frames, xyz_only: bool | None) -> Dataset:
     parts = [Dataset(f, xyz_only=xyz_only) for f in frames]
     ds = parts[0].select([r for p in parts for r in p.frames])
     ds.sources = {k: v for p in parts for k, v in p.sources.items()}
+    ds.unopened = [u for p in parts for u in p.unopened]
     ds.source = ds.source if len(parts) == 1 else None
     return ds
 

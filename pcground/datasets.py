@@ -123,20 +123,17 @@ def find_gt(frame: str | os.PathLike) -> Path | None:
     return None
 
 
-def _recordings(folder: Path, topic: str | None) -> dict[Path, Any]:
+def _recordings(folder: Path, topic: str | None
+                ) -> tuple[dict[Path, Any], list[tuple[Path, str]], int]:
     """The multi-frame sources directly inside ``folder`` (pcap / bag / MCAP files and ROS 2
-    bag folders), opened, by path.
-
-    Raises
-    ------
-    ValueError
-        A recording cannot be opened (a missing package, an unreadable file, a topic
-        problem): the message names it.
-    """
+    bag folders): those opened, by path; those that cannot be opened (a missing package, an
+    unreadable file, a topic the bag lacks) with the reason; and how many of them are bags."""
     from .io import sources
     from .io.bags import is_bag
 
     found: dict[Path, Any] = {}
+    unopened: list[tuple[Path, str]] = []
+    bags = 0
     for p in sorted(folder.iterdir()):
         if p.name.startswith("."):
             continue
@@ -146,14 +143,18 @@ def _recordings(folder: Path, topic: str | None) -> dict[Path, Any]:
         elif not p.name.lower().endswith(sources.SOURCE_SUFFIXES) or \
                 (p.name.lower().endswith(".db3") and is_bag(p.parent)):
             continue
+        bag = is_bag(p)
+        bags += bag
         try:
-            src = sources.open_source(p, topic=topic if is_bag(p) else None)
+            src = sources.open_source(p, topic=topic if bag else None)
         except (ValueError, OSError) as err:
-            raise ValueError(f"cannot open the recording {p} in the folder {folder}: {err} "
-                             "(move it out of the folder to process the rest)") from None
+            reason = str(err).removeprefix(f"{p}: ")
+            log.warning("%s: not read (%s); the folder's other frames are", p, reason)
+            unopened.append((p, f"recording not read: {reason}"))
+            continue
         if src is not None:
             found[p] = src
-    return found
+    return found, unopened, bags
 
 
 def gt_files(folder: str | os.PathLike) -> dict[str, Path]:
@@ -246,6 +247,9 @@ class Dataset(Sequence):
         #: The multi-frame sources the frames come from, by path (a bag or pcap given, or the
         #: recordings inside a folder); ``source`` is the one source of a bag / pcap layout.
         self.sources: dict[Path, Any] = {}
+        #: Recordings of a folder that could not be opened, with the reason (the rest of the
+        #: folder is read; folder runs list these among their failures).
+        self.unopened: list[tuple[Path, str]] = []
         if not self.path.exists():
             raise FileNotFoundError(f"no such file or folder: {self.path}")
         from .io import sources
@@ -278,9 +282,8 @@ class Dataset(Sequence):
                 self.layout = "folder"
                 frames = [FrameRef(f, io.frame_stem(f), find_gt(f), None, self.xyz_only)
                           for f in io.find_frames(self.path)]
-                self.sources = _recordings(self.path, topic)
-                if topic is not None and not any(getattr(s, "layout", "") == "bag"
-                                                 for s in self.sources.values()):
+                self.sources, self.unopened, bags = _recordings(self.path, topic)
+                if topic is not None and not bags:
                     raise ValueError(f"--topic / topic= applies to bags; {self.path} holds "
                                      "none")
                 for rec, src in self.sources.items():

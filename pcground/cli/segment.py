@@ -112,7 +112,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
     with user_errors():
         ds = Dataset(args.input, xyz_only=xyz_only, topic=args.topic)
         if not len(ds):
-            raise CLIError(f"no point-cloud files in {args.input}")
+            raise CLIError(f"no point-cloud files in {args.input}" + "".join(
+                f"; {p}: {why}" for p, why in ds.unopened))
         from ..registry import applicable_params, default_method
 
         method = args.method or conf.get("method") or default_method()
@@ -146,7 +147,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
     write_config(plan.out, config)
     done = 0
     times = []
-    failed: list[tuple[str, str]] = []
+    failed: list[tuple[str, str]] = [(str(p), why) for p, why in ds.unopened]
     masks: dict[Path, dict[int, np.ndarray]] = {p: {} for p in split_bags}
     detected: dict[str, dict] = {}
     todo = [r for r in ds.frames if not plan.done(r)
@@ -237,7 +238,8 @@ def cmd_label(args: argparse.Namespace) -> int:
             raise CLIError(f"--shard {args.shard}: need 0 <= I < N")
         ds = ds.shard(i, n)
     if not len(ds):
-        raise CLIError(f"no point-cloud files to label in {args.data}")
+        raise CLIError(f"no point-cloud files to label in {args.data}" + "".join(
+            f"; {p}: {why}" for p, why in ds.unopened))
     conf = load_config(args.config).get("autolabel") or {}
     if not isinstance(conf, dict):
         raise CLIError("--config: 'autolabel' must be a mapping (a label_config.json)")

@@ -436,8 +436,10 @@ def test_a_folder_of_bags_and_files(tmp_path, scans):
     assert [r.stem for _, r, _ in sel.stream()] == [r.stem for r in sel.frames]
     # the topic applies to the folder's bags; a folder without bags has no use for one
     assert len(Dataset(folder, topic="/lidar/points")) == len(ds)
-    with pytest.raises(ValueError, match=r"evening\.bag.*topic '/nope' is not"):
-        Dataset(folder, topic="/nope")
+    nope = Dataset(folder, topic="/nope")  # the bags without it are listed, the file read
+    assert [r.stem for r in nope.frames] == ["single"]
+    assert sorted(p.name for p, _ in nope.unopened) == ["evening.bag", "morning", "noon"]
+    assert "topic '/nope' is not" in nope.unopened[0][1]
     plain = tmp_path / "plain"
     plain.mkdir()
     io.write_kitti_bin(plain / "a.bin", scans[0][0].to_numpy(("intensity",)))
@@ -445,14 +447,30 @@ def test_a_folder_of_bags_and_files(tmp_path, scans):
         Dataset(plain, topic="/lidar/points")
 
 
-def test_an_unreadable_recording_in_a_folder_is_named(tmp_path, scans):
+def test_an_unreadable_recording_in_a_folder_is_listed_and_the_rest_done(tmp_path, scans,
+                                                                          capsys):
     pytest.importorskip("velodyne_decoder")
     folder = tmp_path / "f"
     folder.mkdir()
     io.write_kitti_bin(folder / "a.bin", scans[0][0].to_numpy(("intensity",)))
     (folder / "broken.pcap").write_bytes(b"\x00" * 100)
-    with pytest.raises(ValueError, match=r"cannot open the recording .*broken\.pcap"):
-        Dataset(folder)
+    ds = Dataset(folder)
+    assert [r.stem for r in ds.frames] == ["a"]
+    assert [p.name for p, _ in ds.unopened] == ["broken.pcap"]
+    assert "not a readable Velodyne pcap" in ds.unopened[0][1]
+    out = tmp_path / "out"
+    assert main(["segment", str(folder), "-o", str(out), "-m", "height", "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "1 frame(s) could not be processed" in err and "broken.pcap: recording not read" in err
+    assert (out / "a.npy").is_file()
+    assert main(["label", str(folder), "-o", str(tmp_path / "lab"), "--methods",
+                 "height,polar_grid", "-q"]) == 1
+    assert "broken.pcap: recording not read" in capsys.readouterr().err
+    assert (tmp_path / "lab" / "a.npy").is_file()
+    # nothing else in the folder: the reason is the error
+    (folder / "a.bin").unlink()
+    assert main(["segment", str(folder), "-o", str(tmp_path / "o2"), "-q"]) == 2
+    assert "no point-cloud files" in (e := capsys.readouterr().err) and "broken.pcap" in e
 
 
 def test_segment_a_folder_of_bags_splits_each_and_resumes(tmp_path, scans, capsys):
