@@ -14,6 +14,7 @@ that have ground truth and writes into ``out``:
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,8 +65,16 @@ def compare(
     ref_precision: float = 0.924,
     progress: bool = True,
     write: bool = True,
+    resume: bool = False,
+    checkpoint_s: float = 60.0,
 ) -> list[MethodSummary]:
     """Run ``methods`` over the labelled frames and write the comparison into ``out``.
+
+    A long run keeps a checkpoint in ``out/.compare-checkpoint/`` (every ``checkpoint_s``
+    seconds and after each method: the frames done, their metrics and times, the pooled
+    scores); with ``resume`` a run of the same methods, parameters, frames, protocol and range
+    goes on from it (another configuration is refused). The folder is removed once the
+    results are written.
 
     Parameters
     ----------
@@ -85,7 +94,6 @@ def compare(
     """
     from tqdm import tqdm
 
-    from .evaluation import Accumulator
     from .methods import make_segmenter
     from .registry import applicable_params
 
@@ -105,17 +113,24 @@ def compare(
     segs = [make_segmenter(m, **{**applicable_params(m, {"sensor": sensor}),
                                  **params.get(m, {})}) for m in methods]
     paths = [str(r.path) for ds in datasets for r in ds.frames]
+    names = [r.name for ds in datasets for r in ds.frames]
+    ck = _Checkpoint(Path(out), {
+        "methods": [[s.name, s.params] for s in segs], "frames": [[p, n] for p, n in
+                                                                  zip(paths, names)],
+        "protocol": protocol, "max_range": max_range}, resume, enabled=write)
     summaries = []
     total = len(segs) * len(paths)
     bar = tqdm(total=total, desc="compare", unit="run", disable=not progress)
-    for seg in segs:
-        acc = Accumulator()
-        ms, per = [], []
-        has_score = True
+    for k, seg in enumerate(segs):
+        acc, ms, has_score = ck.load(k)
+        start = len(ms)
+        per = list(zip(names, acc.frames))
+        bar.update(start)
         warm = False
+        saved = time.monotonic()
         # one frame in memory at a time (a whole sequence fits any machine), read again for
         # every method so that each method's frames run back to back as before
-        for cloud, gt, name in _labelled(datasets):
+        for cloud, gt, name in _labelled(datasets, start):
             if not warm:
                 seg.segment(cloud)  # warm-up: compilation, weights
                 warm = True
@@ -126,6 +141,11 @@ def compare(
             m = acc.add(res, gt, valid=res.valid, xyz=cloud.xyz, max_range=max_range)
             per.append((name, m))
             bar.update()
+            if time.monotonic() - saved > checkpoint_s:
+                ck.save(k, acc, ms, has_score)
+                saved = time.monotonic()
+        if len(ms) > start:
+            ck.save(k, acc, ms, has_score)
         pooled = acc.pooled(ref_recall, ref_precision)
         if not has_score:
             for k in ("ap", "best_f", "best_threshold", "precision_at_recall",
@@ -137,17 +157,90 @@ def compare(
     if write:
         _write(summaries, Path(out), paths, protocol, max_range, ref_recall, ref_precision,
                {s.name: s.params for s in segs})
+        ck.remove()
     return summaries
 
 
-def _labelled(datasets: Sequence[Dataset]):
-    """(cloud, ground truth, frame name) of every frame, one pass over each dataset (a
-    recording read once); a frame that cannot be read raises, naming it."""
+def _labelled(datasets: Sequence[Dataset], start: int = 0):
+    """(cloud, ground truth, frame name) of every frame from the ``start``-th on, one pass
+    over each dataset (a recording read once); a frame that cannot be read raises, naming
+    it."""
     for ds in datasets:
+        if start >= len(ds):
+            start -= len(ds)
+            continue
+        ds, start = ds.select(ds.frames[start:]), 0
         for i, ref, cloud in ds.stream():
             if isinstance(cloud, Exception):
                 raise ValueError(f"{ref.name}: {cloud}") from cloud
             yield cloud, ds.ground_truth(i, cloud), ref.name
+
+
+class _Checkpoint:
+    """``out/.compare-checkpoint/``: the run's configuration (``run.json``) and, per method,
+    what its frames so far gave (``<k>.npz``: the accumulator's state, the times, whether it
+    scores)."""
+
+    NAME = ".compare-checkpoint"
+
+    def __init__(self, out: Path, run: dict, resume: bool, enabled: bool = True) -> None:
+        import json
+        import shutil
+
+        self.dir = out / self.NAME
+        self.run = json.loads(json.dumps(run, default=str))
+        self.enabled = enabled
+        if not enabled:  # nothing written (compare(write=False))
+            return
+        stored = self.dir / "run.json"
+        if resume and stored.is_file():
+            try:
+                old = json.loads(stored.read_text())
+            except (OSError, ValueError) as err:
+                raise ValueError(f"--resume: cannot read {stored}: {err}") from None
+            for key in self.run:
+                if old.get(key) != self.run[key]:
+                    raise ValueError(f"--resume: {stored} records another {key} than this run "
+                                     "has; use another output folder or drop --resume")
+            return
+        if self.dir.exists():
+            shutil.rmtree(self.dir)  # a fresh run: an old checkpoint is not this run's
+        atomic_write_text(stored, json.dumps(self.run, indent=1) + "\n")
+
+    def load(self, k: int):
+        """(accumulator, ms list, has_score) of method ``k`` so far (empty: none saved)."""
+        from .evaluation import Accumulator
+
+        f = self.dir / f"{k}.npz"
+        if not self.enabled or not f.is_file():
+            return Accumulator(), [], True
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                acc = Accumulator.from_state(z)
+                ms = [float(v) for v in z["ms"]]
+                has_score = bool(z["has_score"])
+        except (OSError, ValueError, KeyError) as err:
+            raise ValueError(f"--resume: {f} is not a readable checkpoint ({err}); remove "
+                             f"{self.dir} to start again") from None
+        if len(ms) != len(acc.frames) or len(ms) > len(self.run["frames"]):
+            raise ValueError(f"--resume: {f} does not match this run's frames; remove "
+                             f"{self.dir} to start again")
+        log.info("method %d: resuming after %d frame(s)", k, len(ms))
+        return acc, ms, has_score
+
+    def save(self, k: int, acc, ms: list[float], has_score: bool) -> None:
+        if not self.enabled:
+            return
+        from .io import atomic_open
+
+        with atomic_open(self.dir / f"{k}.npz") as fh:
+            np.savez(fh, ms=np.asarray(ms, np.float64), has_score=np.array(has_score),
+                     **acc.state())
+
+    def remove(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 def _as_datasets(frames, *, xyz_only: bool | None, protocol: str) -> list[Dataset]:

@@ -271,6 +271,47 @@ class Accumulator:
                 self._kept += sk.size
         return m
 
+    #: The float / int fields of :class:`Metrics`, in order (for :meth:`state`).
+    _FIELDS = ("precision", "recall", "f1", "iou", "accuracy", "ap", "best_f", "best_threshold",
+               "tp", "fp", "fn", "tn", "n")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Everything added so far as plain arrays (``np.savez``-able), for
+        :meth:`from_state`: a long evaluation's checkpoint."""
+        out = {"exact_points": np.array(self.exact_points, np.int64),
+               "scored": np.array(self._scored, np.int64),
+               "metrics": np.array([[getattr(m, f) for f in self._FIELDS] for m in self.frames],
+                                   np.float64).reshape(-1, len(self._FIELDS))}
+        if self._hist is not None:
+            out["hist"] = self._hist
+        else:
+            sizes = np.array([a.size for a in self._scores], np.int64)
+            out["sizes"] = sizes
+            out["scores"] = np.concatenate(self._scores) if self._scores else np.zeros(0, "f4")
+            out["gts"] = np.concatenate(self._gts) if self._gts else np.zeros(0, bool)
+        return out
+
+    @classmethod
+    def from_state(cls, state) -> Accumulator:
+        """The accumulator :meth:`state` described (a mapping of arrays, e.g. an npz file)."""
+        acc = cls(int(state["exact_points"]))
+        acc._scored = int(state["scored"])
+        for row in np.asarray(state["metrics"], np.float64):
+            vals = dict(zip(cls._FIELDS, row.tolist()))
+            for f in ("tp", "fp", "fn", "tn", "n"):
+                vals[f] = int(vals[f])
+            acc.frames.append(Metrics(**vals))
+        if "hist" in state:
+            acc._hist = np.array(state["hist"], np.int64)
+        else:
+            cut = np.cumsum(np.asarray(state["sizes"], np.int64))[:-1]
+            acc._scores = [a for a in np.split(np.asarray(state["scores"], np.float32), cut)]
+            acc._gts = [a for a in np.split(np.asarray(state["gts"], bool), cut)]
+            if not len(state["sizes"]):
+                acc._scores, acc._gts = [], []
+            acc._kept = int(np.asarray(state["sizes"]).sum())
+        return acc
+
     def _bin(self, s: np.ndarray, g: np.ndarray) -> None:
         b = np.minimum((np.clip(s, 0.0, 1.0) * SCORE_BINS).astype(np.int64), SCORE_BINS - 1)
         self._hist[1] += np.bincount(b[g], minlength=SCORE_BINS)

@@ -122,3 +122,74 @@ def test_show_cli(sim_data, tmp_path, capsys):
     text = capsys.readouterr().out
     # the Open3D render works headless here; elsewhere the fallback message is printed
     assert ("s2_3d.png" in text) or ("unavailable" in text)
+
+
+def test_an_interrupted_compare_resumes_from_its_checkpoint(sim_data, tmp_path, monkeypatch):
+    import pcground.methods as methods
+    from pcground.compare import compare
+
+    full = compare(sim_data, ["height", "polar_grid"], tmp_path / "full", progress=False)
+    make = methods.make_segmenter
+    calls = {"n": 0}
+
+    class Interrupted(Exception):
+        pass
+
+    def failing(name, **kw):
+        seg = make(name, **kw)
+        if name == "polar_grid":
+            real = seg.segment
+
+            def segment(cloud):
+                calls["n"] += 1
+                if calls["n"] == 3:  # the warm-up, the first frame, then the power goes
+                    raise Interrupted
+                return real(cloud)
+
+            seg.segment = segment
+        return seg
+
+    out = tmp_path / "cut"
+    monkeypatch.setattr(methods, "make_segmenter", failing)
+    with pytest.raises(Interrupted):
+        compare(sim_data, ["height", "polar_grid"], out, progress=False, checkpoint_s=0.0)
+    monkeypatch.setattr(methods, "make_segmenter", make)
+    ck = out / ".compare-checkpoint"
+    assert sorted(p.name for p in ck.iterdir()) == ["0.npz", "1.npz", "run.json"]
+    with np.load(ck / "1.npz") as z:
+        assert len(z["ms"]) == 1  # polar_grid had done one frame
+    # another configuration does not take this checkpoint
+    with pytest.raises(ValueError, match="records another methods"):
+        compare(sim_data, ["height", "mrf"], out, progress=False, resume=True)
+    got = compare(sim_data, ["height", "polar_grid"], out, progress=False, resume=True)
+    assert not ck.exists()  # removed with the results written
+    for a, b in zip(full, got):
+        assert a.name == b.name and len(b.ms) == len(a.ms) == 2
+        assert [n for n, _ in a.per_frame] == [n for n, _ in b.per_frame]
+        assert [m.to_dict() for _, m in a.per_frame] == [m.to_dict() for _, m in b.per_frame]
+        for k in ("ap", "best_f", "precision_at_recall", "f1"):
+            assert a.pooled[k] == b.pooled[k] or (np.isnan(a.pooled[k]) and np.isnan(b.pooled[k]))
+    rows = list(csv.DictReader((out / "per_frame.csv").open()))
+    assert len(rows) == 4
+    # a run without --resume starts afresh over an old checkpoint
+    ck.mkdir()
+    (ck / "run.json").write_text("{}")
+    assert len(compare(sim_data, ["height"], out, progress=False)) == 1 and not ck.exists()
+
+
+def test_pooled_state_round_trips():
+    from pcground.evaluation import Accumulator
+
+    rng = np.random.default_rng(1)
+    for limit in (10**9, 1500):
+        acc = Accumulator(exact_points=limit)
+        for _ in range(3):
+            gt = rng.random(1000) < 0.5
+            score = rng.random(1000).astype(np.float32)
+            acc.add(score >= 0.5, gt, score=score)
+        back = Accumulator.from_state(acc.state())
+        assert back.binned == acc.binned == (limit == 1500)
+        assert back.pooled() == acc.pooled() and back.mean() == acc.mean()
+        assert [m.to_dict() for m in back.frames] == [m.to_dict() for m in acc.frames]
+    empty = Accumulator.from_state(Accumulator().state())
+    assert empty.frames == [] and empty.pooled()["ap"] != empty.pooled()["ap"]  # NaN

@@ -40,6 +40,9 @@ def add_parsers(sub) -> None:
                    help=".bin files hold float32 x 3 (default: detected per file)")
     s.add_argument("--topic", default=None, help="the point-cloud topic of a bag")
     s.add_argument("--out", "-o", required=True, help="output folder")
+    s.add_argument("--resume", action="store_true",
+                   help="go on from the checkpoint an interrupted run of the same "
+                        "configuration left in --out")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_compare)
 
@@ -111,7 +114,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                             max_range=max_range, sensor=args.sensor,
                             params=_per_method_params(args.param, methods, conf_methods),
                             ref_recall=args.ref_recall, ref_precision=args.ref_precision,
-                            progress=not args.quiet)
+                            progress=not args.quiet, resume=args.resume)
     print((Path(args.out) / "results.md").read_text())
     print(f"wrote {args.out}/results.md, results.csv, per_frame.csv, pr.png, config.json "
           f"({len(summaries)} methods)")
