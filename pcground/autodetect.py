@@ -319,6 +319,34 @@ def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int
     return float(z0), float(gx), float(gy)
 
 
+def _ring_field_ids(ring: np.ndarray) -> tuple[np.ndarray, int]:
+    """A ring field's ids as the structure's raw rings, and their count.
+
+    Ids are taken as they are (a beam without returns leaves its id empty) unless their span
+    is no beam count of a built-in profile and the ids with an offset and a stride taken out
+    are one: laser numbers counted from 1 (65 ids for an HDL-64E), or every other id (a driver
+    numbering the two returns apart)."""
+    raw = np.ascontiguousarray(ring, dtype=np.int32)
+    n = int(raw.max()) + 1 if raw.size else 0
+    known = _profile_beam_counts()
+    if n in known or n == 0:
+        return raw, n
+    ids = np.flatnonzero(np.bincount(raw, minlength=n))
+    lo = int(ids[0])
+    step = max(1, int(np.gcd.reduce(ids - lo)))
+    m = (int(ids[-1]) - lo) // step + 1
+    if m in known and (lo or step > 1):
+        log.info("ring field: ids %d..%d in steps of %d taken as %d rings", lo, int(ids[-1]),
+                 step, m)
+        return ((raw - lo) // step).astype(np.int32), m
+    return raw, n
+
+
+def _profile_beam_counts() -> frozenset[int]:
+    """The beam counts of the built-in sensor profiles."""
+    return frozenset(get_sensor(name).n_beams for name in list_sensors())
+
+
 def beam_structure(cloud: Cloud) -> _Structure | None:
     """The cloud's ring structure, found without beam angles (see the module notes), or None.
 
@@ -334,8 +362,8 @@ def beam_structure(cloud: Cloud) -> _Structure | None:
     if fit_idx.size < 100:
         return None
     if cloud.ring is not None:
-        raw = np.ascontiguousarray(cloud.ring, dtype=np.int32)
-        s = _score_structure(xyz, fit_idx, raw, int(raw.max()) + 1, "ring_field", True)
+        raw, n_field = _ring_field_ids(cloud.ring)
+        s = _score_structure(xyz, fit_idx, raw, n_field, "ring_field", True)
         if s is not None:
             return s  # the sensor's own rings: trusted
     candidates: list[_Structure] = []
@@ -876,8 +904,7 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     if rec.source == "ring_field":
         if c.ring is None:
             return None
-        raw = np.ascontiguousarray(c.ring, dtype=np.int32)
-        n = int(raw.max()) + 1
+        raw, n = _ring_field_ids(c.ring)
     elif rec.source == "organized":
         if c.ring is not None or rows is None:
             return None

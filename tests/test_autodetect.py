@@ -551,3 +551,38 @@ def test_real_kitti_frames_tracked_as_detected_alone():
         c = as_cloud(pcground.io.read_kitti_bin(f))
         _same_setup(detect_setup(c), detect_setup(c, tracker=tr))
     assert tr.hits == len(files) - 1
+
+
+@pytest.mark.parametrize("shift, step", [(1, 1), (0, 2), (5, 3)])
+def test_a_ring_field_counted_from_one_or_with_a_stride_is_the_sensor_s(kitti_like, shift,
+                                                                          step):
+    """Laser numbers from 1 (65 ids for an HDL-64E) or every other id are the 64 rings, not a
+    65- or 127-beam sensor (which would send the CNN to its fallback)."""
+    cloud, _ = kitti_like
+    pts = cloud.to_numpy(("intensity", "ring"))
+    ref = pcground.segment_ground(pts, method="cnn")
+    odd = pts.copy()
+    odd[:, 4] = pts[:, 4] * step + shift
+    res = pcground.segment_ground(odd, method="cnn")
+    det = res.params["detected"]
+    assert det["sensor"] == "HDL-64E" and det["sources"]["rings"] == "ring_field"
+    assert "fallback_used" not in res.params
+    np.testing.assert_array_equal(res.mask, ref.mask)
+    # a tracked stream takes the same numbering frame after frame
+    seg = pcground.make_segmenter("cnn")
+    for _ in range(3):
+        again = seg.segment(odd)
+        np.testing.assert_array_equal(again.mask, ref.mask)
+    assert seg.setup_tracker.hits == 2
+
+
+def test_a_ring_field_with_a_dead_beam_keeps_its_numbering(kitti_like):
+    """An empty id inside the span (a laser that returned nothing) is not renumbered away."""
+    cloud, _ = kitti_like
+    pts = cloud.to_numpy(("intensity", "ring"))
+    keep = pts[:, 4] != 0  # the top laser dead: ids 1..63 of 64
+    res = pcground.segment_ground(pts[keep], method="cnn")
+    det = res.params["detected"]
+    assert det["sensor"] == "HDL-64E" and "fallback_used" not in res.params
+    rings = pcground.autodetect.detect_setup(pts[keep]).rings
+    assert rings.min() == 1 and rings.max() == 63  # the top beam stays ring 0, unseen
