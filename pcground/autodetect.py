@@ -342,6 +342,12 @@ def _ring_field_ids(ring: np.ndarray) -> tuple[np.ndarray, int]:
     return raw, n
 
 
+def _monotonic(v: np.ndarray) -> bool:
+    """Whether ``v`` strictly falls or strictly rises (fewer than three values: True)."""
+    d = np.diff(np.asarray(v, dtype=np.float64))
+    return bool(d.size < 2 or (d < 0).all() or (d > 0).all())
+
+
 def _profile_beam_counts() -> frozenset[int]:
     """The beam counts of the built-in sensor profiles."""
     return frozenset(get_sensor(name).n_beams for name in list_sensors())
@@ -878,7 +884,7 @@ class SetupTracker:
                   origin_z: float, given_prof: SensorProfile | None, fits: bool,
                   sources: dict[str, str], details: dict[str, Any]) -> None:
         sensor_src = sources.get("sensor", "")
-        ok = (st.ordered and fits and st.n == prof.n_beams
+        ok = ((st.ordered or st.source == "ring_field") and fits and st.n == prof.n_beams
               and st.source in ("ring_field", "organized", "scan_order")
               and (sensor_src == "given" or sensor_src.startswith("matched("))
               and (st.source != "scan_order" or st.spread <= RECUT_SPREAD_DEG))
@@ -1028,7 +1034,12 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         med, n = st.medians, st.n
         present = np.flatnonzero(np.isfinite(med))
         place = None
-        if st.ordered:
+        # ids in elevation order (one way or the other); a laser-number field (HDL-32E /
+        # HDL-64E / VLP-32C laser ids interleave in elevation) is ordered by its angles
+        ordered = st.ordered and _monotonic(med[present])
+        if st.ordered and not ordered:
+            details["ring_order"] = "by elevation (the ids are not in elevation order)"
+        if ordered:
             falling = present.size < 2 or np.polyfit(present, med[present], 1)[0] < 0
             top_of_raw = np.arange(n) if falling else (n - 1 - np.arange(n))
             measured = np.full(n, np.nan)
@@ -1052,7 +1063,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                 sources["sensor"] = f"custom({st.source})"
                 if built is not None:
                     details["nearest_profile"] = f"{built.name} ({err:.2f} deg)"
-        if not st.ordered and prof.n_beams > measured.size:
+        if not ordered and prof.n_beams > measured.size:
             place = _place_in_profile(measured, prof)
         apex = st.z0
         (_, _, origin_z), sources["origin_z"] = optical_centre(c, st)
@@ -1061,7 +1072,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         if tilt >= 0.05:
             details["cones_tilted_deg"] = round(tilt, 3)
         details["cone_apex_z"] = round(apex, 4)
-        fits = prof.n_beams == n if st.ordered else prof.n_beams >= measured.size
+        fits = prof.n_beams == n if ordered else prof.n_beams >= measured.size
         if need_rings:
             if fits:
                 rings = _rings_from_structure(c, st, prof, top_of_raw, place, apex)

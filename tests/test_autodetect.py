@@ -586,3 +586,24 @@ def test_a_ring_field_with_a_dead_beam_keeps_its_numbering(kitti_like):
     assert det["sensor"] == "HDL-64E" and "fallback_used" not in res.params
     rings = pcground.autodetect.detect_setup(pts[keep]).rings
     assert rings.min() == 1 and rings.max() == 63  # the top beam stays ring 0, unseen
+
+
+@pytest.mark.parametrize("name", ["HDL-64E", "HDL-32E", "VLP-16"])
+def test_a_ring_field_out_of_elevation_order_is_ordered_by_its_angles(name):
+    """Laser numbers (a ``laser_id`` field: the HDL-32E's and HDL-64E's lasers interleave in
+    elevation) give the rings of the elevation-ordered field, not a custom sensor whose rows
+    the CNN would read shuffled."""
+    cloud, _ = sim.scan(sim.scenes.urban(seed=5), sensor=name, seed=5)
+    pts = cloud.to_numpy(("intensity", "ring"))
+    perm = np.random.default_rng(1).permutation(int(pts[:, 4].max()) + 1)
+    shuffled = pts.copy()
+    shuffled[:, 4] = perm[pts[:, 4].astype(int)]
+    a, b = detect_setup(pts), detect_setup(shuffled)
+    assert b.sensor.name == name and b.sources["sensor"] == "matched(ring_field)"
+    assert "not in elevation order" in b.details["ring_order"]
+    np.testing.assert_array_equal(a.rings, b.rings)
+    seg = pcground.make_segmenter("cnn")
+    ref = pcground.segment_ground(pts, method="cnn")
+    for _ in range(3):  # tracked frame after frame like an ordered field
+        np.testing.assert_array_equal(seg.segment(shuffled).mask, ref.mask)
+    assert seg.setup_tracker.hits == 2
