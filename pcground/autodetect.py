@@ -342,10 +342,20 @@ def _ring_field_ids(ring: np.ndarray) -> tuple[np.ndarray, int]:
     return raw, n
 
 
+#: A ring field's per-ring median elevations that step back by at most this (degrees) still
+#: count as in elevation order (two OS-128 frames of ``../shared/data`` step back by up to
+#: 0.084 deg between near beams; laser numbers that interleave step back by degrees).
+ORDER_TOLERANCE_DEG = 0.1
+
+
 def _monotonic(v: np.ndarray) -> bool:
-    """Whether ``v`` strictly falls or strictly rises (fewer than three values: True)."""
+    """Whether ``v`` falls or rises, steps back by at most :data:`ORDER_TOLERANCE_DEG`
+    (fewer than three values: True)."""
     d = np.diff(np.asarray(v, dtype=np.float64))
-    return bool(d.size < 2 or (d < 0).all() or (d > 0).all())
+    if d.size < 2:
+        return True
+    back = d[d > 0] if np.median(d) < 0 else d[d < 0]
+    return bool(back.size == 0 or np.abs(back).max() <= ORDER_TOLERANCE_DEG)
 
 
 def _profile_beam_counts() -> frozenset[int]:

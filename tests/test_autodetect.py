@@ -607,3 +607,18 @@ def test_a_ring_field_out_of_elevation_order_is_ordered_by_its_angles(name):
     for _ in range(3):  # tracked frame after frame like an ordered field
         np.testing.assert_array_equal(seg.segment(shuffled).mask, ref.mask)
     assert seg.setup_tracker.hits == 2
+
+
+def test_order_tolerance():
+    from pcground.autodetect import ORDER_TOLERANCE_DEG, _monotonic
+
+    falling = -np.arange(10, dtype=float)
+    assert _monotonic(falling) and _monotonic(-falling)
+    near = falling.copy()
+    near[4] -= 1.0 + ORDER_TOLERANCE_DEG / 2  # two near beams a hair out of order
+    assert _monotonic(near)
+    far = falling.copy()
+    far[4] -= 1.0 + 2 * ORDER_TOLERANCE_DEG
+    assert not _monotonic(far)
+    interleaved = np.array([-30.67, -9.33, -29.33, -8.0, -28.0, -6.67])  # HDL-32E laser ids
+    assert not _monotonic(interleaved)
