@@ -617,6 +617,55 @@ def match_profile(elevation_deg: np.ndarray, n_beams: int | None = None, *,
     return best, err, worst
 
 
+#: :func:`match_fan` takes the profile whose fan fits an elevation histogram's peaks best at
+#: this percentile of the distances (both ways), and none where the runner-up with another
+#: beam count fits within :data:`FAN_AMBIGUOUS` of it.
+FAN_PERCENTILE = 75.0
+FAN_AMBIGUOUS = 1.1
+
+
+def match_fan(peaks_deg: np.ndarray) -> tuple[SensorProfile | None, float, float]:
+    """The built-in profile whose beam fan matches the beam angles of an elevation histogram
+    (no ring structure: no beam count and no order, and peaks that may be split in two or
+    missing at the ends of the fan).
+
+    Measured both ways: every peak near a beam of the profile, and every beam of the profile
+    near a peak. A profile denser than the sensor explains every peak but leaves its own
+    extra beams unseen; one sparser than it leaves peaks unexplained. (Placing the peaks into
+    each profile one by one, as :func:`match_profile` does for a known beam count, took a
+    shuffled KITTI frame's 67-77 peaks for a VLS-128.) The winner has the smallest
+    :data:`FAN_PERCENTILE` distance; a runner-up with another beam count within
+    :data:`FAN_AMBIGUOUS` times it leaves the fan unmatched.
+
+    Returns
+    -------
+    profile : SensorProfile or None
+    median_error, error : float
+        The larger of the two directions' median distance and of their
+        :data:`FAN_PERCENTILE` distance, degrees (inf where nothing is matched).
+    """
+    pk = np.asarray(peaks_deg, dtype=np.float64)
+    pk = pk[np.isfinite(pk)]
+    if pk.size < 2:
+        return None, float("inf"), float("inf")
+    scores = []
+    for name in list_sensors():
+        prof = get_sensor(name)
+        ref = np.asarray(prof.elevation_deg, dtype=np.float64)
+        d = np.abs(pk[:, None] - ref[None, :])
+        fwd, bwd = d.min(axis=1), d.min(axis=0)
+        w = max(float(np.percentile(fwd, FAN_PERCENTILE)),
+                float(np.percentile(bwd, FAN_PERCENTILE)))
+        scores.append((w, prof.n_beams, name, max(float(np.median(fwd)),
+                                                   float(np.median(bwd)))))
+    scores.sort()
+    w, n, name, e = scores[0]
+    rival = next((r for r in scores[1:] if r[1] != n), None)
+    if rival is not None and rival[0] <= FAN_AMBIGUOUS * w:
+        return None, float("inf"), float("inf")
+    return get_sensor(name), e, w
+
+
 def _place_in_profile(measured: np.ndarray, prof: SensorProfile) -> np.ndarray:
     """For each measured beam (top first), the index of the profile beam it is: the
     order-preserving assignment with the smallest total difference (dynamic programming),
@@ -1121,7 +1170,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                                      "or firing order and no beam peaks in the elevation "
                                      "angles; give sensor=<profile name> "
                                      f"({', '.join(list_sensors())})")
-            built, err, worst = match_profile(peaks)
+            built, err, worst = match_fan(peaks)
             if _accept(built, err, worst):
                 prof, sources["sensor"] = built, "matched(elevation_histogram)"
                 details["profile_error_deg"] = round(err, 3)

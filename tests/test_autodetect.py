@@ -622,3 +622,43 @@ def test_order_tolerance():
     assert not _monotonic(far)
     interleaved = np.array([-30.67, -9.33, -29.33, -8.0, -28.0, -6.67])  # HDL-32E laser ids
     assert not _monotonic(interleaved)
+
+
+def test_match_fan_takes_the_profile_that_fits_both_ways():
+    from pcground.autodetect import match_fan
+
+    hdl = np.asarray(get_sensor("HDL-64E").elevation_deg)
+    rng = np.random.default_rng(0)
+    # the peaks of an elevation histogram: every beam, a few split in two, the lowest unseen
+    peaks = np.concatenate([hdl[:-3], hdl[rng.choice(61, 10, replace=False)] + 0.12])
+    prof, err, w = match_fan(peaks + rng.normal(0, 0.02, peaks.size))
+    assert prof.name == "HDL-64E" and err < 0.1 and w < 0.2
+    vlp = np.asarray(get_sensor("VLP-16").elevation_deg)
+    assert match_fan(vlp)[0].name == "VLP-16"
+    assert match_fan(np.array([1.0]))[0] is None
+
+
+def test_a_shuffled_scan_is_detected_from_its_elevation_histogram():
+    """Point order lost (a filter that reorders) and no ring field: the histogram's peaks name
+    the sensor; before, a KITTI frame's split peaks named a VLS-128 and the CNN fell back."""
+    rng = np.random.default_rng(2)
+    for name in ("HDL-64E", "HDL-32E", "VLP-16"):
+        cloud, _ = sim.scan(sim.scenes.suburban(seed=4), sensor=name, seed=4)
+        pts = cloud.to_numpy(("intensity",))[rng.permutation(len(cloud))]
+        s = detect_setup(pts)
+        assert s.sensor.name == name and s.sources["sensor"] == "matched(elevation_histogram)"
+
+
+def test_a_shuffled_kitti_frame_keeps_the_cnn():
+    from pcground.evaluation import evaluate
+
+    from conftest import data_path
+
+    pts = pcground.io.read_kitti_bin(data_path("semantickitti", "seq00_000000.bin"))
+    gt = pcground.io.read_ground_truth(data_path("semantickitti", "seq00_000000.label"),
+                                       len(pts))
+    perm = np.random.default_rng(0).permutation(len(pts))
+    res = pcground.segment_ground(pts[perm], method="cnn")
+    assert res.params["detected"]["sensor"] == "HDL-64E" and "fallback_used" not in res.params
+    ordered = evaluate(pcground.segment_ground(pts, method="cnn"), gt).f1
+    assert evaluate(res.mask, gt[perm], valid=res.valid).f1 > ordered - 0.005
