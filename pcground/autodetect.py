@@ -779,6 +779,38 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
             f"the mounting (sensor height, roll, pitch) could not be detected: only "
             f"{idx.size} points lie {r_min:g}-{r_max:g} m from the sensor; give sensor_height "
             "(and roll_deg / pitch_deg)" + _units_hint(xyz, valid))
+    if not float(np.median(xyz[idx, 2])) > 0.0:
+        return _plane_below(xyz, idx, r_min, r_max, max_tilt_deg, seed)
+    # Most near points above the sensor: a sensor mounted upside down (its ground above it),
+    # or a low one among walls. The plane below and the plane of the cloud turned over are
+    # both fitted; the turned one is taken where it holds clearly more points.
+    turned = np.ascontiguousarray(xyz * np.float32([1.0, 1.0, -1.0]))
+    try:
+        up = _plane_below(xyz, idx, r_min, r_max, max_tilt_deg, seed)
+    except DetectionError:
+        up = None
+    try:
+        n_t, c_t, inl_t = _plane_below(turned, idx, r_min, r_max, max_tilt_deg, seed)
+    except DetectionError:
+        if up is None:
+            raise
+        return up
+    if up is not None and not inl_t > FLIP_INLIERS * up[2]:
+        return up
+    log.info("the ground lies above the sensor: mounted upside down (%d against %d plane "
+             "points)", inl_t, up[2] if up is not None else 0)
+    return np.array([n_t[0], n_t[1], -n_t[2]]), c_t, inl_t
+
+
+#: :func:`fit_ground_plane` takes the sensor for mounted upside down where the plane of the
+#: cloud turned over holds this many times the points of the plane below.
+FLIP_INLIERS = 1.5
+
+
+def _plane_below(xyz: np.ndarray, idx: np.ndarray, r_min: float, r_max: float,
+                 max_tilt_deg: float, seed: int) -> tuple[np.ndarray, float, int]:
+    """The fit of :func:`fit_ground_plane` on the sample ``idx``: the plane below the sensor
+    (normal within ``max_tilt_deg`` of +z)."""
     from ._kernels import kernels
     lowest_two = kernels("mount", "lowest_two")
 

@@ -662,3 +662,25 @@ def test_a_shuffled_kitti_frame_keeps_the_cnn():
     assert res.params["detected"]["sensor"] == "HDL-64E" and "fallback_used" not in res.params
     ordered = evaluate(pcground.segment_ground(pts, method="cnn"), gt).f1
     assert evaluate(res.mask, gt[perm], valid=res.valid).f1 > ordered - 0.005
+
+
+@pytest.mark.parametrize("roll, pitch", [(180.0, 0.0), (178.0, 3.0)])
+def test_a_sensor_mounted_upside_down(roll, pitch):
+    """Its ground lies above it in its own frame: the mounting is found turned over (before,
+    a plane far below was taken and F1 fell to 0.02), and the methods segment as upright."""
+    from pcground.evaluation import evaluate
+
+    cloud, ground = sim.scan(sim.scenes.suburban(seed=3), sensor="VLP-16", seed=3,
+                             mount=sim.Mount(roll_deg=roll, pitch_deg=pitch))
+    pts = cloud.to_numpy(("intensity",))
+    s = detect_setup(pts)
+    assert abs(abs(s.roll_deg) - abs(roll)) < 1.0 and abs(s.pitch_deg - pitch) < 1.0
+    assert s.height == pytest.approx(get_sensor("VLP-16").mount_height, abs=0.1)
+    assert evaluate(pcground.segment_ground(pts, method="polar_grid"), ground).f1 > 0.95
+
+
+def test_a_low_sensor_among_walls_is_not_turned_over():
+    cloud, ground = sim.scan(sim.scenes.urban(seed=3), sensor="VLP-16", seed=3,
+                             mount=sim.Mount(height=0.3))
+    s = detect_setup(cloud.to_numpy(("intensity",)))
+    assert abs(s.roll_deg) < 1.0 and s.height == pytest.approx(0.3, abs=0.05)
