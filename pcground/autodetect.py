@@ -37,6 +37,7 @@ Where detection fails (no plane found, too few points), :class:`DetectionError` 
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -358,8 +359,9 @@ def _monotonic(v: np.ndarray) -> bool:
     return bool(back.size == 0 or np.abs(back).max() <= ORDER_TOLERANCE_DEG)
 
 
+@functools.cache
 def _profile_beam_counts() -> frozenset[int]:
-    """The beam counts of the built-in sensor profiles."""
+    """The beam counts of the built-in sensor profiles (fixed: computed once)."""
     return frozenset(get_sensor(name).n_beams for name in list_sensors())
 
 

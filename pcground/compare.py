@@ -170,10 +170,8 @@ def _labelled(datasets: Sequence[Dataset], start: int = 0):
             start -= len(ds)
             continue
         ds, start = ds.select(ds.frames[start:]), 0
-        for i, ref, cloud in ds.stream():
-            if isinstance(cloud, Exception):
-                raise ValueError(f"{ref.name}: {cloud}") from cloud
-            yield cloud, ds.ground_truth(i, cloud), ref.name
+        for smp in ds.stream_samples():
+            yield smp.cloud, smp.gt, smp.name
 
 
 class _Checkpoint:

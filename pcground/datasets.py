@@ -370,6 +370,20 @@ class Dataset(Sequence):
                 yield j, self.frames[j], got
             k = end
 
+    def stream_samples(self) -> Iterator[Sample]:
+        """Every frame as a :class:`Sample` (its cloud and ground truth), in order, reading
+        each recording once.
+
+        Raises
+        ------
+        ValueError
+            A frame cannot be read (the message names it).
+        """
+        for i, ref, cloud in self.stream():
+            if isinstance(cloud, Exception):
+                raise ValueError(f"{ref.name}: {cloud}") from cloud
+            yield Sample(ref, cloud, self.ground_truth(i, cloud))
+
     def ground_truth(self, i: int, cloud: Cloud | None = None) -> np.ndarray | None:
         """Ground truth of frame ``i`` as int8 (N,) 1 / 0 / -1, or None without a file."""
         ref = self.frames[i]

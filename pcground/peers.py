@@ -358,17 +358,20 @@ class _PatchworkBase(GroundSegmenter):
             with self._sequence_lock:
                 if self._instance is None or setup is not None:
                     self._instance = self._new(height)
-                self._instance.estimateGround(pts)
-                idx = np.asarray(self._instance.getGroundIndices(), dtype=np.int64).ravel()
+                idx = _ground_indices(self._instance, pts)
         else:  # an instance of this call's own: threads sharing the segmenter never meet
-            inst = self._new(height)
-            inst.estimateGround(pts)
-            idx = np.asarray(inst.getGroundIndices(), dtype=np.int64).ravel()
+            idx = _ground_indices(self._new(height), pts)
         mask = np.zeros(len(cloud), dtype=bool)
         idx = idx[(idx >= 0) & (idx < len(cloud))]
         mask[idx] = True
         timings["peer"] = (time.perf_counter() - t0) * 1e3
         return _outputs(mask, setup)
+
+
+def _ground_indices(instance, pts: np.ndarray) -> np.ndarray:
+    """The ground point indices a Patchwork(++) instance finds in ``pts`` (int64)."""
+    instance.estimateGround(pts)
+    return np.asarray(instance.getGroundIndices(), dtype=np.int64).ravel()
 
 
 class PatchworkppSegmenter(_PatchworkBase):

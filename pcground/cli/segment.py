@@ -136,14 +136,14 @@ def cmd_segment(args: argparse.Namespace) -> int:
     if len(set(split_bags.values())) < len(split_bags):
         raise CLIError("two bags of the folder would write the same split bag: "
                        + ", ".join(sorted(str(p) for p in split_bags)))
-    if split_bags:
-        config["output_bag" if ds.layout == "bag" else "output_bags"] = (
-            str(next(iter(split_bags.values()))) if ds.layout == "bag"
-            else {str(k): str(v) for k, v in split_bags.items()})
-        for split_bag in split_bags.values():
-            if split_bag.exists() and not args.resume:
-                raise CLIError(f"{split_bag} exists: a bag is never overwritten; choose "
-                               "another --out")
+    if ds.layout == "bag":
+        config["output_bag"] = str(split_bags[ds.path])
+    elif split_bags:
+        config["output_bags"] = {str(k): str(v) for k, v in split_bags.items()}
+    for split_bag in split_bags.values():
+        if split_bag.exists() and not args.resume:
+            raise CLIError(f"{split_bag} exists: a bag is never overwritten; choose another "
+                           "--out")
     write_config(plan.out, config)
     done = 0
     times = []

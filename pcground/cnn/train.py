@@ -270,11 +270,9 @@ def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "pa
                 if ds.source_of(ref) is None:
                     entries.append(_Stored(ds, i, ref.name, source, sensor))
             now = ds.select([r for r in ds.frames if ds.source_of(r) is not None])
-        for i, ref, cloud in now.stream():
-            if isinstance(cloud, Exception):
-                raise ValueError(f"{ref.name}: {cloud}") from cloud
-            gt = now.ground_truth(i, cloud)
-            entries.append(Frame(ref.name, with_rings(cloud, sensor), gt.astype(np.int8), source))
+        for smp in now.stream_samples():
+            entries.append(Frame(smp.name, with_rings(smp.cloud, sensor),
+                                 smp.gt.astype(np.int8), source))
     return FrameStore(entries) if lazy else entries
 
 
