@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # Open3D bundles an old TBB: keep numba off it.
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup browser demo test lint fuzz bench results weights onnx-weights int8-weights clean
+.PHONY: setup browser demo test lint fuzz bench results weights anybeam-weights onnx-weights int8-weights clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -77,6 +77,14 @@ CV_MODELS := L05+deconv,L04-conv-dec,L03+deconv-inc,L03+deconv-inc-multich
 weights: setup
 	cd benchmarks && PCGROUND_DATA=$(abspath $(DATA)) ../$(PY) bench_cv.py --train --install \
 	  --models $(CV_MODELS) --threads 2 --out $(abspath $(WORK))/cv
+
+# The any-beam-count weights (L05+deconv-anybeam.pt, opt-in anybeam="shipped"): pre-trained
+# from the weights target's L05+deconv pre-training on every beam count, cross-validated over
+# the three SemanticKITTI sources and the labelled OS1-64 frame (results/weights/anybeam/
+# results.md), then fine-tuned on all four. See docs/sensors.md.
+anybeam-weights: setup
+	cd benchmarks && PCGROUND_DATA=$(abspath $(DATA)) ../$(PY) train_anybeam.py --install \
+	  --threads 2 --out $(abspath $(WORK))/anybeam --cv-out $(abspath $(WORK))/cv
 
 # ONNX exports of the shipped weights (metadata included), for backend="onnxruntime" without
 # torch; the 2.9M-parameter multich net is exported in memory when asked for instead.

@@ -375,16 +375,41 @@ def teacher_frames(held: str, frames, out: Path, args):
     return out_frames
 
 
+def _common_train(model: str, args) -> dict:
+    """The TrainConfig fields every run of the recipe (or its variant) shares."""
+    return dict(model=model, eval_every=100, seed=getattr(args, "seed", 0),
+                threads=args.threads, range_weight=args.range_weight, columns=args.columns,
+                fill=getattr(args, "fill", "ring"))
+
+
+def pretrained(model: str, out: Path, args) -> Path:
+    """The folder of ``model``'s pre-training run (heuristic labels and simulated scans only:
+    no labelled frame), trained first where it is not there yet; the folds share it, and so
+    does ``train_anybeam.py --cv``."""
+    from pcground.cnn.train import TrainConfig, simulated_frames, train
+
+    pre_dir = _pretrain_dir(out, args, model)
+    if not (pre_dir / "weights.pt").is_file():
+        pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
+        t = time.time()
+        train(TrainConfig(pretrain_steps=args.pretrain_steps, finetune_steps=0,
+                          **_common_train(model, args),
+                          notes={"recipe": "cv",
+                                 "labeller": " AND ".join(LABELLERS[args.labeller][0])
+                                 + ("" if LABELLERS[args.labeller][1] else
+                                    " (mounting detected)")}),
+              pre_dir, pretrain=pre, progress=not args.quiet)
+        print(f"  {model}: pre-training {time.time() - t:.0f} s", flush=True)
+    return pre_dir
+
+
 def run_training(model: str, frames, out: Path, args) -> Path:
     """Pre-train once, fine-tune per fold and on all sources (runs already done are kept);
     returns the folder of the model's runs."""
-    from pcground.cnn.train import TrainConfig, simulated_frames, train
+    from pcground.cnn.train import TrainConfig, train
 
     root = _models_dir(out, args) / model
-    common = dict(model=model, eval_every=100, seed=getattr(args, "seed", 0),
-                  threads=args.threads,
-                  range_weight=args.range_weight, columns=args.columns,
-                  fill=getattr(args, "fill", "ring"))
+    common = _common_train(model, args)
     if args.self_train != "none":
         # from the base recipe's fold weights: the fold's human labels (four copies) and its
         # teacher's labels of the unlabelled frames, the same steps
@@ -403,19 +428,9 @@ def run_training(model: str, frames, out: Path, args) -> Path:
                 print(f"  {model}: fold {held} self-training {time.time() - t:.0f} s",
                       flush=True)
         return root
-    pre_dir = _pretrain_dir(out, args, model)
+    pre_dir = pretrained(model, out, args)
     average_last = getattr(args, "average_last", 0.0)   # fine-tuning only
     fine_of = balanced if getattr(args, "balance_sources", False) else (lambda f: f)
-    if not (pre_dir / "weights.pt").is_file():
-        pre = peer_labels(out, args.labeller) + simulated_frames(args.sim)
-        t = time.time()
-        train(TrainConfig(pretrain_steps=args.pretrain_steps, finetune_steps=0, **common,
-                          notes={"recipe": "cv",
-                                 "labeller": " AND ".join(LABELLERS[args.labeller][0])
-                                 + ("" if LABELLERS[args.labeller][1] else
-                                    " (mounting detected)")}),
-              pre_dir, pretrain=pre, progress=not args.quiet)
-        print(f"  {model}: pre-training {time.time() - t:.0f} s", flush=True)
     for held in SOURCES:
         fold_dir = root / f"fold-{held}"
         if not (fold_dir / "weights.pt").is_file():
@@ -626,7 +641,8 @@ def _fmt(chosen: dict) -> str:
     return ", ".join(f"{k}: {one(v)}" for k, v in chosen.items())
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (``build_parser().parse_args([])``: the recipe's settings)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--train", action="store_true", help="run the training recipe per fold")
     ap.add_argument("--models", default=",".join(RECIPE_MODELS))
@@ -680,6 +696,11 @@ def main() -> None:
     ap.add_argument("--install", action="store_true",
                     help="with --train: ship the final weights into pcground/cnn/weights")
     ap.add_argument("--quiet", "-q", action="store_true")
+    return ap
+
+
+def main() -> None:
+    ap = build_parser()
     args = ap.parse_args()
     if args.self_train != "none" and (args.balance_sources or args.average_last
                                       or args.fill != "ring"):

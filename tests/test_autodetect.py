@@ -244,7 +244,10 @@ def test_cnn_anybeam_weights_cover_other_beam_counts():
     meta = load_weights(shipped_anybeam("L05+deconv"))["meta"]
     assert meta["any_beams"] and meta["trained_rows"] == [16, 32, 64, 128]
     assert meta["ignore_intensity"] and "train_anybeam.py" in meta["training"]["recipe"]
-    assert meta["metrics"]["test"]["cnn (any-beam weights)"]["rellis_os1_000001"] > 0.9
+    # cross-validated over the KITTI sources and the labelled OS1-64 frame (train_anybeam.py)
+    cv = meta["metrics"]["cv"]["cnn, any-beam weights (CV)"]
+    assert set(cv["folds"]) == {"seq00", "ssc", "p3d", "os1"} and cv["folds"]["os1"] > 0.9
+    assert "os1" in meta["metrics"]["cv"]["protocol"]
     seg = pcground.make_segmenter("cnn", anybeam="shipped")
     for name in ("VLP-16", "OS-128"):
         cloud, ground = sim.scan(sim.scenes.suburban(seed=31), sensor=name, seed=31)
@@ -255,6 +258,13 @@ def test_cnn_anybeam_weights_cover_other_beam_counts():
     # the default: the classical fallback, named
     res = pcground.make_segmenter("cnn").segment(cloud)
     assert res.params["fallback_used"]["method"] == "polar_grid"
+    # a path to any-beam weights of another net than the main weights' (L05+deconv beside the
+    # default L04-conv-dec): the file names its net (before: "holds weights of 'L05+deconv',
+    # not 'L04-conv-dec'")
+    assert pcground.make_segmenter("cnn").config.model != "L05+deconv"
+    path = str(shipped_anybeam("L05+deconv"))
+    res = pcground.make_segmenter("cnn", anybeam=path).segment(cloud)
+    assert res.params["weights_used"]["anybeam"] == path
     with pytest.raises(FileNotFoundError):
         pcground.make_segmenter("cnn", anybeam="/no/such.pt").segment(cloud)
     # the default model's own weights are not any-beam-count weights

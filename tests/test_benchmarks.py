@@ -306,3 +306,67 @@ def test_the_cold_call_names_the_kernels_compiled_and_the_slowest(monkeypatch):
     assert "mount.probe_kernel" not in bench_cnn.kernel_compile_times()  # not compiled yet
     disp(np.arange(3.0))
     assert bench_cnn.kernel_compile_times()["mount.probe_kernel"] > 0
+
+
+@pytest.fixture(scope="module")
+def train_anybeam():
+    with _benchmarks_on_path():
+        yield importlib.import_module("train_anybeam")
+
+
+def test_the_recipe_is_the_parsers_default(bench_cv):
+    """``train_anybeam.py`` starts from the pre-training of ``bench_cv.build_parser()``'s
+    defaults: they must be the recipe's, so that it reuses the recipe's run."""
+    args = bench_cv.build_parser().parse_args(["--threads", "2"])
+    assert bench_cv._variant(args) == ""
+    assert bench_cv._pretrain_dir(Path("o"), args, "L05+deconv") == \
+        Path("o/models/L05+deconv/pretrain")
+
+
+def _items():
+    items = []
+    for src, n in (("seq00", 2), ("ssc", 1), ("p3d", 1)):
+        for i in range(n):
+            for rings in (64, 32, 16):
+                items.append({"name": f"{src}_{i}/{rings}", "source": src, "rings": rings})
+    items.append({"name": "rellis", "source": "os1", "rings": 64})
+    return items
+
+
+def test_anybeam_settings_are_chosen_on_the_training_sources_only(train_anybeam):
+    class Net:
+        def __init__(self):
+            self.seen = set()
+
+        def f1(self, item, h, t):
+            self.seen.add(item["source"])
+            # the held-out source would prefer (0.3, 0.3); the training sources (0.15, 0.4)
+            if item["source"] == "p3d":
+                return 1.0 if (h, t) == (0.3, 0.3) else 0.0
+            return 0.9 if (h, t) == (0.15, 0.4) else 0.8
+
+    net = Net()
+    (h, t), f = train_anybeam.choose_settings(net, _items(), ["seq00", "ssc", "os1"])
+    assert (h, t) == (0.15, 0.4) and f == pytest.approx(0.9) and "p3d" not in net.seen
+
+    class Flat:
+        def f1(self, item, h, t):
+            return 0.5
+
+    # ties: the first of the grid (refinement off, threshold 0.5)
+    assert train_anybeam.choose_settings(Flat(), _items(), ["os1"])[0] == \
+        (train_anybeam.CV_HEIGHTS[0], train_anybeam.CV_THRESHOLDS[0])
+
+
+def test_anybeam_cv_table_means(train_anybeam):
+    items = _items()
+    score = {"seq00": 0.9, "ssc": 0.8, "p3d": 0.7, "os1": 0.6}
+    f1 = {it["name"]: score[it["source"]] - (0.1 if it["rings"] == 16 else 0.0)
+          + (0.02 if it["name"] == "seq00_1/64" else 0.0) for it in items}
+    text, table = train_anybeam.cv_table({"m": f1}, items)
+    row = table["m"]
+    assert row["folds"] == pytest.approx({"seq00": 0.91, "ssc": 0.8, "p3d": 0.7, "os1": 0.6})
+    assert row["mean"] == pytest.approx((0.91 + 0.8 + 0.7 + 0.6) / 4)
+    # the copies: the mean of the KITTI sources' means (seq00's two frames count once)
+    assert row["copies"] == pytest.approx({32: 0.8, 16: 0.7})
+    assert "| m | 0.9100 | 0.8000 | 0.7000 | 0.6000 | 0.7525 | 0.8000 | 0.7000 |" in text

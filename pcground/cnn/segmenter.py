@@ -592,7 +592,8 @@ class CNNSegmenter(GroundSegmenter):
                                  f"profile ({setup.sensor.n_beams} elevation peaks)"), ""
         why = self._coverage(setup)
         if why is None:
-            return setup, network_cloud(cloud, setup, self.sensor.mount_height), None, "main"
+            return setup, network_cloud(cloud, setup, self.sensor.mount_height,
+                                        bool(self.meta.get("ignore_intensity"))), None, "main"
         anybeam = self._anybeam()
         if anybeam is None:
             return setup, None, why, ""
@@ -605,7 +606,7 @@ class CNNSegmenter(GroundSegmenter):
         if cfg.anybeam is None:
             return None
         if getattr(self, "_anybeam_seg", None) is None:
-            from .weights_io import ANYBEAM_MODEL, shipped_anybeam
+            from .weights_io import ANYBEAM_MODEL, load_weights, shipped_anybeam
 
             model = cfg.model
             if cfg.anybeam == "shipped":
@@ -619,6 +620,10 @@ class CNNSegmenter(GroundSegmenter):
                     raise FileNotFoundError(f"anybeam weights {path}: no such file")
                 self._anybeam_seg = False
                 return None
+            if cfg.anybeam != "shipped":
+                # a file of any topology: the file names its own (the main weights may be
+                # another net, e.g. the default L04-conv-dec beside L05+deconv any-beam weights)
+                model = str(load_weights(path)["model"])
             backend = "torch"  # the any-beam net runs on every row count: torch only
             self._anybeam_seg = CNNSegmenter(model=model, weights=str(path),
                                              device=cfg.device, backend=backend,

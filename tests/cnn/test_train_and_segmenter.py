@@ -387,3 +387,26 @@ def test_frames_read_on_use_train_as_frames_in_memory(tmp_path, monkeypatch):
     assert a["meta"]["training"]["pretrain_frames"] == [f.name for f in both_eager]
     assert tr.load_frames([d], lazy=False) and isinstance(tr.load_frames([d], lazy=True),
                                                           tr.FrameStore)
+
+
+def test_main_weights_trained_without_intensity_ignore_it(tiny_run, tmp_path):
+    """Weights whose meta says ``ignore_intensity`` (the any-beam recipe's) see zero intensity
+    as main weights too, as they did in training: before, only the any-beam route zeroed it."""
+    from pcground.cnn.weights_io import load_weights, save_weights
+
+    out, *_ = tiny_run
+    blob = load_weights(out / "weights.pt")
+    cloud, _ = sim.scan(sim.scenes.urban(seed=78), seed=78)
+    c = pcground.as_cloud(cloud)
+    zeroed = pcground.as_cloud(c, intensity=np.zeros(len(c), np.float32))
+
+    def scores(name, meta, cl):
+        p = save_weights(tmp_path / name, blob["model"], blob["state_dict"], meta)
+        return pcground.make_segmenter("cnn", model="L03+deconv-inc", weights=str(p),
+                                       precision="fp32").segment(cl).score
+
+    plain = scores("plain.pt", blob["meta"], c)
+    assert np.abs(plain - scores("plain.pt", blob["meta"], zeroed)).max() > 1e-3
+    np.testing.assert_array_equal(
+        scores("flag.pt", {**blob["meta"], "ignore_intensity": True}, c),
+        scores("plain.pt", blob["meta"], zeroed))
