@@ -384,8 +384,8 @@ def _common_train(model: str, args) -> dict:
 
 def pretrained(model: str, out: Path, args) -> Path:
     """The folder of ``model``'s pre-training run (heuristic labels and simulated scans only:
-    no labelled frame), trained first where it is not there yet; the folds share it, and so
-    does ``train_anybeam.py --cv``."""
+    no labelled frame), trained first where it is not there yet; the folds start from it
+    (and through them ``train_anybeam.py``)."""
     from pcground.cnn.train import TrainConfig, simulated_frames, train
 
     pre_dir = _pretrain_dir(out, args, model)

@@ -60,7 +60,7 @@ TRAIN_H = 1.73
 RELLIS_GROUND = (1, 3, 10, 23, 31, 33, 34)
 RELLIS = "rellis_os1_000001"
 
-#: The labelled sources of the cross-validation (``--cv``): the three SemanticKITTI sources
+#: The labelled sources of the cross-validation: the three SemanticKITTI sources
 #: and the labelled Ouster OS1-64 frame.
 CV_SOURCES = ("seq00", "ssc", "p3d", "os1")
 #: The settings chosen per fold on its training sources: refinement height (0: off, metres)
