@@ -163,30 +163,81 @@ class _Stored:
     source: str
     sensor: str
 
+    def read(self) -> Frame:
+        smp = self.dataset.sample(self.index)
+        return Frame(self.name, with_rings(smp.cloud, self.sensor), smp.gt.astype(np.int8),
+                     self.source)
+
+
+@dataclass(frozen=True)
+class _Spilled:
+    """A frame of a recording (bag, pcap) that :func:`load_frames` read in its one pass over
+    the recording and wrote to a spill folder (:class:`_Spill`), read back when used."""
+
+    path: Path
+    name: str
+    source: str
+
+    def read(self) -> Frame:
+        with np.load(self.path, allow_pickle=False) as z:
+            attrs = {k[5:]: z[k] for k in z.files if k.startswith("attr_")}
+            meta = json.loads(str(z["meta"]))
+            cloud = Cloud(np.ascontiguousarray(z["xyz"]), attrs, np.asarray(z["valid"]), meta)
+            labels = np.asarray(z["labels"])
+        return Frame(self.name, cloud, labels, self.source)
+
+
+class _Spill:
+    """A temporary folder of spilled recording frames (:class:`_Spilled`), removed when no
+    :class:`FrameStore` holds it any more (or at exit)."""
+
+    def __init__(self) -> None:
+        import tempfile
+
+        self._dir = tempfile.TemporaryDirectory(prefix="pcground-frames-")
+        self.path = Path(self._dir.name)
+        self.count = 0
+
+    def write(self, frame: Frame) -> _Spilled:
+        from ..io import atomic_open
+
+        c = frame.cloud
+        meta = {k: v for k, v in c.meta.items() if isinstance(v, (str, int, float, bool))}
+        path = self.path / f"{self.count:07d}.npz"
+        self.count += 1
+        with atomic_open(path) as fh:
+            np.savez(fh, xyz=c.xyz, valid=c.valid, labels=frame.labels,
+                     meta=np.array(json.dumps(meta)),
+                     **{f"attr_{k}": v for k, v in c.attrs.items()})
+        return _Spilled(path, frame.name, frame.source)
+
 
 class FrameStore(Sequence):
     """Training frames that are read when they are used: a whole sequence of heuristic labels
     (thousands of frames) trains in bounded memory.
 
-    ``store[i]`` reads frame ``i`` from its dataset (its cloud with rings and its labels, as
-    :func:`load_frames` builds them in memory) and keeps the ``cache`` most recently read;
+    ``store[i]`` reads frame ``i`` from its dataset, or for a frame of a recording from the
+    spill folder :func:`load_frames` wrote it to (its cloud with rings and its labels, as
+    :func:`load_frames` builds them in memory), and keeps the ``cache`` most recently read;
     frames given as :class:`Frame` objects stay as they are. ``names`` and ``ring_counts``
     answer without reading. ``store + frames`` (a list or another store) concatenates.
     """
 
-    def __init__(self, entries: Sequence[Frame | _Stored], *, cache: int = 64) -> None:
+    def __init__(self, entries: Sequence[Frame | _Stored | _Spilled], *, cache: int = 64,
+                 spills: Sequence[_Spill] = ()) -> None:
         from collections import OrderedDict
 
         self._entries = list(entries)
         self.cache = int(cache)
         self._cached: OrderedDict[int, Frame] = OrderedDict()
+        self._spills = list(spills)  # the folders its spilled frames live in, kept alive
 
     def __len__(self) -> int:
         return len(self._entries)
 
     def __getitem__(self, i):
         if isinstance(i, slice):
-            return FrameStore(self._entries[i], cache=self.cache)
+            return FrameStore(self._entries[i], cache=self.cache, spills=self._spills)
         e = self._entries[i]
         if isinstance(e, Frame):
             return e
@@ -195,8 +246,7 @@ class FrameStore(Sequence):
         if hit is not None:
             self._cached.move_to_end(k)
             return hit
-        smp = e.dataset.sample(e.index)
-        fr = Frame(e.name, with_rings(smp.cloud, e.sensor), smp.gt.astype(np.int8), e.source)
+        fr = e.read()
         self._cached[k] = fr
         while len(self._cached) > self.cache:
             self._cached.popitem(last=False)
@@ -214,10 +264,11 @@ class FrameStore(Sequence):
 
     def __add__(self, other):
         more = other._entries if isinstance(other, FrameStore) else list(other)
-        return FrameStore(self._entries + more, cache=self.cache)
+        spills = self._spills + (other._spills if isinstance(other, FrameStore) else [])
+        return FrameStore(self._entries + more, cache=self.cache, spills=spills)
 
     def __radd__(self, other):
-        return FrameStore(list(other) + self._entries, cache=self.cache)
+        return FrameStore(list(other) + self._entries, cache=self.cache, spills=self._spills)
 
     def __repr__(self) -> str:
         stored = sum(not isinstance(e, Frame) for e in self._entries)
@@ -247,8 +298,10 @@ def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "pa
     lazy : bool or None
         Read each frame file when training draws it (a :class:`FrameStore`) instead of all
         now (a list); None (default): lazily where there are more than
-        :data:`IN_MEMORY_FRAMES`. Frames inside recordings (bags, pcaps) are always read now,
-        in one pass per recording.
+        :data:`IN_MEMORY_FRAMES`. Frames inside recordings (bags, pcaps) are read now, in one
+        pass per recording; lazily, each is written to a temporary spill folder as it comes
+        (removed with the store) and read from there when used, so a long recording trains
+        in bounded memory too.
     """
     entries: list[Frame | _Stored] = []
     pending = []
@@ -263,6 +316,7 @@ def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "pa
     lazy = n > IN_MEMORY_FRAMES if lazy is None else bool(lazy)
     if lazy:
         log.info("%d labelled frames: read from disk when training draws them", n)
+    spill = None
     for ds, source in pending:
         now = ds
         if lazy:  # frame files later; a recording's frames now, in one pass over it
@@ -271,9 +325,15 @@ def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "pa
                     entries.append(_Stored(ds, i, ref.name, source, sensor))
             now = ds.select([r for r in ds.frames if ds.source_of(r) is not None])
         for smp in now.stream_samples():
-            entries.append(Frame(smp.name, with_rings(smp.cloud, sensor),
-                                 smp.gt.astype(np.int8), source))
-    return FrameStore(entries) if lazy else entries
+            fr = Frame(smp.name, with_rings(smp.cloud, sensor), smp.gt.astype(np.int8), source)
+            if lazy:
+                spill = spill or _Spill()
+                fr = spill.write(fr)
+            entries.append(fr)
+    if lazy and spill is not None:
+        log.info("%d frames of recordings written to %s, read back when used", spill.count,
+                 spill.path)
+    return FrameStore(entries, spills=[spill] if spill is not None else []) if lazy else entries
 
 
 def simulated_frames(n: int, *, sensor: str = "HDL-64E", seed: int = 1000) -> list[Frame]:

@@ -392,6 +392,39 @@ def test_label_a_bag_then_train_from_the_label_folder(tmp_path, scans):
     assert len(cloud) == len(scans[1][0]) and gt.shape == (len(cloud),)
     frames = load_frames([labels], sensor="VLP-16")
     assert len(frames) == 3 and frames[0].source == "heuristic"
+    # lazily (a long recording: past IN_MEMORY_FRAMES) the bag's frames are read in one pass
+    # and spilled to a temporary folder, read back when used, the same frames as in memory;
+    # the folder goes with the last store that holds it
+    import gc
+
+    import torch  # noqa: F401 - train needs it; the suite runs with the test extra
+
+    from pcground.cnn.train import FrameStore, TrainConfig, train
+
+    store = load_frames([labels], sensor="VLP-16", lazy=True)
+    assert isinstance(store, FrameStore) and store.names == [f.name for f in frames]
+    (spill,) = store._spills
+    assert spill.count == 3 and len(list(spill.path.glob("*.npz"))) == 3
+    store.cache = 1
+    for a, b in zip(frames, store):
+        for x, y in ((a.cloud.xyz, b.cloud.xyz), (a.cloud.ring, b.cloud.ring),
+                     (a.cloud.valid, b.cloud.valid), (a.cloud.intensity, b.cloud.intensity),
+                     (a.labels, b.labels)):
+            np.testing.assert_array_equal(x, y)
+        assert b.source == "heuristic" and b.cloud.meta.get("ring_numbering") == \
+            a.cloud.meta.get("ring_numbering")
+    cfg = TrainConfig(model="L03+deconv-inc", sensor="VLP-16", pretrain_steps=4,
+                      finetune_steps=0, eval_every=4, seed=2, threads=2, batch=2)
+    train(cfg, tmp_path / "lazy", pretrain=store[1:] + frames[:1], progress=False)
+    train(cfg, tmp_path / "eager", pretrain=frames[1:] + frames[:1], progress=False)
+    a = torch.load(tmp_path / "lazy" / "weights.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "eager" / "weights.pt", weights_only=True)["state_dict"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    folder = spill.path
+    del store, spill
+    gc.collect()
+    assert not folder.exists()
 
 
 # --- a folder of recordings ---------------------------------------------------------------------
