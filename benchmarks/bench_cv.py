@@ -186,6 +186,8 @@ def _variant(args) -> str:
         parts.append(f"c{args.columns}")
     if getattr(args, "fill", "ring") != "ring":
         parts.append(f"fill-{args.fill}")
+    if getattr(args, "extra_channels", ""):
+        parts.append("x-" + "+".join(_extra(args)))
     if args.self_train != "none":
         parts.append(f"st-{args.self_train}")
     if getattr(args, "seed", 0):
@@ -375,11 +377,18 @@ def teacher_frames(held: str, frames, out: Path, args):
     return out_frames
 
 
+def _extra(args) -> tuple[str, ...]:
+    """The extra input channels of ``--extra-channels`` (checked)."""
+    from pcground.encoding import check_extra
+
+    return check_extra([e for e in getattr(args, "extra_channels", "").split(",") if e])
+
+
 def _common_train(model: str, args) -> dict:
     """The TrainConfig fields every run of the recipe (or its variant) shares."""
     return dict(model=model, eval_every=100, seed=getattr(args, "seed", 0),
                 threads=args.threads, range_weight=args.range_weight, columns=args.columns,
-                fill=getattr(args, "fill", "ring"))
+                fill=getattr(args, "fill", "ring"), extra_channels=_extra(args))
 
 
 def pretrained(model: str, out: Path, args) -> Path:
@@ -664,6 +673,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="train a variant whose range images fill empty bins per column "
                          "across rings (column: the authors' convention, TrainConfig.fill) "
                          "instead of along the ring")
+    ap.add_argument("--extra-channels", default="", metavar="NAMES",
+                    help="train a variant whose networks take input channels after the paper's "
+                         "three (comma-separated pcground.encoding.EXTRA_CHANNELS: valid, "
+                         "z_range, log_count; TrainConfig.extra_channels)")
     ap.add_argument("--self-train", choices=("none", "teacher", "teacher+peers"),
                     default="none",
                     help="a variant fine-tuned further on the unlabelled frames labelled by the "

@@ -27,10 +27,15 @@ from .cloud import as_cloud
 from .rings import rings_of
 from .sensors import SensorProfile, get_sensor
 
-__all__ = ["RangeImage", "encode", "encode_batch", "backproject", "CHANNELS", "HEIGHT_NORM"]
+__all__ = ["RangeImage", "encode", "encode_batch", "backproject", "CHANNELS", "EXTRA_CHANNELS",
+           "HEIGHT_NORM"]
 
 #: Channel names of :attr:`RangeImage.data`.
 CHANNELS = ("height", "log_range", "intensity")
+#: Channels :func:`encode` can add after :data:`CHANNELS` (``extra=``), each 0 in empty bins:
+#: ``valid`` 1 where the bin received points (the others are interpolated), ``z_range`` the
+#: height span of the bin's points over H, ``log_count`` log(1 + points in the bin).
+EXTRA_CHANNELS = ("valid", "z_range", "log_count")
 #: The paper's height normalisation H, metres.
 HEIGHT_NORM = 3.0
 
@@ -41,8 +46,9 @@ class RangeImage:
 
     Attributes
     ----------
-    data : float32 (3, R, C)
-        Channels ``[z / H, log(d), intensity]`` (:data:`CHANNELS`); empty bins interpolated.
+    data : float32 (3 + k, R, C)
+        Channels ``[z / H, log(d), intensity]`` (:data:`CHANNELS`), empty bins interpolated,
+        then the ``k`` extra channels asked for (:data:`EXTRA_CHANNELS`).
     valid : bool (R, C)
         Bins that received at least one point.
     counts : int32 (R, C)
@@ -85,6 +91,7 @@ def encode(
     n_rings: int | None = None,
     height_norm: float = HEIGHT_NORM,
     height_offset: float = 0.0,
+    extra: Sequence[str] = (),
 ) -> RangeImage:
     """Encode a scan into a :class:`RangeImage`.
 
@@ -103,6 +110,8 @@ def encode(
         H of eq. 7, metres.
     height_offset : float
         Added to z before normalising (e.g. to simulate another mount height), metres.
+    extra : sequence of str
+        Channels added after the paper's three, in this order (:data:`EXTRA_CHANNELS`).
 
     Returns
     -------
@@ -112,6 +121,7 @@ def encode(
         raise ValueError(f"columns must be an integer in [1, 65536], got {columns!r}")
     if not np.isfinite(height_norm) or height_norm <= 0:
         raise ValueError(f"height_norm must be positive, got {height_norm!r}")
+    extra = check_extra(extra)
     from ._kernels import kernels
     bin_points, finish_image = kernels("encoding", "bin_points", "finish_image")
 
@@ -132,11 +142,37 @@ def encode(
     valid = np.ascontiguousarray(c.valid, dtype=np.bool_)
     index, sums, counts = bin_points(xyz, np.ascontiguousarray(inten, np.float32), rg, valid,
                                      r_count, int(columns))
-    data = np.empty((3, r_count, int(columns)), dtype=np.float32)
+    data = np.empty((3 + len(extra), r_count, int(columns)), dtype=np.float32)
     vmask = np.empty((r_count, int(columns)), dtype=np.bool_)
-    finish_image(sums, counts, float(height_norm), data, vmask)
-    return RangeImage(data, vmask, counts.reshape(r_count, int(columns)), index, rg,
-                      float(height_norm))
+    finish_image(sums, counts, float(height_norm), data[:3], vmask)
+    shape = (r_count, int(columns))
+    for k, name in enumerate(extra):
+        if name == "valid":
+            data[3 + k] = vmask
+        elif name == "z_range":
+            span = kernels("encoding", "bin_z_range")(xyz, index, r_count * int(columns))
+            data[3 + k] = span.reshape(shape) / np.float32(height_norm)
+        else:  # log_count
+            data[3 + k] = np.log1p(counts.reshape(shape).astype(np.float32))
+    return RangeImage(data, vmask, counts.reshape(shape), index, rg, float(height_norm))
+
+
+def check_extra(extra: Sequence[str]) -> tuple[str, ...]:
+    """``extra`` as a tuple of known, distinct :data:`EXTRA_CHANNELS` names.
+
+    Raises
+    ------
+    ValueError
+        An unknown or repeated name (the message lists the valid ones).
+    """
+    if isinstance(extra, str):
+        raise ValueError(f"extra channels must be a sequence of names, got the string {extra!r}")
+    out = tuple(str(e) for e in extra)
+    bad = [e for e in out if e not in EXTRA_CHANNELS]
+    if bad or len(set(out)) != len(out):
+        raise ValueError(f"extra channels {list(out)}: each once, out of "
+                         f"{', '.join(EXTRA_CHANNELS)}")
+    return out
 
 
 def encode_batch(clouds: Sequence, columns: int = 360, sensor: str | SensorProfile = "HDL-64E",

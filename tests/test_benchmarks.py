@@ -43,6 +43,11 @@ def test_variants_name_every_setting_that_differs_from_the_recipe(bench_cv):
     assert bench_cv._variant(_args(bench_cv, columns=720, sim=0)) == "c720-sim0"
     assert bench_cv._variant(_args(bench_cv, fill="column")) == "fill-column"
     assert bench_cv._variant(_args(bench_cv, fill="ring")) == ""
+    assert bench_cv._variant(_args(bench_cv, extra_channels="valid,z_range")) == \
+        "x-valid+z_range"
+    assert bench_cv._variant(_args(bench_cv, extra_channels="")) == ""
+    with pytest.raises(ValueError, match="extra channels"):
+        bench_cv._variant(_args(bench_cv, extra_channels="valid,curvature"))
     assert bench_cv._variant(_args(bench_cv, labeller="patchworkpp",
                                    range_weight=1.0)) == "rw1-lab-patchworkpp"
     assert bench_cv._variant(_args(bench_cv, seed=0)) == ""

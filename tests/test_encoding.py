@@ -162,3 +162,46 @@ def test_nuscenes_native_rings_are_flipped():
     img = encode(c, 360, sensor="HDL-32E")
     # row 0 is the top beam: it sees farther (log range) than the bottom row
     assert np.median(img.data[1, 0][img.valid[0]]) > np.median(img.data[1, -1][img.valid[-1]])
+
+
+def test_extra_channels_against_a_reference():
+    """``extra=`` adds the measured-bin mask, each bin's height span over H and log(1 +
+    count) after the paper's three channels, which stay as they were; empty bins 0."""
+    rng = np.random.default_rng(5)
+    n = 8000
+    pts = np.c_[rng.normal(0, 15, (n, 3)), rng.uniform(0, 1, n)].astype(np.float32)
+    rings = rng.integers(0, 64, n).astype(np.int32)
+    plain = encode(pts, rings=rings)
+    names = ("log_count", "valid", "z_range")
+    img = encode(pts, rings=rings, extra=names)
+    assert img.data.shape == (6, 64, 360)
+    np.testing.assert_array_equal(img.data[:3], plain.data)
+    np.testing.assert_array_equal(img.index, plain.index)
+    flat = img.index
+    ok = flat >= 0
+    lo = np.full(64 * 360, np.inf)
+    hi = np.full(64 * 360, -np.inf)
+    np.minimum.at(lo, flat[ok], pts[ok, 2])
+    np.maximum.at(hi, flat[ok], pts[ok, 2])
+    span = np.where(np.isfinite(lo), hi - lo, 0.0).reshape(64, 360) / HEIGHT_NORM
+    counts = np.bincount(flat[ok], minlength=64 * 360).reshape(64, 360)
+    np.testing.assert_allclose(img.data[3], np.log1p(counts), rtol=1e-6)
+    np.testing.assert_array_equal(img.data[4], counts > 0)
+    np.testing.assert_allclose(img.data[5], span, rtol=1e-6, atol=1e-7)
+    assert (img.data[3:][:, counts == 0] == 0).all() and (span > 0).any()
+    for bad in (("valid", "valid"), ("curvature",), "valid"):
+        with pytest.raises(ValueError, match="extra channels"):
+            encode(pts, rings=rings, extra=bad)
+
+
+def test_z_range_kernel_skips_indices_outside_the_image():
+    """The kernel's own bounds: flat bins below 0 or past the image are skipped (no write
+    out of bounds), a bin of one point spans 0, an empty bin is 0."""
+    from pcground._kernels import kernels
+
+    z_range = kernels("encoding", "bin_z_range")
+    xyz = np.zeros((6, 3), np.float32)
+    xyz[:, 2] = [1.0, 3.0, -2.0, 5.0, 7.0, 4.0]
+    index = np.array([0, 0, 2, -1, 9, 3], np.int32)
+    out = z_range(xyz, index, 4)
+    np.testing.assert_array_equal(out, np.float32([2.0, 0.0, 0.0, 0.0]))

@@ -252,6 +252,29 @@ def finish_image(sums, counts, height_norm, out, valid):
 
 
 @njit(cache=True, nogil=True)
+def bin_z_range(xyz, index, n_bins):
+    """Height span (max z - min z, metres) of the points of every flat bin, float32
+    (n_bins,); 0 for bins without a point. ``index``: :func:`bin_points`' flat bin of every
+    point (-1: none)."""
+    lo = np.full(n_bins, np.inf, dtype=np.float32)
+    hi = np.full(n_bins, -np.inf, dtype=np.float32)
+    for i in range(index.shape[0]):
+        b = index[i]
+        if b < 0 or b >= n_bins:
+            continue
+        z = xyz[i, 2]
+        if z < lo[b]:
+            lo[b] = z
+        if z > hi[b]:
+            hi[b] = z
+    out = np.zeros(n_bins, dtype=np.float32)
+    for b in range(n_bins):
+        if hi[b] >= lo[b]:
+            out[b] = hi[b] - lo[b]
+    return out
+
+
+@njit(cache=True, nogil=True)
 def backproject_1(pred, index, fill):
     """Per-point value ``pred.flat[index[i]]``; ``fill`` where ``index`` is out of range."""
     n = index.shape[0]

@@ -38,6 +38,10 @@ def add_parsers(sub) -> None:
                    help="empty bins of the range images: filled along the ring (default) or "
                         "per column across rings (the authors' convention); recorded in the "
                         "weights")
+    s.add_argument("--extra-channels", default="", metavar="NAMES",
+                   help="input channels after the paper's three, comma-separated: valid "
+                        "(measured bins), z_range (height span of a bin's points), log_count "
+                        "(points per bin); recorded in the weights")
     s.add_argument("--threads", type=int, default=None)
     s.add_argument("--device", default="auto", help="auto, cpu or cuda")
     s.add_argument("--resume", action="store_true", help="continue from out/checkpoint.pt")
@@ -76,6 +80,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                           eval_every=args.eval_every, seed=args.seed,
                           augment=not args.no_augment, beam_subsample=args.beam_subsample,
                           fill=args.fill,
+                          extra_channels=tuple(e for e in args.extra_channels.split(",") if e),
                           threads=args.threads,
                           notes={"pretrain": args.pretrain, "sim": args.sim,
                                  "finetune": args.finetune, "val": args.val,

@@ -389,12 +389,14 @@ def refill(img: RangeImage, fill: str) -> RangeImage:
 
 def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfile,
                  height_norm: float = 3.0, what: str = "the weights",
-                 fill: str = "ring") -> RangeImage:
+                 fill: str = "ring", extra: Sequence[str] = ()) -> RangeImage:
     """Encode a cloud for a network taking ``n_rings`` x ``columns`` images.
 
     ``fill="ring"`` interpolates empty bins as :func:`pcground.encoding.encode` does (along the
     ring first); ``fill="column"`` re-fills them per column across rings only, leading and
-    trailing gaps 0 (the authors' convention, for their converted networks).
+    trailing gaps 0 (the authors' convention, for their converted networks). ``extra``: the
+    input channels after the paper's three (:data:`pcground.encoding.EXTRA_CHANNELS`) that the
+    weights take (``meta["extra_channels"]``).
 
     Raises
     ------
@@ -414,8 +416,8 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
                 "sensor=...) or weights for this sensor")
     if fill not in FILLS:
         raise ValueError(f"fill must be 'ring' or 'column', got {fill!r}")
-    img = refill(encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm),
-                 fill)
+    img = refill(encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm,
+                        extra=extra), fill)
     if img.rings.size and int(img.rings.max()) >= n_rings:
         raise ValueError(f"cloud has ring ids up to {int(img.rings.max())} but {what} take "
                          f"{n_rings} rings ({prof.name})")
@@ -564,7 +566,7 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
                   sensor: str | SensorProfile, height_norm: float = 3.0,
                   what: str = "the weights", timings: dict | None = None,
                   fill: str = "ring", steep: tuple[float, float] | None = None,
-                  far_gain: float = 0.0) -> list[np.ndarray]:
+                  far_gain: float = 0.0, extra: Sequence[str] = ()) -> list[np.ndarray]:
     """Per-point ground probability of each cloud (valid points only): encode each, run the
     network once on the batch, back-project (points without a bin score 0); with ``steep``
     (angle in degrees, step in metres), the bins of :func:`steep_bins` score 0; with
@@ -586,7 +588,8 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
         return []
     t0 = time.perf_counter()
     imgs = [encode_frame(c, columns=columns, n_rings=n_rings, sensor=sensor,
-                         height_norm=height_norm, what=what, fill=fill) for c in clouds]
+                         height_norm=height_norm, what=what, fill=fill, extra=extra)
+            for c in clouds]
     t1 = time.perf_counter()
     probs = engine(np.stack([im.data for im in imgs]))
     t2 = time.perf_counter()

@@ -357,10 +357,13 @@ class CNNSegmenter(GroundSegmenter):
             sub = CNNSegmenter(model=model, weights=path or None, device=cfg.device,
                                backend=self.backend, precision=cfg.precision,
                                threads=cfg.threads, ensemble=(), refine_height=0)
-            for key in ("n_rings", "columns", "sensor", "height_norm", "in_channels", "fill"):
+            for key in ("n_rings", "columns", "sensor", "height_norm", "in_channels", "fill",
+                        "extra_channels"):
                 mine, theirs = self.meta.get(key), sub.meta.get(key)
                 if key == "fill":
                     mine, theirs = mine or "ring", theirs or "ring"
+                if key == "extra_channels":
+                    mine, theirs = list(mine or ()), list(theirs or ())
                 if mine != theirs:
                     raise ValueError(f"ensemble member {spec!r} takes {key} = {theirs!r}, "
                                      f"the {cfg.model} weights {mine!r}")
@@ -487,7 +490,8 @@ class CNNSegmenter(GroundSegmenter):
                     sensor=sensor if anybeam else self.sensor,
                     height_norm=float(self.meta.get("height_norm", 3.0)),
                     what=f"the {self.config.model} {'any-beam ' if anybeam else ''}weights",
-                    fill=str(self.meta.get("fill", "ring")))
+                    fill=str(self.meta.get("fill", "ring")),
+                    extra=tuple(self.meta.get("extra_channels", ())))
 
     def network_input(self, cloud):
         """The range image this segmenter's network sees for ``cloud`` (its valid points, the

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..cloud import Cloud, as_cloud
 from ..datasets import Dataset
-from ..encoding import encode
+from ..encoding import check_extra, encode
 from ..geometry import rotation_rpy
 from ..rings import with_rings
 from ..sensors import get_sensor
@@ -94,6 +94,11 @@ class TrainConfig:
         does; ``"column"`` per column across rings only, leading and trailing gaps 0 (the
         authors' convention). Recorded in the weights (``meta["fill"]``), so the segmenter
         encodes the same way.
+    extra_channels : tuple of str
+        Input channels after the paper's three (:data:`pcground.encoding.EXTRA_CHANNELS`:
+        ``valid``, ``z_range``, ``log_count``), in this order; recorded in the weights
+        (``meta["extra_channels"]``, ``meta["in_channels"]``), so the segmenter encodes them
+        too. Default none: the paper's input.
     threads : int or None
         torch CPU threads.
     """
@@ -115,6 +120,7 @@ class TrainConfig:
     range_weight: float = 0.0
     average_last: float = 0.0
     fill: str = "ring"
+    extra_channels: tuple[str, ...] = ()
     threads: int | None = None
     notes: dict = field(default_factory=dict, hash=False)
 
@@ -138,6 +144,7 @@ class TrainConfig:
             raise ValueError(f"average_last must be in [0, 1), got {self.average_last!r}")
         if self.fill not in FILLS:
             raise ValueError(f"fill must be 'ring' or 'column', got {self.fill!r}")
+        object.__setattr__(self, "extra_channels", check_extra(self.extra_channels))
         get_sensor(self.sensor)
 
     @property
@@ -389,7 +396,8 @@ def _sample(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, n_rings: i
             subsample: int = 1):
     cloud, labels = _augment(frame, cfg, rng, subsample)
     rows = n_rings // subsample
-    img = refill(encode(cloud, cfg.columns, sensor=cfg.sensor, n_rings=rows), cfg.fill)
+    img = refill(encode(cloud, cfg.columns, sensor=cfg.sensor, n_rings=rows,
+                        extra=cfg.extra_channels), cfg.fill)
     t = bin_targets(img.index, labels, rows * cfg.columns).reshape(rows, cfg.columns)
     t[~img.valid] = IGNORE
     return img.data, t
@@ -412,7 +420,7 @@ def evaluate_model(net, frames: Sequence[Frame], cfg: TrainConfig, device,
         score = np.zeros(len(fr.cloud), np.float32)
         score[fr.cloud.valid] = ground_scores(engine, [sub], columns=cfg.columns,
                                               n_rings=n_rings, sensor=cfg.sensor,
-                                              fill=cfg.fill)[0]
+                                              fill=cfg.fill, extra=cfg.extra_channels)[0]
         acc.add(score >= 0.5, fr.labels, valid=fr.cloud.valid, score=score,
                 xyz=fr.cloud.xyz, max_range=max_range)
     return {"mean": acc.mean(), "pooled": acc.pooled(),
@@ -487,7 +495,7 @@ def train(
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
     n_rings = get_sensor(cfg.sensor).n_beams
-    net = build_model(cfg.model).to(dev)
+    net = build_model(cfg.model, 3 + len(cfg.extra_channels)).to(dev)
     init_training: dict = {}
     if init is not None:
         from .weights_io import load_weights
@@ -500,6 +508,11 @@ def train(
             raise ValueError(f"init weights {init} were trained on fill={init_fill!r} range "
                              f"images, this run encodes with fill={cfg.fill!r}; train every "
                              "phase with one fill (TrainConfig.fill)")
+        init_extra = tuple(blob["meta"].get("extra_channels", ()))
+        if init_extra != cfg.extra_channels:
+            raise ValueError(f"init weights {init} take the extra input channels "
+                             f"{list(init_extra)}, this run {list(cfg.extra_channels)}; train "
+                             "every phase with the same channels (TrainConfig.extra_channels)")
         net.load_state_dict(blob["state_dict"])
         init_training = dict(blob["meta"].get("training") or {})
     if not 0.0 < threshold < 1.0:
@@ -618,8 +631,10 @@ def train(
     final = evaluate_model(net, val, cfg, dev) if val else {}
     final_near = evaluate_model(net, val, cfg, dev, max_range=60.0) if val else {}
     all_rows = sorted({r or n_rings for _, fr, _ in phases for r in _ring_counts(fr)})
-    meta = {"in_channels": 3, "n_rings": n_rings, "columns": cfg.columns, "sensor": cfg.sensor,
+    meta = {"in_channels": 3 + len(cfg.extra_channels), "n_rings": n_rings,
+            "columns": cfg.columns, "sensor": cfg.sensor,
             "height_norm": 3.0, "threshold": float(threshold), "fill": cfg.fill,
+            **({"extra_channels": list(cfg.extra_channels)} if cfg.extra_channels else {}),
             **({"any_beams": True, "trained_rows": all_rows} if all_rows != [n_rings] else {}),
             "training": {**{k: v for k, v in asdict(cfg).items() if k != "notes"},
                          "notes": cfg.notes,

@@ -122,6 +122,17 @@ def check_meta(path, meta: dict) -> None:
                          "'column'")
     if not isinstance(meta["sensor"], str):
         raise ValueError(f"{path}: weights meta sensor = {meta['sensor']!r}, expected a name")
+    if "extra_channels" in meta:
+        from ..encoding import check_extra
+
+        extra = meta["extra_channels"]
+        try:
+            extra = check_extra(extra if isinstance(extra, (list, tuple)) else str(extra))
+        except ValueError as err:
+            raise ValueError(f"{path}: weights meta {err}") from None
+        if meta["in_channels"] != 3 + len(extra):
+            raise ValueError(f"{path}: weights meta in_channels = {meta['in_channels']} for "
+                             f"the paper's 3 channels and {len(extra)} extra ones")
 
 
 def _plain(obj: Any, where: str = "meta") -> Any:

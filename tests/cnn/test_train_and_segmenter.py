@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import pcground  # noqa: E402
-from pcground import sim  # noqa: E402
+from pcground import io, sim  # noqa: E402
 from pcground.cli import main  # noqa: E402
 from pcground.cnn.train import (  # noqa: E402
     IGNORE,
@@ -147,6 +147,28 @@ def test_cli_train_and_export(tiny_run, tmp_path, capsys):
     text = capsys.readouterr().out
     diff = float(text.split("difference to torch: ")[1].split(")")[0])
     assert onnx_path.stat().st_size > 1000 and diff < 1e-4
+    # extra input channels through the CLI, into the ONNX export and its segmenter
+    assert main(["train", "--model", "L03+deconv-inc", "--finetune", str(frames[0]),
+                 "--pretrain-steps", "0", "--finetune-steps", "3", "--eval-every", "3",
+                 "--extra-channels", "valid,log_count", "--out", str(tmp_path / "t3"),
+                 "-q"]) == 0
+    cfg = json.loads((tmp_path / "t3" / "train_config.json").read_text())
+    assert cfg["extra_channels"] == ["valid", "log_count"]
+    x_onnx = tmp_path / "x.onnx"
+    assert main(["export-onnx", "--model", "L03+deconv-inc", "--weights",
+                 str(tmp_path / "t3" / "weights.pt"), "-o", str(x_onnx)]) == 0
+    text = capsys.readouterr().out
+    assert float(text.split("difference to torch: ")[1].split(")")[0]) < 1e-4
+    cloud = io.read_cloud(frames[1])
+    a = pcground.make_segmenter("cnn", model="L03+deconv-inc", precision="fp32",
+                                weights=str(tmp_path / "t3" / "weights.pt")).segment(cloud)
+    b = pcground.make_segmenter("cnn", model="L03+deconv-inc", backend="onnxruntime",
+                                weights=str(x_onnx)).segment(cloud)
+    np.testing.assert_allclose(a.score, b.score, atol=1e-4)
+    assert main(["train", "--model", "L03+deconv-inc", "--finetune", str(frames[0]),
+                 "--extra-channels", "valid,slope", "--out", str(tmp_path / "t4"),
+                 "-q"]) == 2
+    assert "extra channels" in capsys.readouterr().err
 
 
 def test_one_inference_path(tiny_run):
@@ -410,3 +432,38 @@ def test_main_weights_trained_without_intensity_ignore_it(tiny_run, tmp_path):
     np.testing.assert_array_equal(
         scores("flag.pt", {**blob["meta"], "ignore_intensity": True}, c),
         scores("plain.pt", blob["meta"], zeroed))
+
+
+def test_extra_input_channels_are_trained_recorded_and_reproduced(tmp_path):
+    """TrainConfig.extra_channels: the net takes 3 + k channels, the weights record them, the
+    segmenter encodes them again (its network input is the training encoding), an ensemble
+    member or init weights without them are refused, and bad names are refused."""
+    from pcground.cnn.inference import encode_frame
+    from pcground.cnn.weights_io import load_weights
+
+    frames = simulated_frames(2, seed=510)
+    extra = ("valid", "z_range", "log_count")
+    cfg = TrainConfig(model="L03+deconv-inc", pretrain_steps=4, finetune_steps=0,
+                      eval_every=4, seed=1, threads=2, batch=2, extra_channels=list(extra))
+    assert cfg.extra_channels == extra
+    train(cfg, tmp_path / "x", pretrain=frames, val=frames[:1], progress=False)
+    meta = load_weights(tmp_path / "x" / "weights.pt")["meta"]
+    assert meta["in_channels"] == 6 and meta["extra_channels"] == list(extra)
+    seg = pcground.make_segmenter("cnn", model="L03+deconv-inc", precision="fp32",
+                                  weights=str(tmp_path / "x" / "weights.pt"))
+    cloud, ground = sim.scan(sim.scenes.urban(seed=79), seed=79)
+    img = seg.network_input(cloud)
+    assert img.data.shape == (6, 64, 360)
+    c = pcground.as_cloud(cloud)
+    ref = encode_frame(seg._prepare(c)[1], columns=360, n_rings=64, sensor="HDL-64E",
+                       extra=extra)
+    np.testing.assert_array_equal(img.data, ref.data)
+    res = seg.segment(cloud)
+    assert res.score.shape == (len(c),) and np.isfinite(res.score).all()
+    plain = TrainConfig(model="L03+deconv-inc", pretrain_steps=2, finetune_steps=0,
+                        eval_every=2, seed=1, threads=2, batch=2)
+    with pytest.raises(ValueError, match="extra input channels"):
+        train(plain, tmp_path / "y", pretrain=frames, init=tmp_path / "x" / "weights.pt",
+              progress=False)
+    with pytest.raises(ValueError, match="extra channels"):
+        TrainConfig(model="L03+deconv-inc", extra_channels=("slope",))
