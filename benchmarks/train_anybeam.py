@@ -242,8 +242,14 @@ class FoldNet:
                       "ignore_intensity": IGNORE_INTENSITY, "any_beams": True})
         self._segs: dict = {}
 
+    @staticmethod
+    def main_route(item: dict) -> bool:
+        """Whether ``item`` runs through the weights as main weights (a KITTI frame at its 64
+        rings) rather than through ``anybeam=``."""
+        return item["rings"] == 64 and item["source"] != "os1"
+
     def segmenter(self, item: dict, height: float, threshold: float):
-        main = item["rings"] == 64 and item["source"] != "os1"
+        main = self.main_route(item)
         key = (main, height, threshold)
         if key not in self._segs:
             kw = dict(precision="fp32", refine_height=height, threshold=threshold, steep_deg=0,
@@ -256,7 +262,7 @@ class FoldNet:
     def f1(self, item: dict, height: float, threshold: float) -> float:
         r = self.segmenter(item, height, threshold).segment(item["cloud"])
         used = (r.params.get("weights_used") or {}).get("anybeam")
-        if (item["rings"] == 64 and item["source"] != "os1") == bool(used):
+        if self.main_route(item) == bool(used):
             raise RuntimeError(f"{item['name']}: the wrong weights ran ({used or 'main'})")
         return Accumulator().add(r, item["gt"]).f1
 

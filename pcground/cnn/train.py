@@ -310,7 +310,7 @@ def load_frames(paths: Sequence, *, sensor: str = "HDL-64E", protocol: str = "pa
         (removed with the store) and read from there when used, so a long recording trains
         in bounded memory too.
     """
-    entries: list[Frame | _Stored] = []
+    entries: list[Frame | _Stored | _Spilled] = []
     pending = []
     for p in paths:
         ds = Dataset(p, xyz_only=xyz_only, protocol=protocol)
