@@ -70,6 +70,9 @@ FIRING_BEAMS = (16, 32, 64, 128, 40, 24)
 #: Points used by the cone fits and the plane fit at most (a stride subsample beyond).
 _FIT_POINTS = 8000
 _PLANE_POINTS = 6000
+#: Points that check a frame against the sensor a :class:`SetupTracker` remembers (its ring
+#: structure's medians and spread; about 30 per ring of an HDL-64E).
+_TRACK_POINTS = 2000
 
 
 class DetectionError(ValueError):
@@ -233,6 +236,9 @@ class _Structure:
     spread: float
     ordered: bool  # raw ids follow the elevation order (one way or the other)
     tilt: tuple[float, float] = (0.0, 0.0)  # dz/dx, dz/dy of the cones' axis in the cloud
+    # the rings already mapped through a tracked sensor's table: (table, beam count, ids,
+    # count of -1 ids)
+    mapped: tuple[np.ndarray, int, np.ndarray, int] | None = None
 
 
 def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n: int,
@@ -275,24 +281,45 @@ def _organised_rows(c: Cloud) -> np.ndarray | None:
 def _scan_start(xyz: np.ndarray, valid: np.ndarray) -> float:
     """Where scan-order rings are cut: the first valid point's azimuth less 0.3 deg, radians
     (a cloud rotated about z keeps its rings)."""
-    first = int(np.argmax(valid))
+    first = _first_valid(valid)
     return float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
 
 
-def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float) -> tuple[np.ndarray, int, bool]:
+def _first_valid(valid: np.ndarray) -> int:
+    """Index of the first True of ``valid`` (0 when none), as ``np.argmax``, without its pass
+    over the array where the first point is valid."""
+    return 0 if valid.size == 0 or valid[0] else int(np.argmax(valid))
+
+
+def _median_small(v: np.ndarray) -> float:
+    """``np.median`` of a short array (a ring count's worth), without its overhead."""
+    s = np.sort(v, axis=None)
+    n = s.size
+    if n == 0:
+        return float("nan")
+    h = n // 2
+    return float(s[h]) if n % 2 else float((s[h - 1] + s[h]) / 2)
+
+
+def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | None = None,
+          n_beams: int = 0) -> tuple[np.ndarray, int, bool, tuple[np.ndarray, int] | None]:
     """Scan-order ring of every point, cut across the direction ``ref`` (radians); the ring
     count; whether a ring is a splinter (under 5 % of the median ring's points: a stray
-    point)."""
+    point); with ``table`` (int64), the rings mapped through it in the same pass, as
+    :func:`_rings_from_structure` maps them (``(ids, count of -1 ids)``), else None."""
     from ._kernels import kernels
 
-    scan = kernels("rings", "wrap_rings")(np.ascontiguousarray(xyz),
-                                          np.ascontiguousarray(valid),
-                                          float(np.cos(ref)), float(np.sin(ref)))
+    tab = (np.zeros(0, np.int64) if table is None
+           else np.ascontiguousarray(table, dtype=np.int64))
+    scan, top, n_bad = kernels("rings", "wrap_rings")(
+        np.ascontiguousarray(xyz), np.ascontiguousarray(valid), float(np.cos(ref)),
+        float(np.sin(ref)), tab, int(n_beams))
     # the wrap counter never goes down: ring r's points are the run between the first
     # positions of r and r + 1 (a search, not a pass over the points)
     n_scan = int(scan[-1]) + 1 if scan.size else 0
     counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
-    return scan, n_scan, bool(n_scan and counts.min() < 0.05 * np.median(counts))
+    return (scan, n_scan, bool(n_scan and counts.min() < 0.05 * _median_small(counts)),
+            (top, int(n_bad)) if table is not None else None)
 
 
 def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,
@@ -428,7 +455,7 @@ RECUT_SPREAD_DEG = 0.15
 def _scan_order_structure(xyz: np.ndarray, valid: np.ndarray, fit_idx: np.ndarray,
                           ref: float) -> _Structure | None:
     """The ring structure of azimuth wraps across the direction ``ref`` (radians)."""
-    scan, n_scan, splinter = _wrap(xyz, valid, ref)
+    scan, n_scan, splinter, _ = _wrap(xyz, valid, ref)
     if not 8 <= n_scan <= 600:
         return None
     if splinter:  # a stray point made a splinter ring
@@ -775,24 +802,50 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     DetectionError
         Too few points near the sensor or no near-horizontal plane among them.
     """
+    return _fit_plane_sample(_plane_sample(xyz, valid, r_min=r_min, r_max=r_max),
+                            r_min=r_min, r_max=r_max, max_tilt_deg=max_tilt_deg, seed=seed)
+
+
+def _plane_sample(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
+                 r_max: float = 25.0) -> np.ndarray:
+    """The points :func:`fit_ground_plane` fits: float64 (M, 3), a stride through the valid
+    points with horizontal range in [r_min, r_max] (about 6000), gathered.
+
+    A caller that fits the plane on a helper thread gathers them first
+    (:func:`detect_setup`): the helper then reads no memory of the cloud, whose pages the
+    caller's next frame reuses (a helper reading the cloud slowed the next frame's input
+    copy from 0.18 to 0.4-0.7 ms on the 2-core development machine, 2026-12-24).
+
+    Raises
+    ------
+    DetectionError
+        Fewer than 50 such points.
+    """
     idx = _strided(xyz, valid, r_min, r_max, _PLANE_POINTS)
     if idx.size < 50:
         raise DetectionError(
             f"the mounting (sensor height, roll, pitch) could not be detected: only "
             f"{idx.size} points lie {r_min:g}-{r_max:g} m from the sensor; give sensor_height "
             "(and roll_deg / pitch_deg)" + _units_hint(xyz, valid))
-    if not float(np.median(xyz[idx, 2])) > 0.0:
-        return _plane_below(xyz, idx, r_min, r_max, max_tilt_deg, seed)
+    return xyz[idx].astype(np.float64)
+
+
+def _fit_plane_sample(p: np.ndarray, *, r_min: float = 2.0, r_max: float = 25.0,
+                     max_tilt_deg: float = 20.0, seed: int = 0,
+                     ) -> tuple[np.ndarray, float, int]:
+    """:func:`fit_ground_plane` on its :func:`_plane_sample` ``p`` (the same arguments)."""
+    if not _median_above_zero(p[:, 2]):
+        return _plane_below(p, r_min, r_max, max_tilt_deg, seed)
     # Most near points above the sensor: a sensor mounted upside down (its ground above it),
     # or a low one among walls. The plane below and the plane of the cloud turned over are
     # both fitted; the turned one is taken where it holds clearly more points.
-    turned = np.ascontiguousarray(xyz * np.float32([1.0, 1.0, -1.0]))
     try:
-        up = _plane_below(xyz, idx, r_min, r_max, max_tilt_deg, seed)
+        up = _plane_below(p, r_min, r_max, max_tilt_deg, seed)
     except DetectionError:
         up = None
     try:
-        n_t, c_t, inl_t = _plane_below(turned, idx, r_min, r_max, max_tilt_deg, seed)
+        n_t, c_t, inl_t = _plane_below(p * np.array([1.0, 1.0, -1.0]), r_min, r_max,
+                                       max_tilt_deg, seed)
     except DetectionError:
         if up is None:
             raise
@@ -804,33 +857,54 @@ def fit_ground_plane(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     return np.array([n_t[0], n_t[1], -n_t[2]]), c_t, inl_t
 
 
+def _median_above_zero(z: np.ndarray) -> bool:
+    """``np.median(z) > 0`` (z finite), mostly from two counts: the values' order decides it
+    unless exactly half of them are positive."""
+    n = z.size
+    pos = int(np.count_nonzero(z > 0))
+    if 2 * pos > n + 1 or (n % 2 and 2 * pos > n):
+        return True     # the middle value (odd n) or both middle values (even n) positive
+    if 2 * pos < n:
+        return False    # the middle value, or the upper of the two middle ones, is <= 0
+    return bool(float(np.median(z)) > 0.0)
+
+
+@functools.lru_cache(maxsize=64)
+def _hypotheses_cached(seed: int, n: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, n, size=(400, 3))
+
+
+def _hypotheses(seed: int, n: int) -> np.ndarray:
+    """The RANSAC triples of seed indices of :func:`_plane_below`: (400, 3) int64 drawn with
+    ``seed`` from ``n`` seeds (the same draw for the same seed and count, kept)."""
+    return _hypotheses_cached(int(seed), int(n))
+
+
 #: :func:`fit_ground_plane` takes the sensor for mounted upside down where the plane of the
 #: cloud turned over holds this many times the points of the plane below.
 FLIP_INLIERS = 1.5
 
 
-def _plane_below(xyz: np.ndarray, idx: np.ndarray, r_min: float, r_max: float,
-                 max_tilt_deg: float, seed: int) -> tuple[np.ndarray, float, int]:
-    """The fit of :func:`fit_ground_plane` on the sample ``idx``: the plane below the sensor
-    (normal within ``max_tilt_deg`` of +z)."""
+def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float, seed: int,
+                 ) -> tuple[np.ndarray, float, int]:
+    """The fit of :func:`fit_ground_plane` on the sample ``p`` (float64 (M, 3)): the plane
+    below the sensor (normal within ``max_tilt_deg`` of +z)."""
     from ._kernels import kernels
     lowest_two = kernels("mount", "lowest_two")
 
-    p = xyz[idx].astype(np.float64)
     n_rad = int(np.ceil((r_max - r_min) / 2.0))
-    low1, low2, count = lowest_two(xyz, idx, float(r_min), 2.0, n_rad, 16)
+    low1, low2, count = lowest_two(p, float(r_min), 2.0, n_rad, 16)
     pick = low2[(count >= 3) & (low2 >= 0)]  # the second-lowest point of each cell
     if pick.size < 6:
         pick = low1[low1 >= 0]
-    seeds = xyz[pick].astype(np.float64)
+    seeds = p[pick]
     if seeds.shape[0] < 3:
         raise DetectionError("the mounting could not be detected: the points near the sensor "
                              "do not spread around it; give sensor_height, roll_deg, pitch_deg")
     from ._kernels import kernels
     plane_moments, ransac_plane = kernels("mount", "plane_moments", "ransac_plane")
 
-    rng = np.random.default_rng(seed)
-    tri = rng.integers(0, seeds.shape[0], size=(400, 3))
+    tri = _hypotheses(seed, seeds.shape[0])
     cos_max = float(np.cos(np.radians(max_tilt_deg)))
     # the ten best by the seeds, decided on every sampled point (steadier than the seeds)
     n_vec, c, kept = ransac_plane(np.ascontiguousarray(seeds), tri, p, cos_max, 10)
@@ -892,8 +966,12 @@ def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_
     table = np.asarray(top_of_raw, dtype=np.int64)
     if place is not None:
         table = np.where(table >= 0, place[np.clip(table, 0, None)], -1)
-    top, n_bad = map_rings(np.ascontiguousarray(st.rings, dtype=np.int32),
-                           np.ascontiguousarray(table), int(prof.n_beams))
+    if (st.mapped is not None and place is None and st.mapped[0] is top_of_raw
+            and st.mapped[1] == prof.n_beams):
+        top, n_bad = st.mapped[2:]   # mapped by the ring pass itself (a tracked sensor)
+    else:
+        top, n_bad = map_rings(np.ascontiguousarray(st.rings, dtype=np.int32),
+                               np.ascontiguousarray(table), int(prof.n_beams))
     if n_bad:  # points of a beam that was not measured: the nearest beam by elevation
         bad = np.flatnonzero(top < 0)
         top[bad] = _nearest_beam(np.nan_to_num(_elevations(c.xyz, bad, z0)), prof)
@@ -1000,6 +1078,7 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     if not valid.any():
         return None
     rows = _organised_rows(c)
+    mapped = None
     if rec.source == "ring_field":
         if c.ring is None:
             return None
@@ -1011,12 +1090,16 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     else:  # scan order, cut as beam_structure cuts it (at the scan's start)
         if c.ring is not None or rows is not None:
             return None
-        raw, n, splinter = _wrap(xyz, valid, _scan_start(xyz, valid))
+        # the ids mapped through the remembered table in the same pass (taken where it
+        # verifies)
+        raw, n, splinter, top = _wrap(xyz, valid, _scan_start(xyz, valid), rec.top_of_raw,
+                                      rec.prof.n_beams)
         if splinter:  # the full search merges it
             return None
+        mapped = (rec.top_of_raw, rec.prof.n_beams, *top)
     if n != rec.n:
         return None
-    fit_idx = _strided(xyz, valid, 4.0, 80.0, _FIT_POINTS)
+    fit_idx = _strided(xyz, valid, 4.0, 80.0, _TRACK_POINTS)
     r = raw[fit_idx]
     ok = (r >= 0) & (r < n)
     if int(ok.sum()) < 10 * n:
@@ -1028,9 +1111,19 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     both = np.isfinite(med) & np.isfinite(rec.medians)
     if int(both.sum()) < max(2, n // 2):
         return None
-    if not float(np.median(np.abs(med[both] - rec.medians[both]))) <= TRACK_MEDIAN_DEG:
+    if not _median_small(np.abs(med[both] - rec.medians[both])) <= TRACK_MEDIAN_DEG:
         return None
-    return _Structure(raw, n, rec.source, rec.z0, med, spread, True, rec.tilt)
+    return _Structure(raw, n, rec.source, rec.z0, med, spread, True, rec.tilt, mapped)
+
+
+class _Failed:
+    """A job that failed before it started: ``result()`` raises its error."""
+
+    def __init__(self, err: Exception) -> None:
+        self._err = err
+
+    def result(self):
+        raise self._err
 
 
 def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
@@ -1071,7 +1164,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         return known  # resolved on the whole cloud by GroundSegmenter.segment
     sources: dict[str, str] = {}
     details: dict[str, Any] = {}
-    n_valid = int(c.valid.sum())
+    n_valid = int(np.count_nonzero(c.valid))
     given_prof = get_sensor(sensor) if _given(sensor) else None
     if n_valid < MIN_POINTS:
         prof = given_prof or get_sensor("HDL-64E")
@@ -1098,7 +1191,12 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
     need_plane = not (_given(sensor_height) and _given(roll_deg) and _given(pitch_deg))
     # the ground plane does not depend on the ring structure: fitted on a helper thread
     # beside it where a core is free
-    plane_job = run_beside(n_valid, fit_ground_plane, c.xyz, c.valid) if need_plane else None
+    plane_job = None
+    if need_plane:
+        try:   # the sample gathered here: the helper thread reads none of the cloud
+            plane_job = run_beside(n_valid, _fit_plane_sample, _plane_sample(c.xyz, c.valid))
+        except DetectionError as err:
+            plane_job = _Failed(err)
     rec = tracker.current(given_prof) if tracker is not None else None
     st = _tracked_structure(c, rec) if rec is not None else None
     if st is None:
@@ -1235,7 +1333,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                 f"the sensor height could not be detected: the fitted ground plane lies "
                 f"{-height:.2f} m above the optical centre; give sensor_height")
     # the scan's start azimuth in the levelled frame (the first valid point's)
-    first = int(np.argmax(c.valid))
+    first = _first_valid(c.valid)
     p0 = rotation_rpy(roll, pitch) @ (c.xyz[first].astype(np.float64) - origin)
     yaw = float(np.degrees(np.arctan2(p0[1], p0[0]))) if np.hypot(p0[0], p0[1]) > 0 else 0.0
     return SensorSetup(prof, float(origin[2]), height, roll, pitch,

@@ -232,11 +232,12 @@ class GroundSegmenter:
         c = as_cloud(cloud)
         timings: dict[str, float] = {"input": (time.perf_counter() - t0) * 1e3}
         n = len(c)
-        mask = np.zeros(n, dtype=bool)
-        score = np.zeros(n, dtype=np.float32)
         valid = c.valid
         n_valid = int(np.count_nonzero(valid))
         info: dict[str, Any] = {}
+        if n_valid < n or not n:   # the invalid points: score 0, not ground
+            mask = np.zeros(n, dtype=bool)
+            score = np.zeros(n, dtype=np.float32)
         if n_valid:
             sub = c if n_valid == n else c.subset(valid)
             if self.detects_sensor:

@@ -426,6 +426,97 @@ def test_ransac_plane_and_moments():
     assert kept == 0
 
 
+def test_wrap_rings_maps_through_a_table_as_map_rings_does():
+    from pcground._kernels.mount import map_rings
+    from pcground._kernels.rings import wrap_rings
+
+    rng = np.random.default_rng(5)
+    turns = 6
+    az = np.concatenate([np.linspace(-np.pi, np.pi, 300, endpoint=False) for _ in range(turns)])
+    xyz = np.c_[10 * np.cos(az), 10 * np.sin(az), rng.normal(size=az.size)].astype(np.float32)
+    valid = rng.uniform(size=az.size) > 0.1
+    ref = (float(np.cos(-np.pi - 0.005)), float(np.sin(-np.pi - 0.005)))   # the scan's start
+    raw, none, bad = wrap_rings(xyz, valid, *ref, np.zeros(0, np.int64), 0)
+    assert none.size == 0 and bad == 0 and int(raw[-1]) == turns - 1
+    # a table that reverses the rings, one that leaves a ring out (-1), one too short and
+    # one with an id beyond the beam count: each as map_rings maps the ids
+    for table, n_beams in ((np.arange(turns)[::-1].copy(), turns),
+                           (np.array([0, 1, -1, 3, 4, 5]), turns),
+                           (np.arange(4), turns), (np.arange(turns), 4)):
+        r2, mapped, bad = wrap_rings(xyz, valid, *ref, table.astype(np.int64), n_beams)
+        want, want_bad = map_rings(raw, table.astype(np.int64), n_beams)
+        np.testing.assert_array_equal(r2, raw)
+        np.testing.assert_array_equal(mapped, want)
+        assert bad == want_bad
+
+
+def test_lowest_two_sectors_are_those_of_atan2():
+    """The sector by the float32 polynomial, decided by math.atan2 near an edge: the same
+    cells and lowest points as the kernel with math.atan2 for every point (its earlier form,
+    compiled here), points exactly on the sector edges and on the axes included."""
+    import math
+
+    from numba import njit
+
+    from pcground._kernels.mount import lowest_two
+
+    @njit(cache=False)
+    def reference(xyz, r_min, r_cell, n_rad, n_sec):
+        n_cells = n_rad * n_sec
+        low1 = np.full(n_cells, -1, dtype=np.int64)
+        low2 = np.full(n_cells, -1, dtype=np.int64)
+        count = np.zeros(n_cells, dtype=np.int64)
+        for i in range(xyz.shape[0]):
+            x = float(xyz[i, 0])   # float32, as numba's float() of a float32 is
+            y = float(xyz[i, 1])
+            ri = int((math.sqrt(x * x + y * y) - r_min) / r_cell)
+            if ri < 0 or ri >= n_rad:
+                continue
+            si = min(n_sec - 1, max(0, int((math.atan2(y, x) + math.pi) / (2.0 * math.pi)
+                                           * n_sec)))
+            c = ri * n_sec + si
+            count[c] += 1
+            z = xyz[i, 2]
+            a = low1[c]
+            if a < 0 or z < xyz[a, 2]:
+                low2[c] = a
+                low1[c] = i
+            else:
+                b = low2[c]
+                if b < 0 or z < xyz[b, 2]:
+                    low2[c] = i
+        return low1, low2, count
+
+    rng = np.random.default_rng(6)
+    edges = np.arange(16) * (2 * np.pi / 16) - np.pi
+    ang = np.r_[edges, edges + 1e-7, edges - 1e-7, rng.uniform(-np.pi, np.pi, 20000)]
+    r = rng.uniform(2.5, 25.0, ang.size)
+    p = np.c_[r * np.cos(ang), r * np.sin(ang), rng.normal(size=ang.size)].astype(np.float32)
+    p = np.ascontiguousarray(np.r_[p, np.float32([[-5, 0.0, 0], [-5, -0.0, 0], [0, -5, 0],
+                                                  [0.0, 5, 0], [-0.0, 5, 0], [5, 5, 0],
+                                                  [-5, -5, 0], [10.0, 0.5, 0]])])
+    got = lowest_two(p.astype(np.float64), 2.0, 2.0, 12, 16)
+    for a, b in zip(got, reference(p, 2.0, 2.0, 12, 16)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_sample_helpers_equal_numpy():
+    from pcground.autodetect import _first_valid, _median_above_zero, _median_small
+
+    rng = np.random.default_rng(7)
+    for n in range(1, 40):
+        for _ in range(30):
+            z = rng.normal(size=n) * rng.choice([0.0, 1.0], size=n, p=[0.2, 0.8])
+            if n % 2 == 0 and rng.uniform() < 0.3:   # exactly half above zero
+                z = np.r_[np.abs(z[: n // 2]) + 1e-3, -np.abs(z[n // 2:])]
+            assert _median_above_zero(z) == bool(np.median(z) > 0), z
+            assert _median_small(z) == float(np.median(z))
+    assert np.isnan(_median_small(np.zeros(0)))
+    for v in (np.zeros(0, bool), np.array([False, False]), np.array([False, True, True]),
+              np.array([True, False])):
+        assert _first_valid(v) == (int(np.argmax(v)) if v.size else 0)
+
+
 def test_tilted_cone_system_skips_rings_without_range():
     """Points all on the z axis (d = 0) leave no ring slope to eliminate: the ring is left out,
     never a division by zero."""

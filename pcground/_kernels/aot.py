@@ -191,7 +191,7 @@ def status() -> dict:
 
 # ------------------------------------------------------------------------------ dispatching
 def _argkey(a: Any) -> tuple | str | None:
-    if isinstance(a, np.ndarray):
+    if type(a) is np.ndarray or isinstance(a, np.ndarray):
         dt = _DTYPES.get(a.dtype)
         f = a.flags
         if dt is None or not f.aligned:
@@ -225,20 +225,25 @@ def _fits(actual: tuple | str | None, param: Any) -> bool:
 class _Kernel:
     """A kernel: the compiled entry point whose signature fits the call, else the JIT."""
 
-    __slots__ = ("module", "name", "_compiled", "_jit")
+    __slots__ = ("module", "name", "_compiled", "_jit", "_chosen")
 
     def __init__(self, module: str, name: str, compiled: list):
         self.module = module
         self.name = name
         self._compiled = compiled  # [(param keys, function)]
         self._jit = None
+        self._chosen: dict[tuple, Callable | None] = {}   # argument keys -> entry (None: JIT)
 
     def __call__(self, *args):
-        keys = [_argkey(a) for a in args]
-        for params, fn in self._compiled:
-            if len(params) == len(keys) and all(map(_fits, keys, params)):
-                return fn(*args)
-        return self.jit(*args)
+        keys = tuple(map(_argkey, args))
+        try:
+            fn = self._chosen[keys]
+        except KeyError:
+            fn = next((f for params, f in self._compiled
+                       if len(params) == len(keys) and all(map(_fits, keys, params))), None)
+            if len(self._chosen) < 64:   # the signatures a process meets: a handful
+                self._chosen[keys] = fn
+        return fn(*args) if fn is not None else self.jit(*args)
 
     @property
     def jit(self) -> Callable:

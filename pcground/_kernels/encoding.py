@@ -11,14 +11,30 @@ _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _atan2_f32(y, x):
+    """``atan2(y, x)`` of float32 values in float32, branch-free: a degree-11 odd minimax
+    polynomial for atan on [0, 1] (error < 3e-6 rad, measured), so that loops over it
+    vectorise. Callers decide values near a bin edge with ``math.atan2``."""
+    ax = abs(x)
+    ay = abs(y)
+    a = min(ax, ay) / max(max(ax, ay), np.float32(1e-30))
+    s = a * a
+    r = (((((np.float32(-0.0117212) * s + np.float32(0.05265332)) * s
+            - np.float32(0.11643287)) * s + np.float32(0.19354346)) * s
+          - np.float32(0.33262347)) * s * a + np.float32(0.99997726) * a)
+    r = np.float32(0.5 * _PI) - r if ay > ax else r
+    r = np.float32(_PI) - r if x < 0 else r
+    return -r if y < 0 else r
+
+
 @njit(cache=True, nogil=True)
 def _azimuth_positions(xyz, columns, pos, rng):
     """Fractional column ``(atan2(y, x) + pi) * C / (2 pi)`` (float32) and horizontal range
     (float64) of every point.
 
-    x and y are first copied into contiguous buffers so that the branch-free loops vectorise:
-    a degree-11 odd minimax polynomial for atan on [0, 1] in float32 (error < 3e-6 rad,
-    measured); the caller decides columns near an edge with the exact formula.
+    x and y are first copied into contiguous buffers so that the branch-free loops vectorise
+    (:func:`_atan2_f32`); the caller decides columns near an edge with the exact formula.
     """
     n = xyz.shape[0]
     xs = np.empty(n, dtype=np.float32)
@@ -28,22 +44,8 @@ def _azimuth_positions(xyz, columns, pos, rng):
         ys[i] = xyz[i, 1]
     inv_w = np.float32(columns / _TWO_PI)
     pi = np.float32(_PI)
-    half_pi = np.float32(0.5 * _PI)
-    tiny = np.float32(1e-30)
     for i in range(n):
-        x = xs[i]
-        y = ys[i]
-        ax = abs(x)
-        ay = abs(y)
-        a = min(ax, ay) / max(max(ax, ay), tiny)
-        s = a * a
-        r = (((((np.float32(-0.0117212) * s + np.float32(0.05265332)) * s
-                - np.float32(0.11643287)) * s + np.float32(0.19354346)) * s
-              - np.float32(0.33262347)) * s * a + np.float32(0.99997726) * a)
-        r = half_pi - r if ay > ax else r
-        r = pi - r if x < 0 else r
-        r = -r if y < 0 else r
-        pos[i] = (r + pi) * inv_w
+        pos[i] = (_atan2_f32(ys[i], xs[i]) + pi) * inv_w
     for i in range(n):
         x64 = np.float64(xs[i])
         y64 = np.float64(ys[i])

@@ -7,6 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .encoding import _atan2_f32
+
 
 @njit(cache=True, nogil=True)
 def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_max: float,
@@ -28,38 +30,45 @@ def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_m
 
 
 @njit(cache=True, nogil=True)
-def lowest_two(xyz: np.ndarray, idx: np.ndarray, r_min: float, r_cell: float, n_rad: int,
-               n_sec: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per polar cell (``n_rad`` rings of ``r_cell`` from ``r_min`` x ``n_sec`` sectors) of
-    the points ``idx``: the index of the lowest and of the second-lowest point (-1 where
-    none) and the point count."""
+    the points ``p`` (float64 (M, 3), contiguous: a sample gathered from the cloud, so that
+    this pass reads no scattered points): the index of the lowest and of the second-lowest
+    point (-1 where none) and the point count."""
     n_cells = n_rad * n_sec
     low1 = np.full(n_cells, -1, dtype=np.int64)
     low2 = np.full(n_cells, -1, dtype=np.int64)
     count = np.zeros(n_cells, dtype=np.int64)
     two_pi = 2.0 * math.pi
-    for j in range(idx.shape[0]):
-        i = idx[j]
-        x = float(xyz[i, 0])
-        y = float(xyz[i, 1])
+    for i in range(p.shape[0]):
+        # float32, as the cloud's coordinates are (the range and the sector in float32)
+        x = np.float32(p[i, 0])
+        y = np.float32(p[i, 1])
         ri = int((math.sqrt(x * x + y * y) - r_min) / r_cell)
         if ri < 0 or ri >= n_rad:
             continue
-        si = int((math.atan2(y, x) + math.pi) / two_pi * n_sec)
+        # the sector by the float32 polynomial; within 1e-4 sectors of an edge by math.atan2
+        # (the same sector as math.atan2 everywhere)
+        t = (np.float64(_atan2_f32(y, x)) + math.pi) / two_pi * n_sec
+        f = t - math.floor(t)
+        if f < 1e-4 or f > 1.0 - 1e-4:
+            t = (math.atan2(y, x) + math.pi) / two_pi * n_sec
+        si = int(t)
         if si >= n_sec:
             si = n_sec - 1
         if si < 0:
             si = 0
         c = ri * n_sec + si
         count[c] += 1
-        z = xyz[i, 2]
+        z = p[i, 2]
         a = low1[c]
-        if a < 0 or z < xyz[a, 2]:
+        if a < 0 or z < p[a, 2]:
             low2[c] = a
             low1[c] = i
         else:
             b = low2[c]
-            if b < 0 or z < xyz[b, 2]:
+            if b < 0 or z < p[b, 2]:
                 low2[c] = i
     return low1, low2, count
 

@@ -41,16 +41,31 @@ def _above(xyz, i, planes, k):
 
 @njit(cache=True, nogil=True)
 def assign_cells(xyz, r_edges, n_sectors):
-    """Cell of every point, int32 (N,) (-1 outside the cells): radial bins ``r_edges``
-    (float64, metres, increasing) x ``n_sectors`` diamond-angle sectors. It depends on the
-    points only, so it can be computed beside other work (:func:`pcground.runtime.run_beside`).
+    """Cell of every point: radial bins ``r_edges`` (float64, metres, increasing) x
+    ``n_sectors`` diamond-angle sectors. It depends on the points only, so it can be computed
+    beside other work (:func:`pcground.runtime.run_beside`).
+
+    Returns
+    -------
+    cell : int32 (N,)
+        -1 outside the cells.
+    start : int64 (K + 1,)
+        Points in the cells before each cell (K cells; ``start[K]``: all points in cells),
+        where :func:`gate_scores` sorts a cell's fitting points.
     """
     r2_edges = r_edges * np.abs(r_edges)
     n = xyz.shape[0]
+    n_cells = (r_edges.shape[0] - 1) * n_sectors
     cell = np.empty(n, dtype=np.int32)
+    start = np.zeros(n_cells + 1, dtype=np.int64)
     for i in range(n):
-        cell[i] = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
-    return cell
+        k = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
+        cell[i] = k
+        start[k + 1] += 1   # k = -1 counts in start[0], cleared below
+    start[0] = 0
+    for k in range(n_cells):
+        start[k + 1] += start[k]
+    return cell, start
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz"})
@@ -93,29 +108,29 @@ def _plane_sums(px, py, pz, lo, hi, a0, b0, c0, every, inlier):
 
 
 @njit(cache=True, nogil=True)
-def _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier, iterations):
+def _fit_planes(xyz, score, threshold, cell, start, min_points, inlier, iterations):
     """The plane ``z = a + b x + c y`` of every cell, fitted to its points scoring at least
-    ``threshold`` (see :func:`height_above_ground`): float64 (n_cells, 3) and bool (n_cells,)
-    (whether the cell has one)."""
+    ``threshold`` (see :func:`height_above_ground`; ``start``: of :func:`assign_cells`):
+    float64 (n_cells, 3) and bool (n_cells,) (whether the cell has one)."""
     n = xyz.shape[0]
-    counts = np.zeros(n_cells + 1, dtype=np.int64)
-    for i in range(n):
-        k = cell[i]
-        if k >= 0 and score[i] >= threshold:
-            counts[k + 1] += 1
-    # the fitting points, sorted by cell into contiguous columns (counting sort), so
-    # that every fit below is a sequential pass with its sums in registers
-    for k in range(n_cells):
-        counts[k + 1] += counts[k]
-    m_all = counts[n_cells]
+    n_cells = start.shape[0] - 1
+    # the fitting points, sorted by cell into contiguous columns (a counting sort whose
+    # counts, of all the points of each cell, came with the cells), so that every fit below
+    # is a sequential pass with its sums in registers
+    m_all = start[n_cells]
     px = np.empty(m_all, dtype=np.float32)  # float32 as the points are: the sums in float64
     py = np.empty(m_all, dtype=np.float32)
     pz = np.empty(m_all, dtype=np.float32)
-    fill = counts[:n_cells].copy()
+    fill = start[:n_cells].copy()
     for i in range(n):
         k = cell[i]
         if k >= 0 and score[i] >= threshold:
+            if k >= n_cells:
+                raise ValueError("refine cells: a cell id beyond the cells' counts")
             j = fill[k]
+            if j >= start[k + 1]:
+                raise ValueError("refine cells: more points in a cell than its count (cells "
+                                 "of another cloud?)")
             px[j] = xyz[i, 0]
             py[j] = xyz[i, 1]
             pz[j] = xyz[i, 2]
@@ -123,8 +138,8 @@ def _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier, iterat
     planes = np.zeros((n_cells, 3), dtype=np.float64)
     have = np.zeros(n_cells, dtype=np.bool_)
     for k in range(n_cells):
-        lo = counts[k]
-        hi = counts[k + 1]
+        lo = start[k]
+        hi = fill[k]
         if hi - lo < min_points:
             continue
         a0 = 0.0
@@ -198,12 +213,11 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
         without a plane.
     """
     n = xyz.shape[0]
-    cell = assign_cells(xyz, r_edges, n_sectors)
+    cell, start = assign_cells(xyz, r_edges, n_sectors)
     score = np.empty(n, dtype=np.float32)
     for i in range(n):
         score[i] = np.float32(1.0) if ground[i] else np.float32(0.0)
-    planes, have = _fit_planes(xyz, score, np.float32(0.5), cell,
-                               (r_edges.shape[0] - 1) * n_sectors, min_points, inlier,
+    planes, have = _fit_planes(xyz, score, np.float32(0.5), cell, start, min_points, inlier,
                                iterations)
     out = np.empty(n, dtype=np.float32)
     for i in range(n):
@@ -216,13 +230,13 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
 
 
 @njit(cache=True, nogil=True)
-def gate_scores(xyz, score, cell, threshold, height, band, n_cells, min_points, inlier,
+def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, inlier,
                 iterations):
     """``score`` times the height gate of :func:`pcground.cnn.inference.refine_scores`, with
     the planes fitted to the points scoring at least ``threshold``, given every point's cell
-    (:func:`assign_cells`, ``n_cells`` cells); float32 (N,)."""
+    and the cells' ``start`` (:func:`assign_cells`); float32 (N,)."""
     n = xyz.shape[0]
-    planes, have = _fit_planes(xyz, score, threshold, cell, n_cells, min_points, inlier,
+    planes, have = _fit_planes(xyz, score, threshold, cell, start, min_points, inlier,
                                iterations)
     out = np.empty(n, dtype=np.float32)
     top = height + 0.5 * band
@@ -263,38 +277,54 @@ def steep_bins(data, valid, height_norm, tan_angle, step, reach):
     n_rows = valid.shape[0]
     cols = valid.shape[1]
     out = np.zeros((n_rows, cols), dtype=np.bool_)
+    # Three passes, each branch-free along a row so that it vectorises: top-down, the nearest
+    # measured bin above every bin is the last measured one of its column (kept per column),
+    # which gives the rise test; bottom-up the same for the fall; the exp of the ranges only
+    # for the few bins that pass both. Exactly the loops the docstring describes.
+    last = np.full(cols, -(reach + 1), dtype=np.int64)   # row of the last measured bin
+    last_z = np.zeros(cols, dtype=np.float64)           # its height, metres
+    cand = np.zeros((n_rows, cols), dtype=np.bool_)
     for r in range(n_rows):
         for c in range(cols):
-            if not valid[r, c]:
+            v = valid[r, c]
+            z = np.float64(data[0, r, c]) * height_norm
+            cand[r, c] = v and (r - last[c] <= reach) and (last_z[c] - z > step)
+            last[c] = r if v else last[c]
+            last_z[c] = z if v else last_z[c]
+    nxt = np.full(cols, n_rows + reach + 1, dtype=np.int64)
+    nxt_z = np.zeros(cols, dtype=np.float64)
+    n_cand = 0
+    for r in range(n_rows - 1, -1, -1):
+        for c in range(cols):
+            v = valid[r, c]
+            z = np.float64(data[0, r, c]) * height_norm
+            ok = cand[r, c] and (nxt[c] - r <= reach) and (z - nxt_z[c] > step)
+            cand[r, c] = ok
+            n_cand += ok
+            nxt[c] = r if v else nxt[c]
+            nxt_z[c] = z if v else nxt_z[c]
+    if n_cand == 0:
+        return out
+    # the ranges of the candidates and their neighbours, each exp once (a wall's bins are
+    # each other's neighbours): NaN until computed
+    dist = np.full((n_rows, cols), np.nan, dtype=np.float64)
+    for r in range(n_rows):
+        for c in range(cols):
+            if not cand[r, c]:
                 continue
-            up = -1
-            for k in range(1, reach + 1):
-                if r - k < 0:
-                    break
-                if valid[r - k, c]:
-                    up = r - k
-                    break
-            if up < 0:
-                continue
-            dn = -1
-            for k in range(1, reach + 1):
-                if r + k >= n_rows:
-                    break
-                if valid[r + k, c]:
-                    dn = r + k
-                    break
-            if dn < 0:
-                continue
-            # the height steps first: most bins (flat ground) fail them without an exp
+            up = r - 1
+            while not valid[up, c]:
+                up -= 1
+            dn = r + 1
+            while not valid[dn, c]:
+                dn += 1
             z = np.float64(data[0, r, c]) * height_norm
             rise = np.float64(data[0, up, c]) * height_norm - z
-            if not rise > step:
-                continue
             fall = z - np.float64(data[0, dn, c]) * height_norm
-            if not fall > step:
-                continue
-            d = math.exp(np.float64(data[1, r, c]))
-            if (rise > tan_angle * (math.exp(np.float64(data[1, up, c])) - d)
-                    and fall > tan_angle * (d - math.exp(np.float64(data[1, dn, c])))):
+            for q in (up, r, dn):
+                if math.isnan(dist[q, c]):
+                    dist[q, c] = math.exp(np.float64(data[1, q, c]))
+            d = dist[r, c]
+            if rise > tan_angle * (dist[up, c] - d) and fall > tan_angle * (d - dist[dn, c]):
                 out[r, c] = True
     return out

@@ -43,7 +43,7 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: float,
-               ) -> np.ndarray:
+               table: np.ndarray, n_beams: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Ring id by counting azimuth wraps in scan order: a new ring starts where the azimuth,
     measured from the reference direction ``(ref_cos, ref_sin)``, falls by more than half a
     turn from one valid point to the next. Unlike front crossings this needs no return near
@@ -52,21 +52,38 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     "diamond angle" (monotonic in the angle, 0 to 4 per turn; no trigonometry). Invalid points
     take the current ring.
 
+    With a non-empty ``table`` the same pass also maps every id through it, as
+    :func:`pcground._kernels.mount.map_rings` does (a sensor tracked from frame to frame
+    knows its table before the pass).
+
     Parameters
     ----------
     xyz : float32 (N, 3)
     valid : bool (N,)
     ref_cos, ref_sin : float
+    table : int64 (M,)
+        Ring id of each wrap count; empty: no mapping.
+    n_beams : int
+        Mapped ids outside [0, n_beams) become -1.
 
     Returns
     -------
-    int32 (N,)
+    raw : int32 (N,)
+        The wrap count of every point.
+    mapped : int32 (N,) or (0,)
+        ``table[raw]`` (-1 outside the table or [0, n_beams)); empty without a table.
+    n_bad : int
+        How many points were mapped to -1.
     """
     n = xyz.shape[0]
+    m = table.shape[0]
     out = np.empty(n, dtype=np.int32)
+    mapped = np.empty(n if m else 0, dtype=np.int32)
+    bad = 0
     ring = 0
     have_prev = False
     prev = 0.0
+    t = _mapped_id(table, 0, n_beams)   # the current ring's mapped id (-1: none)
     for i in range(n):
         if valid[i]:
             x0 = float(xyz[i, 0])
@@ -78,7 +95,18 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
                 a = 1.0 - x / s if y >= 0.0 else 3.0 + x / s
                 if have_prev and prev - a > 2.0:
                     ring += 1
+                    t = _mapped_id(table, ring, n_beams)
                 prev = a
                 have_prev = True
         out[i] = ring
-    return out
+        if m:
+            mapped[i] = t
+            bad += t < 0
+    return out, mapped, bad
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mapped_id(table, ring, n_beams):
+    """``table[ring]``, -1 outside the table or [0, n_beams)."""
+    t = table[ring] if ring < table.shape[0] else -1
+    return t if 0 <= t < n_beams else -1

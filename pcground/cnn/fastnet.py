@@ -90,20 +90,27 @@ class _PhaseDeconv(nn.Module):
         self.taps, self.s, self.geom = taps, s, geom
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.channels_last(x).permute(0, 3, 1, 2)         # channels-last memory
+
+    def channels_last(self, x: torch.Tensor) -> torch.Tensor:
+        """The output as a (B, OH, OW, c) contiguous tensor.
+
+        The sizes are Python integers (``int`` of the input's shape) and the batch size is
+        never read: an ONNX export then traces every size as a constant, the batch axis
+        staying dynamic (before, the size arithmetic was some 45 small nodes of onnxruntime's
+        graph, 0.12 of L03+deconv-inc's 0.47 ms; docs/speed.md)."""
         ylo, yhi, xlo, xhi = self.taps
         s, (kh, kw, ph, pw) = self.s, self.geom
-        h, w = x.shape[-2:]
+        h, w = int(x.shape[-2]), int(x.shape[-1])
         oh, ow = (h - 1) * s + kh - 2 * ph, (w - 1) * s + kw - 2 * pw
-        mh, mw = (oh + s - 1) // s, (ow + s - 1) // s   # (no negative floor division:
-        # an ONNX export traces // as a truncating division)
+        mh, mw = (oh + s - 1) // s, (ow + s - 1) // s
         # rows m + ylo .. m + yhi for m in [0, mh): pad (or crop) the input to fit exactly
         x = F.pad(x, (-xlo, mw - w + xhi, -ylo, mh - h + yhi))
         y = F.conv2d(x, self.weight, self.bias)                     # (B, s s c, mh, mw)
-        bsz, c = y.shape[0], y.shape[1] // (s * s)
+        c = int(y.shape[1]) // (s * s)
         # (B, mh, mw, ry, rx, c) -> (B, mh, ry, mw, rx, c): output pixel (s m + ry, s n + rx)
-        y = y.permute(0, 2, 3, 1).reshape(bsz, mh, mw, s, s, c).permute(0, 1, 3, 2, 4, 5)
-        y = y.reshape(bsz, mh * s, mw * s, c)[:, :oh, :ow]
-        return y.contiguous().permute(0, 3, 1, 2)              # channels-last memory
+        y = y.permute(0, 2, 3, 1).reshape(-1, mh, mw, s, s, c).permute(0, 1, 3, 2, 4, 5)
+        return y.reshape(-1, mh * s, mw * s, c)[:, :oh, :ow].contiguous()
 
 
 class _ShiftAddConv(nn.Module):
@@ -193,9 +200,15 @@ class InferenceNet(nn.Module):
         self.requires_grad_(False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        rows, cols = x.shape[-2:]
+        rows, cols = int(x.shape[-2]), int(x.shape[-1])   # constants in an ONNX export
         y = x
-        for m, relu in zip(self.layers, self._relu_after):
+        last = len(self.layers) - 1
+        for i, (m, relu) in enumerate(zip(self.layers, self._relu_after)):
+            if i == last and isinstance(m, _PhaseDeconv) and not relu:
+                # the one log-odds channel, channels-last: (B, OH, OW, 1) -> (B, OH, OW)
+                # without the transposes of the NCHW view
+                y = m.channels_last(y)
+                return fit_size(y.reshape(-1, int(y.shape[1]), int(y.shape[2])), rows, cols)
             y = m(y)
             if relu:
                 y = torch.relu_(y)

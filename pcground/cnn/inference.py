@@ -18,6 +18,7 @@ import os
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -26,7 +27,8 @@ from ..sensors import SensorProfile
 
 __all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores",
            "export_onnx", "resolve_precision", "choose_precision", "refine_scores", "steep_bins",
-           "far_boost", "ONNX_INPUT", "ONNX_OUTPUT", "ONNX_LOG_ODDS", "ONNX_META_KEY"]
+           "far_boost", "refine_cells", "RefineCells", "ONNX_INPUT", "ONNX_OUTPUT",
+           "ONNX_LOG_ODDS", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
 #: Output of an export of the nets' inference form: (B, R, C) ground log-odds ``l0 - l1``.
@@ -211,9 +213,13 @@ class OnnxEngine:
             so = ort.SessionOptions()
             so.intra_op_num_threads = int(threads)
             so.inter_op_num_threads = 1
-            # no busy-waiting between calls: spinning threads would take cores from the
-            # caller's other work
-            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            # the threads spin between the parallel loops of one call (each loop would wake
+            # them from sleep otherwise: L03+deconv-inc 0.37 against 0.44 ms per frame on the
+            # 2-core development machine, 2026-12-24) and stop spinning when the call
+            # returns: between calls, no busy-waiting that would take cores from the caller's
+            # other work
+            so.add_session_config_entry("session.intra_op.allow_spinning", "1")
+            so.add_session_config_entry("session.force_spinning_stop", "1")
             try:
                 sess = ort.InferenceSession(self._onnx, so, providers=["CPUExecutionProvider"])
             except Exception as err:  # onnxruntime raises its own exception types
@@ -407,8 +413,10 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
     from ..sensors import get_sensor
 
     prof = get_sensor(sensor)
+    top = None   # the largest ring id of the cloud's own ring field
     if cloud.ring is not None and len(cloud):
-        n_own = int(cloud.ring.max()) + 1
+        top = int(cloud.ring.max())
+        n_own = top + 1
         if abs(n_own - n_rings) > 2:
             raise ValueError(
                 f"the cloud has {n_own} rings but {what} were trained for {prof.name} "
@@ -418,9 +426,12 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
         raise ValueError(f"fill must be 'ring' or 'column', got {fill!r}")
     img = refill(encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm,
                         extra=extra), fill)
-    if img.rings.size and int(img.rings.max()) >= n_rings:
-        raise ValueError(f"cloud has ring ids up to {int(img.rings.max())} but {what} take "
-                         f"{n_rings} rings ({prof.name})")
+    if img.rings.size:
+        if top is None or img.rings is not cloud.ring:
+            top = int(img.rings.max())   # rings recovered or converted by the encoding
+        if top >= n_rings:
+            raise ValueError(f"cloud has ring ids up to {top} but {what} take {n_rings} rings "
+                             f"({prof.name})")
     return img
 
 
@@ -430,19 +441,29 @@ REFINE_SECTORS = 36
 REFINE_ITERATIONS = 4
 
 
-def refine_cells(xyz: np.ndarray) -> np.ndarray:
-    """The refinement cell of every point (int32 (N,), -1 outside :data:`REFINE_R_EDGES`):
-    what :func:`refine_scores` needs of the points alone, so a caller may compute it beside
-    the encoding and the network (:func:`pcground.runtime.run_beside`)."""
+class RefineCells(NamedTuple):
+    """The refinement cells of a cloud's points (:func:`refine_cells`)."""
+
+    #: int32 (N,): the cell of every point, -1 outside :data:`REFINE_R_EDGES`.
+    cell: np.ndarray
+    #: int64 (K + 1,): points in the cells before each of the K cells (``start[K]``: all).
+    start: np.ndarray
+
+
+def refine_cells(xyz: np.ndarray) -> RefineCells:
+    """The refinement cell of every point and the cells' point counts: what
+    :func:`refine_scores` needs of the points alone, so a caller may compute it beside the
+    encoding and the network (:func:`pcground.runtime.run_beside`)."""
     from .._kernels import kernels
     assign_cells = kernels("refine", "assign_cells")
 
     xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-    return assign_cells(xyz, np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS)
+    return RefineCells(*assign_cells(xyz, np.asarray(REFINE_R_EDGES, np.float64),
+                                     REFINE_SECTORS))
 
 
 def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: float,
-                  band: float = 0.1, cells: np.ndarray | None = None) -> np.ndarray:
+                  band: float = 0.1, cells: RefineCells | None = None) -> np.ndarray:
     """Per-point refinement after back-projection: a point well above the locally fitted
     ground is not ground, whatever its bin says.
 
@@ -464,7 +485,7 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
         Metres above the local ground beyond which a point is not ground.
     band : float
         Width of the gate's ramp, metres.
-    cells : int32 (N,), optional
+    cells : RefineCells, optional
         :func:`refine_cells` of ``xyz``, when the caller has it already.
 
     Returns
@@ -483,13 +504,21 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     if xyz.shape != (len(score), 3):
         raise ValueError(f"xyz must be ({len(score)}, 3) for {len(score)} scores, got "
                          f"{xyz.shape}")
+    n_cells = (len(REFINE_R_EDGES) - 1) * REFINE_SECTORS
     if cells is None:
         cells = refine_cells(xyz)
-    elif cells.shape != score.shape or cells.dtype != np.int32:
-        raise ValueError(f"cells must be int32 ({len(score)},), got {cells.dtype} {cells.shape}")
-    return gate_scores(xyz, score, np.ascontiguousarray(cells), np.float32(threshold),
-                       float(height), float(band), (len(REFINE_R_EDGES) - 1) * REFINE_SECTORS,
-                       30, 0.15, REFINE_ITERATIONS)
+    elif not isinstance(cells, RefineCells):
+        raise ValueError(f"cells must be the RefineCells of refine_cells, got "
+                         f"{type(cells).__name__}")
+    cell, start = cells
+    if cell.shape != score.shape or cell.dtype != np.int32:
+        raise ValueError(f"cells must be int32 ({len(score)},), got {cell.dtype} {cell.shape}")
+    if start.shape != (n_cells + 1,) or start.dtype != np.int64 or start[-1] > len(score):
+        raise ValueError(f"cells' start must be int64 ({n_cells + 1},) counting at most "
+                         f"{len(score)} points, got {start.dtype} {start.shape}")
+    return gate_scores(xyz, score, np.ascontiguousarray(cell), np.ascontiguousarray(start),
+                       np.float32(threshold), float(height), float(band), 30, 0.15,
+                       REFINE_ITERATIONS)
 
 
 #: Rows searched above and below a bin for a measured one (:func:`steep_bins`).

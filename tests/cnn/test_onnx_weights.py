@@ -200,6 +200,22 @@ def test_engines_record_their_thread_count(sim_cloud):
     assert auto.engine.last_threads == runtime.available_cores()
 
 
+def test_onnxruntime_threads_do_not_spin_between_calls(sim_cloud):
+    """The threads spin within a call only (session.force_spinning_stop): after the call the
+    process takes no CPU while the caller waits (with spinning left on, onnxruntime's threads
+    keep a core busy for a while after every call)."""
+    import time
+
+    seg = pcground.make_segmenter("cnn", backend="onnxruntime", threads=2)
+    for _ in range(5):
+        seg.segment(sim_cloud)
+    if seg.engine.last_threads != 2:
+        pytest.skip("one usable core: no second thread to spin")
+    c0 = time.process_time()
+    time.sleep(0.3)
+    assert time.process_time() - c0 < 0.02
+
+
 def test_onnxruntime_keeps_every_core_beside_busy_processes(sim_cloud, monkeypatch):
     """onnxruntime's work-stealing pool is not sized down to the free cores (docs/speed.md:
     fewer threads were slower beside busy processes); torch's is."""

@@ -54,15 +54,30 @@ def test_refine_scores_takes_the_cells_computed_beforehand():
     xyz, _ = _scene(2)
     score = np.random.default_rng(2).uniform(0, 1, len(xyz)).astype(np.float32)
     cells = refine_cells(xyz)
-    assert cells.dtype == np.int32 and cells.shape == (len(xyz),)
+    cell, start = cells
+    assert cell.dtype == np.int32 and cell.shape == (len(xyz),)
     far = np.hypot(xyz[:, 0], xyz[:, 1]) >= 120.0
-    assert (cells[far] == -1).all() and (cells[~far] >= 0).all()
+    assert (cell[far] == -1).all() and (cell[~far] >= 0).all()
+    # start: the points in the cells before each cell
+    n_cells = start.size - 1
+    np.testing.assert_array_equal(
+        start, np.r_[0, np.cumsum(np.bincount(cell[cell >= 0], minlength=n_cells))])
     np.testing.assert_array_equal(refine_scores(xyz, score, 0.5, 0.3, cells=cells),
                                   refine_scores(xyz, score, 0.5, 0.3))
     with pytest.raises(ValueError, match="cells must be int32"):
-        refine_scores(xyz, score, 0.5, 0.3, cells=cells[:-1])
+        refine_scores(xyz, score, 0.5, 0.3, cells=cells._replace(cell=cell[:-1]))
     with pytest.raises(ValueError, match="cells must be int32"):
-        refine_scores(xyz, score, 0.5, 0.3, cells=cells.astype(np.int64))
+        refine_scores(xyz, score, 0.5, 0.3, cells=cells._replace(cell=cell.astype(np.int64)))
+    with pytest.raises(ValueError, match="RefineCells"):
+        refine_scores(xyz, score, 0.5, 0.3, cells=cell)
+    with pytest.raises(ValueError, match="start must be int64"):
+        refine_scores(xyz, score, 0.5, 0.3, cells=cells._replace(start=start[:-1]))
+    # the cells of another cloud of as many points: refused in the kernel, nothing written
+    # beyond a cell's count
+    other = refine_cells(np.roll(xyz, 1, axis=1) * np.float32(3.0))
+    with pytest.raises(ValueError, match="refine cells"):
+        refine_scores(xyz, np.ones(len(xyz), np.float32), 0.5, 0.3,
+                      cells=cells._replace(start=other.start))
     with pytest.raises(ValueError, match="xyz must be"):
         refine_scores(xyz[:-1], score, 0.5, 0.3)
 
