@@ -381,6 +381,19 @@ def _kernel_cap() -> int:
     return int(cap)
 
 
+def _frame_policy() -> ThreadPolicy:
+    policy = _pool_state.get("policy")
+    if policy is None:
+        policy = _pool_state["policy"] = ThreadPolicy(None)
+    return policy
+
+
+def cores_free_now() -> int:
+    """The cores free of other processes now: the :class:`ThreadPolicy` reading that
+    :func:`frame_threads` uses (reused for 50 ms, so a frame reads ``/proc`` once)."""
+    return _frame_policy().next()
+
+
 def frame_threads(n_items: int) -> int:
     """How many threads a frame of ``n_items`` points may use now: 1 below
     :data:`SPLIT_MIN_POINTS` or with one core free, else the free cores (a
@@ -392,12 +405,9 @@ def frame_threads(n_items: int) -> int:
     cap = _kernel_cap()
     if cap <= 1:
         return 1
-    policy = _pool_state.get("policy")
-    if policy is None:
-        policy = _pool_state["policy"] = ThreadPolicy(None)
     # helper threads busy with a job of run_beside cannot take a part
     idle = _cores_now() - int(_pool_state.get("beside", 0))
-    return max(1, min(cap, policy.next(), idle, n_items // (SPLIT_MIN_POINTS // 2)))
+    return max(1, min(cap, _frame_policy().next(), idle, n_items // (SPLIT_MIN_POINTS // 2)))
 
 
 def _executor():

@@ -181,8 +181,9 @@ class OnnxEngine:
         self.source = source
         self.policy = ThreadPolicy(threads if threads is not None else available_cores())
         self.last_threads: int | None = None
-        self._ort: dict[int, object] = {}
-        sess = self._session(self.policy.next())
+        self._ort: dict[tuple[int, bool], object] = {}
+        self.last_spinning: bool | None = None
+        sess = self._session(self.policy.next(), False)
         raw = sess.get_modelmeta().custom_metadata_map.get(ONNX_META_KEY)
         try:
             self.info = json.loads(raw) if raw else {}
@@ -205,34 +206,43 @@ class OnnxEngine:
             raise FileNotFoundError(f"no ONNX file at {path}")
         return cls(path.read_bytes(), threads=threads, source=str(path))
 
-    def _session(self, threads: int):
-        sess = self._ort.get(threads)
+    def _session(self, threads: int, spin: bool):
+        """The session of ``threads`` intra-op threads; with ``spin``, threads that spin
+        between the parallel loops of a call and stop when it returns, else threads that
+        sleep between them."""
+        sess = self._ort.get((threads, spin))
         if sess is None:
             import onnxruntime as ort
 
             so = ort.SessionOptions()
             so.intra_op_num_threads = int(threads)
             so.inter_op_num_threads = 1
-            # the threads spin between the parallel loops of one call (each loop would wake
-            # them from sleep otherwise: L03+deconv-inc 0.37 against 0.44 ms per frame on the
-            # 2-core development machine, 2026-12-24) and stop spinning when the call
-            # returns: between calls, no busy-waiting that would take cores from the caller's
-            # other work
-            so.add_session_config_entry("session.intra_op.allow_spinning", "1")
-            so.add_session_config_entry("session.force_spinning_stop", "1")
+            # never busy-waiting between calls: spinning threads would take cores from the
+            # caller's other work
+            so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+            if spin:
+                so.add_session_config_entry("session.force_spinning_stop", "1")
             try:
                 sess = ort.InferenceSession(self._onnx, so, providers=["CPUExecutionProvider"])
             except Exception as err:  # onnxruntime raises its own exception types
                 raise ValueError(f"{self.source} is not a loadable ONNX model: "
                                  f"{type(err).__name__}: {err}") from None
-            self._ort[threads] = sess
+            self._ort[(threads, spin)] = sess
         return sess
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
+        from ..runtime import cores_free_now
+
         batch = np.ascontiguousarray(batch, dtype=np.float32)
         threads = self.policy.next()
-        self.last_threads = threads
-        out = self._session(threads).run(None, {ONNX_INPUT: batch})[0]
+        # spinning within the call where every thread has a core of its own: a thread then
+        # wakes no sleeping one at each of the net's parallel loops (L03+deconv-inc 0.37
+        # against 0.44 ms per frame on the 2-core development machine, 2026-12-24); beside a
+        # busy process a spinning thread holds its core's time slice, which that process
+        # shares (the default's slowdown under load went from 1.2 to 1.9), so they sleep
+        spin = threads > 1 and cores_free_now() >= threads
+        self.last_threads, self.last_spinning = threads, spin
+        out = self._session(threads, spin).run(None, {ONNX_INPUT: batch})[0]
         # two-class softmax: p(ground) = 1 / (1 + exp(l1 - l0))
         d = np.clip(-out if self.log_odds else out[:, 1] - out[:, 0], -60.0, 60.0)
         return (1.0 / (1.0 + np.exp(d))).astype(np.float32)
@@ -504,6 +514,13 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     if xyz.shape != (len(score), 3):
         raise ValueError(f"xyz must be ({len(score)}, 3) for {len(score)} scores, got "
                          f"{xyz.shape}")
+    cell, start = _check_cells(xyz, cells)
+    return gate_scores(xyz, score, cell, start, np.float32(threshold), float(height),
+                       float(band), 30, 0.15, REFINE_ITERATIONS)
+
+
+def _check_cells(xyz: np.ndarray, cells: RefineCells | None) -> tuple[np.ndarray, np.ndarray]:
+    """(cell, start) of ``cells`` (computed where None), checked against ``xyz``."""
     n_cells = (len(REFINE_R_EDGES) - 1) * REFINE_SECTORS
     if cells is None:
         cells = refine_cells(xyz)
@@ -511,14 +528,12 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
         raise ValueError(f"cells must be the RefineCells of refine_cells, got "
                          f"{type(cells).__name__}")
     cell, start = cells
-    if cell.shape != score.shape or cell.dtype != np.int32:
-        raise ValueError(f"cells must be int32 ({len(score)},), got {cell.dtype} {cell.shape}")
-    if start.shape != (n_cells + 1,) or start.dtype != np.int64 or start[-1] > len(score):
+    if cell.shape != (len(xyz),) or cell.dtype != np.int32:
+        raise ValueError(f"cells must be int32 ({len(xyz)},), got {cell.dtype} {cell.shape}")
+    if start.shape != (n_cells + 1,) or start.dtype != np.int64 or start[-1] > len(xyz):
         raise ValueError(f"cells' start must be int64 ({n_cells + 1},) counting at most "
-                         f"{len(score)} points, got {start.dtype} {start.shape}")
-    return gate_scores(xyz, score, np.ascontiguousarray(cell), np.ascontiguousarray(start),
-                       np.float32(threshold), float(height), float(band), 30, 0.15,
-                       REFINE_ITERATIONS)
+                         f"{len(xyz)} points, got {start.dtype} {start.shape}")
+    return np.ascontiguousarray(cell), np.ascontiguousarray(start)
 
 
 #: Rows searched above and below a bin for a measured one (:func:`steep_bins`).

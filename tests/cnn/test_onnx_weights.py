@@ -200,20 +200,26 @@ def test_engines_record_their_thread_count(sim_cloud):
     assert auto.engine.last_threads == runtime.available_cores()
 
 
-def test_onnxruntime_threads_do_not_spin_between_calls(sim_cloud):
-    """The threads spin within a call only (session.force_spinning_stop): after the call the
-    process takes no CPU while the caller waits (with spinning left on, onnxruntime's threads
-    keep a core busy for a while after every call)."""
+def test_onnxruntime_threads_do_not_spin_between_calls(sim_cloud, monkeypatch):
+    """With a core free for every thread they spin within a call only
+    (session.force_spinning_stop): after the call the process takes no CPU while the caller
+    waits (with spinning left on, onnxruntime's threads keep a core busy for a while after
+    every call). Beside a busy process they do not spin at all."""
     import time
 
+    from pcground import runtime
+
     seg = pcground.make_segmenter("cnn", backend="onnxruntime", threads=2)
+    monkeypatch.setattr(runtime, "cores_free_now", lambda: 2)
     for _ in range(5):
         seg.segment(sim_cloud)
-    if seg.engine.last_threads != 2:
-        pytest.skip("one usable core: no second thread to spin")
+    assert seg.engine.last_threads == 2 and seg.engine.last_spinning
     c0 = time.process_time()
     time.sleep(0.3)
     assert time.process_time() - c0 < 0.02
+    monkeypatch.setattr(runtime, "cores_free_now", lambda: 1)   # a busy neighbour
+    seg.segment(sim_cloud)
+    assert seg.engine.last_threads == 2 and not seg.engine.last_spinning
 
 
 def test_onnxruntime_keeps_every_core_beside_busy_processes(sim_cloud, monkeypatch):
