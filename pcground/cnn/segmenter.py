@@ -566,8 +566,18 @@ class CNNSegmenter(GroundSegmenter):
         return run_beside(len(cloud), refine_cells, cloud.xyz)
 
     def _coverage(self, setup) -> str | None:
-        """Why the main weights do not cover the detected sensor (None: they do)."""
+        """Why the main weights do not cover the detected sensor (None: they do); the answer
+        for the last profile object is kept (a tracked sensor gives the same one each
+        frame)."""
         prof = setup.sensor
+        last = self.__dict__.get("_last_coverage")
+        if last is not None and last[0] is prof:
+            return last[1]
+        why = self._coverage_of(prof)
+        self.__dict__["_last_coverage"] = (prof, why)
+        return why
+
+    def _coverage_of(self, prof) -> str | None:
         if prof.n_beams != self.n_rings:
             return (f"a {prof.n_beams}-beam sensor ({prof.name}); the {self.config.model} "
                     f"weights take {self.n_rings} rings ({self.sensor.name})")
