@@ -461,31 +461,29 @@ def test_lowest_two_sectors_are_those_of_atan2():
     from pcground._kernels.mount import lowest_two
 
     @njit(cache=False)
-    def reference(xyz, r_min, r_cell, n_rad, n_sec):
-        n_cells = n_rad * n_sec
-        low1 = np.full(n_cells, -1, dtype=np.int64)
-        low2 = np.full(n_cells, -1, dtype=np.int64)
-        count = np.zeros(n_cells, dtype=np.int64)
+    def cells_by_atan2(xyz, r_min, r_cell, n_rad, n_sec):
+        out = np.full(xyz.shape[0], -1, dtype=np.int64)
         for i in range(xyz.shape[0]):
             x = float(xyz[i, 0])   # float32, as numba's float() of a float32 is
             y = float(xyz[i, 1])
             ri = int((math.sqrt(x * x + y * y) - r_min) / r_cell)
-            if ri < 0 or ri >= n_rad:
-                continue
-            si = min(n_sec - 1, max(0, int((math.atan2(y, x) + math.pi) / (2.0 * math.pi)
-                                           * n_sec)))
-            c = ri * n_sec + si
-            count[c] += 1
-            z = xyz[i, 2]
-            a = low1[c]
-            if a < 0 or z < xyz[a, 2]:
-                low2[c] = a
-                low1[c] = i
-            else:
-                b = low2[c]
-                if b < 0 or z < xyz[b, 2]:
-                    low2[c] = i
-        return low1, low2, count
+            if 0 <= ri < n_rad:
+                si = int((math.atan2(y, x) + math.pi) / (2.0 * math.pi) * n_sec)
+                out[i] = ri * n_sec + min(n_sec - 1, max(0, si))
+        return out
+
+    def reference(xyz, r_min, r_cell, n_rad, n_sec):
+        """The cells by math.atan2; per cell the lowest two points by (z, index)."""
+        cell = cells_by_atan2(xyz, r_min, r_cell, n_rad, n_sec)
+        low1 = np.full(n_rad * n_sec, -1, np.int64)
+        low2 = low1.copy()
+        inside = np.flatnonzero(cell >= 0)
+        order = inside[np.lexsort((inside, xyz[inside, 2], cell[inside]))]
+        for k in np.unique(cell[inside]):
+            mine = order[cell[order] == k]
+            low1[k] = mine[0]
+            low2[k] = mine[1] if mine.size > 1 else -1
+        return low1, low2, np.bincount(cell[inside], minlength=n_rad * n_sec)
 
     rng = np.random.default_rng(6)
     edges = np.arange(16) * (2 * np.pi / 16) - np.pi
