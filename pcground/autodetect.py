@@ -351,15 +351,25 @@ def _ring_field_ids(ring: np.ndarray) -> tuple[np.ndarray, int]:
     """A ring field's ids as the structure's raw rings, and their count.
 
     Ids are taken as they are (a beam without returns leaves its id empty) unless their span
-    is no beam count of a built-in profile and the ids with an offset and a stride taken out
-    are one: laser numbers counted from 1 (65 ids for an HDL-64E), or every other id (a driver
-    numbering the two returns apart)."""
+    is no beam count of a built-in profile and either the ids beyond one hold a few stray
+    points (:data:`STRAY_POINTS`, :data:`STRAY_SHARE`; they become -1), or the ids with an
+    offset and a stride taken out are one: laser numbers counted from 1 (65 ids for an
+    HDL-64E), or every other id (a driver numbering the two returns apart)."""
     raw = np.ascontiguousarray(ring, dtype=np.int32)
     n = int(raw.max()) + 1 if raw.size else 0
     known = _profile_beam_counts()
     if n in known or n == 0:
         return raw, n
-    ids = np.flatnonzero(np.bincount(raw, minlength=n))
+    counts = np.bincount(raw, minlength=n)
+    # stray ids: a few points (a driver's glitch) with ids beyond a beam count whose ids hold
+    # the rest; they get no ring of their own (-1: the beam nearest their elevation later)
+    tail = np.cumsum(counts[::-1])[::-1]   # points with an id >= k
+    for m in sorted(k for k in known if k < n):
+        if 0 < tail[m] <= max(STRAY_POINTS, STRAY_SHARE * raw.size) and counts[m - 1] > 0:
+            log.info("ring field: %d points with ids %d..%d beyond %d beams taken as stray",
+                     int(tail[m]), m, n - 1, m)
+            return np.where(raw < m, raw, -1).astype(np.int32), m
+    ids = np.flatnonzero(counts)
     lo = int(ids[0])
     step = max(1, int(np.gcd.reduce(ids - lo)))
     m = (int(ids[-1]) - lo) // step + 1
@@ -369,6 +379,12 @@ def _ring_field_ids(ring: np.ndarray) -> tuple[np.ndarray, int]:
         return ((raw - lo) // step).astype(np.int32), m
     return raw, n
 
+
+#: A ring field's ids beyond a profile's beam count are stray (no beam of their own) where
+#: they hold at most this many points, or this share of the cloud (a beam of a 128-beam
+#: sensor holds 0.8 % of its points).
+STRAY_POINTS = 10
+STRAY_SHARE = 0.001
 
 #: A ring field's per-ring median elevations that step back by at most this (degrees) still
 #: count as in elevation order (two OS-128 frames of ``../shared/data`` step back by up to

@@ -687,6 +687,33 @@ def test_a_ring_field_with_a_dead_beam_keeps_its_numbering(kitti_like):
     assert rings.min() == 1 and rings.max() == 63  # the top beam stays ring 0, unseen
 
 
+@pytest.mark.parametrize("stray", [200, 64, 1000])
+def test_a_ring_field_with_stray_ids_keeps_its_sensor(kitti_like, stray):
+    """A few points with a garbage ring id beyond the sensor's (a driver's glitch) are not
+    beams of their own: the field stays the HDL-64E's, the CNN runs, and those points take the
+    beam nearest their elevation."""
+    cloud, _ = kitti_like
+    pts = cloud.to_numpy(("intensity", "ring"))
+    bad = np.arange(100, len(pts), len(pts) // 7)[:7]
+    pts[bad, 4] = stray
+    res = pcground.segment_ground(pts, method="cnn")
+    det = res.params["detected"]
+    assert det["sensor"] == "HDL-64E" and "fallback_used" not in res.params, det
+    setup = pcground.autodetect.detect_setup(pts)
+    clean = pcground.autodetect.detect_setup(cloud.to_numpy(("intensity", "ring")))
+    good = np.ones(len(pts), bool)
+    good[bad] = False
+    np.testing.assert_array_equal(setup.rings[good], clean.rings[good])
+    assert (np.abs(setup.rings[bad] - clean.rings[bad]) <= 1).all()   # the nearest beam
+    # as many points as a real beam holds are a beam: not dropped as stray
+    from pcground.autodetect import _ring_field_ids
+
+    ring = cloud.ring.copy()
+    ring[ring == 5] = stray
+    raw, n = _ring_field_ids(ring)
+    assert n == stray + 1 and (raw == stray).sum() == (cloud.ring == 5).sum()
+
+
 @pytest.mark.parametrize("name", ["HDL-64E", "HDL-32E", "VLP-16"])
 def test_a_ring_field_out_of_elevation_order_is_ordered_by_its_angles(name):
     """Laser numbers (a ``laser_id`` field: the HDL-32E's and HDL-64E's lasers interleave in
