@@ -887,7 +887,9 @@ def _median_above_zero(z: np.ndarray) -> bool:
 
 @functools.lru_cache(maxsize=64)
 def _hypotheses_cached(seed: int, n: int) -> np.ndarray:
-    return np.random.default_rng(seed).integers(0, n, size=(400, 3))
+    tri = np.random.default_rng(seed).integers(0, n, size=(400, 3))
+    tri.flags.writeable = False   # shared by every later call
+    return tri
 
 
 def _hypotheses(seed: int, n: int) -> np.ndarray:
