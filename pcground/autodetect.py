@@ -827,10 +827,8 @@ def _plane_sample(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     """The points :func:`fit_ground_plane` fits: float64 (M, 3), a stride through the valid
     points with horizontal range in [r_min, r_max] (about 6000), gathered.
 
-    A caller that fits the plane on a helper thread gathers them first
-    (:func:`detect_setup`): the helper then reads no memory of the cloud, whose pages the
-    caller's next frame reuses (a helper reading the cloud slowed the next frame's input
-    copy from 0.18 to 0.4-0.7 ms on the 2-core development machine, 2026-12-24).
+    :func:`detect_setup` gathers them on the calling thread and fits the plane on a helper
+    thread, which then reads only this sample.
 
     Raises
     ------
