@@ -450,10 +450,11 @@ def test_wrap_rings_maps_through_a_table_as_map_rings_does():
         assert bad == want_bad
 
 
-def test_lowest_two_sectors_are_those_of_atan2():
-    """The sector by the float32 polynomial, decided by math.atan2 near an edge: the same
-    cells and lowest points as the kernel with math.atan2 for every point (its earlier form,
-    compiled here), points exactly on the sector edges and on the axes included."""
+def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
+    """lowest_two on the sample gathered from the cloud (float64) gives the cells of the
+    cloud's float32 coordinates (numba's float() of a float32 stays float32) and each cell's
+    two lowest points by (z, index), points exactly on the sector edges and on the axes
+    included."""
     import math
 
     from numba import njit

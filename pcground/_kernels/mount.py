@@ -7,8 +7,6 @@ import math
 import numpy as np
 from numba import njit
 
-from .encoding import _atan2_f32
-
 
 @njit(cache=True, nogil=True)
 def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_max: float,
@@ -48,13 +46,7 @@ def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: in
         ri = int((math.sqrt(x * x + y * y) - r_min) / r_cell)
         if ri < 0 or ri >= n_rad:
             continue
-        # the sector by the float32 polynomial; within 1e-4 sectors of an edge by math.atan2
-        # (the same sector as math.atan2 everywhere)
-        t = (np.float64(_atan2_f32(y, x)) + math.pi) / two_pi * n_sec
-        f = t - math.floor(t)
-        if f < 1e-4 or f > 1.0 - 1e-4:
-            t = (math.atan2(y, x) + math.pi) / two_pi * n_sec
-        si = int(t)
+        si = int((math.atan2(y, x) + math.pi) / two_pi * n_sec)
         if si >= n_sec:
             si = n_sec - 1
         if si < 0:

@@ -277,34 +277,57 @@ def steep_bins(data, valid, height_norm, tan_angle, step, reach):
     n_rows = valid.shape[0]
     cols = valid.shape[1]
     out = np.zeros((n_rows, cols), dtype=np.bool_)
-    # Three passes, each branch-free along a row so that it vectorises: top-down, the nearest
-    # measured bin above every bin is the last measured one of its column (kept per column),
-    # which gives the rise test; bottom-up the same for the fall; the exp of the ranges only
-    # for the few bins that pass both. Exactly the loops the docstring describes.
-    last = np.full(cols, -(reach + 1), dtype=np.int64)   # row of the last measured bin
-    last_z = np.zeros(cols, dtype=np.float64)           # its height, metres
+    # Three passes: top-down, the nearest measured bin above every bin is the last measured
+    # one of its column (kept per column), which gives the rise test; bottom-up the same for
+    # the fall; the exp of the ranges only for the few bins that pass both. Exactly the loops
+    # the docstring describes. (Few array kinds: each new one costs numba's first compile.)
+    last = np.zeros(cols)     # the row of the last measured bin of each column, as a float
+    last_z = np.zeros(cols)   # its height, metres
+    for c in range(cols):
+        last[c] = -(reach + 1.0)
     cand = np.zeros((n_rows, cols), dtype=np.bool_)
     for r in range(n_rows):
         for c in range(cols):
-            v = valid[r, c]
-            z = np.float64(data[0, r, c]) * height_norm
-            cand[r, c] = v and (r - last[c] <= reach) and (last_z[c] - z > step)
-            last[c] = r if v else last[c]
-            last_z[c] = z if v else last_z[c]
-    nxt = np.full(cols, n_rows + reach + 1, dtype=np.int64)
-    nxt_z = np.zeros(cols, dtype=np.float64)
+            if valid[r, c]:
+                z = np.float64(data[0, r, c]) * height_norm
+                if r - last[c] <= reach and last_z[c] - z > step:
+                    cand[r, c] = True
+                last[c] = r
+                last_z[c] = z
+    for c in range(cols):
+        last[c] = n_rows + reach + 1.0
     n_cand = 0
     for r in range(n_rows - 1, -1, -1):
         for c in range(cols):
-            v = valid[r, c]
-            z = np.float64(data[0, r, c]) * height_norm
-            ok = cand[r, c] and (nxt[c] - r <= reach) and (z - nxt_z[c] > step)
-            cand[r, c] = ok
-            n_cand += ok
-            nxt[c] = r if v else nxt[c]
-            nxt_z[c] = z if v else nxt_z[c]
+            if valid[r, c]:
+                z = np.float64(data[0, r, c]) * height_norm
+                if cand[r, c]:
+                    if last[c] - r <= reach and z - last_z[c] > step:
+                        n_cand += 1
+                    else:
+                        cand[r, c] = False
+                last[c] = r
+                last_z[c] = z
     if n_cand == 0:
         return out
+    for r in range(n_rows):
+        for c in range(cols):
+            if not cand[r, c]:
+                continue
+            up = r - 1
+            while not valid[up, c]:
+                up -= 1
+            dn = r + 1
+            while not valid[dn, c]:
+                dn += 1
+            z = np.float64(data[0, r, c]) * height_norm
+            rise = np.float64(data[0, up, c]) * height_norm - z
+            fall = z - np.float64(data[0, dn, c]) * height_norm
+            d = math.exp(np.float64(data[1, r, c]))
+            if (rise > tan_angle * (math.exp(np.float64(data[1, up, c])) - d)
+                    and fall > tan_angle * (d - math.exp(np.float64(data[1, dn, c])))):
+                out[r, c] = True
+    return out
     # the ranges of the candidates and their neighbours, each exp once (a wall's bins are
     # each other's neighbours): NaN until computed
     dist = np.full((n_rows, cols), np.nan, dtype=np.float64)
