@@ -328,26 +328,3 @@ def steep_bins(data, valid, height_norm, tan_angle, step, reach):
                     and fall > tan_angle * (d - math.exp(np.float64(data[1, dn, c])))):
                 out[r, c] = True
     return out
-    # the ranges of the candidates and their neighbours, each exp once (a wall's bins are
-    # each other's neighbours): NaN until computed
-    dist = np.full((n_rows, cols), np.nan, dtype=np.float64)
-    for r in range(n_rows):
-        for c in range(cols):
-            if not cand[r, c]:
-                continue
-            up = r - 1
-            while not valid[up, c]:
-                up -= 1
-            dn = r + 1
-            while not valid[dn, c]:
-                dn += 1
-            z = np.float64(data[0, r, c]) * height_norm
-            rise = np.float64(data[0, up, c]) * height_norm - z
-            fall = z - np.float64(data[0, dn, c]) * height_norm
-            for q in (up, r, dn):
-                if math.isnan(dist[q, c]):
-                    dist[q, c] = math.exp(np.float64(data[1, q, c]))
-            d = dist[r, c]
-            if rise > tan_angle * (dist[up, c] - d) and fall > tan_angle * (d - dist[dn, c]):
-                out[r, c] = True
-    return out
