@@ -236,9 +236,9 @@ class _Structure:
     spread: float
     ordered: bool  # raw ids follow the elevation order (one way or the other)
     tilt: tuple[float, float] = (0.0, 0.0)  # dz/dx, dz/dy of the cones' axis in the cloud
-    # the rings already mapped through a tracked sensor's table: (table, beam count, ids,
-    # count of -1 ids)
-    mapped: tuple[np.ndarray, int, np.ndarray, int] | None = None
+    # the rings already mapped through the tracked sensor's table, whose structure this is:
+    # (ids, count of -1 ids)
+    mapped: tuple[np.ndarray, int] | None = None
 
 
 def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n: int,
@@ -884,16 +884,12 @@ def _median_above_zero(z: np.ndarray) -> bool:
 
 
 @functools.lru_cache(maxsize=64)
-def _hypotheses_cached(seed: int, n: int) -> np.ndarray:
+def _hypotheses(seed: int, n: int) -> np.ndarray:
+    """The RANSAC triples of seed indices of :func:`_plane_below`: (400, 3) int64 drawn with
+    ``seed`` from ``n`` seeds (the same draw for the same seed and count, kept read-only)."""
     tri = np.random.default_rng(seed).integers(0, n, size=(400, 3))
     tri.flags.writeable = False   # shared by every later call
     return tri
-
-
-def _hypotheses(seed: int, n: int) -> np.ndarray:
-    """The RANSAC triples of seed indices of :func:`_plane_below`: (400, 3) int64 drawn with
-    ``seed`` from ``n`` seeds (the same draw for the same seed and count, kept)."""
-    return _hypotheses_cached(int(seed), int(n))
 
 
 #: :func:`fit_ground_plane` takes the sensor for mounted upside down where the plane of the
@@ -920,7 +916,7 @@ def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float,
     from ._kernels import kernels
     plane_moments, ransac_plane = kernels("mount", "plane_moments", "ransac_plane")
 
-    tri = _hypotheses(seed, seeds.shape[0])
+    tri = _hypotheses(int(seed), int(seeds.shape[0]))
     cos_max = float(np.cos(np.radians(max_tilt_deg)))
     # the ten best by the seeds, decided on every sampled point (steadier than the seeds)
     n_vec, c, kept = ransac_plane(np.ascontiguousarray(seeds), tri, p, cos_max, 10)
@@ -982,9 +978,8 @@ def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_
     table = np.asarray(top_of_raw, dtype=np.int64)
     if place is not None:
         table = np.where(table >= 0, place[np.clip(table, 0, None)], -1)
-    if (st.mapped is not None and place is None and st.mapped[0] is top_of_raw
-            and st.mapped[1] == prof.n_beams):
-        top, n_bad = st.mapped[2:]   # mapped by the ring pass itself (a tracked sensor)
+    if st.mapped is not None and place is None:
+        top, n_bad = st.mapped   # mapped by the ring pass itself (a tracked sensor)
     else:
         top, n_bad = map_rings(np.ascontiguousarray(st.rings, dtype=np.int32),
                                np.ascontiguousarray(table), int(prof.n_beams))
@@ -1112,7 +1107,7 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
                                       rec.prof.n_beams)
         if splinter:  # the full search merges it
             return None
-        mapped = (rec.top_of_raw, rec.prof.n_beams, *top)
+        mapped = top
     if n != rec.n:
         return None
     fit_idx = _strided(xyz, valid, 4.0, 80.0, _TRACK_POINTS)

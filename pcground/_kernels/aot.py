@@ -191,7 +191,7 @@ def status() -> dict:
 
 # ------------------------------------------------------------------------------ dispatching
 def _argkey(a: Any) -> tuple | str | None:
-    if type(a) is np.ndarray or isinstance(a, np.ndarray):
+    if isinstance(a, np.ndarray):
         dt = _DTYPES.get(a.dtype)
         f = a.flags
         if dt is None or not f.aligned:

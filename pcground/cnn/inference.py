@@ -514,13 +514,6 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     if xyz.shape != (len(score), 3):
         raise ValueError(f"xyz must be ({len(score)}, 3) for {len(score)} scores, got "
                          f"{xyz.shape}")
-    cell, start = _check_cells(xyz, cells)
-    return gate_scores(xyz, score, cell, start, np.float32(threshold), float(height),
-                       float(band), 30, 0.15, REFINE_ITERATIONS)
-
-
-def _check_cells(xyz: np.ndarray, cells: RefineCells | None) -> tuple[np.ndarray, np.ndarray]:
-    """(cell, start) of ``cells`` (computed where None), checked against ``xyz``."""
     n_cells = (len(REFINE_R_EDGES) - 1) * REFINE_SECTORS
     if cells is None:
         cells = refine_cells(xyz)
@@ -528,12 +521,14 @@ def _check_cells(xyz: np.ndarray, cells: RefineCells | None) -> tuple[np.ndarray
         raise ValueError(f"cells must be the RefineCells of refine_cells, got "
                          f"{type(cells).__name__}")
     cell, start = cells
-    if cell.shape != (len(xyz),) or cell.dtype != np.int32:
-        raise ValueError(f"cells must be int32 ({len(xyz)},), got {cell.dtype} {cell.shape}")
-    if start.shape != (n_cells + 1,) or start.dtype != np.int64 or start[-1] > len(xyz):
+    if cell.shape != score.shape or cell.dtype != np.int32:
+        raise ValueError(f"cells must be int32 ({len(score)},), got {cell.dtype} {cell.shape}")
+    if start.shape != (n_cells + 1,) or start.dtype != np.int64 or start[-1] > len(score):
         raise ValueError(f"cells' start must be int64 ({n_cells + 1},) counting at most "
-                         f"{len(xyz)} points, got {start.dtype} {start.shape}")
-    return np.ascontiguousarray(cell), np.ascontiguousarray(start)
+                         f"{len(score)} points, got {start.dtype} {start.shape}")
+    return gate_scores(xyz, score, np.ascontiguousarray(cell), np.ascontiguousarray(start),
+                       np.float32(threshold), float(height), float(band), 30, 0.15,
+                       REFINE_ITERATIONS)
 
 
 #: Rows searched above and below a bin for a measured one (:func:`steep_bins`).
