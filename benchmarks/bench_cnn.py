@@ -18,11 +18,13 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
   against Patchwork++'s slowdown (and the torch backend with adaptive and with a fixed
   all-cores thread count, the old behaviour), the methods taken in turn frame by frame.
 * ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, for
-  each backend: numba's JIT with an empty cache (cold) and a filled one (warm), and the kernels
-  compiled ahead of time (``pcground warmup --aot``, built here into a temporary folder for the
-  process's target) with an empty numba cache; then one more cold process with the helper thread
-  off, whose kernels compile one after another, naming the kernels numba compiled and the
-  slowest to compile.
+  each backend: numba's JIT with an empty cache (cold; the helper process of
+  ``pcground._kernels.prewarm`` compiling the path's far end beside it) and a filled one
+  (warm), the cold case again without the helper process (``PCGROUND_PREWARM=0``), and the
+  kernels compiled ahead of time (``pcground warmup --aot``, built here into a temporary folder
+  for the process's target) with an empty numba cache; then one more cold process with the
+  helper thread and the helper process off, whose kernels compile one after another, naming
+  the kernels numba compiled and the slowest to compile.
 
 ``--isa both`` (default) runs the speed parts natively and, on a CPU with AVX-512 / AMX, once
 more as an AVX2-only CPU (``ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2
@@ -436,24 +438,31 @@ def first_call(frame: Path, tag: str) -> None:
               "import + first s | second call ms | numba imported | torch imported |")
         print("|---|---|---|---:|---:|---:|---:|---|---|")
         for label, params in variants:
+            # "cold": numba's JIT with an empty cache, the helper process that compiles the
+            # path's far end beside it (pcground._kernels.prewarm) on; then without it
             runs = [("JIT", "cold", {"PCGROUND_AOT": "0"}), ("JIT", "warm", {"PCGROUND_AOT": "0"}),
+                    ("JIT, no helper process", "cold", {"PCGROUND_AOT": "0",
+                                                        "PCGROUND_PREWARM": "0"}),
                     ("compiled ahead", "empty", {"PCGROUND_AOT_DIR": lib})]
             with tempfile.TemporaryDirectory() as cache, \
-                    tempfile.TemporaryDirectory() as empty:
+                    tempfile.TemporaryDirectory() as empty, \
+                    tempfile.TemporaryDirectory() as alone:
                 for kern, state, extra in runs:
-                    env = dict(os.environ, NUMBA_CACHE_DIR=empty if state == "empty" else cache,
-                               **extra)
+                    folder = (empty if state == "empty" else
+                              alone if "PCGROUND_PREWARM" in extra else cache)
+                    env = dict(os.environ, NUMBA_CACHE_DIR=folder, **extra)
                     r = _first_child(frame, params, env)
                     print(f"| {label} | {kern} | {state} | {r['import']:.2f} | {r['first']:.2f} | "
                           f"{r['import'] + r['first']:.2f} | {1e3 * r['second']:.1f} | "
                           f"{'yes' if r['numba'] else 'no'} | {'yes' if r['torch'] else 'no'} |",
                           flush=True)
     # where a cold call's time goes: numba's compile timers include waiting for its compiler
-    # lock, so the kernels are compiled one after another here (the helper thread off)
+    # lock, so the kernels are compiled one after another here (the helper thread off), and
+    # all of them here (no helper process)
     with tempfile.TemporaryDirectory() as cache:
-        r = _first_child(frame, {}, dict(os.environ, NUMBA_CACHE_DIR=cache, PCGROUND_AOT="0"),
-                         serial=True)
-    print(f"cold JIT, the default, helper thread off (a process of its own; import + first "
+        r = _first_child(frame, {}, dict(os.environ, NUMBA_CACHE_DIR=cache, PCGROUND_AOT="0",
+                                         PCGROUND_PREWARM="0"), serial=True)
+    print(f"cold JIT, the default, helper thread and helper process off (import + first "
           f"{r['import'] + r['first']:.2f} s): {compile_line(r['compile'])}")
     print("(targets: <= 1.5 s warm, <= 5 s cold)")
 

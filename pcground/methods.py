@@ -346,7 +346,13 @@ def make_segmenter(method: str | None = None, **params: Any) -> GroundSegmenter:
     ValueError
         Unknown method or parameter, or an invalid parameter value.
     """
-    cls = get_method(method or default_method())
+    name = method or default_method()
+    cls = get_method(name)
+    # with neither compiled-ahead kernels nor numba's cache, a helper process compiles the
+    # method's kernels from the far end of its path while this one compiles from the front
+    from ._kernels.prewarm import start
+
+    start(name)
     return cls(**params)
 
 

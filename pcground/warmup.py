@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 log = logging.getLogger(__name__)
 
-__all__ = ["warmup", "compile_ahead", "WARMUP_METHODS"]
+__all__ = ["warmup", "compile_ahead", "WARMUP_METHODS", "record_first_call", "first_call_scan"]
 
 #: The methods whose kernels :func:`warmup` compiles by default (the classical baselines and
 #: the CNN's whole pipeline: ring recovery, encoding, back-projection, refinement).
@@ -150,3 +150,125 @@ def compile_ahead(methods: Sequence[str] | None = None, *, backend: str | None =
     from ._kernels import aot
 
     return aot.build(folder, warm=lambda: warmup(methods, backend=backend))
+
+
+# --------------------------------------------------------- the helper process's kernel list
+_FIRST_CALL_SCAN = ("sim.scenes.urban(seed=0), HDL-64E, seed 0: x, y, z, intensity as float32 "
+                    "(N, 4)")
+
+
+def first_call_scan():
+    """The simulated scan :func:`record_first_call` runs the methods on: (N, 4) float32
+    (x, y, z in metres, intensity), as a KITTI ``.bin`` holds it."""
+    import numpy as np
+
+    from . import sim
+
+    cloud, _ = sim.scan(sim.scenes.urban(seed=0), sensor="HDL-64E", seed=0)
+    return np.c_[cloud.xyz, cloud.intensity].astype(np.float32)
+
+
+def _record_one(method: str, scan: str) -> list:
+    """Run ``method`` once on the scan saved in ``scan`` (``.npy``) and list the kernels
+    Python called that numba compiled, in order (run with an empty cache and the thread cap
+    at 1; the scan is made in another process, so that no kernel of the simulator's is
+    compiled here first)."""
+    import numpy as np
+    from numba.core import event
+
+    from ._kernels.aot import _type_key
+    from .methods import make_segmenter
+
+    points = np.load(scan)
+    seen: list = []
+    depth = [0]
+
+    class _Listener(event.Listener):
+        def on_start(self, ev):
+            if depth[0] == 0:
+                func = ev.data["dispatcher"].py_func
+                mod = func.__module__ or ""
+                if mod.startswith("pcground._kernels."):
+                    entry = [mod.rsplit(".", 1)[1], func.__name__,
+                             [_type_key(t) for t in ev.data["args"]]]
+                    if entry not in seen and None not in entry[2]:
+                        seen.append(entry)
+            depth[0] += 1
+
+        def on_end(self, ev):
+            depth[0] -= 1
+
+    listener = _Listener()
+    event.register("numba:compile", listener)
+    try:
+        make_segmenter(method).segment(points)
+    finally:
+        event.unregister("numba:compile", listener)
+    return seen
+
+
+def record_first_call(methods: Sequence[str] | None = None, path: str | None = None) -> dict:
+    """Write the kernel list of :mod:`pcground._kernels.prewarm` again: each method (default
+    :data:`WARMUP_METHODS`) run once on :func:`first_call_scan` in a fresh process with an
+    empty numba cache (``PCGROUND_AOT=0``, one kernel thread), its kernels in the order it
+    compiled them. Written atomically to ``path`` (default the package's
+    ``_kernels/first_call.json``); returns the data written."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from ._kernels import prewarm
+
+    target = Path(path) if path is not None else prewarm.MANIFEST
+    out: dict[str, list] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        scan = os.path.join(tmp, "scan.npy")
+        np.save(scan, first_call_scan())
+        for method in methods or WARMUP_METHODS:
+            env = dict(os.environ, NUMBA_CACHE_DIR=os.path.join(tmp, f"cache-{method}"),
+                       PCGROUND_AOT="0", PCGROUND_KERNEL_THREADS="1", **{prewarm.ENV: "0"})
+            res = subprocess.run([sys.executable, "-m", "pcground.warmup", "--record-one",
+                                  method, scan], env=env, check=True, capture_output=True,
+                                 text=True)
+            out[method] = json.loads(res.stdout.strip().splitlines()[-1])
+    data = {"format": prewarm.FORMAT, "scan": _FIRST_CALL_SCAN,
+            "made_by": "python -m pcground.warmup --record-first-call", "methods": out}
+    tmp_file = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    tmp_file.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp_file, target)
+    prewarm._forget_manifest()
+    return data
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m pcground.warmup",
+                                 description="maintainers' tools of the kernel warm-up "
+                                             "(users: pcground warmup)")
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--record-first-call", action="store_true",
+                   help="write pcground/_kernels/first_call.json again")
+    g.add_argument("--record-one", nargs=2, metavar=("METHOD", "SCAN"),
+                   help=argparse.SUPPRESS)
+    ap.add_argument("--methods", help="comma-separated methods (default: the warm-up's)")
+    args = ap.parse_args(argv)
+    if args.record_one:
+        print(json.dumps(_record_one(*args.record_one)))
+    else:
+        data = record_first_call(args.methods.split(",") if args.methods else None)
+        for method, entries in data["methods"].items():
+            print(f"{method}: {len(entries)} kernels")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(_main())

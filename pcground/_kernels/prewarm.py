@@ -1,0 +1,248 @@
+"""A helper process that compiles a method's kernels while the first call compiles its own.
+
+Where neither the compiled-ahead library (:mod:`.aot`) nor numba's on-disk cache holds the
+kernels, a process's first segmentation compiles every kernel of its path in turn: about 5 s
+for the default CNN on a 2-core EPYC (docs/speed.md). numba compiles under one lock and
+mostly in Python, so a process compiles one kernel at a time, whatever its cores.
+
+:func:`start` (called by :func:`pcground.make_segmenter`) launches a second Python process,
+``python -m pcground._kernels.prewarm --compile METHOD``, that compiles the same kernels into
+the shared cache **from the end of the path backwards**, while the calling process compiles
+from the front. On reaching a kernel that the helper has already written, the caller loads it
+from the cache (milliseconds) instead of compiling it; the two meet about half way, and the
+helper stops at the first kernel it finds cached. The caller never waits for the helper and
+its results never depend on it: a kernel the helper has not finished is compiled by the caller
+as before. numba writes its cache files atomically, so the two processes can share the folder.
+
+The kernels of each method's first call and their argument types are listed in
+``first_call.json`` beside this module, recorded from a run of each method on a simulated
+HDL-64E scan given as an N x 4 float32 array (the common raw input, as a KITTI ``.bin``):
+``python -m pcground.warmup --record-first-call`` writes it again
+(:func:`pcground.warmup.record_first_call`), and a test checks it against the code.
+
+Each process asks once per method (its first segmenter of that method), and the helper starts
+only where it can help:
+
+* ``PCGROUND_PREWARM`` is not ``0`` (nor ``false`` / ``no`` / ``off``);
+* no compiled-ahead library is in use (then nothing compiles, and numba is not imported);
+* the method has a list, and numba's cache holds nothing for the kernel the helper would
+  compile first (the last of the path): a cold cache;
+* the process may use at least two cores (CPU affinity, cgroup quota) and
+  :func:`pcground.runtime.set_kernel_threads` / ``PCGROUND_KERNEL_THREADS`` is not 1;
+* no helper of this process is still running, and this interpreter is a Python executable.
+
+The helper runs at a low priority (``nice`` 10: beside a busy neighbour it takes little of a
+core), writes nothing but numba's cache files, stops
+when the process that started it has gone, and is reaped by a daemon thread. Why it did not
+start (or how it ended) is logged at debug level.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+__all__ = ["start", "manifest", "compile_kernels", "ENV", "MANIFEST", "FORMAT"]
+
+#: Environment variable: ``0`` never starts the helper process.
+ENV = "PCGROUND_PREWARM"
+#: The kernels of each method's first call, in the order the method compiles them.
+MANIFEST = Path(__file__).resolve().parent / "first_call.json"
+#: Version of :data:`MANIFEST`'s layout.
+FORMAT = 1
+
+_lock = threading.RLock()
+_state: dict[str, Any] = {"checked": set(), "proc": None, "manifest": None}
+
+
+def manifest() -> dict[str, list]:
+    """``{method: [[module, kernel, argument keys], ...]}`` from :data:`MANIFEST` (read once;
+    an unreadable or unknown file gives ``{}``). Argument keys are those of
+    :mod:`.aot`: ``[dtype, ndim, layout, readonly]`` for an array, a dtype code for a
+    scalar."""
+    with _lock:
+        if _state["manifest"] is None:
+            try:
+                data = json.loads(MANIFEST.read_text())
+                methods = data["methods"] if data.get("format") == FORMAT else {}
+                if not isinstance(methods, dict):
+                    methods = {}
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+                log.debug("no first-call kernel list (%s): %s", MANIFEST, exc)
+                methods = {}
+            _state["manifest"] = methods
+        return _state["manifest"]
+
+
+def _off() -> bool:
+    return os.environ.get(ENV, "1").strip().lower() in ("0", "false", "no", "off")
+
+
+def _dispatcher(module: str, name: str) -> Any:
+    return getattr(importlib.import_module(f"pcground._kernels.{module}"), name)
+
+
+def _cold(disp: Any) -> bool | None:
+    """Whether numba's cache holds nothing current for ``disp`` (None: cannot tell)."""
+    try:
+        return len(disp._cache._cache_file._load_index()) == 0
+    except Exception:  # noqa: BLE001 - another numba's internals: do not guess
+        return None
+
+
+def _python() -> str | None:
+    exe = sys.executable
+    if exe and "python" in os.path.basename(exe).lower() and os.access(exe, os.X_OK):
+        return exe
+    return None
+
+
+def _why_not(method: str) -> str | None:
+    """Why no helper should start for ``method`` now (None: it should)."""
+    if _off():
+        return f"{ENV}=0"
+    if method in _state["checked"]:
+        return "asked once for this method already"
+    _state["checked"].add(method)
+    proc = _state["proc"]
+    if proc is not None and proc.poll() is None:
+        return "a helper is still running"
+    entries = manifest().get(method)
+    if not entries:
+        return "no first-call kernel list for this method"
+    from . import aot
+
+    if aot.status()["used"]:
+        return "the compiled-ahead library is in use"
+    from .. import runtime
+
+    # the usable cores and the user's thread cap, not the cores free this instant: a process
+    # that has just started often reads its own launcher as busy, and the helper runs at a
+    # low priority, so a busy neighbour keeps its core
+    if min(runtime.available_cores(), runtime._kernel_cap()) < 2:
+        return "fewer than two cores usable, or a kernel-thread cap of 1"
+    if _python() is None:
+        return f"not a Python executable: {sys.executable!r}"
+    module, name = entries[-1][:2]
+    try:
+        cold = _cold(_dispatcher(module, name))
+    except (ImportError, AttributeError) as exc:
+        return f"kernel {module}.{name} not found: {exc}"
+    if cold is None:
+        return "cannot read numba's cache index"
+    if not cold:
+        return "numba's cache already holds the kernels"
+    return None
+
+
+def _environment() -> dict[str, str]:
+    """The helper's environment: this process's, with numba's cache folder as this process
+    uses it and this copy of pcground first on the path."""
+    env = dict(os.environ)
+    env[ENV] = "0"
+    try:
+        from numba.core import config
+
+        if config.CACHE_DIR:
+            env["NUMBA_CACHE_DIR"] = str(config.CACHE_DIR)
+    except ImportError:  # pragma: no cover - numba is a requirement
+        pass
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in
+                                                  env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+def _spawn(method: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [_python(), "-m", "pcground._kernels.prewarm", "--compile", method,
+         "--parent", str(os.getpid())],
+        env=_environment(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
+
+
+def _forget_manifest() -> None:
+    with _lock:
+        _state["manifest"] = None
+
+
+def _reap(proc: subprocess.Popen, method: str) -> None:
+    rc = proc.wait()
+    log.debug("kernel helper for %s ended (exit status %s)", method, rc)
+
+
+def start(method: str) -> bool:
+    """Start the helper process for ``method``'s first call where it can help (module
+    docstring); True if one started. Never raises: a failure is logged and the caller
+    compiles its kernels itself, as without the helper."""
+    try:
+        with _lock:
+            why = _why_not(method)
+            if why is not None:
+                log.debug("no kernel helper for %s: %s", method, why)
+                return False
+            proc = _state["proc"] = _spawn(method)
+        threading.Thread(target=_reap, args=(proc, method), daemon=True,
+                         name="pcground-prewarm-reaper").start()
+        log.info("numba's cache is empty: compiling %s's kernels in a helper process too "
+                 "(pid %d; %s=0 turns this off)", method, proc.pid, ENV)
+        return True
+    except Exception as exc:  # noqa: BLE001 - the helper is an optimisation, never a failure
+        log.debug("kernel helper for %s not started: %s", method, exc)
+        return False
+
+
+# ------------------------------------------------------------------------- in the helper
+def _numba_type(key: Any) -> Any:
+    import numpy as np
+    from numba import from_dtype, types
+
+    if isinstance(key, str):
+        return types.boolean if key == "b1" else from_dtype(np.dtype(key))
+    dt, ndim, layout, readonly = key
+    return types.Array(from_dtype(np.dtype(dt)), int(ndim), str(layout), readonly=bool(readonly))
+
+
+def compile_kernels(method: str, parent: int | None = None) -> list[str]:
+    """Compile ``method``'s first-call kernels (:func:`manifest`) into numba's cache, the last
+    first, until one is found cached already or ``parent`` (a process id) has gone. Returns
+    the kernels compiled here (``module.name``)."""
+    done = []
+    for module, name, keys in reversed(manifest().get(method, ())):
+        if parent is not None and os.getppid() != parent:
+            break
+        disp = _dispatcher(module, name)
+        hits = sum(disp.stats.cache_hits.values())
+        disp.compile(tuple(_numba_type(k) for k in keys))
+        if sum(disp.stats.cache_hits.values()) > hits:
+            break  # the caller got here first
+        done.append(f"{module}.{name}")
+    return done
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m pcground._kernels.prewarm",
+                                 description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--compile", metavar="METHOD", required=True,
+                    help="compile METHOD's first-call kernels into numba's cache")
+    ap.add_argument("--parent", type=int, help="stop when this process id is gone")
+    args = ap.parse_args(argv)
+    if hasattr(os, "nice"):
+        os.nice(10)
+    print(json.dumps(compile_kernels(args.compile, args.parent)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())

@@ -1,0 +1,241 @@
+"""The helper process that compiles a method's kernels from the far end of its path
+(pcground._kernels.prewarm): its kernel list matches the code, what it compiles is what the
+method then loads from the cache, and it starts only where it can help."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from pcground._kernels import prewarm
+
+
+def _env(**extra: str) -> dict:
+    env = dict(os.environ, PCGROUND_AOT="0", PCGROUND_PREWARM="0", **extra)
+    env.pop("NUMBA_CPU_NAME", None)
+    return env
+
+
+# the scan the list was recorded on, made in the test process: the child processes run no
+# kernel but the method's own (the simulator has kernels of its own)
+_SCAN = """
+import sys
+import numpy as np
+points = np.load(sys.argv[2])
+"""
+
+
+@pytest.fixture(scope="module")
+def scan_file(tmp_path_factory):
+    import numpy as np
+
+    from pcground.warmup import first_call_scan
+
+    path = tmp_path_factory.mktemp("prewarm") / "scan.npy"
+    np.save(path, first_call_scan())
+    return str(path)
+
+
+def test_the_list_names_each_methods_first_call_kernels(scan_file):
+    """Run each listed method in a fresh process of its own (numba's JIT) and compare the
+    kernel signatures it used with its list: a changed kernel signature or path fails here
+    until ``python -m pcground.warmup --record-first-call`` writes the list again."""
+    listed = prewarm.manifest()
+    assert {"cnn", "height", "polar_grid", "mrf"} <= set(listed)
+    assert len(listed["cnn"]) >= 10
+    code = _SCAN + textwrap.dedent("""
+        import json, sys
+        from numba.core.registry import CPUDispatcher
+        from pcground import make_segmenter
+        from pcground._kernels.aot import _type_key
+
+        make_segmenter(sys.argv[1]).segment(points)
+        held = []
+        for modname, mod in list(sys.modules.items()):
+            if mod is None or not modname.startswith("pcground._kernels."):
+                continue
+            for name, disp in list(vars(mod).items()):
+                if (isinstance(disp, CPUDispatcher) and not name.startswith("_")
+                        and disp.py_func.__module__ == modname):
+                    held += [[modname.rsplit(".", 1)[1], name, [_type_key(t) for t in sig]]
+                             for sig in disp.signatures]
+        print(json.dumps(held))
+    """)
+    procs = {m: subprocess.Popen([sys.executable, "-c", code, m, scan_file], env=_env(), text=True,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for m in sorted(listed)}
+    fix = "; run python -m pcground.warmup --record-first-call"
+    for method, proc in procs.items():
+        out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err
+        held = {json.dumps(e) for e in json.loads(out.strip().splitlines()[-1])}
+        names = [json.dumps(e) for e in listed[method]]
+        assert len(set(names)) == len(names), f"{method}: an entry twice"
+        missing = set(names) - held
+        assert not missing, f"{method} no longer calls {sorted(missing)}{fix}"
+        unlisted = held - set(names)
+        assert not unlisted, f"{method} calls kernels its list lacks: {sorted(unlisted)}{fix}"
+
+
+def test_the_helper_compiles_what_the_method_then_loads(tmp_path, scan_file):
+    """From an empty cache the helper compiles the list from its end; a second helper stops
+    at once (the first kernel it tries is cached); the method itself then loads every listed
+    kernel from the cache and compiles none of them."""
+    env = _env(NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    listed = prewarm.manifest()["height"]
+    run = [sys.executable, "-m", "pcground._kernels.prewarm", "--compile", "height"]
+    first = subprocess.run(run, env=env, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr
+    assert json.loads(first.stdout) == [f"{m}.{n}" for m, n, _ in reversed(listed)]
+    again = subprocess.run(run, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout) == []
+    code = _SCAN + textwrap.dedent("""
+        import importlib, json, sys
+        from pcground import make_segmenter
+        make_segmenter("height").segment(points)
+        stats = {}
+        for module, name, _ in json.loads(sys.argv[1]):
+            d = getattr(importlib.import_module("pcground._kernels." + module), name)
+            stats[module + "." + name] = [sum(d.stats.cache_hits.values()),
+                                          sum(d.stats.cache_misses.values())]
+        print(json.dumps(stats))
+    """)
+    res = subprocess.run([sys.executable, "-c", code, json.dumps(listed), scan_file], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    stats = json.loads(res.stdout.strip().splitlines()[-1])
+    assert all(hits >= 1 and misses == 0 for hits, misses in stats.values()), stats
+
+
+def test_the_helper_stops_when_its_parent_is_gone():
+    assert prewarm.compile_kernels("height", parent=-1) == []
+    assert prewarm.compile_kernels("no such method") == []
+
+
+def test_the_helper_command_runs():
+    """The command line that :func:`start` launches (environment and path included) runs to
+    its end: with this session's cache it finds the first kernel cached, or fills the cache."""
+    proc = prewarm._spawn("height")
+    assert proc.wait(timeout=600) == 0
+
+
+def test_cold_reads_numbas_cache_index(tmp_path, monkeypatch):
+    mod = tmp_path / "prewarm_probe_kernel.py"
+    mod.write_text("import numba\n\n@numba.njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    probe = importlib.import_module("prewarm_probe_kernel")
+    assert prewarm._cold(probe.twice) is True
+    assert probe.twice(3) == 6  # compiled and written to the cache
+    assert prewarm._cold(probe.twice) is False
+    assert prewarm._cold(object()) is None
+
+
+class _Proc:
+    pid = 12345
+
+    def __init__(self, running: bool = True):
+        self.running = running
+
+    def poll(self):
+        return None if self.running else 0
+
+    def wait(self):
+        return 0
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    """start() with everything it asks faked to 'go'; returns the list of spawned methods."""
+    from pcground import runtime
+    from pcground._kernels import aot
+
+    monkeypatch.setattr(prewarm, "_state", {"checked": set(), "proc": None,
+                                            "manifest": prewarm.manifest()})
+    monkeypatch.delenv(prewarm.ENV, raising=False)
+    monkeypatch.setattr(aot, "status", lambda: {"used": False})
+    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
+    monkeypatch.setattr(runtime, "_kernel_cap", lambda: 2)
+    monkeypatch.setattr(prewarm, "_cold", lambda disp: True)
+    spawned: list[str] = []
+
+    def spawn(method):
+        spawned.append(method)
+        return _Proc(running=False)
+
+    monkeypatch.setattr(prewarm, "_spawn", spawn)
+    return monkeypatch, spawned
+
+
+def test_start_where_it_helps_once_per_method(fake):
+    mp, spawned = fake
+    assert prewarm.start("cnn") is True
+    assert prewarm.start("cnn") is False  # asked once per method
+    assert prewarm.start("height") is True
+    assert spawned == ["cnn", "height"]
+    prewarm._state["proc"] = _Proc(running=True)
+    assert prewarm.start("polar_grid") is False  # one helper at a time
+    assert spawned == ["cnn", "height"]
+
+
+@pytest.mark.parametrize("case", ["env", "aot", "cores", "cap", "warm", "unknown-cache", "method",
+                                  "executable", "spawn-fails"])
+def test_start_not_where_it_cannot_help(fake, case):
+    from pcground import runtime
+    from pcground._kernels import aot
+
+    mp, spawned = fake
+    method = "cnn"
+    if case == "env":
+        mp.setenv(prewarm.ENV, "0")
+    elif case == "aot":
+        mp.setattr(aot, "status", lambda: {"used": True})
+    elif case == "cores":
+        mp.setattr(runtime, "available_cores", lambda: 1)
+    elif case == "cap":
+        mp.setattr(runtime, "_kernel_cap", lambda: 1)
+    elif case == "warm":
+        mp.setattr(prewarm, "_cold", lambda disp: False)
+    elif case == "unknown-cache":
+        mp.setattr(prewarm, "_cold", lambda disp: None)
+    elif case == "method":
+        method = "not-a-listed-method"
+    elif case == "executable":
+        mp.setattr(sys, "executable", "/usr/bin/uwsgi")
+    elif case == "spawn-fails":
+        def broken(m):
+            raise OSError("no such file")
+
+        mp.setattr(prewarm, "_spawn", broken)
+    assert prewarm.start(method) is False
+    assert spawned == []
+    # decided once per method and process (the environment variable is read every time)
+    assert (method in prewarm._state["checked"]) == (case != "env")
+
+
+def test_make_segmenter_starts_the_helper(monkeypatch):
+    import pcground
+
+    asked: list[str] = []
+    monkeypatch.setattr(prewarm, "start", lambda m: asked.append(m) or False)
+    pcground.make_segmenter("height")
+    pcground.make_segmenter()
+    assert asked == ["height", pcground.default_method()]
+
+
+def test_recording_gives_the_shipped_list(tmp_path):
+    """The recorder (a fresh process with an empty cache) writes, for one method, the entries
+    and the order of the shipped list."""
+    from pcground.warmup import record_first_call
+
+    path = tmp_path / "first_call.json"
+    data = record_first_call(["height"], path=str(path))
+    assert json.loads(path.read_text()) == data
+    assert data["format"] == prewarm.FORMAT
+    assert data["methods"]["height"] == prewarm.manifest()["height"]
