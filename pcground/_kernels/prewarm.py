@@ -29,7 +29,9 @@ only where it can help:
   compile first (the last of the path): a cold cache;
 * the process may use at least two cores (CPU affinity, cgroup quota) and
   :func:`pcground.runtime.set_kernel_threads` / ``PCGROUND_KERNEL_THREADS`` is not 1;
-* no helper of this process is still running, and this interpreter is a Python executable.
+* no helper of this process is still running, and this interpreter is a Python executable;
+  a helper that finds another one compiling into the same cache folder (several cold
+  processes at once, e.g. a pool of workers) exits at once (an ``flock`` there).
 
 The helper runs at a low priority (``nice`` 10: beside a busy neighbour it takes little of a
 core), writes nothing but numba's cache files, stops
@@ -39,6 +41,7 @@ start (or how it ended) is logged at debug level.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import logging
@@ -229,6 +232,44 @@ def compile_kernels(method: str, parent: int | None = None) -> list[str]:
     return done
 
 
+#: The lock file (in numba's cache folder) that lets one helper at a time compile into it.
+LOCK_NAME = ".pcground-prewarm.lock"
+
+
+@contextlib.contextmanager
+def _only_helper():
+    """True within the block where no other helper holds numba's cache folder (an exclusive
+    ``flock`` on :data:`LOCK_NAME`, released with the process); also True where it cannot be
+    taken (no ``fcntl``, numba's default cache beside the sources, an unwritable folder)."""
+    try:
+        import fcntl
+
+        from numba.core import config
+
+        folder = config.CACHE_DIR
+    except ImportError:
+        yield True
+        return
+    if not folder:
+        yield True
+        return
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd = os.open(os.path.join(folder, LOCK_NAME), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        yield True
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # another process's helper is compiling into this folder
+            yield False
+            return
+        yield True
+    finally:
+        os.close(fd)
+
+
 def _main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -240,7 +281,8 @@ def _main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if hasattr(os, "nice"):
         os.nice(10)
-    print(json.dumps(compile_kernels(args.compile, args.parent)))
+    with _only_helper() as alone:   # several cold processes at once (a worker pool): one helper
+        print(json.dumps(compile_kernels(args.compile, args.parent) if alone else []))
     return 0
 
 

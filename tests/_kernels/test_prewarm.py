@@ -239,3 +239,22 @@ def test_recording_gives_the_shipped_list(tmp_path):
     assert json.loads(path.read_text()) == data
     assert data["format"] == prewarm.FORMAT
     assert data["methods"]["height"] == prewarm.manifest()["height"]
+
+
+def test_one_helper_per_cache_folder(tmp_path):
+    """While another process holds the helpers' lock in the cache folder, a helper compiles
+    nothing; once the lock is free it compiles."""
+    fcntl = pytest.importorskip("fcntl")
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    env = _env(NUMBA_CACHE_DIR=str(cache))
+    run = [sys.executable, "-m", "pcground._kernels.prewarm", "--compile", "height"]
+    with open(cache / prewarm.LOCK_NAME, "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        busy = subprocess.run(run, env=env, capture_output=True, text=True, timeout=600)
+    assert busy.returncode == 0, busy.stderr
+    assert json.loads(busy.stdout) == []
+    assert not list(cache.rglob("*.nbi"))  # nothing compiled into the cache
+    free = subprocess.run(run, env=env, capture_output=True, text=True, timeout=600)
+    assert free.returncode == 0, free.stderr
+    assert len(json.loads(free.stdout)) == len(prewarm.manifest()["height"])
