@@ -184,17 +184,21 @@ def test_warmup_status_says_which_kernels_run_and_why(tmp_path, monkeypatch, cap
 
     monkeypatch.setenv("PCGROUND_AOT_DIR", str(tmp_path / "none"))
     monkeypatch.delenv("PCGROUND_AOT", raising=False)
+    monkeypatch.delenv("PCGROUND_PREWARM", raising=False)
     monkeypatch.delenv("NUMBA_CPU_NAME", raising=False)
     aot.reset()
     try:
         assert main(["warmup", "--status"]) == 0
         out = capsys.readouterr().out
         assert "CPU: " in out and "numba JIT" in out and "no compiled library" in out
+        assert "a helper process compiles" in out
         assert not (tmp_path / "none").exists()
         monkeypatch.setenv("PCGROUND_AOT", "0")
+        monkeypatch.setenv("PCGROUND_PREWARM", "0")
         aot.reset()
         assert main(["warmup", "--status"]) == 0
-        assert "PCGROUND_AOT=0" in capsys.readouterr().out
+        out = capsys.readouterr().out
+        assert "PCGROUND_AOT=0" in out and "no helper process (PCGROUND_PREWARM=0)" in out
     finally:
         monkeypatch.undo()
         aot.reset()

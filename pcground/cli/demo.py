@@ -89,8 +89,15 @@ def _kernel_status() -> int:
         print(f"kernels: compiled ahead ({st['signatures']} signatures, target {st['target']}) "
               f"from {st['folder']}")
     else:
+        from .._kernels import prewarm
+
         print(f"kernels: numba JIT, cache {os.environ.get('NUMBA_CACHE_DIR', 'numba default')} "
               f"(compiled-ahead library not used: {st['reason']})")
+        if prewarm._off():
+            print(f"first call with an empty cache: no helper process ({prewarm.ENV}=0)")
+        else:
+            print("first call with an empty cache: a helper process compiles the far end of "
+                  f"the method's kernels beside it ({prewarm.ENV}=0 turns it off)")
     return 0
 
 
