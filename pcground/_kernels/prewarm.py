@@ -20,8 +20,9 @@ HDL-64E scan given as an N x 4 float32 array (the common raw input, as a KITTI `
 ``python -m pcground.warmup --record-first-call`` writes it again
 (:func:`pcground.warmup.record_first_call`), and a test checks it against the code.
 
-Each process asks once per method (its first segmenter of that method), and the helper starts
-only where it can help:
+Each process decides once per method (at its first segmenter of that method, or the next one
+while another method's helper was still running), and the helper starts only where it can
+help:
 
 * ``PCGROUND_PREWARM`` is not ``0`` (nor ``false`` / ``no`` / ``off``);
 * no compiled-ahead library is in use (then nothing compiles, and numba is not imported);
@@ -115,10 +116,10 @@ def _why_not(method: str) -> str | None:
         return f"{ENV}=0"
     if method in _state["checked"]:
         return "asked once for this method already"
-    _state["checked"].add(method)
     proc = _state["proc"]
     if proc is not None and proc.poll() is None:
-        return "a helper is still running"
+        return "a helper is still running"   # asked again at the method's next segmenter
+    _state["checked"].add(method)
     entries = manifest().get(method)
     if not entries:
         return "no first-call kernel list for this method"

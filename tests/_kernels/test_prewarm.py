@@ -182,6 +182,9 @@ def test_start_where_it_helps_once_per_method(fake):
     prewarm._state["proc"] = _Proc(running=True)
     assert prewarm.start("polar_grid") is False  # one helper at a time
     assert spawned == ["cnn", "height"]
+    prewarm._state["proc"].running = False      # ... and asked again once it has ended
+    assert prewarm.start("polar_grid") is True
+    assert spawned == ["cnn", "height", "polar_grid"]
 
 
 @pytest.mark.parametrize("case", ["env", "aot", "cores", "cap", "warm", "unknown-cache", "method",
