@@ -150,7 +150,7 @@ def _why_not(method: str) -> str | None:
 
 def _environment() -> dict[str, str]:
     """The helper's environment: this process's, with numba's cache folder as this process
-    uses it and this copy of pcground first on the path."""
+    uses it and this process's import path (this copy of pcground first)."""
     env = dict(os.environ)
     env[ENV] = "0"
     try:
@@ -160,9 +160,12 @@ def _environment() -> dict[str, str]:
             env["NUMBA_CACHE_DIR"] = str(config.CACHE_DIR)
     except ImportError:  # pragma: no cover - numba is a requirement
         pass
+    # the import path of this process, in its order (with this copy of pcground first): the
+    # helper imports the same pcground and numba as the process it compiles for
     root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in
-                                                  env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    path = [root] + [os.path.abspath(p) if p else os.getcwd() for p in sys.path
+                     if isinstance(p, str)]
+    env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(path))
     return env
 
 

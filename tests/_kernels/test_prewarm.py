@@ -261,3 +261,21 @@ def test_one_helper_per_cache_folder(tmp_path):
     free = subprocess.run(run, env=env, capture_output=True, text=True, timeout=600)
     assert free.returncode == 0, free.stderr
     assert len(json.loads(free.stdout)) == len(prewarm.manifest()["height"])
+
+
+def test_the_helper_imports_what_this_process_imports(monkeypatch, tmp_path):
+    """The helper's environment: numba's cache folder of this process, this process's import
+    path in its order with this copy of pcground first, and no helper of its own."""
+    import pcground
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    env = prewarm._environment()
+    path = env["PYTHONPATH"].split(os.pathsep)
+    assert path[0] == os.path.dirname(os.path.dirname(pcground.__file__))
+    assert path.index(str(tmp_path)) < path.index(os.path.dirname(os.__file__))
+    assert len(path) == len(set(path))
+    assert env[prewarm.ENV] == "0"
+    from numba.core import config
+
+    assert env.get("NUMBA_CACHE_DIR", "") == (str(config.CACHE_DIR) if config.CACHE_DIR
+                                              else os.environ.get("NUMBA_CACHE_DIR", ""))
