@@ -902,7 +902,8 @@ def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float,
     """The fit of :func:`fit_ground_plane` on the sample ``p`` (float64 (M, 3)): the plane
     below the sensor (normal within ``max_tilt_deg`` of +z)."""
     from ._kernels import kernels
-    lowest_two = kernels("mount", "lowest_two")
+    lowest_two, plane_moments, ransac_plane = kernels("mount", "lowest_two", "plane_moments",
+                                                      "ransac_plane")
 
     n_rad = int(np.ceil((r_max - r_min) / 2.0))
     low1, low2, count = lowest_two(p, float(r_min), 2.0, n_rad, 16)
@@ -913,9 +914,6 @@ def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float,
     if seeds.shape[0] < 3:
         raise DetectionError("the mounting could not be detected: the points near the sensor "
                              "do not spread around it; give sensor_height, roll_deg, pitch_deg")
-    from ._kernels import kernels
-    plane_moments, ransac_plane = kernels("mount", "plane_moments", "ransac_plane")
-
     tri = _hypotheses(int(seed), int(seeds.shape[0]))
     cos_max = float(np.cos(np.radians(max_tilt_deg)))
     # the ten best by the seeds, decided on every sampled point (steadier than the seeds)

@@ -256,6 +256,12 @@ class ThreadPolicy:
         return n
 
 
+def env_off(name: str) -> bool:
+    """Whether the environment variable ``name`` switches something off: ``0``, ``false``,
+    ``no`` or ``off`` (any case, spaces around ignored); unset or anything else: no."""
+    return os.environ.get(name, "").strip().lower() in ("0", "false", "no", "off")
+
+
 #: Environment variable: ``0`` / ``off`` leaves the C allocator as it is (:func:`tune_malloc`).
 MALLOC_ENV = "PCGROUND_MALLOC_TUNING"
 #: Blocks up to this size come from the heap instead of fresh mappings (bytes).
@@ -291,7 +297,7 @@ def tune_malloc(force: bool = False) -> bool:
     if "applied" in _malloc_state and not force:
         return bool(_malloc_state["applied"])
     applied = False
-    off = os.environ.get(MALLOC_ENV, "").strip().lower() in ("0", "off", "false", "no")
+    off = env_off(MALLOC_ENV)
     own = any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"))
     if force or not (off or own):
         try:

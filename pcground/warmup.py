@@ -58,15 +58,13 @@ def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) 
 def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
     import numpy as np
 
-    from . import sim
     from .methods import make_segmenter
 
     names = tuple(methods) if methods is not None else WARMUP_METHODS
     from .cloud import as_cloud
 
-    cloud, _ = sim.scan(sim.scenes.urban(seed=0), sensor="HDL-64E", seed=0)
-    # the same scan without its ring field: the ring-recovery kernels run too
-    points = np.c_[cloud.xyz, cloud.intensity].astype(np.float32)
+    cloud, points = _scan()
+    # the same scan without its ring field (points): the ring-recovery kernels run too
     bare = as_cloud(points)
     # ... and in no scan order (no ring structure: the detection's elevation-histogram path)
     order = np.random.default_rng(0).permutation(len(bare.xyz))
@@ -157,15 +155,22 @@ _FIRST_CALL_SCAN = ("sim.scenes.urban(seed=0), HDL-64E, seed 0: x, y, z, intensi
                     "(N, 4)")
 
 
-def first_call_scan():
-    """The simulated scan :func:`record_first_call` runs the methods on: (N, 4) float32
-    (x, y, z in metres, intensity), as a KITTI ``.bin`` holds it."""
+def _scan():
+    """The warm-up's simulated scan: the :class:`~pcground.Cloud` (ring field included) and
+    its x, y, z, intensity as float32 (N, 4), as a KITTI ``.bin`` holds them."""
     import numpy as np
 
     from . import sim
 
     cloud, _ = sim.scan(sim.scenes.urban(seed=0), sensor="HDL-64E", seed=0)
-    return np.c_[cloud.xyz, cloud.intensity].astype(np.float32)
+    return cloud, np.c_[cloud.xyz, cloud.intensity].astype(np.float32)
+
+
+def first_call_scan():
+    """The simulated scan :func:`record_first_call` runs the methods on (the warm-up's, as
+    :func:`warmup` runs it without its ring field): (N, 4) float32 (x, y, z in metres,
+    intensity), as a KITTI ``.bin`` holds it."""
+    return _scan()[1]
 
 
 def _record_one(method: str, scan: str) -> list:

@@ -134,7 +134,9 @@ def _load() -> tuple[Any, dict, str]:
 
 
 def _try_load(target: str) -> tuple[Any, dict, str]:
-    if os.environ.get("PCGROUND_AOT", "1").strip().lower() in ("0", "false", "no", "off"):
+    from ..runtime import env_off
+
+    if env_off("PCGROUND_AOT"):
         return None, {}, _OFF
     name = _module_name(target)
     folder = aot_dir()

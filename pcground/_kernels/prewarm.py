@@ -88,7 +88,9 @@ def manifest() -> dict[str, list]:
 
 
 def _off() -> bool:
-    return os.environ.get(ENV, "1").strip().lower() in ("0", "false", "no", "off")
+    from ..runtime import env_off
+
+    return env_off(ENV)
 
 
 def _dispatcher(module: str, name: str) -> Any:
