@@ -3,8 +3,6 @@ range image's bins that lie on steep surfaces (its vertical-surface veto)."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
@@ -252,7 +250,7 @@ def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, in
 
 
 @njit(cache=True, nogil=True)
-def steep_bins(data, valid, height_norm, tan_angle, step, reach):
+def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
     """Bins of a range image that lie on a steep surface: bool (R, C).
 
     A measured bin (``valid``) is steep when the nearest measured bin above it in its column
@@ -260,12 +258,14 @@ def steep_bins(data, valid, height_norm, tan_angle, step, reach):
     ``step`` metres and more steeply than ``tan_angle`` (rise over horizontal run; a run
     towards the sensor counts as steep), and the nearest measured bin below it falls to it
     the same way. Bin heights and ranges come from the image's channels: ``z = data[0] *
-    height_norm`` and ``d = exp(data[1])`` (:func:`pcground.encoding.encode`). A bin without
-    a measured bin on both sides is not steep.
+    height_norm`` (:func:`pcground.encoding.encode`) and ``d = dist``, which the caller gives as
+    ``exp(data[1])`` in float64 (numpy's vectorised ``exp`` over every bin costs a fraction of
+    the scalar ``exp`` of three bins per candidate). A bin without a measured bin on both sides
+    is not steep.
 
     Parameters
     ----------
-    data : float32 (3, R, C); valid : bool (R, C)
+    data : float32 (3, R, C); dist : float64 (R, C); valid : bool (R, C)
     height_norm : float
     tan_angle : float
         Tangent of the steepest slope that is not steep.
@@ -281,6 +281,8 @@ def steep_bins(data, valid, height_norm, tan_angle, step, reach):
     # one of its column (kept per column), which gives the rise test; bottom-up the same for
     # the fall; the exp of the ranges only for the few bins that pass both. Exactly the loops
     # the docstring describes. (Few array kinds: each new one costs numba's first compile.)
+    if dist.shape[0] != n_rows or dist.shape[1] != cols:
+        raise ValueError("steep bins: the ranges' shape differs from the image's")
     last = np.zeros(cols)     # the row of the last measured bin of each column, as a float
     last_z = np.zeros(cols)   # its height, metres
     for c in range(cols):
@@ -323,8 +325,7 @@ def steep_bins(data, valid, height_norm, tan_angle, step, reach):
             z = np.float64(data[0, r, c]) * height_norm
             rise = np.float64(data[0, up, c]) * height_norm - z
             fall = z - np.float64(data[0, dn, c]) * height_norm
-            d = math.exp(np.float64(data[1, r, c]))
-            if (rise > tan_angle * (math.exp(np.float64(data[1, up, c])) - d)
-                    and fall > tan_angle * (d - math.exp(np.float64(data[1, dn, c])))):
+            d = dist[r, c]
+            if rise > tan_angle * (dist[up, c] - d) and fall > tan_angle * (d - dist[dn, c]):
                 out[r, c] = True
     return out

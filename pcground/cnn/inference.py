@@ -553,9 +553,10 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float) -> np.ndarray:
         raise ValueError(f"steep angle must be in (0, 90) degrees, got {angle_deg!r}")
     if not (np.isfinite(step) and step >= 0.0):
         raise ValueError(f"steep step must be a finite number >= 0 metres, got {step!r}")
+    data = np.ascontiguousarray(img.data, dtype=np.float32)
     return kernels("refine", "steep_bins")(
-        np.ascontiguousarray(img.data, dtype=np.float32),
-        np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
+        data, np.exp(data[1], dtype=np.float64), np.ascontiguousarray(img.valid, dtype=np.bool_),
+        float(img.height_norm),
         float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH)
 
 
