@@ -52,12 +52,14 @@ pooled recall of ground points beyond 20 m.
   filled per column across rings, the authors' convention), ``--self-train teacher`` /
   ``teacher+peers`` (more steps per fold on the unlabelled frames labelled by the fold's
   default pair, plus the peers' vote where the pair does not object), ``--balance-sources``
-  (fine-tuning with every labelled source equally likely: :func:`balanced`).
+  (fine-tuning with every labelled source equally likely: :func:`balanced`),
+  ``--boundary-weight B`` (fine-tuning with the boundary-aware loss,
+  ``TrainConfig.boundary_weight``).
   Other ``--pretrain-steps`` / ``--finetune-steps`` / ``--sim`` values than the recipe's
   (800 / 150 / 24) are variants too (e.g. ``models-pt1600``): the cache never hands out runs
   trained with other settings. A variant that differs only in ``--finetune-steps``,
-  ``--average-last`` or ``--balance-sources`` (e.g. ``models-ft300``) fine-tunes from the
-  pre-training of the variant without it.
+  ``--average-last``, ``--balance-sources`` or ``--boundary-weight`` (e.g. ``models-ft300``)
+  fine-tunes from the pre-training of the variant without it.
   ``--compare-weights MODEL=PATH`` scores other weights files as fixed methods.
 
   Runs are cached under ``--out`` (a finished run is not repeated: the job resumes). The
@@ -196,6 +198,8 @@ def _variant(args) -> str:
         parts.append(f"avg{args.average_last:g}")
     if getattr(args, "balance_sources", False):
         parts.append("bal")
+    if getattr(args, "boundary_weight", 0.0):
+        parts.append(f"bw{args.boundary_weight:g}")
     # the cache holds finished runs: other step counts or simulated scans are other runs
     for flag, default, tag in (("pretrain_steps", PRETRAIN_STEPS, "pt"),
                                ("finetune_steps", FINETUNE_STEPS, "ft"), ("sim", SIM_SCANS, "sim")):
@@ -212,7 +216,8 @@ def _models_dir(out: Path, args) -> Path:
 
 #: The settings that act on the fine-tuning only, at the recipe's values: a variant that differs
 #: from another only in these starts from that one's pre-training (:func:`_pretrain_dir`).
-FINETUNE_ONLY = {"finetune_steps": FINETUNE_STEPS, "average_last": 0.0, "balance_sources": False}
+FINETUNE_ONLY = {"finetune_steps": FINETUNE_STEPS, "average_last": 0.0, "balance_sources": False,
+                 "boundary_weight": 0.0}
 
 
 def _pretrain_dir(out: Path, args, model: str) -> Path:
@@ -439,13 +444,14 @@ def run_training(model: str, frames, out: Path, args) -> Path:
         return root
     pre_dir = pretrained(model, out, args)
     average_last = getattr(args, "average_last", 0.0)   # fine-tuning only
+    boundary_weight = getattr(args, "boundary_weight", 0.0)   # fine-tuning only
     fine_of = balanced if getattr(args, "balance_sources", False) else (lambda f: f)
     for held in SOURCES:
         fold_dir = root / f"fold-{held}"
         if not (fold_dir / "weights.pt").is_file():
             t = time.time()
             train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
-                              average_last=average_last,
+                              average_last=average_last, boundary_weight=boundary_weight,
                               notes={"recipe": "cv", "held_out": held}),
                   fold_dir, finetune=fine_of(human_frames(frames, set(SOURCES) - {held})),
                   val=human_frames(frames, {held}), init=pre_dir / "weights.pt",
@@ -454,7 +460,7 @@ def run_training(model: str, frames, out: Path, args) -> Path:
     final_dir = root / "final"
     if not (final_dir / "weights.pt").is_file() and (args.install or not _variant(args)):
         train(TrainConfig(pretrain_steps=0, finetune_steps=args.finetune_steps, **common,
-                          average_last=average_last,
+                          average_last=average_last, boundary_weight=boundary_weight,
                           notes={"recipe": "cv", "final": True}),
               final_dir, finetune=fine_of(human_frames(frames, set(SOURCES))),
               init=pre_dir / "weights.pt", progress=not args.quiet)
@@ -690,6 +696,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="average the weights over the last fraction F of the fine-tuning "
                     "steps (TrainConfig.average_last; a variant with its own fine-tuning runs, "
                     "from the recipe's pre-training)")
+    ap.add_argument("--boundary-weight", type=float, default=0.0, metavar="B",
+                    help="fine-tune with the boundary-aware loss: bins next to a bin of the "
+                         "other class weigh 1 + B (TrainConfig.boundary_weight; a variant with "
+                         "its own fine-tuning runs, from the recipe's pre-training)")
     ap.add_argument("--seed", type=int, default=0,
                     help="training seed (the recipe's is 0; another makes a variant with its "
                          "own runs, models-seedN: the spread of retraining)")

@@ -78,6 +78,11 @@ def test_a_finetuning_variant_starts_from_the_pretraining_without_it(tmp_path, b
     avg = _args(bench_cv, average_last=0.33)
     assert bench_cv._models_dir(out, avg) == out / "models-avg0.33"
     assert bench_cv._pretrain_dir(out, avg, "L04-conv-dec") == out / "models/L04-conv-dec/pretrain"
+    # so does the boundary-aware loss
+    bw = _args(bench_cv, boundary_weight=5.0)
+    assert bench_cv._models_dir(out, bw) == out / "models-bw5"
+    assert bench_cv._pretrain_dir(out, bw, "L04-conv-dec") == out / "models/L04-conv-dec/pretrain"
+    assert bench_cv.build_parser().parse_args(["--boundary-weight", "2"]).boundary_weight == 2.0
     assert bench_cv._pretrain_dir(out, _args(bench_cv, average_last=0.33, seed=1),
                                   "L04-conv-dec") == out / "models-seed1/L04-conv-dec/pretrain"
 

@@ -88,6 +88,11 @@ class TrainConfig:
     range_weight : float
         Range-aware loss: a bin's loss weighs ``1 + range_weight * min(d, 60 m) / 20 m`` (d its
         horizontal range), so distant ground counts more; 0 (default): every bin alike.
+    boundary_weight : float
+        Boundary-aware loss: a labelled bin next to a labelled bin of the other class (the row
+        above or below, the column left or right, the columns wrapping round: the image is a
+        cylinder) weighs ``1 + boundary_weight``, so the net learns where ground meets a
+        wall, a fence or a car; 0 (default): every bin alike. It multiplies the range weight.
     fill : {"ring", "column"}
         How empty bins of the range images are filled (:func:`pcground.cnn.inference.
         encode_frame`): ``"ring"`` (default) along the ring, as :func:`pcground.encoding.encode`
@@ -118,6 +123,7 @@ class TrainConfig:
     tilt_deg: float = 2.0
     beam_subsample: int = 1
     range_weight: float = 0.0
+    boundary_weight: float = 0.0
     average_last: float = 0.0
     fill: str = "ring"
     extra_channels: tuple[str, ...] = ()
@@ -138,6 +144,8 @@ class TrainConfig:
             raise ValueError("batch, eval_every must be >= 1 and columns >= 8")
         if not 0.0 <= self.range_weight <= 100.0:
             raise ValueError("range_weight must be in [0, 100]")
+        if not 0.0 <= self.boundary_weight <= 100.0:
+            raise ValueError(f"boundary_weight must be in [0, 100], got {self.boundary_weight!r}")
         if self.beam_subsample < 1:
             raise ValueError("beam_subsample must be >= 1")
         if not 0.0 <= self.average_last < 1.0:
@@ -429,17 +437,38 @@ def evaluate_model(net, frames: Sequence[Frame], cfg: TrainConfig, device,
 
 # --- training ---------------------------------------------------------------------------------
 
-def _loss(loss_fn, logits, target, x, range_weight: float):
-    """Cross-entropy over labelled bins; with ``range_weight`` each bin weighs
-    ``1 + range_weight * min(d, 60) / 20`` (d = exp of the encoded log-range channel)."""
+def class_boundary(target):
+    """Labelled bins next to a labelled bin of the other class (bool, the shape of ``target``,
+    (B, R, C) class ids with :data:`IGNORE`): the row above or below, the column left or
+    right, the columns wrapping round."""
     import torch
 
-    if range_weight <= 0:
+    lab = target != IGNORE
+    out = torch.zeros_like(lab)
+    vert = lab[:, 1:] & lab[:, :-1] & (target[:, 1:] != target[:, :-1])
+    out[:, 1:] |= vert
+    out[:, :-1] |= vert
+    horiz = lab & torch.roll(lab, 1, dims=2) & (target != torch.roll(target, 1, dims=2))
+    return out | horiz | torch.roll(horiz, -1, dims=2)
+
+
+def _loss(loss_fn, logits, target, x, range_weight: float, boundary_weight: float = 0.0):
+    """Cross-entropy over labelled bins; with ``range_weight`` each bin weighs
+    ``1 + range_weight * min(d, 60) / 20`` (d = exp of the encoded log-range channel), with
+    ``boundary_weight`` the bins of :func:`class_boundary` ``1 + boundary_weight`` times
+    more."""
+    import torch
+
+    if range_weight <= 0 and boundary_weight <= 0:
         return loss_fn(logits, target)
     ce = torch.nn.functional.cross_entropy(logits, target, ignore_index=IGNORE,
                                            reduction="none")
-    d = torch.exp(x[:, 1]).clamp(max=60.0)
-    w = (1.0 + range_weight * d / 20.0) * (target != IGNORE)
+    w = (target != IGNORE).to(ce.dtype)
+    if range_weight > 0:
+        d = torch.exp(x[:, 1]).clamp(max=60.0)
+        w = w * (1.0 + range_weight * d / 20.0)
+    if boundary_weight > 0:
+        w = w * (1.0 + boundary_weight * class_boundary(target).to(ce.dtype))
     return (ce * w).sum() / w.sum().clamp(min=1e-6)
 
 
@@ -587,7 +616,7 @@ def train(
             xs, ts = zip(*(_sample(frames[i], cfg, rng, r, sub) for i in idx))
             x = torch.from_numpy(np.stack(xs)).to(dev)
             t = torch.from_numpy(np.stack(ts)).to(dev)
-            loss = _loss(loss_fn, net(x), t, x, cfg.range_weight)
+            loss = _loss(loss_fn, net(x), t, x, cfg.range_weight, cfg.boundary_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

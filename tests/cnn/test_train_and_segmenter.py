@@ -252,6 +252,36 @@ def test_range_weighted_loss():
         TrainConfig(range_weight=-1.0)
 
 
+def test_boundary_weighted_loss():
+    """class_boundary marks the labelled bins next to a labelled bin of the other class (rows
+    without wrap, columns wrapping, ignored bins never); the boundary weight raises the loss
+    of a net wrong only there, and multiplies the range weight."""
+    from pcground.cnn.train import _loss, class_boundary
+
+    t = torch.full((1, 3, 5), 1, dtype=torch.long)
+    t[0, 2] = 0                  # ground in the lowest row
+    t[0, 0, 4] = 0               # and one bin top right, next to column 0 across the seam
+    t[0, 1, 2] = IGNORE          # an ignored bin is no boundary, nor makes one
+    want = torch.zeros(1, 3, 5, dtype=torch.bool)
+    want[0, 1, [0, 1, 3, 4]] = True   # above the ground row (not the ignored bin)
+    want[0, 2, [0, 1, 3, 4]] = True   # the ground under them
+    want[0, 0, [0, 3, 4]] = True      # the top-right bin, its left neighbour, column 0
+    want[0, 1, 4] = True              # below the top-right bin
+    torch.testing.assert_close(class_boundary(t), want)
+    ce = torch.nn.CrossEntropyLoss(ignore_index=IGNORE)
+    x = torch.zeros(1, 3, 3, 5)
+    x[:, 1] = np.log(10.0)
+    good = torch.zeros(1, 2, 3, 5)
+    good[:, 0] = 5.0 * (t == 0)
+    good[:, 1] = 5.0 * (t == 1)
+    wrong_at_edges = torch.where(want, -good, good)
+    torch.testing.assert_close(_loss(ce, good, t, x, 0.0, 0.0), ce(good, t))
+    assert _loss(ce, wrong_at_edges, t, x, 0.0, 3.0) > _loss(ce, wrong_at_edges, t, x, 0.0, 0.0)
+    assert _loss(ce, wrong_at_edges, t, x, 1.0, 3.0) > _loss(ce, wrong_at_edges, t, x, 1.0, 0.0)
+    with pytest.raises(ValueError, match="boundary_weight"):
+        TrainConfig(boundary_weight=-0.5)
+
+
 def test_weights_meta_is_stored_as_plain_values(tiny_run, tmp_path):
     """NumPy numbers in the metadata (e.g. CV figures) must not make a file that
     ``weights_only`` loading refuses."""
