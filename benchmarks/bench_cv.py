@@ -47,7 +47,8 @@ pooled recall of ground points beyond 20 m.
 
   Variants (rows tagged in brackets, models in ``models-<variant>``): ``--range-weight W``
   (range-aware loss), ``--labeller patchworkpp`` (pre-training labels from Patchwork++ alone;
-  ``vote-steep``: the vote with its ground in steep bins relabelled not ground),
+  ``vote-steep``: the vote with its ground in steep bins relabelled not ground; ``vote3``:
+  Patchwork (v1) voting too),
   ``--columns C`` (range images of C columns instead of 360), ``--fill column`` (empty bins
   filled per column across rings, the authors' convention), ``--self-train teacher`` /
   ``teacher+peers`` (more steps per fold on the unlabelled frames labelled by the fold's
@@ -148,11 +149,13 @@ def fold_scores(per_frame: dict, frames) -> dict:
 
 #: name -> (methods, whether they run at their published settings). ``vote`` and
 #: ``patchworkpp``: the peers as published (the labels the recorded runs used);
-#: ``vote-auto``: the same vote with the peers' default, the mounting detected per frame.
+#: ``vote-auto``: the same vote with the peers' default, the mounting detected per frame;
+#: ``vote3``: Patchwork++, LineFit and Patchwork (v1) as published, all three agreeing.
 LABELLERS = {"vote": (("patchworkpp", "linefit"), True),
              "patchworkpp": (("patchworkpp",), True),
              "vote-auto": (("patchworkpp", "linefit"), False),
-             "vote-steep": (("patchworkpp", "linefit"), True)}
+             "vote-steep": (("patchworkpp", "linefit"), True),
+             "vote3": (("patchworkpp", "linefit", "patchwork"), True)}
 #: ``--labeller vote-steep``: the vote's labels, with its ground points in the range-image bins
 #: of the vertical-surface veto (this angle and step; the shipped default's, chosen on all six
 #: labelled frames) relabelled not ground.
@@ -671,7 +674,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pre-training labels: the Patchwork++ AND LineFit vote (default), the "
                          "same vote with the mounting detected (vote-auto), the vote with its "
                          "ground in the vertical-surface veto's bins set to not ground "
-                         "(vote-steep) or Patchwork++ alone")
+                         "(vote-steep), the vote of three with Patchwork (vote3) or Patchwork++ "
+                         "alone")
     ap.add_argument("--columns", type=int, default=360,
                     help="train a variant with range images of this many columns (360: the "
                          "paper's)")
