@@ -55,7 +55,8 @@ pooled recall of ground points beyond 20 m.
   default pair, plus the peers' vote where the pair does not object), ``--balance-sources``
   (fine-tuning with every labelled source equally likely: :func:`balanced`),
   ``--boundary-weight B`` (fine-tuning with the boundary-aware loss,
-  ``TrainConfig.boundary_weight``).
+  ``TrainConfig.boundary_weight``), ``--no-intensity`` (every phase and the segmenter without
+  the intensity channel, ``TrainConfig.ignore_intensity``).
   Other ``--pretrain-steps`` / ``--finetune-steps`` / ``--sim`` values than the recipe's
   (800 / 150 / 24) are variants too (e.g. ``models-pt1600``): the cache never hands out runs
   trained with other settings. A variant that differs only in ``--finetune-steps``,
@@ -193,6 +194,8 @@ def _variant(args) -> str:
         parts.append(f"fill-{args.fill}")
     if getattr(args, "extra_channels", ""):
         parts.append("x-" + "+".join(_extra(args)))
+    if getattr(args, "no_intensity", False):
+        parts.append("noint")
     if args.self_train != "none":
         parts.append(f"st-{args.self_train}")
     if getattr(args, "seed", 0):
@@ -396,7 +399,8 @@ def _common_train(model: str, args) -> dict:
     """The TrainConfig fields every run of the recipe (or its variant) shares."""
     return dict(model=model, eval_every=100, seed=getattr(args, "seed", 0),
                 threads=args.threads, range_weight=args.range_weight, columns=args.columns,
-                fill=getattr(args, "fill", "ring"), extra_channels=_extra(args))
+                fill=getattr(args, "fill", "ring"), extra_channels=_extra(args),
+                ignore_intensity=bool(getattr(args, "no_intensity", False)))
 
 
 def pretrained(model: str, out: Path, args) -> Path:
@@ -687,6 +691,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="train a variant whose networks take input channels after the paper's "
                          "three (comma-separated pcground.encoding.EXTRA_CHANNELS: valid, "
                          "z_range, log_count; TrainConfig.extra_channels)")
+    ap.add_argument("--no-intensity", action="store_true",
+                    help="train a variant without the intensity channel (zeroed in every phase "
+                         "and at inference: TrainConfig.ignore_intensity)")
     ap.add_argument("--self-train", choices=("none", "teacher", "teacher+peers"),
                     default="none",
                     help="a variant fine-tuned further on the unlabelled frames labelled by the "

@@ -99,6 +99,10 @@ class TrainConfig:
         does; ``"column"`` per column across rings only, leading and trailing gaps 0 (the
         authors' convention). Recorded in the weights (``meta["fill"]``), so the segmenter
         encodes the same way.
+    ignore_intensity : bool
+        Train with the intensity channel zeroed, for data whose intensity does not carry over
+        from one source or sensor to another; recorded in the weights
+        (``meta["ignore_intensity"]``), so the segmenter zeroes it too. Default False.
     extra_channels : tuple of str
         Input channels after the paper's three (:data:`pcground.encoding.EXTRA_CHANNELS`:
         ``valid``, ``z_range``, ``log_count``), in this order; recorded in the weights
@@ -126,6 +130,7 @@ class TrainConfig:
     boundary_weight: float = 0.0
     average_last: float = 0.0
     fill: str = "ring"
+    ignore_intensity: bool = False
     extra_channels: tuple[str, ...] = ()
     threads: int | None = None
     notes: dict = field(default_factory=dict, hash=False)
@@ -384,7 +389,7 @@ def _augment(frame: Frame, cfg: TrainConfig, rng: np.random.Generator, subsample
     xyz = frame.cloud.xyz.astype(np.float64)
     rings = frame.cloud.ring
     labels = frame.labels
-    inten = frame.cloud.intensity
+    inten = None if cfg.ignore_intensity else frame.cloud.intensity
     if cfg.augment:
         rot = rotation_rpy(yaw_deg=np.degrees(rng.uniform(-np.pi, np.pi)))
         if rng.random() < 0.5:
@@ -425,6 +430,8 @@ def evaluate_model(net, frames: Sequence[Frame], cfg: TrainConfig, device,
     acc = Accumulator()
     for fr in frames:
         sub = fr.cloud if fr.cloud.all_valid else fr.cloud.subset(fr.cloud.valid)
+        if cfg.ignore_intensity:   # as the segmenter feeds such weights
+            sub = sub.with_attrs(intensity=np.zeros(len(sub), np.float32))
         score = np.zeros(len(fr.cloud), np.float32)
         score[fr.cloud.valid] = ground_scores(engine, [sub], columns=cfg.columns,
                                               n_rings=n_rings, sensor=cfg.sensor,
@@ -542,6 +549,11 @@ def train(
             raise ValueError(f"init weights {init} take the extra input channels "
                              f"{list(init_extra)}, this run {list(cfg.extra_channels)}; train "
                              "every phase with the same channels (TrainConfig.extra_channels)")
+        if bool(blob["meta"].get("ignore_intensity", False)) != cfg.ignore_intensity:
+            raise ValueError(f"init weights {init} were trained with ignore_intensity="
+                             f"{not cfg.ignore_intensity}, this run with "
+                             f"{cfg.ignore_intensity}; train every phase alike "
+                             "(TrainConfig.ignore_intensity)")
         net.load_state_dict(blob["state_dict"])
         init_training = dict(blob["meta"].get("training") or {})
     if not 0.0 < threshold < 1.0:
@@ -664,6 +676,7 @@ def train(
             "columns": cfg.columns, "sensor": cfg.sensor,
             "height_norm": 3.0, "threshold": float(threshold), "fill": cfg.fill,
             **({"extra_channels": list(cfg.extra_channels)} if cfg.extra_channels else {}),
+            **({"ignore_intensity": True} if cfg.ignore_intensity else {}),
             **({"any_beams": True, "trained_rows": all_rows} if all_rows != [n_rings] else {}),
             "training": {**{k: v for k, v in asdict(cfg).items() if k != "notes"},
                          "notes": cfg.notes,

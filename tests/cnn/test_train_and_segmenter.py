@@ -252,6 +252,31 @@ def test_range_weighted_loss():
         TrainConfig(range_weight=-1.0)
 
 
+def test_weights_trained_without_intensity_never_see_it(tiny_run, tmp_path):
+    """TrainConfig.ignore_intensity: the weights record it, the segmenter then zeroes the
+    intensity (a cloud gives the same scores with any intensity), and a run refuses init
+    weights trained the other way."""
+    from pcground.cnn.segmenter import CNNSegmenter
+    from pcground.cnn.weights_io import load_weights
+
+    out, _, cfg, frames, val = tiny_run
+    flat = TrainConfig(model=cfg.model, pretrain_steps=20, finetune_steps=0, eval_every=20,
+                       seed=3, threads=2, ignore_intensity=True)
+    train(flat, tmp_path / "flat", pretrain=frames[:2], val=val, progress=False)
+    w = tmp_path / "flat" / "weights.pt"
+    assert load_weights(w)["meta"]["ignore_intensity"] is True
+    assert "ignore_intensity" not in load_weights(out / "weights.pt")["meta"]
+    seg = CNNSegmenter(model=cfg.model, weights=str(w), backend="torch", precision="fp32",
+                       sensor="HDL-64E", refine_height=0, steep_deg=0, far_gain=0)
+    pts = val[0].cloud.to_numpy()[:, :4].astype(np.float32)
+    other = pts.copy()
+    other[:, 3] = np.random.default_rng(0).uniform(0, 1, len(pts))
+    np.testing.assert_array_equal(seg.segment(pts).score, seg.segment(other).score)
+    with pytest.raises(ValueError, match="ignore_intensity"):
+        train(TrainConfig(model=cfg.model, pretrain_steps=0, finetune_steps=5, threads=2),
+              tmp_path / "mixed", finetune=frames[:1], init=w, progress=False)
+
+
 def test_boundary_weighted_loss():
     """class_boundary marks the labelled bins next to a labelled bin of the other class (rows
     without wrap, columns wrapping, ignored bins never); the boundary weight raises the loss
