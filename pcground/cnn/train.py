@@ -550,10 +550,10 @@ def train(
                              f"{list(init_extra)}, this run {list(cfg.extra_channels)}; train "
                              "every phase with the same channels (TrainConfig.extra_channels)")
         if bool(blob["meta"].get("ignore_intensity", False)) != cfg.ignore_intensity:
-            raise ValueError(f"init weights {init} were trained with ignore_intensity="
-                             f"{not cfg.ignore_intensity}, this run with "
-                             f"{cfg.ignore_intensity}; train every phase alike "
-                             "(TrainConfig.ignore_intensity)")
+            # a transfer (benchmarks/train_anybeam.py starts intensity-free runs from KITTI
+            # weights): the weights record this run's choice
+            log.info("init weights %s were trained with ignore_intensity=%s; this run trains "
+                     "with %s", init, not cfg.ignore_intensity, cfg.ignore_intensity)
         net.load_state_dict(blob["state_dict"])
         init_training = dict(blob["meta"].get("training") or {})
     if not 0.0 < threshold < 1.0:

@@ -254,8 +254,8 @@ def test_range_weighted_loss():
 
 def test_weights_trained_without_intensity_never_see_it(tiny_run, tmp_path):
     """TrainConfig.ignore_intensity: the weights record it, the segmenter then zeroes the
-    intensity (a cloud gives the same scores with any intensity), and a run refuses init
-    weights trained the other way."""
+    intensity (a cloud gives the same scores with any intensity); a run from such weights
+    with intensity records its own choice."""
     from pcground.cnn.segmenter import CNNSegmenter
     from pcground.cnn.weights_io import load_weights
 
@@ -272,9 +272,10 @@ def test_weights_trained_without_intensity_never_see_it(tiny_run, tmp_path):
     other = pts.copy()
     other[:, 3] = np.random.default_rng(0).uniform(0, 1, len(pts))
     np.testing.assert_array_equal(seg.segment(pts).score, seg.segment(other).score)
-    with pytest.raises(ValueError, match="ignore_intensity"):
-        train(TrainConfig(model=cfg.model, pretrain_steps=0, finetune_steps=5, threads=2),
-              tmp_path / "mixed", finetune=frames[:1], init=w, progress=False)
+    # a run from those weights with intensity (a transfer) records its own choice
+    train(TrainConfig(model=cfg.model, pretrain_steps=0, finetune_steps=5, threads=2),
+          tmp_path / "mixed", finetune=frames[:1], init=w, progress=False)
+    assert "ignore_intensity" not in load_weights(tmp_path / "mixed" / "weights.pt")["meta"]
 
 
 def test_boundary_weighted_loss():
