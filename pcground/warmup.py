@@ -228,6 +228,7 @@ def record_first_call(methods: Sequence[str] | None = None, path: str | None = N
     import numpy as np
 
     from ._kernels import prewarm
+    from .io._atomic import atomic_write_text
 
     target = Path(path) if path is not None else prewarm.MANIFEST
     out: dict[str, list] = {}
@@ -243,9 +244,7 @@ def record_first_call(methods: Sequence[str] | None = None, path: str | None = N
             out[method] = json.loads(res.stdout.strip().splitlines()[-1])
     data = {"format": prewarm.FORMAT, "scan": _FIRST_CALL_SCAN,
             "made_by": "python -m pcground.warmup --record-first-call", "methods": out}
-    tmp_file = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    tmp_file.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp_file, target)
+    atomic_write_text(target, json.dumps(data, indent=1) + "\n")
     prewarm._forget_manifest()
     return data
 

@@ -279,8 +279,9 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
     out = np.zeros((n_rows, cols), dtype=np.bool_)
     # Three passes: top-down, the nearest measured bin above every bin is the last measured
     # one of its column (kept per column), which gives the rise test; bottom-up the same for
-    # the fall; the exp of the ranges only for the few bins that pass both. Exactly the loops
-    # the docstring describes. (Few array kinds: each new one costs numba's first compile.)
+    # the fall; the slope tests, with the caller's ranges, only for the few bins that pass
+    # both. Exactly the loops the docstring describes. (Few array kinds: each new one costs
+    # numba's first compile.)
     if dist.shape[0] != n_rows or dist.shape[1] != cols:
         raise ValueError("steep bins: the ranges' shape differs from the image's")
     last = np.zeros(cols)     # the row of the last measured bin of each column, as a float
