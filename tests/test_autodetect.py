@@ -11,6 +11,7 @@ import pcground.rings
 from pcground import sim
 from pcground.autodetect import (
     DetectionError,
+    _hypothesis_table,
     detect_setup,
     match_profile,
     roll_pitch_of_normal,
@@ -424,6 +425,95 @@ def test_ransac_plane_and_moments():
     wall = np.c_[np.zeros(50), rng.uniform(-5, 5, (50, 2))]
     _, _, kept = ransac_plane(wall, rng.integers(0, 50, (20, 3)), wall, 0.9, 10)
     assert kept == 0
+
+
+def test_smallest_eigvec_is_numpy_eigh_s():
+    from pcground._kernels.mount import _smallest_eigvec
+
+    rng = np.random.default_rng(7)
+    mats = [np.diag([3.0, 1.0, 2.0]), np.diag([1.0, 1.0, 0.5]), np.eye(3) * 2.0]
+    for _ in range(200):
+        a = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100)
+        mats.append(a @ a.T)
+    e = rng.normal(size=(5000, 3)) * [10.0, 8.0, 0.02]   # a ground patch's scatter
+    mats.append(e.T @ e)
+    for m in mats:
+        v = _smallest_eigvec(np.ascontiguousarray(m))
+        w, vecs = np.linalg.eigh(m)
+        assert abs(np.linalg.norm(v) - 1.0) < 1e-12
+        # an eigenvector of the smallest eigenvalue (either sign)
+        np.testing.assert_allclose(m @ v, w[0] * v, atol=1e-9 * max(1.0, abs(w).max()))
+        if w[1] - w[0] > 1e-6 * max(1.0, w[2]):   # unique up to sign
+            assert abs(abs(v @ vecs[:, 0]) - 1.0) < 1e-9
+    assert np.all(np.isfinite(_smallest_eigvec(np.zeros((3, 3)))))
+
+
+def _plane_below_in_steps(p, seed, cos_max, n_rad=12, n_sec=16):
+    """The fit of ``mount.plane_below`` from its parts, with numpy's eigh."""
+    from pcground._kernels.mount import lowest_two, plane_moments, ransac_plane
+
+    low1, low2, count = lowest_two(p, 2.0, 2.0, n_rad, n_sec)
+    pick = low2[(count >= 3) & (low2 >= 0)]
+    if pick.size < 6:
+        pick = low1[low1 >= 0]
+    if pick.size < 3:
+        return 1, None, None, 0
+    seeds = np.ascontiguousarray(p[pick])
+    tri = np.random.default_rng(seed).integers(0, len(seeds), size=(400, 3))
+    n_vec, c, kept = ransac_plane(seeds, tri, p, cos_max, 10)
+    if kept == 0:
+        return 2, None, None, 0
+    inl = 0
+    for tol in (0.2, 0.1):
+        cnt, mean, scatter = plane_moments(p, n_vec, c, tol)
+        if cnt < 10:
+            break
+        vecs = np.linalg.eigh(scatter)[1]
+        cand = np.ascontiguousarray(vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0])
+        if cand[2] < cos_max:
+            break
+        n_vec, c, inl = cand, float(mean @ cand), int(cnt)
+    return 0, n_vec, c, inl
+
+
+def test_plane_below_in_one_call_is_its_steps():
+    """The one-call plane fit (what the helper thread runs) gives the plane of its steps run
+    one by one with numpy's eigh, to rounding; and its failures as status codes."""
+    from pcground._kernels.mount import plane_below
+
+    rng = np.random.default_rng(3)
+    cos_max = float(np.cos(np.radians(20.0)))
+    clouds = []
+    for tilt in (0.0, 4.0, 12.0):
+        n = np.array([np.sin(np.radians(tilt)), 0.02, np.cos(np.radians(tilt))])
+        n /= np.linalg.norm(n)
+        r = rng.uniform(2, 25, 6000)
+        az = rng.uniform(-np.pi, np.pi, 6000)
+        x, y = r * np.cos(az), r * np.sin(az)
+        z = (-1.73 - n[0] * x - n[1] * y) / n[2] + rng.normal(0, 0.02, 6000)
+        z[:800] += rng.uniform(0.3, 2.5, 800)   # clutter above the ground
+        clouds.append(np.ascontiguousarray(np.c_[x, y, z]))
+    for p in clouds:
+        for seed in (0, 5):
+            table = _hypothesis_table(seed, 192)
+            status, normal, c, inl = plane_below(p, 2.0, 2.0, 12, 16, table, cos_max, 10)
+            want = _plane_below_in_steps(p, seed, cos_max)
+            assert status == 0 == want[0] and inl == want[3] > 1000
+            np.testing.assert_allclose(normal, want[1], rtol=0, atol=1e-12)
+            assert abs(c - want[2]) < 1e-12
+    # two points: fewer than three seeds; a 45 degree slope: no plane within the tilt; a table
+    # without a row for the seed count
+    few = np.ascontiguousarray(clouds[0][:2])
+    assert plane_below(few, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 1
+    slope = clouds[0][800:].copy()
+    slope[:, 2] = slope[:, 0] + rng.normal(0, 0.01, len(slope))   # 45 degrees everywhere
+    assert plane_below(slope, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 2
+    small = _hypothesis_table(0, 4)
+    assert plane_below(clouds[0], 2.0, 2.0, 12, 16, small, cos_max, 10)[0] == 3
+    # the table: every row the draw of its seed count, shared read-only
+    tab = _hypothesis_table(0, 192)
+    assert not tab.flags.writeable and tab.shape == (193, 400, 3)
+    np.testing.assert_array_equal(tab[37], np.random.default_rng(0).integers(0, 37, (400, 3)))
 
 
 def test_wrap_rings_maps_through_a_table_as_map_rings_does():

@@ -78,9 +78,10 @@ def test_random_cloud_matches_reference(columns):
     xyz[50:100, 1] = 0.0
     inten = rng.uniform(0, 1, n).astype(np.float32)
     rings = rng.integers(0, 70, n).astype(np.int32)  # some ring ids beyond the image
+    rings[110:130] = -1  # no ring (a tracked sensor's unmapped points)
     xyz[100:110] = np.nan
     img = _check(np.c_[xyz, inten], rings, columns)
-    assert (img.index[rings >= 64] == -1).all() and (img.index[100:110] == -1).all()
+    assert (img.index[rings >= 64] == -1).all() and (img.index[100:130] == -1).all()
 
 
 def test_float64_input_same_result():

@@ -53,6 +53,27 @@ def _azimuth_positions(xyz, columns, pos, rng):
 
 
 @njit(cache=True, nogil=True)
+def _bin_index(xyz, rings, valid, n_rings, columns, pos, rng, index):
+    """The flat bin ``r * C + c`` of every point from its fractional column ``pos`` (of
+    :func:`_azimuth_positions`) into ``index``: -1 for invalid points, rings outside
+    [0, n_rings) and non-finite values, -2 for points within the edge margin of a column (the
+    caller decides those with ``math.atan2``). Branch-free, so that the loop vectorises."""
+    n = xyz.shape[0]
+    margin = 1e-5 * columns / _TWO_PI
+    top = columns - 1
+    for i in range(n):
+        r = rings[i]
+        f = np.float64(pos[i])
+        c = int(f)
+        frac = f - c
+        c = max(0, min(c, top))
+        ok = (valid[i] and r >= 0 and r < n_rings and math.isfinite(rng[i])
+              and math.isfinite(xyz[i, 2]))
+        edge = frac < margin or frac > 1.0 - margin
+        index[i] = (r * columns + c) if (ok and not edge) else (-2 if ok else -1)
+
+
+@njit(cache=True, nogil=True)
 def bin_points(xyz, inten, rings, valid, n_rings, columns):
     """Aggregate points into ring x column bins.
 
@@ -72,13 +93,15 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
     """
     n = xyz.shape[0]
     nb = n_rings * columns
-    index = np.full(n, -1, dtype=np.int32)
+    index = np.empty(n, dtype=np.int32)
     sums = np.zeros((nb, 3), dtype=np.float64)
     counts = np.zeros(nb, dtype=np.int32)
     pos = np.empty(n, dtype=np.float32)
     rng = np.empty(n, dtype=np.float64)
     _azimuth_positions(xyz, columns, pos, rng)
-    margin = 1e-5 * columns / _TWO_PI
+    # every point's bin in a branch-free pass of its own (the decisions that made one loop
+    # over the points branch at every point), then the sums
+    _bin_index(xyz, rings, valid, n_rings, columns, pos, rng, index)
     width = _TWO_PI / columns
     # Scan-ordered clouds send runs of consecutive points into one bin: keep the running sums
     # of the current bin in registers and store them when the bin changes. A bin met again
@@ -89,27 +112,18 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
     acc_i = 0.0
     acc_n = 0
     for i in range(n):
-        if not valid[i]:
+        b = index[i]
+        if b == -1:
             continue
-        r = rings[i]
-        if r < 0 or r >= n_rings:
-            continue
-        z = np.float64(xyz[i, 2])
-        d = rng[i]
-        if not (math.isfinite(d) and math.isfinite(z)):
-            continue
-        f = np.float64(pos[i])
-        c = int(f)
-        frac = f - c
-        if frac < margin or frac > 1.0 - margin:
+        if b < 0:  # near a column edge: decided exactly
             c = int(math.floor((math.atan2(np.float64(xyz[i, 1]), np.float64(xyz[i, 0]))
                                 + _PI) / width))
-        if c < 0:
-            c = 0
-        if c >= columns:
-            c = columns - 1
-        b = r * columns + c
-        index[i] = b
+            if c < 0:
+                c = 0
+            if c >= columns:
+                c = columns - 1
+            b = rings[i] * columns + c
+            index[i] = b
         if b != cur:
             if cur >= 0:
                 sums[cur, 0] = acc_z
@@ -121,8 +135,8 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
             acc_d = sums[b, 1]
             acc_i = sums[b, 2]
             acc_n = counts[b]
-        acc_z += z
-        acc_d += d
+        acc_z += np.float64(xyz[i, 2])
+        acc_d += rng[i]
         acc_i += np.float64(inten[i])
         acc_n += 1
     if cur >= 0:

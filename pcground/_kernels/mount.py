@@ -237,6 +237,132 @@ def plane_moments(p: np.ndarray, normal: np.ndarray, c: float, tol: float,
 
 
 @njit(cache=True, nogil=True)
+def _smallest_eigvec(a: np.ndarray) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of the symmetric 3 x 3 matrix ``a``
+    (cyclic Jacobi rotations until the off-diagonal part vanishes against the diagonal; the
+    sign as the rotations leave it)."""
+    m = a.copy()
+    v = np.eye(3)
+    for _ in range(50):
+        off = m[0, 1] * m[0, 1] + m[0, 2] * m[0, 2] + m[1, 2] * m[1, 2]
+        diag = m[0, 0] * m[0, 0] + m[1, 1] * m[1, 1] + m[2, 2] * m[2, 2]
+        if not off > 1e-36 * diag:   # also stops on an all-zero or non-finite matrix
+            break
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            apq = m[p, q]
+            if apq == 0.0:
+                continue
+            theta = (m[q, q] - m[p, p]) / (2.0 * apq)
+            t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+            if theta < 0.0:
+                t = -t
+            c = 1.0 / math.sqrt(t * t + 1.0)
+            s = t * c
+            for k in range(3):   # m <- m J (columns p and q)
+                mkp = m[k, p]
+                mkq = m[k, q]
+                m[k, p] = c * mkp - s * mkq
+                m[k, q] = s * mkp + c * mkq
+            for k in range(3):   # m <- J^T m (rows p and q)
+                mpk = m[p, k]
+                mqk = m[q, k]
+                m[p, k] = c * mpk - s * mqk
+                m[q, k] = s * mpk + c * mqk
+            m[p, q] = 0.0
+            m[q, p] = 0.0
+            for k in range(3):   # v <- v J
+                vkp = v[k, p]
+                vkq = v[k, q]
+                v[k, p] = c * vkp - s * vkq
+                v[k, q] = s * vkp + c * vkq
+    j = 0
+    if m[1, 1] < m[j, j]:
+        j = 1
+    if m[2, 2] < m[j, j]:
+        j = 2
+    out = v[:, j].copy()
+    n = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    if n > 0.0:
+        for k in range(3):
+            out[k] /= n
+    return out
+
+
+@njit(cache=True, nogil=True)
+def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
+                tri_all: np.ndarray, cos_max: float, n_top: int
+                ) -> tuple[int, np.ndarray, float, int]:
+    """The ground plane below the sensor fitted to the sample ``p`` (float64 (M, 3)) in one
+    call, so that a helper thread fits it without the GIL: the seeds (the second-lowest
+    point of every :func:`lowest_two` cell of three points or more; the lowest of every
+    cell where fewer than six such), the best of the RANSAC hypotheses ``tri_all[n_seeds]``
+    (:func:`ransac_plane`), then the total least-squares plane of its points within 0.2 m
+    and again within 0.1 m (:func:`plane_moments`; its normal the eigenvector of the
+    smallest eigenvalue, pointing up), each taken while it holds ten points or more and
+    stays within ``arccos(cos_max)`` of vertical.
+
+    Parameters
+    ----------
+    tri_all : int64 (S, K, 3)
+        The hypotheses of every seed count below S (row ``n``: seed indices in [0, n)).
+
+    Returns
+    -------
+    status : int
+        0 a plane; 1 fewer than three seeds; 2 no hypothesis within the tilt; 3 more seeds
+        than ``tri_all`` has rows for.
+    normal : float64 (3,)
+    offset : float
+        The plane ``normal . q = offset``.
+    inliers : int
+        Points of the last least-squares fit taken (0: the RANSAC plane itself).
+    """
+    low1, low2, count = lowest_two(p, r_min, r_cell, n_rad, n_sec)
+    n_cells = low1.shape[0]
+    m = 0
+    for c in range(n_cells):
+        if count[c] >= 3 and low2[c] >= 0:
+            m += 1
+    second = m >= 6
+    if not second:
+        m = 0
+        for c in range(n_cells):
+            if low1[c] >= 0:
+                m += 1
+    zero = np.zeros(3)
+    if m < 3:
+        return 1, zero, 0.0, 0
+    if m >= tri_all.shape[0]:
+        return 3, zero, 0.0, 0
+    seeds = np.empty((m, 3))
+    j = 0
+    for c in range(n_cells):
+        i = (low2[c] if count[c] >= 3 else -1) if second else low1[c]
+        if i >= 0:
+            for a in range(3):
+                seeds[j, a] = p[i, a]
+            j += 1
+    normal, off, kept = ransac_plane(seeds, tri_all[m], p, cos_max, n_top)
+    if kept == 0:
+        return 2, zero, 0.0, 0
+    inl = 0
+    for tol in (0.2, 0.1):
+        cnt, mean, scatter = plane_moments(p, normal, off, tol)
+        if cnt < 10:
+            break
+        cand = _smallest_eigvec(scatter)
+        if not cand[2] > 0.0:
+            for a in range(3):
+                cand[a] = -cand[a]
+        if cand[2] < cos_max:
+            break
+        normal = cand
+        off = mean[0] * cand[0] + mean[1] * cand[1] + mean[2] * cand[2]
+        inl = cnt
+    return 0, normal, off, inl
+
+
+@njit(cache=True, nogil=True)
 def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.ndarray:
     """For every candidate optical centre (``cands``: (K, 3)), the collision probability
     ``sum(h^2) / M^2`` of the histogram ``h`` of the points' elevation angles seen from it
