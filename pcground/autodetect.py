@@ -205,15 +205,18 @@ def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: 
     through the cloud (coprime with every beam count of :data:`FIRING_BEAMS`, so every laser
     is sampled) filtered in one kernel pass."""
     from ._kernels import kernels
-    near_sample = kernels("mount", "near_sample")
 
-    step = max(1, xyz.shape[0] // (2 * n))
+    return kernels("mount", "strided_sample")(xyz, valid, _stride(xyz.shape[0], n),
+                                               float(r_min), float(r_max), int(n))
+
+
+def _stride(n_points: int, n: int) -> int:
+    """The stride of :func:`_strided` through ``n_points`` points for about ``n``: coprime with
+    2, 3 and 5 (every beam count of :data:`FIRING_BEAMS` is sampled)."""
+    step = max(1, n_points // (2 * n))
     while step > 1 and (step % 2 == 0 or step % 3 == 0 or step % 5 == 0):
         step += 1
-    idx = near_sample(xyz, valid, step, float(r_min), float(r_max))
-    if idx.size < n // 4 and step > 1:  # sparse in that ring: look at every point
-        idx = near_sample(xyz, valid, 1, float(r_min), float(r_max))
-    return _subsample(idx, n)
+    return step
 
 
 def _cone_fit(d: np.ndarray, z: np.ndarray, r: np.ndarray, n: int) -> float:
@@ -1076,7 +1079,7 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     """The ring structure of ``c`` about the optical centre of ``rec``, or None where ``c``
     does not verify against it (see :class:`SetupTracker`)."""
     xyz, valid = c.xyz, c.valid
-    if not valid.any():
+    if not valid.size or not (valid[0] or valid.any()):   # no pass where the first is valid
         return None
     rows = _organised_rows(c)
     mapped = None
@@ -1100,12 +1103,15 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
         mapped = top
     if n != rec.n:
         return None
-    fit_idx = _strided(xyz, valid, 4.0, 80.0, _TRACK_POINTS)
-    r = raw[fit_idx]
-    ok = (r >= 0) & (r < n)
-    if int(ok.sum()) < 10 * n:
+    # the sample, its rings and their medians in one kernel call
+    from ._kernels import kernels
+
+    n_in, med, spread = kernels("mount", "sample_ring_medians")(
+        xyz, valid, np.ascontiguousarray(raw, dtype=np.int32), int(n),
+        _stride(xyz.shape[0], _TRACK_POINTS), 4.0, 80.0, _TRACK_POINTS, float(rec.z0),
+        float(rec.tilt[0]), float(rec.tilt[1]), 3)
+    if n_in < 10 * n:
         return None
-    med, spread = _ring_medians(xyz, fit_idx[ok], r[ok], n, rec.z0, rec.tilt)
     limit = RECUT_SPREAD_DEG if rec.source == "scan_order" else CONE_TOLERANCE_DEG
     if not spread <= limit:
         return None

@@ -516,6 +516,55 @@ def test_plane_below_in_one_call_is_its_steps():
     np.testing.assert_array_equal(tab[37], np.random.default_rng(0).integers(0, 37, (400, 3)))
 
 
+def test_strided_sample_and_the_tracked_check_in_one_call_are_their_steps():
+    """``mount.strided_sample`` is near_sample with its fallback (every point where the stride
+    finds fewer than a quarter) and the thinning to about n; ``mount.sample_ring_medians``
+    is that sample filtered to the rings in range, then the elevations and ring medians of
+    ``cone_elevations`` and ``ring_medians_spread``."""
+    from pcground._kernels.mount import (
+        cone_elevations,
+        near_sample,
+        ring_medians_spread,
+        sample_ring_medians,
+        strided_sample,
+    )
+
+    rng = np.random.default_rng(11)
+    n_pts = 60000
+    r = rng.uniform(1.0, 90.0, n_pts)
+    az = rng.uniform(-np.pi, np.pi, n_pts)
+    ring = rng.integers(-3, 70, n_pts).astype(np.int32)   # some ids outside [0, 64)
+    el = np.radians(-24.0 + 27.0 * np.clip(ring, 0, 63) / 63.0)
+    xyz = np.c_[r * np.cos(az), r * np.sin(az), r * np.tan(el) + 0.1].astype(np.float32)
+    valid = rng.uniform(size=n_pts) > 0.05
+
+    def steps(step, r_min, r_max, n):
+        idx = near_sample(xyz, valid, step, r_min, r_max)
+        if idx.size < n // 4 and step > 1:
+            idx = near_sample(xyz, valid, 1, r_min, r_max)
+        return idx if idx.size <= n else idx[:: int(np.ceil(idx.size / n))]
+
+    for step, r_min, r_max, n in ((7, 4.0, 80.0, 2000), (7, 85.0, 86.0, 2000),
+                                  (1, 4.0, 80.0, 500), (11, 0.0, np.inf, 100000)):
+        np.testing.assert_array_equal(strided_sample(xyz, valid, step, r_min, r_max, n),
+                                      steps(step, r_min, r_max, n))
+    for n_rings in (64, 40):
+        n_in, med, spread = sample_ring_medians(xyz, valid, ring, n_rings, 7, 4.0, 80.0, 2000,
+                                                0.1, 0.01, -0.02, 3)
+        idx = steps(7, 4.0, 80.0, 2000)
+        q = ring[idx].astype(np.int64)
+        ok = (q >= 0) & (q < n_rings)
+        assert n_in == int(ok.sum()) > 10 * n_rings
+        want_med, want_spread = ring_medians_spread(
+            cone_elevations(xyz, idx[ok], 0.1, 0.01, -0.02), q[ok], n_rings, 3)
+        np.testing.assert_array_equal(med, want_med)
+        assert spread == want_spread
+    # too few points in range to check: no medians
+    n_in, med, spread = sample_ring_medians(xyz, valid, ring, 64, 7, 89.0, 89.5, 2000, 0.0,
+                                            0.0, 0.0, 3)
+    assert n_in < 640 and med.size == 0 and spread == np.inf
+
+
 def test_wrap_rings_maps_through_a_table_as_map_rings_does():
     from pcground._kernels.mount import map_rings
     from pcground._kernels.rings import wrap_rings

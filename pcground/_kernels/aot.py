@@ -308,6 +308,8 @@ def _type_key(t: Any) -> tuple | str | None:
         if dt is None or not t.aligned or t.layout not in ("C", "F", "A"):
             return None
         return [dt, t.ndim, t.layout, not t.mutable]
+    if isinstance(t, types.Literal):
+        return None   # a callee's specialisation for a constant argument: not an entry point
     if isinstance(t, types.Boolean):
         return "b1"
     if isinstance(t, (types.Integer, types.Float)):

@@ -28,6 +28,62 @@ def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_m
 
 
 @njit(cache=True, nogil=True)
+def strided_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_max: float,
+                   n: int) -> np.ndarray:
+    """Indices (int64, ascending) of about ``n`` valid points with horizontal range in
+    [r_min, r_max]: :func:`near_sample` with ``step``, with every point where that finds fewer
+    than ``n // 4`` (a sparse range band), then every k-th of them (k = ceil(found / n)) where
+    more than ``n`` are found."""
+    idx = near_sample(xyz, valid, step, r_min, r_max)
+    if idx.shape[0] < n // 4 and step > 1:
+        every = 1 if step > 1 else step   # 1, typed as ``step`` (no constant specialisation)
+        idx = near_sample(xyz, valid, every, r_min, r_max)
+    m = idx.shape[0]
+    if m <= n:
+        return idx
+    k = (m + n - 1) // n
+    return idx[::k].copy()
+
+
+@njit(cache=True, nogil=True)
+def sample_ring_medians(xyz: np.ndarray, valid: np.ndarray, raw: np.ndarray, n_rings: int,
+                        step: int, r_min: float, r_max: float, n: int, z0: float, gx: float,
+                        gy: float, min_count: int) -> tuple[int, np.ndarray, float]:
+    """A frame's ring structure checked against a known one in one call: the points of
+    :func:`strided_sample` whose ring ``raw[i]`` (int32) lies in [0, n_rings), their
+    elevations seen from the apex ``z0`` of cones tilted by ``(gx, gy)``
+    (:func:`cone_elevations`) and each ring's median and the spread
+    (:func:`ring_medians_spread`).
+
+    Returns
+    -------
+    n_in : int
+        Sampled points with a ring in [0, n_rings).
+    med : float64 (n_rings,)
+        Empty where ``n_in < 10 * n_rings`` (too few to check).
+    spread : float
+        inf where ``med`` is empty.
+    """
+    idx = strided_sample(xyz, valid, step, r_min, r_max, n)
+    m = idx.shape[0]
+    keep = np.empty(m, dtype=np.int64)
+    rr = np.empty(m, dtype=np.int64)
+    k = 0
+    for j in range(m):
+        i = idx[j]
+        q = raw[i]
+        if q >= 0 and q < n_rings:
+            keep[k] = i
+            rr[k] = q
+            k += 1
+    if k < 10 * n_rings:
+        return k, np.empty(0, dtype=np.float64), np.inf
+    el = cone_elevations(xyz, keep[:k], z0, gx, gy)
+    med, spread = ring_medians_spread(el, rr[:k], n_rings, min_count)
+    return k, med, spread
+
+
+@njit(cache=True, nogil=True)
 def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per polar cell (``n_rad`` rings of ``r_cell`` from ``r_min`` x ``n_sec`` sectors) of

@@ -161,6 +161,18 @@ def test_argument_keys():
     assert not aot._fits(None, "f8") and not aot._fits("i8", "f8")
 
 
+def test_type_keys_of_exportable_signatures():
+    """A signature is exported with the keys of its numba types; a callee's specialisation
+    for a constant argument (a literal type, e.g. ``near_sample(..., 1, ...)`` called from
+    another kernel) is no entry point and is left out (its build once failed on it)."""
+    from numba import types
+
+    assert aot._type_key(types.float32[:, ::1]) == ["f4", 2, "C", False]
+    assert aot._type_key(types.int64) == "i8" and aot._type_key(types.boolean) == "b1"
+    assert aot._type_key(types.literal(1)) is None
+    assert aot._type_key(types.unicode_type) is None
+
+
 def _copy_library(src: Path, dst: Path) -> dict:
     rec = json.loads((src / "_pcground_kernels_host.json").read_text())
     dst.mkdir(parents=True, exist_ok=True)
