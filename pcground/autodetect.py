@@ -205,18 +205,15 @@ def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: 
     through the cloud (coprime with every beam count of :data:`FIRING_BEAMS`, so every laser
     is sampled) filtered in one kernel pass."""
     from ._kernels import kernels
+    near_sample = kernels("mount", "near_sample")
 
-    return kernels("mount", "strided_sample")(xyz, valid, _stride(xyz.shape[0], n),
-                                               float(r_min), float(r_max), int(n))
-
-
-def _stride(n_points: int, n: int) -> int:
-    """The stride of :func:`_strided` through ``n_points`` points for about ``n``: coprime with
-    2, 3 and 5 (every beam count of :data:`FIRING_BEAMS` is sampled)."""
-    step = max(1, n_points // (2 * n))
+    step = max(1, xyz.shape[0] // (2 * n))
     while step > 1 and (step % 2 == 0 or step % 3 == 0 or step % 5 == 0):
         step += 1
-    return step
+    idx = near_sample(xyz, valid, step, float(r_min), float(r_max))
+    if idx.size < n // 4 and step > 1:  # sparse in that ring: look at every point
+        idx = near_sample(xyz, valid, 1, float(r_min), float(r_max))
+    return _subsample(idx, n)
 
 
 def _cone_fit(d: np.ndarray, z: np.ndarray, r: np.ndarray, n: int) -> float:
@@ -893,7 +890,7 @@ def _hypothesis_table(seed: int, n_max: int) -> np.ndarray:
     ``n_max``: int64 (n_max + 1, 400, 3), row ``n`` drawn with ``seed`` from ``n`` seeds (the
     same draw for the same seed and count; row 0 empty), kept read-only. Built once per
     process and cell count (about 2 ms for the 192 cells of :func:`detect_setup`), so that
-    the plane fit draws no numbers in Python and runs in one kernel call."""
+    the seeds and the RANSAC plane come from one kernel call that draws no numbers."""
     tab = np.zeros((n_max + 1, 400, 3), dtype=np.int64)
     for n in range(1, n_max + 1):
         tab[n] = np.random.default_rng(seed).integers(0, n, size=(400, 3))
@@ -909,17 +906,18 @@ FLIP_INLIERS = 1.5
 def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float, seed: int,
                  ) -> tuple[np.ndarray, float, int]:
     """The fit of :func:`fit_ground_plane` on the sample ``p`` (float64 (M, 3)): the plane
-    below the sensor (normal within ``max_tilt_deg`` of +z), in one call of
-    :func:`pcground._kernels.mount.plane_below` (the seeds, RANSAC, then two total
-    least-squares refits; no Python in between, so that a helper thread holds the GIL only
-    to start and to return)."""
+    below the sensor (normal within ``max_tilt_deg`` of +z). The seeds and the RANSAC plane
+    come from one kernel call (:func:`pcground._kernels.mount.sample_ransac`: a helper thread
+    fitting it takes the GIL only to start it and for the two refits after it)."""
     from ._kernels import kernels
+    sample_ransac, plane_moments = kernels("mount", "sample_ransac", "plane_moments")
 
     n_rad = math.ceil((r_max - r_min) / 2.0)
     n_sec = 16
-    status, n_vec, c, inl = kernels("mount", "plane_below")(
-        p, float(r_min), 2.0, int(n_rad), n_sec, _hypothesis_table(int(seed), n_rad * n_sec),
-        float(np.cos(np.radians(max_tilt_deg))), 10)
+    cos_max = float(np.cos(np.radians(max_tilt_deg)))
+    # the ten best by the seeds, decided on every sampled point (steadier than the seeds)
+    status, n_vec, c = sample_ransac(p, float(r_min), 2.0, int(n_rad), n_sec,
+                                     _hypothesis_table(int(seed), n_rad * n_sec), cos_max, 10)
     if status == 1:
         raise DetectionError("the mounting could not be detected: the points near the sensor "
                              "do not spread around it; give sensor_height, roll_deg, pitch_deg")
@@ -928,8 +926,20 @@ def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float,
                              f"{max_tilt_deg:g} deg of horizontal near the sensor; give "
                              "sensor_height, roll_deg and pitch_deg")
     if status != 0:  # pragma: no cover - the table has a row for every cell
-        raise RuntimeError(f"plane_below: status {status}")
-    return n_vec, float(c), int(inl)
+        raise RuntimeError(f"sample_ransac: status {status}")
+    c = float(c)
+    inl = 0
+    for tol in (0.2, 0.1):
+        count, mean, scatter = plane_moments(p, n_vec, c, tol)
+        if count < 10:
+            break
+        _, vecs = np.linalg.eigh(scatter)   # ascending: the first is the normal
+        cand = np.ascontiguousarray(vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0])
+        if cand[2] < cos_max:
+            break
+        n_vec, c = cand, float(mean @ cand)
+        inl = int(count)
+    return n_vec, c, inl
 
 
 # --------------------------------------------------------------------------------------------
@@ -1103,15 +1113,12 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
         mapped = top
     if n != rec.n:
         return None
-    # the sample, its rings and their medians in one kernel call
-    from ._kernels import kernels
-
-    n_in, med, spread = kernels("mount", "sample_ring_medians")(
-        xyz, valid, np.ascontiguousarray(raw, dtype=np.int32), int(n),
-        _stride(xyz.shape[0], _TRACK_POINTS), 4.0, 80.0, _TRACK_POINTS, float(rec.z0),
-        float(rec.tilt[0]), float(rec.tilt[1]), 3)
-    if n_in < 10 * n:
+    fit_idx = _strided(xyz, valid, 4.0, 80.0, _TRACK_POINTS)
+    r = raw[fit_idx]
+    ok = (r >= 0) & (r < n)
+    if int(ok.sum()) < 10 * n:
         return None
+    med, spread = _ring_medians(xyz, fit_idx[ok], r[ok], n, rec.z0, rec.tilt)
     limit = RECUT_SPREAD_DEG if rec.source == "scan_order" else CONE_TOLERANCE_DEG
     if not spread <= limit:
         return None

@@ -427,62 +427,24 @@ def test_ransac_plane_and_moments():
     assert kept == 0
 
 
-def test_smallest_eigvec_is_numpy_eigh_s():
-    from pcground._kernels.mount import _smallest_eigvec
-
-    rng = np.random.default_rng(7)
-    mats = [np.diag([3.0, 1.0, 2.0]), np.diag([1.0, 1.0, 0.5]), np.eye(3) * 2.0]
-    for _ in range(200):
-        a = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100)
-        mats.append(a @ a.T)
-    e = rng.normal(size=(5000, 3)) * [10.0, 8.0, 0.02]   # a ground patch's scatter
-    mats.append(e.T @ e)
-    for m in mats:
-        v = _smallest_eigvec(np.ascontiguousarray(m))
-        w, vecs = np.linalg.eigh(m)
-        assert abs(np.linalg.norm(v) - 1.0) < 1e-12
-        # an eigenvector of the smallest eigenvalue (either sign)
-        np.testing.assert_allclose(m @ v, w[0] * v, atol=1e-9 * max(1.0, abs(w).max()))
-        if w[1] - w[0] > 1e-6 * max(1.0, w[2]):   # unique up to sign
-            assert abs(abs(v @ vecs[:, 0]) - 1.0) < 1e-9
-    assert np.all(np.isfinite(_smallest_eigvec(np.zeros((3, 3)))))
-
-
-def _plane_below_in_steps(p, seed, cos_max, n_rad=12, n_sec=16):
-    """The fit of ``mount.plane_below`` from its parts, with numpy's eigh."""
-    from pcground._kernels.mount import lowest_two, plane_moments, ransac_plane
-
-    low1, low2, count = lowest_two(p, 2.0, 2.0, n_rad, n_sec)
-    pick = low2[(count >= 3) & (low2 >= 0)]
-    if pick.size < 6:
-        pick = low1[low1 >= 0]
-    if pick.size < 3:
-        return 1, None, None, 0
-    seeds = np.ascontiguousarray(p[pick])
-    tri = np.random.default_rng(seed).integers(0, len(seeds), size=(400, 3))
-    n_vec, c, kept = ransac_plane(seeds, tri, p, cos_max, 10)
-    if kept == 0:
-        return 2, None, None, 0
-    inl = 0
-    for tol in (0.2, 0.1):
-        cnt, mean, scatter = plane_moments(p, n_vec, c, tol)
-        if cnt < 10:
-            break
-        vecs = np.linalg.eigh(scatter)[1]
-        cand = np.ascontiguousarray(vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0])
-        if cand[2] < cos_max:
-            break
-        n_vec, c, inl = cand, float(mean @ cand), int(cnt)
-    return 0, n_vec, c, inl
-
-
-def test_plane_below_in_one_call_is_its_steps():
-    """The one-call plane fit (what the helper thread runs) gives the plane of its steps run
-    one by one with numpy's eigh, to rounding; and its failures as status codes."""
-    from pcground._kernels.mount import plane_below
+def test_sample_ransac_in_one_call_is_its_steps():
+    """The one-call seeds and RANSAC (what the helper thread runs) give the plane of
+    lowest_two, the seed pick and ransac_plane run one by one with the draw of the seed
+    count; its failures as status codes."""
+    from pcground._kernels.mount import lowest_two, ransac_plane, sample_ransac
 
     rng = np.random.default_rng(3)
     cos_max = float(np.cos(np.radians(20.0)))
+
+    def steps(p, seed):
+        low1, low2, count = lowest_two(p, 2.0, 2.0, 12, 16)
+        pick = low2[(count >= 3) & (low2 >= 0)]
+        if pick.size < 6:
+            pick = low1[low1 >= 0]
+        seeds = np.ascontiguousarray(p[pick])
+        tri = np.random.default_rng(seed).integers(0, len(seeds), size=(400, 3))
+        return ransac_plane(seeds, tri, p, cos_max, 10)
+
     clouds = []
     for tilt in (0.0, 4.0, 12.0):
         n = np.array([np.sin(np.radians(tilt)), 0.02, np.cos(np.radians(tilt))])
@@ -493,76 +455,28 @@ def test_plane_below_in_one_call_is_its_steps():
         z = (-1.73 - n[0] * x - n[1] * y) / n[2] + rng.normal(0, 0.02, 6000)
         z[:800] += rng.uniform(0.3, 2.5, 800)   # clutter above the ground
         clouds.append(np.ascontiguousarray(np.c_[x, y, z]))
+    clouds.append(np.ascontiguousarray(clouds[0][::400]))   # under six cells of three: lowest
     for p in clouds:
         for seed in (0, 5):
-            table = _hypothesis_table(seed, 192)
-            status, normal, c, inl = plane_below(p, 2.0, 2.0, 12, 16, table, cos_max, 10)
-            want = _plane_below_in_steps(p, seed, cos_max)
-            assert status == 0 == want[0] and inl == want[3] > 1000
-            np.testing.assert_allclose(normal, want[1], rtol=0, atol=1e-12)
-            assert abs(c - want[2]) < 1e-12
+            status, normal, c = sample_ransac(p, 2.0, 2.0, 12, 16, _hypothesis_table(seed, 192),
+                                              cos_max, 10)
+            want_normal, want_c, kept = steps(p, seed)
+            assert status == 0 and kept > 0
+            np.testing.assert_array_equal(normal, want_normal)
+            assert c == want_c
     # two points: fewer than three seeds; a 45 degree slope: no plane within the tilt; a table
     # without a row for the seed count
     few = np.ascontiguousarray(clouds[0][:2])
-    assert plane_below(few, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 1
+    assert sample_ransac(few, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 1
     slope = clouds[0][800:].copy()
     slope[:, 2] = slope[:, 0] + rng.normal(0, 0.01, len(slope))   # 45 degrees everywhere
-    assert plane_below(slope, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 2
-    small = _hypothesis_table(0, 4)
-    assert plane_below(clouds[0], 2.0, 2.0, 12, 16, small, cos_max, 10)[0] == 3
+    assert sample_ransac(slope, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 2
+    assert sample_ransac(clouds[0], 2.0, 2.0, 12, 16, _hypothesis_table(0, 4), cos_max,
+                         10)[0] == 3
     # the table: every row the draw of its seed count, shared read-only
     tab = _hypothesis_table(0, 192)
     assert not tab.flags.writeable and tab.shape == (193, 400, 3)
     np.testing.assert_array_equal(tab[37], np.random.default_rng(0).integers(0, 37, (400, 3)))
-
-
-def test_strided_sample_and_the_tracked_check_in_one_call_are_their_steps():
-    """``mount.strided_sample`` is near_sample with its fallback (every point where the stride
-    finds fewer than a quarter) and the thinning to about n; ``mount.sample_ring_medians``
-    is that sample filtered to the rings in range, then the elevations and ring medians of
-    ``cone_elevations`` and ``ring_medians_spread``."""
-    from pcground._kernels.mount import (
-        cone_elevations,
-        near_sample,
-        ring_medians_spread,
-        sample_ring_medians,
-        strided_sample,
-    )
-
-    rng = np.random.default_rng(11)
-    n_pts = 60000
-    r = rng.uniform(1.0, 90.0, n_pts)
-    az = rng.uniform(-np.pi, np.pi, n_pts)
-    ring = rng.integers(-3, 70, n_pts).astype(np.int32)   # some ids outside [0, 64)
-    el = np.radians(-24.0 + 27.0 * np.clip(ring, 0, 63) / 63.0)
-    xyz = np.c_[r * np.cos(az), r * np.sin(az), r * np.tan(el) + 0.1].astype(np.float32)
-    valid = rng.uniform(size=n_pts) > 0.05
-
-    def steps(step, r_min, r_max, n):
-        idx = near_sample(xyz, valid, step, r_min, r_max)
-        if idx.size < n // 4 and step > 1:
-            idx = near_sample(xyz, valid, 1, r_min, r_max)
-        return idx if idx.size <= n else idx[:: int(np.ceil(idx.size / n))]
-
-    for step, r_min, r_max, n in ((7, 4.0, 80.0, 2000), (7, 85.0, 86.0, 2000),
-                                  (1, 4.0, 80.0, 500), (11, 0.0, np.inf, 100000)):
-        np.testing.assert_array_equal(strided_sample(xyz, valid, step, r_min, r_max, n),
-                                      steps(step, r_min, r_max, n))
-    for n_rings in (64, 40):
-        n_in, med, spread = sample_ring_medians(xyz, valid, ring, n_rings, 7, 4.0, 80.0, 2000,
-                                                0.1, 0.01, -0.02, 3)
-        idx = steps(7, 4.0, 80.0, 2000)
-        q = ring[idx].astype(np.int64)
-        ok = (q >= 0) & (q < n_rings)
-        assert n_in == int(ok.sum()) > 10 * n_rings
-        want_med, want_spread = ring_medians_spread(
-            cone_elevations(xyz, idx[ok], 0.1, 0.01, -0.02), q[ok], n_rings, 3)
-        np.testing.assert_array_equal(med, want_med)
-        assert spread == want_spread
-    # too few points in range to check: no medians
-    n_in, med, spread = sample_ring_medians(xyz, valid, ring, 64, 7, 89.0, 89.5, 2000, 0.0,
-                                            0.0, 0.0, 3)
-    assert n_in < 640 and med.size == 0 and spread == np.inf
 
 
 def test_wrap_rings_maps_through_a_table_as_map_rings_does():

@@ -28,62 +28,6 @@ def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_m
 
 
 @njit(cache=True, nogil=True)
-def strided_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_max: float,
-                   n: int) -> np.ndarray:
-    """Indices (int64, ascending) of about ``n`` valid points with horizontal range in
-    [r_min, r_max]: :func:`near_sample` with ``step``, with every point where that finds fewer
-    than ``n // 4`` (a sparse range band), then every k-th of them (k = ceil(found / n)) where
-    more than ``n`` are found."""
-    idx = near_sample(xyz, valid, step, r_min, r_max)
-    if idx.shape[0] < n // 4 and step > 1:
-        every = 1 if step > 1 else step   # 1, typed as ``step`` (no constant specialisation)
-        idx = near_sample(xyz, valid, every, r_min, r_max)
-    m = idx.shape[0]
-    if m <= n:
-        return idx
-    k = (m + n - 1) // n
-    return idx[::k].copy()
-
-
-@njit(cache=True, nogil=True)
-def sample_ring_medians(xyz: np.ndarray, valid: np.ndarray, raw: np.ndarray, n_rings: int,
-                        step: int, r_min: float, r_max: float, n: int, z0: float, gx: float,
-                        gy: float, min_count: int) -> tuple[int, np.ndarray, float]:
-    """A frame's ring structure checked against a known one in one call: the points of
-    :func:`strided_sample` whose ring ``raw[i]`` (int32) lies in [0, n_rings), their
-    elevations seen from the apex ``z0`` of cones tilted by ``(gx, gy)``
-    (:func:`cone_elevations`) and each ring's median and the spread
-    (:func:`ring_medians_spread`).
-
-    Returns
-    -------
-    n_in : int
-        Sampled points with a ring in [0, n_rings).
-    med : float64 (n_rings,)
-        Empty where ``n_in < 10 * n_rings`` (too few to check).
-    spread : float
-        inf where ``med`` is empty.
-    """
-    idx = strided_sample(xyz, valid, step, r_min, r_max, n)
-    m = idx.shape[0]
-    keep = np.empty(m, dtype=np.int64)
-    rr = np.empty(m, dtype=np.int64)
-    k = 0
-    for j in range(m):
-        i = idx[j]
-        q = raw[i]
-        if q >= 0 and q < n_rings:
-            keep[k] = i
-            rr[k] = q
-            k += 1
-    if k < 10 * n_rings:
-        return k, np.empty(0, dtype=np.float64), np.inf
-    el = cone_elevations(xyz, keep[:k], z0, gx, gy)
-    med, spread = ring_medians_spread(el, rr[:k], n_rings, min_count)
-    return k, med, spread
-
-
-@njit(cache=True, nogil=True)
 def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per polar cell (``n_rad`` rings of ``r_cell`` from ``r_min`` x ``n_sec`` sectors) of
@@ -293,69 +237,14 @@ def plane_moments(p: np.ndarray, normal: np.ndarray, c: float, tol: float,
 
 
 @njit(cache=True, nogil=True)
-def _smallest_eigvec(a: np.ndarray) -> np.ndarray:
-    """Unit eigenvector of the smallest eigenvalue of the symmetric 3 x 3 matrix ``a``
-    (cyclic Jacobi rotations until the off-diagonal part vanishes against the diagonal; the
-    sign as the rotations leave it)."""
-    m = a.copy()
-    v = np.eye(3)
-    for _ in range(50):
-        off = m[0, 1] * m[0, 1] + m[0, 2] * m[0, 2] + m[1, 2] * m[1, 2]
-        diag = m[0, 0] * m[0, 0] + m[1, 1] * m[1, 1] + m[2, 2] * m[2, 2]
-        if not off > 1e-36 * diag:   # also stops on an all-zero or non-finite matrix
-            break
-        for p, q in ((0, 1), (0, 2), (1, 2)):
-            apq = m[p, q]
-            if apq == 0.0:
-                continue
-            theta = (m[q, q] - m[p, p]) / (2.0 * apq)
-            t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
-            if theta < 0.0:
-                t = -t
-            c = 1.0 / math.sqrt(t * t + 1.0)
-            s = t * c
-            for k in range(3):   # m <- m J (columns p and q)
-                mkp = m[k, p]
-                mkq = m[k, q]
-                m[k, p] = c * mkp - s * mkq
-                m[k, q] = s * mkp + c * mkq
-            for k in range(3):   # m <- J^T m (rows p and q)
-                mpk = m[p, k]
-                mqk = m[q, k]
-                m[p, k] = c * mpk - s * mqk
-                m[q, k] = s * mpk + c * mqk
-            m[p, q] = 0.0
-            m[q, p] = 0.0
-            for k in range(3):   # v <- v J
-                vkp = v[k, p]
-                vkq = v[k, q]
-                v[k, p] = c * vkp - s * vkq
-                v[k, q] = s * vkp + c * vkq
-    j = 0
-    if m[1, 1] < m[j, j]:
-        j = 1
-    if m[2, 2] < m[j, j]:
-        j = 2
-    out = v[:, j].copy()
-    n = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
-    if n > 0.0:
-        for k in range(3):
-            out[k] /= n
-    return out
-
-
-@njit(cache=True, nogil=True)
-def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
-                tri_all: np.ndarray, cos_max: float, n_top: int
-                ) -> tuple[int, np.ndarray, float, int]:
-    """The ground plane below the sensor fitted to the sample ``p`` (float64 (M, 3)) in one
-    call, so that a helper thread fits it without the GIL: the seeds (the second-lowest
-    point of every :func:`lowest_two` cell of three points or more; the lowest of every
-    cell where fewer than six such), the best of the RANSAC hypotheses ``tri_all[n_seeds]``
-    (:func:`ransac_plane`), then the total least-squares plane of its points within 0.2 m
-    and again within 0.1 m (:func:`plane_moments`; its normal the eigenvector of the
-    smallest eigenvalue, pointing up), each taken while it holds ten points or more and
-    stays within ``arccos(cos_max)`` of vertical.
+def sample_ransac(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
+                  tri_all: np.ndarray, cos_max: float, n_top: int
+                  ) -> tuple[int, np.ndarray, float]:
+    """The RANSAC ground plane below the sensor of the sample ``p`` (float64 (M, 3)) in one
+    call, so that a helper thread fits it without taking the GIL between the steps: the seeds
+    (the second-lowest point of every :func:`lowest_two` cell of three points or more; the
+    lowest of every cell where fewer than six such) and the best of the hypotheses
+    ``tri_all[n_seeds]`` (:func:`ransac_plane`).
 
     Parameters
     ----------
@@ -365,13 +254,11 @@ def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: i
     Returns
     -------
     status : int
-        0 a plane; 1 fewer than three seeds; 2 no hypothesis within the tilt; 3 more seeds
-        than ``tri_all`` has rows for.
+        0 a plane; 1 fewer than three seeds; 2 no hypothesis within ``arccos(cos_max)`` of
+        vertical; 3 more seeds than ``tri_all`` has rows for.
     normal : float64 (3,)
     offset : float
         The plane ``normal . q = offset``.
-    inliers : int
-        Points of the last least-squares fit taken (0: the RANSAC plane itself).
     """
     low1, low2, count = lowest_two(p, r_min, r_cell, n_rad, n_sec)
     n_cells = low1.shape[0]
@@ -387,9 +274,9 @@ def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: i
                 m += 1
     zero = np.zeros(3)
     if m < 3:
-        return 1, zero, 0.0, 0
+        return 1, zero, 0.0
     if m >= tri_all.shape[0]:
-        return 3, zero, 0.0, 0
+        return 3, zero, 0.0
     seeds = np.empty((m, 3))
     j = 0
     for c in range(n_cells):
@@ -400,22 +287,8 @@ def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: i
             j += 1
     normal, off, kept = ransac_plane(seeds, tri_all[m], p, cos_max, n_top)
     if kept == 0:
-        return 2, zero, 0.0, 0
-    inl = 0
-    for tol in (0.2, 0.1):
-        cnt, mean, scatter = plane_moments(p, normal, off, tol)
-        if cnt < 10:
-            break
-        cand = _smallest_eigvec(scatter)
-        if not cand[2] > 0.0:
-            for a in range(3):
-                cand[a] = -cand[a]
-        if cand[2] < cos_max:
-            break
-        normal = cand
-        off = mean[0] * cand[0] + mean[1] * cand[1] + mean[2] * cand[2]
-        inl = cnt
-    return 0, normal, off, inl
+        return 2, zero, 0.0
+    return 0, normal, off
 
 
 @njit(cache=True, nogil=True)
