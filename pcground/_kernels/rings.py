@@ -79,48 +79,30 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     m = table.shape[0]
     out = np.empty(n, dtype=np.int32)
     mapped = np.empty(n if m else 0, dtype=np.int32)
-    # the azimuths in a branch-free pass of their own (it vectorises), then the count
-    a = np.empty(n, dtype=np.float64)
-    _diamond_angles(xyz, valid, ref_cos, ref_sin, a)
     bad = 0
     ring = 0
     have_prev = False
     prev = 0.0
     t = _mapped_id(table, 0, n_beams)   # the current ring's mapped id (-1: none)
     for i in range(n):
-        v = a[i]
-        if v >= 0.0:
-            if have_prev and prev - v > 2.0:
-                ring += 1
-                t = _mapped_id(table, ring, n_beams)
-            prev = v
-            have_prev = True
+        if valid[i]:
+            x0 = float(xyz[i, 0])
+            y0 = float(xyz[i, 1])
+            x = x0 * ref_cos + y0 * ref_sin
+            y = y0 * ref_cos - x0 * ref_sin
+            s = abs(x) + abs(y)
+            if s > 0.0:
+                a = 1.0 - x / s if y >= 0.0 else 3.0 + x / s
+                if have_prev and prev - a > 2.0:
+                    ring += 1
+                    t = _mapped_id(table, ring, n_beams)
+                prev = a
+                have_prev = True
         out[i] = ring
         if m:
             mapped[i] = t
             bad += t < 0
     return out, mapped, bad
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _diamond_angles(xyz, valid, ref_cos, ref_sin, out):
-    """The "diamond angle" of :func:`wrap_rings` (0 to 4 per turn from the reference
-    direction) of every point into ``out`` (float64 (N,)), -1 for invalid points and points on
-    the z axis. Branch-free, and with numpy's error model (no division check): the loop
-    vectorises."""
-    n = xyz.shape[0]
-    xs = np.empty(n, dtype=np.float64)
-    ys = np.empty(n, dtype=np.float64)
-    for i in range(n):
-        xs[i] = xyz[i, 0]
-        ys[i] = xyz[i, 1]
-    for i in range(n):
-        x = xs[i] * ref_cos + ys[i] * ref_sin
-        y = ys[i] * ref_cos - xs[i] * ref_sin
-        s = abs(x) + abs(y)
-        q = x / s
-        v = 1.0 - q if y >= 0.0 else 3.0 + q
-        out[i] = v if (valid[i] and s > 0.0) else -1.0
 
 
 @njit(cache=True, nogil=True, inline="always")
