@@ -890,7 +890,7 @@ def _hypothesis_table(seed: int, n_max: int) -> np.ndarray:
     ``n_max``: int64 (n_max + 1, 400, 3), row ``n`` drawn with ``seed`` from ``n`` seeds (the
     same draw for the same seed and count; row 0 empty), kept read-only. Built once per
     process and cell count (about 2 ms for the 192 cells of :func:`detect_setup`), so that
-    the seeds and the RANSAC plane come from one kernel call that draws no numbers."""
+    the plane fit draws no numbers in Python and runs in one kernel call."""
     tab = np.zeros((n_max + 1, 400, 3), dtype=np.int64)
     for n in range(1, n_max + 1):
         tab[n] = np.random.default_rng(seed).integers(0, n, size=(400, 3))
@@ -906,18 +906,17 @@ FLIP_INLIERS = 1.5
 def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float, seed: int,
                  ) -> tuple[np.ndarray, float, int]:
     """The fit of :func:`fit_ground_plane` on the sample ``p`` (float64 (M, 3)): the plane
-    below the sensor (normal within ``max_tilt_deg`` of +z). The seeds and the RANSAC plane
-    come from one kernel call (:func:`pcground._kernels.mount.sample_ransac`: a helper thread
-    fitting it takes the GIL only to start it and for the two refits after it)."""
+    below the sensor (normal within ``max_tilt_deg`` of +z), in one call of
+    :func:`pcground._kernels.mount.plane_below` (the seeds, RANSAC, then two total
+    least-squares refits; no Python in between, so that a helper thread holds the GIL only
+    to start and to return)."""
     from ._kernels import kernels
-    sample_ransac, plane_moments = kernels("mount", "sample_ransac", "plane_moments")
 
     n_rad = math.ceil((r_max - r_min) / 2.0)
     n_sec = 16
-    cos_max = float(np.cos(np.radians(max_tilt_deg)))
-    # the ten best by the seeds, decided on every sampled point (steadier than the seeds)
-    status, n_vec, c = sample_ransac(p, float(r_min), 2.0, int(n_rad), n_sec,
-                                     _hypothesis_table(int(seed), n_rad * n_sec), cos_max, 10)
+    status, n_vec, c, inl = kernels("mount", "plane_below")(
+        p, float(r_min), 2.0, int(n_rad), n_sec, _hypothesis_table(int(seed), n_rad * n_sec),
+        float(np.cos(np.radians(max_tilt_deg))), 10)
     if status == 1:
         raise DetectionError("the mounting could not be detected: the points near the sensor "
                              "do not spread around it; give sensor_height, roll_deg, pitch_deg")
@@ -926,20 +925,8 @@ def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float,
                              f"{max_tilt_deg:g} deg of horizontal near the sensor; give "
                              "sensor_height, roll_deg and pitch_deg")
     if status != 0:  # pragma: no cover - the table has a row for every cell
-        raise RuntimeError(f"sample_ransac: status {status}")
-    c = float(c)
-    inl = 0
-    for tol in (0.2, 0.1):
-        count, mean, scatter = plane_moments(p, n_vec, c, tol)
-        if count < 10:
-            break
-        _, vecs = np.linalg.eigh(scatter)   # ascending: the first is the normal
-        cand = np.ascontiguousarray(vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0])
-        if cand[2] < cos_max:
-            break
-        n_vec, c = cand, float(mean @ cand)
-        inl = int(count)
-    return n_vec, c, inl
+        raise RuntimeError(f"plane_below: status {status}")
+    return n_vec, float(c), int(inl)
 
 
 # --------------------------------------------------------------------------------------------

@@ -427,24 +427,70 @@ def test_ransac_plane_and_moments():
     assert kept == 0
 
 
-def test_sample_ransac_in_one_call_is_its_steps():
-    """The one-call seeds and RANSAC (what the helper thread runs) give the plane of
-    lowest_two, the seed pick and ransac_plane run one by one with the draw of the seed
-    count; its failures as status codes."""
-    from pcground._kernels.mount import lowest_two, ransac_plane, sample_ransac
+def test_smallest_eigvec_is_numpy_eigh_s():
+    from pcground._kernels.mount import _smallest_eigvec
+
+    rng = np.random.default_rng(7)
+    mats = [np.diag([3.0, 1.0, 2.0]), np.diag([1.0, 1.0, 0.5]), np.diag([2.0, 0.5, 0.5])]
+    for _ in range(300):
+        a = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100)
+        mats.append(a @ a.T)
+    plane_like = []
+    for _ in range(300):   # ground patches' scatters: two wide axes, one thin, any rotation
+        e = rng.normal(size=(3000, 3)) * [rng.uniform(3, 15), rng.uniform(3, 15),
+                                          rng.uniform(0.01, 0.3)]
+        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        plane_like.append((e @ rot.T).T @ (e @ rot.T))
+    for m in mats + plane_like:
+        v = _smallest_eigvec(np.ascontiguousarray(m))
+        w, vecs = np.linalg.eigh(m)
+        assert abs(np.linalg.norm(v) - 1.0) < 1e-12
+        # an eigenvector of the smallest eigenvalue (either sign)
+        np.testing.assert_allclose(m @ v, w[0] * v, atol=1e-8 * max(1.0, abs(w).max()))
+        if w[1] - w[0] > 1e-3 * max(1.0, w[2]):   # unique up to sign
+            assert abs(abs(v @ vecs[:, 0]) - 1.0) < 1e-9
+    for m in plane_like:   # where the fit uses it: eigh's vector to rounding
+        v, vecs = _smallest_eigvec(m), np.linalg.eigh(m)[1]
+        assert min(np.abs(v - vecs[:, 0]).max(), np.abs(v + vecs[:, 0]).max()) < 1e-13
+    for m in (np.zeros((3, 3)), np.eye(3) * 2.0):   # every vector an eigenvector
+        np.testing.assert_array_equal(_smallest_eigvec(m), [0.0, 0.0, 1.0])
+
+
+def _plane_below_in_steps(p, seed, cos_max, n_rad=12, n_sec=16):
+    """The fit of ``mount.plane_below`` from its parts, with numpy's eigh."""
+    from pcground._kernels.mount import lowest_two, plane_moments, ransac_plane
+
+    low1, low2, count = lowest_two(p, 2.0, 2.0, n_rad, n_sec)
+    pick = low2[(count >= 3) & (low2 >= 0)]
+    if pick.size < 6:
+        pick = low1[low1 >= 0]
+    if pick.size < 3:
+        return 1, None, None, 0
+    seeds = np.ascontiguousarray(p[pick])
+    tri = np.random.default_rng(seed).integers(0, len(seeds), size=(400, 3))
+    n_vec, c, kept = ransac_plane(seeds, tri, p, cos_max, 10)
+    if kept == 0:
+        return 2, None, None, 0
+    inl = 0
+    for tol in (0.2, 0.1):
+        cnt, mean, scatter = plane_moments(p, n_vec, c, tol)
+        if cnt < 10:
+            break
+        vecs = np.linalg.eigh(scatter)[1]
+        cand = np.ascontiguousarray(vecs[:, 0] if vecs[2, 0] > 0 else -vecs[:, 0])
+        if cand[2] < cos_max:
+            break
+        n_vec, c, inl = cand, float(mean @ cand), int(cnt)
+    return 0, n_vec, c, inl
+
+
+def test_plane_below_in_one_call_is_its_steps():
+    """The one-call plane fit (what the helper thread runs) gives the plane of its steps run
+    one by one with numpy's eigh, to rounding; and its failures as status codes."""
+    from pcground._kernels.mount import plane_below
 
     rng = np.random.default_rng(3)
     cos_max = float(np.cos(np.radians(20.0)))
-
-    def steps(p, seed):
-        low1, low2, count = lowest_two(p, 2.0, 2.0, 12, 16)
-        pick = low2[(count >= 3) & (low2 >= 0)]
-        if pick.size < 6:
-            pick = low1[low1 >= 0]
-        seeds = np.ascontiguousarray(p[pick])
-        tri = np.random.default_rng(seed).integers(0, len(seeds), size=(400, 3))
-        return ransac_plane(seeds, tri, p, cos_max, 10)
-
     clouds = []
     for tilt in (0.0, 4.0, 12.0):
         n = np.array([np.sin(np.radians(tilt)), 0.02, np.cos(np.radians(tilt))])
@@ -455,24 +501,23 @@ def test_sample_ransac_in_one_call_is_its_steps():
         z = (-1.73 - n[0] * x - n[1] * y) / n[2] + rng.normal(0, 0.02, 6000)
         z[:800] += rng.uniform(0.3, 2.5, 800)   # clutter above the ground
         clouds.append(np.ascontiguousarray(np.c_[x, y, z]))
-    clouds.append(np.ascontiguousarray(clouds[0][::400]))   # under six cells of three: lowest
     for p in clouds:
         for seed in (0, 5):
-            status, normal, c = sample_ransac(p, 2.0, 2.0, 12, 16, _hypothesis_table(seed, 192),
-                                              cos_max, 10)
-            want_normal, want_c, kept = steps(p, seed)
-            assert status == 0 and kept > 0
-            np.testing.assert_array_equal(normal, want_normal)
-            assert c == want_c
+            table = _hypothesis_table(seed, 192)
+            status, normal, c, inl = plane_below(p, 2.0, 2.0, 12, 16, table, cos_max, 10)
+            want = _plane_below_in_steps(p, seed, cos_max)
+            assert status == 0 == want[0] and inl == want[3] > 1000
+            np.testing.assert_allclose(normal, want[1], rtol=0, atol=1e-12)
+            assert abs(c - want[2]) < 1e-12
     # two points: fewer than three seeds; a 45 degree slope: no plane within the tilt; a table
     # without a row for the seed count
     few = np.ascontiguousarray(clouds[0][:2])
-    assert sample_ransac(few, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 1
+    assert plane_below(few, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 1
     slope = clouds[0][800:].copy()
     slope[:, 2] = slope[:, 0] + rng.normal(0, 0.01, len(slope))   # 45 degrees everywhere
-    assert sample_ransac(slope, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 2
-    assert sample_ransac(clouds[0], 2.0, 2.0, 12, 16, _hypothesis_table(0, 4), cos_max,
-                         10)[0] == 3
+    assert plane_below(slope, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)[0] == 2
+    small = _hypothesis_table(0, 4)
+    assert plane_below(clouds[0], 2.0, 2.0, 12, 16, small, cos_max, 10)[0] == 3
     # the table: every row the draw of its seed count, shared read-only
     tab = _hypothesis_table(0, 192)
     assert not tab.flags.writeable and tab.shape == (193, 400, 3)

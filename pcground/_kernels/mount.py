@@ -237,14 +237,73 @@ def plane_moments(p: np.ndarray, normal: np.ndarray, c: float, tol: float,
 
 
 @njit(cache=True, nogil=True)
-def sample_ransac(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
-                  tri_all: np.ndarray, cos_max: float, n_top: int
-                  ) -> tuple[int, np.ndarray, float]:
-    """The RANSAC ground plane below the sensor of the sample ``p`` (float64 (M, 3)) in one
-    call, so that a helper thread fits it without taking the GIL between the steps: the seeds
-    (the second-lowest point of every :func:`lowest_two` cell of three points or more; the
-    lowest of every cell where fewer than six such) and the best of the hypotheses
-    ``tri_all[n_seeds]`` (:func:`ransac_plane`).
+def _smallest_eigvec(a: np.ndarray) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of the symmetric 3 x 3 matrix ``a``
+    (float64 (3,)): the eigenvalue in closed form (the trigonometric solution of the
+    characteristic cubic), the vector as the longest cross product of two rows of
+    ``a - lambda I``; (0, 0, 1) for a multiple of the identity. Straight-line code, so that
+    it compiles in a fraction of a Jacobi loop's time; on plane-like scatter matrices it
+    agrees with ``numpy.linalg.eigh`` to 2e-15 (tests/test_autodetect.py)."""
+    a00 = a[0, 0]
+    a01 = a[0, 1]
+    a02 = a[0, 2]
+    a11 = a[1, 1]
+    a12 = a[1, 2]
+    a22 = a[2, 2]
+    out = np.zeros(3)
+    out[2] = 1.0
+    q = (a00 + a11 + a22) / 3.0
+    b00 = a00 - q
+    b11 = a11 - q
+    b22 = a22 - q
+    p2 = (b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0
+    if not p2 > 0.0:
+        return out
+    p = math.sqrt(p2)
+    r = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
+         + a02 * (a01 * a12 - b11 * a02)) / (2.0 * p2 * p)   # det((a - q I) / p) / 2
+    r = min(1.0, max(-1.0, r))
+    lam = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)   # the smallest
+    r0x = a00 - lam
+    r1y = a11 - lam
+    r2z = a22 - lam
+    # the cross products of the rows (r0x, a01, a02), (a01, r1y, a12), (a02, a12, r2z)
+    c0x = a01 * a12 - a02 * r1y
+    c0y = a02 * a01 - r0x * a12
+    c0z = r0x * r1y - a01 * a01
+    c1x = a01 * r2z - a02 * a12
+    c1y = a02 * a02 - r0x * r2z
+    c1z = r0x * a12 - a01 * a02
+    c2x = r1y * r2z - a12 * a12
+    c2y = a12 * a02 - a01 * r2z
+    c2z = a01 * a12 - r1y * a02
+    n0 = c0x * c0x + c0y * c0y + c0z * c0z
+    n1 = c1x * c1x + c1y * c1y + c1z * c1z
+    n2 = c2x * c2x + c2y * c2y + c2z * c2z
+    if n0 >= n1 and n0 >= n2 and n0 > 0.0:
+        s = 1.0 / math.sqrt(n0)
+        out[0], out[1], out[2] = c0x * s, c0y * s, c0z * s
+    elif n1 >= n2 and n1 > 0.0:
+        s = 1.0 / math.sqrt(n1)
+        out[0], out[1], out[2] = c1x * s, c1y * s, c1z * s
+    elif n2 > 0.0:
+        s = 1.0 / math.sqrt(n2)
+        out[0], out[1], out[2] = c2x * s, c2y * s, c2z * s
+    return out
+
+
+@njit(cache=True, nogil=True)
+def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
+                tri_all: np.ndarray, cos_max: float, n_top: int
+                ) -> tuple[int, np.ndarray, float, int]:
+    """The ground plane below the sensor fitted to the sample ``p`` (float64 (M, 3)) in one
+    call, so that a helper thread fits it without the GIL: the seeds (the second-lowest
+    point of every :func:`lowest_two` cell of three points or more; the lowest of every
+    cell where fewer than six such), the best of the RANSAC hypotheses ``tri_all[n_seeds]``
+    (:func:`ransac_plane`), then the total least-squares plane of its points within 0.2 m
+    and again within 0.1 m (:func:`plane_moments`; its normal the eigenvector of the
+    smallest eigenvalue, pointing up), each taken while it holds ten points or more and
+    stays within ``arccos(cos_max)`` of vertical.
 
     Parameters
     ----------
@@ -254,11 +313,13 @@ def sample_ransac(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec:
     Returns
     -------
     status : int
-        0 a plane; 1 fewer than three seeds; 2 no hypothesis within ``arccos(cos_max)`` of
-        vertical; 3 more seeds than ``tri_all`` has rows for.
+        0 a plane; 1 fewer than three seeds; 2 no hypothesis within the tilt; 3 more seeds
+        than ``tri_all`` has rows for.
     normal : float64 (3,)
     offset : float
         The plane ``normal . q = offset``.
+    inliers : int
+        Points of the last least-squares fit taken (0: the RANSAC plane itself).
     """
     low1, low2, count = lowest_two(p, r_min, r_cell, n_rad, n_sec)
     n_cells = low1.shape[0]
@@ -274,9 +335,9 @@ def sample_ransac(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec:
                 m += 1
     zero = np.zeros(3)
     if m < 3:
-        return 1, zero, 0.0
+        return 1, zero, 0.0, 0
     if m >= tri_all.shape[0]:
-        return 3, zero, 0.0
+        return 3, zero, 0.0, 0
     seeds = np.empty((m, 3))
     j = 0
     for c in range(n_cells):
@@ -287,8 +348,22 @@ def sample_ransac(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec:
             j += 1
     normal, off, kept = ransac_plane(seeds, tri_all[m], p, cos_max, n_top)
     if kept == 0:
-        return 2, zero, 0.0
-    return 0, normal, off
+        return 2, zero, 0.0, 0
+    inl = 0
+    for tol in (0.2, 0.1):
+        cnt, mean, scatter = plane_moments(p, normal, off, tol)
+        if cnt < 10:
+            break
+        cand = _smallest_eigvec(scatter)
+        if not cand[2] > 0.0:
+            for a in range(3):
+                cand[a] = -cand[a]
+        if cand[2] < cos_max:
+            break
+        normal = cand
+        off = mean[0] * cand[0] + mean[1] * cand[1] + mean[2] * cand[2]
+        inl = cnt
+    return 0, normal, off, inl
 
 
 @njit(cache=True, nogil=True)
