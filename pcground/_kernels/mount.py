@@ -243,7 +243,8 @@ def _smallest_eigvec(a: np.ndarray) -> np.ndarray:
     characteristic cubic), the vector as the longest cross product of two rows of
     ``a - lambda I``; (0, 0, 1) for a multiple of the identity. Straight-line code, so that
     it compiles in a fraction of a Jacobi loop's time; on plane-like scatter matrices it
-    agrees with ``numpy.linalg.eigh`` to 2e-15 (tests/test_autodetect.py)."""
+    agrees with ``numpy.linalg.eigh``'s to about 2e-15 (tests/test_autodetect.py allows
+    1e-13)."""
     a00 = a[0, 0]
     a01 = a[0, 1]
     a02 = a[0, 2]
