@@ -118,11 +118,7 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
         if b < 0:  # near a column edge: decided exactly
             c = int(math.floor((math.atan2(np.float64(xyz[i, 1]), np.float64(xyz[i, 0]))
                                 + _PI) / width))
-            if c < 0:
-                c = 0
-            if c >= columns:
-                c = columns - 1
-            b = rings[i] * columns + c
+            b = rings[i] * columns + max(0, min(c, columns - 1))
             index[i] = b
         if b != cur:
             if cur >= 0:

@@ -531,16 +531,25 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
                        REFINE_ITERATIONS)
 
 
+def bin_ranges(img: RangeImage) -> np.ndarray:
+    """Every bin's horizontal range, metres: float64 (R, C) ``exp`` of the image's log-range
+    channel (empty bins: the interpolated range), what :func:`steep_bins` and
+    :func:`far_boost` read."""
+    return np.exp(img.data[1], dtype=np.float64)
+
+
 #: Rows searched above and below a bin for a measured one (:func:`steep_bins`).
 STEEP_REACH = 2
 
 
-def steep_bins(img: RangeImage, angle_deg: float, step: float) -> np.ndarray:
+def steep_bins(img: RangeImage, angle_deg: float, step: float,
+               dist: np.ndarray | None = None) -> np.ndarray:
     """The bins of ``img`` on a steep surface (bool (R, C)): a measured bin whose nearest
     measured bins above and below in its column (within :data:`STEEP_REACH` rows) both differ
     from it in height by more than ``step`` metres at a slope steeper than ``angle_deg``
     degrees from horizontal -- a wall, a fence, a vehicle's side, wherever it meets the
     ground. The CNN's vertical-surface veto (``CNNConfig.steep_deg``) scores them 0.
+    ``dist``: the bins' ranges, :func:`bin_ranges` of ``img``, where the caller has them.
 
     Raises
     ------
@@ -555,8 +564,8 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float) -> np.ndarray:
         raise ValueError(f"steep step must be a finite number >= 0 metres, got {step!r}")
     data = np.ascontiguousarray(img.data, dtype=np.float32)
     return kernels("refine", "steep_bins")(
-        data, np.exp(data[1], dtype=np.float64), np.ascontiguousarray(img.valid, dtype=np.bool_),
-        float(img.height_norm),
+        data, bin_ranges(img) if dist is None else dist,
+        np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
         float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH)
 
 
@@ -564,7 +573,8 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float) -> np.ndarray:
 FAR_FROM = 20.0
 
 
-def far_boost(prob: np.ndarray, img: RangeImage, gain: float) -> np.ndarray:
+def far_boost(prob: np.ndarray, img: RangeImage, gain: float,
+              dist: np.ndarray | None = None) -> np.ndarray:
     """Far-range calibration of bin probabilities: the ground log-odds of a bin rise by
     ``gain`` per 10 m of its mean horizontal range beyond :data:`FAR_FROM` (20 m), i.e.
     ``p' = p g / (p g + 1 - p)`` with ``g = exp(gain * max(0, d - 20) / 10)``; 0 and 1 stay.
@@ -581,6 +591,9 @@ def far_boost(prob: np.ndarray, img: RangeImage, gain: float) -> np.ndarray:
         Its channel ``log_range`` gives each bin's range (empty bins: interpolated).
     gain : float
         Log-odds per 10 m, finite and >= 0 (0: ``prob`` unchanged).
+    dist : float64 (R, C), optional
+        :func:`bin_ranges` of ``img``, where the caller has them (else only the far bins'
+        ranges are taken).
 
     Returns
     -------
@@ -592,11 +605,14 @@ def far_boost(prob: np.ndarray, img: RangeImage, gain: float) -> np.ndarray:
     p = np.asarray(prob, dtype=np.float32)
     if p.shape != img.shape:
         raise ValueError(f"probabilities of shape {p.shape} for a range image of {img.shape}")
+    if dist is not None and dist.shape != img.shape:
+        raise ValueError(f"ranges of shape {dist.shape} for a range image of {img.shape}")
     if gain == 0.0:
         return p
     far = img.data[1] > np.float32(np.log(FAR_FROM))   # log range: only the far bins' exp
     out = p.copy()
-    beyond = np.exp(img.data[1][far].astype(np.float64)) - FAR_FROM
+    beyond = (np.exp(img.data[1][far].astype(np.float64)) if dist is None
+              else dist[far]) - FAR_FROM
     pg = p[far] * np.exp(np.minimum(gain * beyond / 10.0, 60.0))
     out[far] = pg / (pg + (1.0 - p[far]))
     return out
@@ -633,11 +649,13 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     t1 = time.perf_counter()
     probs = engine(np.stack([im.data for im in imgs]))
     t2 = time.perf_counter()
+    # the veto reads every bin's range: taken once, for the far gain too
+    dists = [bin_ranges(im) if steep is not None else None for im in imgs]
     if far_gain:
-        probs = [far_boost(p, im, far_gain) for p, im in zip(probs, imgs)]
+        probs = [far_boost(p, im, far_gain, d) for p, im, d in zip(probs, imgs, dists)]
     if steep is not None:
-        probs = [np.where(steep_bins(im, *steep), np.float32(0.0), p)
-                 for p, im in zip(probs, imgs)]
+        probs = [np.where(steep_bins(im, *steep, dist=d), np.float32(0.0), p)
+                 for p, im, d in zip(probs, imgs, dists)]
     t3 = time.perf_counter()
     out = [backproject(p, im, fill=0.0) for p, im in zip(probs, imgs)]
     if timings is not None:

@@ -298,3 +298,25 @@ def test_cnn_with_params_shares_the_networks_and_checks_its_fields(small_cloud):
         seg.with_params(model="L03+deconv-inc")
     with pytest.raises(ValueError, match="threshold"):
         seg.with_params(threshold=1.5)
+
+
+def test_far_gain_and_veto_with_the_ranges_given_are_the_same():
+    """``ground_scores`` takes the bins' ranges once (:func:`bin_ranges`) for the far gain and
+    the veto; given, they change neither."""
+    from pcground.cnn.inference import bin_ranges, far_boost, steep_bins
+
+    rng = np.random.default_rng(4)
+    d = rng.uniform(3.0, 70.0, (16, 40))
+    z = np.where(rng.uniform(size=d.shape) < 0.2, rng.uniform(0.2, 2.0, d.shape), -1.7)
+    img = _image(z, d)
+    dist = bin_ranges(img)
+    assert dist.dtype == np.float64 and dist.shape == img.shape
+    np.testing.assert_array_equal(dist, np.exp(img.data[1].astype(np.float64)))
+    p = rng.uniform(size=img.shape).astype(np.float32)
+    np.testing.assert_array_equal(far_boost(p, img, 1.5, dist), far_boost(p, img, 1.5))
+    np.testing.assert_array_equal(steep_bins(img, 30.0, 0.05, dist=dist),
+                                  steep_bins(img, 30.0, 0.05))
+    with pytest.raises(ValueError, match="ranges of shape"):
+        far_boost(p, img, 1.5, dist[:, :3])
+    with pytest.raises(ValueError, match="ranges' shape"):
+        steep_bins(img, 30.0, 0.05, dist=np.ascontiguousarray(dist[:, :3]))
