@@ -208,7 +208,10 @@ def free_cores(cores: int | None = None) -> int:
         running = int(_read_proc("/proc/loadavg").split()[3].split(b"/")[0])
     except (OSError, ValueError, IndexError):
         return max(1, total)
-    others = max(0, running - _own_running_threads())
+    # this process's own runnable threads are counted in ``running`` and are at least the
+    # calling one: with one runnable task in all, nothing else runs (and the scan of this
+    # process's threads, ~60 us, is skipped)
+    others = max(0, running - _own_running_threads()) if running > 1 else 0
     return max(1, min(total, total - others))
 
 

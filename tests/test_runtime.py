@@ -68,6 +68,31 @@ def test_free_cores_drops_when_every_core_is_busy():
     assert seen == [1] * 5
 
 
+def test_free_cores_counts_others_from_the_runnable_tasks(monkeypatch):
+    import pcground.runtime as rt
+
+    state = {"running": 1, "own": 1, "scans": 0}
+
+    def read(path):
+        assert path == "/proc/loadavg"
+        return f"0.50 0.40 0.30 {state['running']}/120 4242\n".encode()
+
+    def own():
+        state["scans"] += 1
+        return state["own"]
+
+    monkeypatch.setattr(rt, "_read_proc", read)
+    monkeypatch.setattr(rt, "_own_running_threads", own)
+    # one runnable task: the caller itself; its threads are not scanned
+    assert free_cores(4) == 4 and state["scans"] == 0
+    state.update(running=3, own=1)   # two other tasks run
+    assert free_cores(4) == 2 and state["scans"] == 1
+    state.update(running=3, own=3)   # all three are this process's threads
+    assert free_cores(4) == 4
+    state.update(running=9, own=1)   # more than every core busy: at least one
+    assert free_cores(4) == 1
+
+
 def test_thread_policy():
     assert ThreadPolicy(3).next() == 3 and not ThreadPolicy(3).adaptive
     auto = ThreadPolicy(None, max_threads=1)

@@ -280,8 +280,9 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
     # Three passes: top-down, the nearest measured bin above every bin is the last measured
     # one of its column (kept per column), which gives the rise test; bottom-up the same for
     # the fall; the slope tests, with the caller's ranges, only for the few bins that pass
-    # both. Exactly the loops the docstring describes. (Few array kinds: each new one costs
-    # numba's first compile.)
+    # both. The first two are branch-free (a bin's tests and the kept row and height are
+    # selects, not jumps: which bins are measured or candidates follows no pattern that a
+    # branch predictor learns). (Few array kinds: each new one costs numba's first compile.)
     if dist.shape[0] != n_rows or dist.shape[1] != cols:
         raise ValueError("steep bins: the ranges' shape differs from the image's")
     last = np.zeros(cols)     # the row of the last measured bin of each column, as a float
@@ -290,27 +291,26 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
         last[c] = -(reach + 1.0)
     cand = np.zeros((n_rows, cols), dtype=np.bool_)
     for r in range(n_rows):
+        rf = np.float64(r)
         for c in range(cols):
-            if valid[r, c]:
-                z = np.float64(data[0, r, c]) * height_norm
-                if r - last[c] <= reach and last_z[c] - z > step:
-                    cand[r, c] = True
-                last[c] = r
-                last_z[c] = z
+            v = valid[r, c]
+            z = np.float64(data[0, r, c]) * height_norm
+            cand[r, c] = v & (rf - last[c] <= reach) & (last_z[c] - z > step)
+            last[c] = rf if v else last[c]
+            last_z[c] = z if v else last_z[c]
     for c in range(cols):
         last[c] = n_rows + reach + 1.0
     n_cand = 0
     for r in range(n_rows - 1, -1, -1):
+        rf = np.float64(r)
         for c in range(cols):
-            if valid[r, c]:
-                z = np.float64(data[0, r, c]) * height_norm
-                if cand[r, c]:
-                    if last[c] - r <= reach and z - last_z[c] > step:
-                        n_cand += 1
-                    else:
-                        cand[r, c] = False
-                last[c] = r
-                last_z[c] = z
+            v = valid[r, c]
+            z = np.float64(data[0, r, c]) * height_norm
+            k = cand[r, c] & (last[c] - rf <= reach) & (z - last_z[c] > step)
+            cand[r, c] = k
+            n_cand += k
+            last[c] = rf if v else last[c]
+            last_z[c] = z if v else last_z[c]
     if n_cand == 0:
         return out
     for r in range(n_rows):

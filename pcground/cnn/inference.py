@@ -244,8 +244,20 @@ class OnnxEngine:
         self.last_threads, self.last_spinning = threads, spin
         out = self._session(threads, spin).run(None, {ONNX_INPUT: batch})[0]
         # two-class softmax: p(ground) = 1 / (1 + exp(l1 - l0))
-        d = np.clip(-out if self.log_odds else out[:, 1] - out[:, 0], -60.0, 60.0)
-        return (1.0 / (1.0 + np.exp(d))).astype(np.float32)
+        return _ground_probability(np.negative(out) if self.log_odds
+                                   else np.subtract(out[:, 1], out[:, 0]))
+
+
+def _ground_probability(d: np.ndarray) -> np.ndarray:
+    """``1 / (1 + exp(d))`` of the logit differences ``d`` = l1 - l0 (clipped to +-60), float32,
+    computed in ``d`` (a fresh array the caller gives up): the same ufuncs in float32, so the
+    same values, as ``(1.0 / (1.0 + np.exp(np.clip(d, -60.0, 60.0)))).astype(np.float32)``
+    without its five temporary images."""
+    d = d.astype(np.float32, copy=False)
+    np.clip(d, np.float32(-60.0), np.float32(60.0), out=d)
+    np.exp(d, out=d)
+    d += np.float32(1.0)
+    return np.divide(np.float32(1.0), d, out=d)
 
 
 class Engine:
@@ -647,7 +659,8 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
                          height_norm=height_norm, what=what, fill=fill, extra=extra)
             for c in clouds]
     t1 = time.perf_counter()
-    probs = engine(np.stack([im.data for im in imgs]))
+    # one frame: its image as a batch of one (a view, not a copy)
+    probs = engine(imgs[0].data[None] if len(imgs) == 1 else np.stack([im.data for im in imgs]))
     t2 = time.perf_counter()
     # the veto reads every bin's range: taken once, for the far gain too
     dists = [bin_ranges(im) if steep is not None else None for im in imgs]

@@ -291,3 +291,20 @@ def test_an_onnx_file_with_another_output_is_refused():
                           input_names=["range_image"], output_names=["scores"], dynamo=False)
     with pytest.raises(ValueError, match="output"):
         OnnxEngine(buf.getvalue(), source="other.onnx")
+
+
+def test_ground_probability_is_the_clipped_logistic_computed_in_place():
+    from pcground.cnn.inference import _ground_probability
+
+    d = np.concatenate([np.linspace(-80.0, 80.0, 4001, dtype=np.float32),
+                        np.float32([0.0, -0.0, 60.0, -60.0, 1e-8])]).reshape(1, 1, -1)
+    ref = (1.0 / (1.0 + np.exp(np.clip(d, -60.0, 60.0)))).astype(np.float32)
+    buf = d.copy()
+    got = _ground_probability(buf)
+    assert got.dtype == np.float32 and got.shape == d.shape
+    assert got is buf                      # computed in the array it was given
+    np.testing.assert_array_equal(got, ref)
+    # clipped at +-60: -80 as -60, +80 as +60
+    assert got[0, 0, 0] == got[0, 0, -2] and got[0, 0, 4000] == got[0, 0, -3] > 0.0
+    # a float64 difference (a torch / numpy caller's) gives float32 probabilities too
+    np.testing.assert_array_equal(_ground_probability(d.astype(np.float64)), ref)
