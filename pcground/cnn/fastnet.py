@@ -104,13 +104,26 @@ class _PhaseDeconv(nn.Module):
         h, w = int(x.shape[-2]), int(x.shape[-1])
         oh, ow = (h - 1) * s + kh - 2 * ph, (w - 1) * s + kw - 2 * pw
         mh, mw = (oh + s - 1) // s, (ow + s - 1) // s
-        # rows m + ylo .. m + yhi for m in [0, mh): pad (or crop) the input to fit exactly
-        x = F.pad(x, (-xlo, mw - w + xhi, -ylo, mh - h + yhi))
-        y = F.conv2d(x, self.weight, self.bias)                     # (B, s s c, mh, mw)
+        # rows m + ylo .. m + yhi for m in [0, mh): pad (or crop) the input to fit exactly;
+        # a zero padding alike on both sides is the convolution's own (onnxruntime then keeps
+        # its blocked layout through, instead of a Pad node between two reorders)
+        pads = (-xlo, mw - w + xhi, -ylo, mh - h + yhi)
+        if pads[0] == pads[1] >= 0 and pads[2] == pads[3] >= 0:
+            y = F.conv2d(x, self.weight, self.bias, padding=(pads[2], pads[0]))
+        else:
+            y = F.conv2d(F.pad(x, pads), self.weight, self.bias)     # (B, s s c, mh, mw)
         c = int(y.shape[1]) // (s * s)
-        # (B, mh, mw, ry, rx, c) -> (B, mh, ry, mw, rx, c): output pixel (s m + ry, s n + rx)
-        y = y.permute(0, 2, 3, 1).reshape(-1, mh, mw, s, s, c).permute(0, 1, 3, 2, 4, 5)
-        return y.reshape(-1, mh * s, mw * s, c)[:, :oh, :ow].contiguous()
+        if c == 1:
+            # one channel (a last layer's log-odds): the phases' interleave is a
+            # pixel shuffle (onnxruntime's DepthToSpace, one node for three)
+            y = F.pixel_shuffle(y, s).reshape(-1, mh * s, mw * s, 1)
+        else:
+            # (B, mh, mw, ry, rx, c) -> (B, mh, ry, mw, rx, c): output pixel (s m + ry, s n + rx)
+            y = y.permute(0, 2, 3, 1).reshape(-1, mh, mw, s, s, c).permute(0, 1, 3, 2, 4, 5)
+            y = y.reshape(-1, mh * s, mw * s, c)
+        if oh != mh * s or ow != mw * s:   # (sizes are constants of a trace)
+            y = y[:, :oh, :ow]
+        return y.contiguous()
 
 
 class _ShiftAddConv(nn.Module):
@@ -129,19 +142,29 @@ class _ShiftAddConv(nn.Module):
         self.pad = tuple(int(p) for p in conv.padding)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        bsz, c, h, w = x.shape
+        # sizes as Python integers, the batch never read: constants of an ONNX trace
+        c, h, w = int(x.shape[1]), int(x.shape[2]), int(x.shape[3])
         kh, kw = self.k
         ph, pw = self.pad
-        xm = x.permute(0, 2, 3, 1).reshape(bsz, h * w, c)   # a view in channels-last
+        xm = x.permute(0, 2, 3, 1).reshape(-1, h * w, c)   # a view in channels-last
         # the k^2 partial sums are added in float32 whatever the product's precision
-        y = torch.matmul(xm, self.weight.to(xm.dtype)).float().reshape(bsz, h, w, kh * kw)
-        y = F.pad(y.permute(0, 3, 1, 2), (pw, pw, ph, ph))
+        y = torch.matmul(xm, self.weight.to(xm.dtype)).float().reshape(-1, h, w, kh * kw)
+        # (B, k^2, hp, wp), zero-padded, one row more below: tap t's window of every output
+        # row, read over the padded image's whole width, is then one run of the flattened
+        # taps, t * hp * wp + dy * wp + dx onwards (one slice per tap, not one per axis); the
+        # columns past the output's wrap into the next row and are cropped at the end
+        hp, wp = h + 2 * ph + 1, w + 2 * pw
+        flat = F.pad(y.permute(0, 3, 1, 2), (pw, pw, ph, ph + 1)).reshape(-1, kh * kw * hp * wp)
         oh, ow = h + 2 * ph - kh + 1, w + 2 * pw - kw + 1
-        out = y[:, 0, 0:oh, 0:ow] + self.bias
+        n = oh * wp
+        out = flat[:, 0:n] + self.bias
         for t in range(1, kh * kw):
             dy, dx = divmod(t, kw)
-            out = out + y[:, t, dy:dy + oh, dx:dx + ow]
-        return out[:, None]
+            o = t * hp * wp + dy * wp + dx
+            out = out + flat[:, o:o + n]      # the taps in the same order as before
+        # contiguous, as the adds of 2-D windows were: torch's sigmoid over a strided map
+        # takes another path, with values 1 ulp apart
+        return out.reshape(-1, 1, oh, wp)[..., :ow].contiguous()
 
 
 class _LogOddsConv(nn.Module):

@@ -55,6 +55,45 @@ def test_polyphase_deconvolution_any_geometry(k, s, p):
     np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-5)
 
 
+@pytest.mark.parametrize("k,s,p", [(5, 2, 2), (10, 4, 3), (4, 2, 1), (3, 1, 1), (6, 3, 0),
+                                   (2, 2, 0), (7, 2, 5)])
+def test_polyphase_deconvolution_to_one_channel(k, s, p):
+    """The one-channel form (a last layer's log-odds: a pixel shuffle of the phases) gives
+    ConvTranspose2d's output too, with the padding the convolution's own where it is alike on
+    both sides and a pad or crop before it where not, contiguous."""
+    torch.manual_seed(k * 100 + s * 10 + p + 1)
+    dec = torch.nn.ConvTranspose2d(6, 1, k, s, p).eval()
+    for x in (torch.randn(2, 6, 9, 13), torch.randn(1, 6, 16, 90)):
+        with torch.inference_mode():
+            ref = dec(x)
+            got = _PhaseDeconv(dec)(x)
+            last = _PhaseDeconv(dec).channels_last(x)
+        assert got.shape == ref.shape and last.shape == ref.shape[:1] + ref.shape[2:] + (1,)
+        assert last.is_contiguous()
+        np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-5)
+        np.testing.assert_array_equal(last[..., 0].numpy(), got[:, 0].numpy())
+
+
+@pytest.mark.parametrize("k,pad", [(3, 1), (4, 2), (5, 2), (4, 0), (1, 0), (2, 1)])
+def test_shift_add_convolution_is_the_log_odds_convolution(k, pad):
+    """The C -> 1 last convolution as a product and shifted adds (one run of the flattened,
+    padded taps per tap) equals the two-channel convolution's log-odds, any kernel size and
+    padding, and its output is contiguous (torch's sigmoid of a strided map differs by an
+    ulp)."""
+    from pcground.cnn.fastnet import _ShiftAddConv
+
+    torch.manual_seed(k * 10 + pad)
+    conv = torch.nn.Conv2d(5, 2, k, 1, pad).eval()
+    sign = torch.tensor([1.0, -1.0])
+    for x in (torch.randn(2, 5, 7, 11), torch.randn(1, 5, 64, 36)):
+        with torch.inference_mode():
+            y = conv(x)
+            ref = (y[:, 0] - y[:, 1])[:, None]
+            got = _ShiftAddConv(conv, sign)(x)
+        assert got.shape == ref.shape and got.is_contiguous()
+        np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-5)
+
+
 def test_unsupported_layers_are_refused():
     with pytest.raises(ValueError, match="unsupported transposed"):
         _PhaseDeconv(torch.nn.ConvTranspose2d(4, 4, 3, 2, 1, output_padding=1))

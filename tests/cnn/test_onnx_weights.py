@@ -273,8 +273,19 @@ def test_both_onnx_forms_give_the_torch_probabilities(name):
 def test_shipped_onnx_files_are_the_inference_form():
     from pcground.cnn.inference import OnnxEngine
 
-    for name in ("L05+deconv", "L04-conv-dec", "L03+deconv-inc"):
+    onnx = pytest.importorskip("onnx")
+    # the taps of each last C -> 1 convolution (L05+deconv 4 x 4, L04-conv-dec 3 x 3)
+    for name, taps in (("L05+deconv", 16), ("L04-conv-dec", 9), ("L03+deconv-inc", 0)):
         assert OnnxEngine.from_file(shipped_onnx(name), threads=1).log_odds, name
+        # every size a constant of the trace (no Shape arithmetic: each node is 2-10 us of
+        # onnxruntime's time); a tap one slice (not one per axis), crops besides
+        ops = [n.op_type for n in onnx.load(str(shipped_onnx(name))).graph.node]
+        assert "Shape" not in ops, (name, ops)
+        assert taps <= ops.count("Slice") <= taps + 4, (name, ops)
+    # a last transposed convolution: its padding the convolution's own, its phases one pixel
+    # shuffle
+    ops = [n.op_type for n in onnx.load(str(shipped_onnx("L03+deconv-inc"))).graph.node]
+    assert ops.count("DepthToSpace") == 1 and not {"Transpose", "Pad", "Slice"} & set(ops)
 
 
 def test_an_onnx_file_with_another_output_is_refused():
