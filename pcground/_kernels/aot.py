@@ -281,10 +281,42 @@ def kernels(module: str, *names: str) -> Any:
 _handles: dict[tuple[str, str, str], Any] = {}
 
 
+class _Cold:
+    """numba's dispatcher of a kernel, handed out while this process's kernel helper
+    (:mod:`.prewarm`) compiles: the first call waits where the helper is compiling this very
+    kernel (:func:`.prewarm.wait_for_helper`), so that the dispatcher loads it from the cache
+    instead of compiling it a second time; from then on :func:`kernels` gives the dispatcher
+    itself."""
+
+    __slots__ = ("disp", "module", "name", "_waited")
+
+    def __init__(self, disp: Any, module: str, name: str) -> None:
+        self.disp, self.module, self.name = disp, module, name
+        self._waited = False
+
+    def __call__(self, *args):
+        if not self._waited:
+            from . import prewarm
+
+            prewarm.wait_for_helper(self.module, self.name)
+            self._waited = True
+            _handles[(_target(), self.module, self.name)] = self.disp
+        return self.disp(*args)
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self.disp, attr)
+
+    def __repr__(self) -> str:
+        return f"<kernel {self.module}.{self.name}: numba's JIT, a kernel helper compiling>"
+
+
 def _handle(module: str, name: str) -> Any:
     mod, record, _ = _load()
     if mod is None:
-        return getattr(importlib.import_module(f"pcground._kernels.{module}"), name)
+        disp = getattr(importlib.import_module(f"pcground._kernels.{module}"), name)
+        from . import prewarm
+
+        return _Cold(disp, module, name) if prewarm.helper_running() else disp
     compiled = []
     for ex in record.get("exports", ()):
         if ex["module"] == module and ex["name"] == name:

@@ -35,8 +35,13 @@ def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: in
     this pass reads no scattered points): the index of the lowest and of the second-lowest
     point (-1 where none) and the point count."""
     n_cells = n_rad * n_sec
-    low1 = np.full(n_cells, -1, dtype=np.int64)
-    low2 = np.full(n_cells, -1, dtype=np.int64)
+    # (filled in loops: each np.full of another fill type is an implementation that numba
+    # compiles in a cold first call, 0.1 s)
+    low1 = np.empty(n_cells, dtype=np.int64)
+    low2 = np.empty(n_cells, dtype=np.int64)
+    for c in range(n_cells):
+        low1[c] = -1
+        low2[c] = -1
     count = np.zeros(n_cells, dtype=np.int64)
     two_pi = 2.0 * math.pi
     for i in range(p.shape[0]):
@@ -123,7 +128,6 @@ def tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: i
         az[r, 2] += y * z
     m = np.zeros((3, 3))
     b = np.zeros(3)
-    pair = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
     for r in range(n):
         if cnt[r] < min_count or not sdd[r] > 0.0:   # (all at d = 0: no slope to eliminate)
             continue
@@ -131,7 +135,11 @@ def tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: i
         for a in range(3):
             b[a] += az[r, a] - ad[r, a] * zd[r] / s
             for c in range(3):
-                m[a, c] += ab[r, pair[a, c]] - ad[r, a] * ad[r, c] / s
+                # the (a, c) product's column of ab: 0 1 2 / 1 3 4 / 2 4 5 (an index, not
+                # an array literal: that is a 0.2 s compile of its own in a cold first call)
+                lo = min(a, c)
+                m[a, c] += ab[r, 3 * lo - lo * (lo - 1) // 2 + max(a, c) - lo] \
+                    - ad[r, a] * ad[r, c] / s
     return m, b, cnt
 
 
@@ -147,7 +155,9 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
     hypothesis kept: a zero normal."""
     k = tri.shape[0]
     hyp = np.zeros((k, 4))          # nx, ny, nz, offset
-    score = np.full(k, -(1 << 40), dtype=np.int64)
+    score = np.empty(k, dtype=np.int64)
+    for h in range(k):
+        score[h] = -(1 << 40)
     n_keep = 0
     for h in range(k):
         i, j, m = tri[h, 0], tri[h, 1], tri[h, 2]
@@ -183,7 +193,10 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
     best_h = -1
     best_full = 0
     for _ in range(min(n_top, n_keep)):
-        t = int(np.argmax(score))
+        t = 0   # the first best, as np.argmax (whose implementation compiles for 0.13 s)
+        for h in range(1, k):
+            if score[h] > score[t]:
+                t = h
         score[t] = -(1 << 41)
         f = _plane_score(p, hyp[t, 0], hyp[t, 1], hyp[t, 2], hyp[t, 3], 0.1)
         if best_h < 0 or f > best_full:
@@ -490,10 +503,10 @@ def ring_medians_spread(el, r, n, min_count):
         if 0 <= q < n and math.isfinite(el[j]):
             grouped[fill[q]] = el[j]
             fill[q] += 1
-    med = np.full(n, np.nan)
+    med = np.empty(n)
     for q in range(n):
-        if cnt[q] >= min_count:  # a selection, not a sort
-            med[q] = _median_of(grouped[start[q]:start[q + 1]])
+        # a selection, not a sort
+        med[q] = _median_of(grouped[start[q]:start[q + 1]]) if cnt[q] >= min_count else np.nan
     dev = np.empty(m, dtype=np.float64)
     nd = 0
     for j in range(m):

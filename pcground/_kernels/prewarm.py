@@ -10,9 +10,13 @@ mostly in Python, so a process compiles one kernel at a time, whatever its cores
 the shared cache **from the end of the path backwards**, while the calling process compiles
 from the front. On reaching a kernel that the helper has already written, the caller loads it
 from the cache (milliseconds) instead of compiling it; the two meet about half way, and the
-helper stops at the first kernel it finds cached. The caller never waits for the helper and
-its results never depend on it: a kernel the helper has not finished is compiled by the caller
-as before. numba writes its cache files atomically, so the two processes can share the folder.
+helper stops at the first kernel it finds cached. Where they meet, the helper names the kernel
+it is compiling in a file of the cache folder (:data:`MARK_NAME`): a caller that reaches that
+very kernel waits for the helper to finish it (:func:`wait_for_helper`) rather than compile it
+a second time beside it (on the 2-core EPYC the meeting kernel was the encoding's, 0.6-0.7 s
+compiled twice). Beyond that the caller never waits for the helper and its results never
+depend on it: a kernel the helper has not started is compiled by the caller as before. numba
+writes its cache files atomically, so the two processes can share the folder.
 
 The kernels of each method's first call and their argument types are listed in
 ``first_call.json`` beside this module, recorded from a run of each method on a simulated
@@ -50,12 +54,14 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
 
-__all__ = ["start", "manifest", "compile_kernels", "ENV", "MANIFEST", "FORMAT"]
+__all__ = ["start", "manifest", "compile_kernels", "wait_for_helper", "helper_running", "ENV",
+           "MANIFEST", "FORMAT", "MARK_NAME"]
 
 #: Environment variable: ``0`` never starts the helper process.
 ENV = "PCGROUND_PREWARM"
@@ -223,19 +229,88 @@ def _numba_type(key: Any) -> Any:
 
 def compile_kernels(method: str, parent: int | None = None) -> list[str]:
     """Compile ``method``'s first-call kernels (:func:`manifest`) into numba's cache, the last
-    first, until one is found cached already or ``parent`` (a process id) has gone. Returns
-    the kernels compiled here (``module.name``)."""
+    first, until one is found cached already or ``parent`` (a process id) has gone, each
+    named in :data:`MARK_NAME` while it compiles. Returns the kernels compiled here
+    (``module.name``)."""
     done = []
-    for module, name, keys in reversed(manifest().get(method, ())):
-        if parent is not None and os.getppid() != parent:
-            break
-        disp = _dispatcher(module, name)
-        hits = sum(disp.stats.cache_hits.values())
-        disp.compile(tuple(_numba_type(k) for k in keys))
-        if sum(disp.stats.cache_hits.values()) > hits:
-            break  # the caller got here first
-        done.append(f"{module}.{name}")
+    mark = _mark_path()
+    try:
+        for module, name, keys in reversed(manifest().get(method, ())):
+            if parent is not None and os.getppid() != parent:
+                break
+            disp = _dispatcher(module, name)
+            hits = sum(disp.stats.cache_hits.values())
+            _write_mark(mark, f"{module}.{name}")
+            disp.compile(tuple(_numba_type(k) for k in keys))
+            if sum(disp.stats.cache_hits.values()) > hits:
+                break  # the caller got here first
+            done.append(f"{module}.{name}")
+    finally:
+        _write_mark(mark, None)
     return done
+
+
+#: The file (in numba's cache folder) that names the kernel a helper is compiling
+#: (``module.name``); absent or empty when it compiles none.
+MARK_NAME = ".pcground-prewarm.compiling"
+
+
+def _mark_path() -> str | None:
+    try:
+        from numba.core import config
+    except ImportError:  # pragma: no cover - numba is a requirement
+        return None
+    return os.path.join(config.CACHE_DIR, MARK_NAME) if config.CACHE_DIR else None
+
+
+def _write_mark(path: str | None, kernel: str | None) -> None:
+    """Name ``kernel`` in the mark file (None: remove it); atomically, never failing."""
+    if path is None:
+        return
+    try:
+        if kernel is None:
+            os.remove(path)
+            return
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            f.write(kernel)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def _read_mark(path: str) -> str:
+    try:
+        with open(path) as f:
+            return f.read()
+    except OSError:
+        return ""
+
+
+def helper_running() -> bool:
+    """Whether this process's helper (:func:`start`) is still compiling."""
+    proc = _state["proc"]
+    return proc is not None and proc.poll() is None
+
+
+def wait_for_helper(module: str, name: str, timeout_s: float = 10.0) -> bool:
+    """Where this process's helper is compiling kernel ``module.name`` at this moment, wait
+    until it has finished it (the mark file names another kernel, or none), has ended, or
+    ``timeout_s`` has passed: the caller then loads the kernel from numba's cache instead of
+    compiling it beside the helper. True if it waited. A few microseconds where the helper
+    is at another kernel (one small file read); nothing where no helper runs."""
+    if not helper_running():
+        return False
+    path = _mark_path()
+    key = f"{module}.{name}"
+    if path is None or _read_mark(path) != key:
+        return False
+    t0 = time.monotonic()
+    while (time.monotonic() - t0 < timeout_s and helper_running()
+           and _read_mark(path) == key):
+        time.sleep(0.005)
+    log.debug("waited %.2f s for the kernel helper to compile %s", time.monotonic() - t0, key)
+    return True
 
 
 #: The lock file (in numba's cache folder) that lets one helper at a time compile into it.

@@ -279,3 +279,91 @@ def test_the_helper_imports_what_this_process_imports(monkeypatch, tmp_path):
 
     assert env.get("NUMBA_CACHE_DIR", "") == (str(config.CACHE_DIR) if config.CACHE_DIR
                                               else os.environ.get("NUMBA_CACHE_DIR", ""))
+
+
+def test_the_caller_waits_for_the_kernel_the_helper_is_compiling(tmp_path, monkeypatch):
+    """Where the helper's mark file names a kernel, a caller reaching that kernel waits until
+    the helper is past it (or has ended, or the timeout); at another kernel, or with no
+    helper, it does not wait."""
+    import threading
+    import time
+
+    mark = tmp_path / prewarm.MARK_NAME
+    monkeypatch.setattr(prewarm, "_mark_path", lambda: str(mark))
+    proc = _Proc(running=True)
+    monkeypatch.setitem(prewarm._state, "proc", proc)
+    assert prewarm.helper_running()
+    prewarm._write_mark(str(mark), "encoding.bin_points")
+    assert mark.read_text() == "encoding.bin_points"
+    t0 = time.monotonic()
+    assert prewarm.wait_for_helper("refine", "gate_scores") is False   # another kernel
+    assert time.monotonic() - t0 < 0.05
+
+    def move_on():
+        time.sleep(0.15)
+        prewarm._write_mark(str(mark), "encoding.finish_image")
+
+    threading.Thread(target=move_on).start()
+    t0 = time.monotonic()
+    assert prewarm.wait_for_helper("encoding", "bin_points") is True
+    assert 0.1 < time.monotonic() - t0 < 2.0
+    # the helper ends with the mark still naming the kernel: no wait past its end
+    prewarm._write_mark(str(mark), "encoding.bin_points")
+    threading.Timer(0.1, lambda: setattr(proc, "running", False)).start()
+    t0 = time.monotonic()
+    assert prewarm.wait_for_helper("encoding", "bin_points") is True
+    assert time.monotonic() - t0 < 2.0
+    assert prewarm.wait_for_helper("encoding", "bin_points") is False   # no helper now
+    # and never longer than the timeout
+    proc.running = True
+    t0 = time.monotonic()
+    assert prewarm.wait_for_helper("encoding", "bin_points", timeout_s=0.1) is True
+    assert time.monotonic() - t0 < 1.0
+    prewarm._write_mark(str(mark), None)
+    assert not mark.exists()
+    prewarm._write_mark(str(mark), None)   # nothing to remove: no error
+
+
+def test_the_helper_names_each_kernel_while_it_compiles_it(tmp_path, monkeypatch):
+    seen = []
+
+    class Disp:
+        class stats:
+            cache_hits = {"sig": 0}
+
+        def compile(self, sig):
+            seen.append(prewarm._read_mark(str(tmp_path / prewarm.MARK_NAME)))
+
+    monkeypatch.setattr(prewarm, "_mark_path", lambda: str(tmp_path / prewarm.MARK_NAME))
+    monkeypatch.setattr(prewarm, "_dispatcher", lambda module, name: Disp())
+    monkeypatch.setattr(prewarm, "_numba_type", lambda key: key)
+    monkeypatch.setitem(prewarm._state, "manifest",
+                        {"m": [["a", "one", []], ["b", "two", []]]})
+    assert prewarm.compile_kernels("m") == ["b.two", "a.one"]
+    assert seen == ["b.two", "a.one"]
+    assert not (tmp_path / prewarm.MARK_NAME).exists()   # removed at the end
+
+
+def test_kernels_wait_once_for_the_helper_then_are_the_dispatcher(monkeypatch):
+    from pcground._kernels import aot
+    from pcground._kernels.encoding import bin_points
+
+    waits = []
+    monkeypatch.setattr(aot, "_load", lambda: (None, {}, "off"))
+    monkeypatch.setattr(aot, "_handles", {})
+    monkeypatch.setattr(prewarm, "helper_running", lambda: True)
+    monkeypatch.setattr(prewarm, "wait_for_helper", lambda m, n: waits.append((m, n)))
+    k = aot.kernels("encoding", "bin_points")
+    assert isinstance(k, aot._Cold) and k.disp is bin_points
+    assert k.py_func is bin_points.py_func             # the dispatcher's attributes
+    assert repr(k).startswith("<kernel encoding.bin_points")
+    calls = []
+    k.disp = lambda *a: calls.append(a) or "done"       # no compile in this test
+    assert k(1, 2) == "done" and calls == [(1, 2)]
+    assert waits == [("encoding", "bin_points")]
+    assert aot.kernels("encoding", "bin_points") is not k    # the dispatcher from now on
+    assert k(3) == "done" and waits == [("encoding", "bin_points")]   # waited once
+    # no helper running: the dispatcher itself from the start
+    monkeypatch.setattr(prewarm, "helper_running", lambda: False)
+    monkeypatch.setattr(aot, "_handles", {})
+    assert aot.kernels("encoding", "bin_points") is bin_points
