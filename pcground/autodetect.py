@@ -40,6 +40,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -1130,7 +1131,8 @@ class _Failed:
 def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                  sensor_height: float | None = None, roll_deg: float | None = None,
                  pitch_deg: float | None = None, need_rings: bool = True,
-                 tracker: SetupTracker | None = None) -> SensorSetup:
+                 tracker: SetupTracker | None = None,
+                 then: Callable[[], None] | None = None) -> SensorSetup:
     """Resolve the sensor of one scan: given values win, the rest is detected.
 
     Parameters
@@ -1149,6 +1151,12 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         ring structure verifies against the sensor found on an earlier frame, the beam
         structure search, the profile match and the optical centre are taken from there
         (``details["setup_tracked"]``); the rings and the mounting are always this frame's.
+    then : callable, optional
+        Called with no arguments once the mounting's ground-plane fit has been handed to the
+        helper thread (:func:`pcground.runtime.run_beside`), before the ring structure is
+        searched: a caller's own work queued there (:func:`pcground.runtime.queue_beside`)
+        runs after the fit, beside the search.
+        Not called where nothing is detected (a setup resolved already, too few points).
 
     Returns
     -------
@@ -1198,6 +1206,8 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
             plane_job = run_beside(n_valid, _fit_plane_sample, _plane_sample(c.xyz, c.valid))
         except DetectionError as err:
             plane_job = _Failed(err)
+    if then is not None:
+        then()
     rec = tracker.current(given_prof) if tracker is not None else None
     st = _tracked_structure(c, rec) if rec is not None else None
     if st is None:

@@ -273,13 +273,30 @@ class GroundSegmenter:
         from .autodetect import detect_setup
 
         t0 = time.perf_counter()
+        beside: dict[str, Any] = {}
+        started = False
+
+        def start() -> None:
+            nonlocal started
+            if not started:
+                started = True
+                beside.update(self._beside_detection(sub))
+
         kw = self._detect_kwargs()
         setup = detect_setup(c, kw.pop("sensor", None), need_rings=self.needs_rings,
-                             tracker=self.setup_tracker, **kw)
+                             tracker=self.setup_tracker, then=start, **kw)
+        start()   # where the detection had nothing to detect
         if n_valid != len(c):
             setup = setup.subset(valid)
         timings["detect"] = (time.perf_counter() - t0) * 1e3
-        return Cloud(sub.xyz, sub.attrs, sub.valid, {**sub.meta, "_setup": setup})
+        return Cloud(sub.xyz, sub.attrs, sub.valid, {**sub.meta, **beside, "_setup": setup})
+
+    def _beside_detection(self, sub: Cloud) -> dict[str, Any]:
+        """Work on the valid points ``sub`` alone that a method starts on a helper thread
+        during the sensor detection, behind its ground-plane fit
+        (:func:`pcground.runtime.queue_beside` jobs), as private ``meta`` entries of the
+        cloud that :meth:`_segment` receives; none by default."""
+        return {}
 
     @property
     def setup_tracker(self):

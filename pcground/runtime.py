@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["CpuInfo", "cpu_info", "available_cores", "free_cores", "ThreadPolicy",
            "tune_malloc", "MALLOC_ENV", "set_kernel_threads", "frame_threads", "run_beside",
-           "KERNEL_THREADS_ENV"]
+           "queue_beside", "KERNEL_THREADS_ENV"]
 
 # oneDNN's ISA names, weakest first (ONEDNN_MAX_CPU_ISA); the AMX / BF16 levels are the ones
 # that give bf16 convolutions their speed.
@@ -462,3 +462,20 @@ def run_beside(n_items: int, fn, *args, **kwargs) -> _Deferred:
     (:func:`pcground.autodetect.detect_setup`, 4.2 instead of 5.1 ms per KITTI frame on the
     development machine)."""
     return _Deferred(fn, args, kwargs, frame_threads(n_items) > 1)
+
+
+def queue_beside(n_items: int, fn, *args, **kwargs) -> _Deferred:
+    """:func:`run_beside`, but also where the helper thread is busy with an earlier job: this
+    one then runs after it (the helper threads take their jobs in order). For a frame's
+    second job when the first one ends sooner than the caller needs this one's result: e.g.
+    the CNN's refinement cells behind the detection's ground-plane fit, both done while the
+    calling thread recovers the rings. Deferred to ``.result()`` where :func:`run_beside`
+    would defer it with an idle helper (a small cloud, one free core, a cap of 1)."""
+    return _Deferred(fn, args, kwargs, _helper_allowed(n_items))
+
+
+def _helper_allowed(n_items: int) -> bool:
+    """Whether :func:`frame_threads` would allow two threads with no helper busy."""
+    if n_items < SPLIT_MIN_POINTS or _kernel_cap() <= 1:
+        return False
+    return min(_frame_policy().next(), _cores_now(), n_items // (SPLIT_MIN_POINTS // 2)) > 1

@@ -738,6 +738,40 @@ def test_segmenters_track_their_sensor_unless_told_not_to():
     assert pcground.make_segmenter("ring_breakpoint").setup_tracker.hits == 0  # per segmenter
 
 
+def test_detect_setup_calls_then_once_the_plane_fit_is_handed_over(kitti_like, monkeypatch):
+    """``then`` runs once, right after the ground-plane fit went to the helper thread and
+    before the ring structure is searched; not where nothing is detected."""
+    import pcground.autodetect as ad
+
+    events = []
+    real_run, real_beam = ad.run_beside, ad.beam_structure
+
+    def run(n, fn, *a, **k):
+        events.append("plane")
+        return real_run(n, fn, *a, **k)
+
+    def beam(c):
+        events.append("rings")
+        return real_beam(c)
+
+    monkeypatch.setattr(ad, "run_beside", run)
+    monkeypatch.setattr(ad, "beam_structure", beam)
+    cloud = kitti_like[0]
+    ref = detect_setup(cloud)
+    events.clear()
+    got = detect_setup(cloud, then=lambda: events.append("then"))
+    assert events == ["plane", "then", "rings"]
+    assert (got.sensor.name, got.height, got.roll_deg) == (ref.sensor.name, ref.height,
+                                                           ref.roll_deg)
+    events.clear()   # the mounting given: no plane fit, then still before the rings
+    detect_setup(cloud, sensor_height=1.73, roll_deg=0.0, pitch_deg=0.0,
+                 then=lambda: events.append("then"))
+    assert events == ["then", "rings"]
+    events.clear()   # too few points: nothing detected, nothing called
+    detect_setup(cloud.xyz[:10], then=lambda: events.append("then"))
+    assert events == []
+
+
 def test_real_kitti_frames_tracked_as_detected_alone():
     from pcground.autodetect import SetupTracker
 

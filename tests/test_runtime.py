@@ -231,6 +231,38 @@ def test_run_beside_runs_on_a_helper_thread_and_passes_errors(two_free_cores):
         rt.run_beside(10, boom).result()
 
 
+def test_queue_beside_runs_behind_a_busy_helper(two_free_cores):
+    """run_beside defers a job to its result() while the helper thread is busy; queue_beside
+    hands it to the helper anyway, to run when the earlier job is done."""
+    import threading
+
+    rt = two_free_cores
+    gate = threading.Event()
+    order = []
+
+    def first():
+        gate.wait(5)
+        order.append("first")
+        return threading.current_thread().name
+
+    def second():
+        order.append("second")
+        return threading.current_thread().name
+
+    j1 = rt.run_beside(120_000, first)
+    deferred = rt.run_beside(120_000, second)      # the helper is busy: deferred
+    queued = rt.queue_beside(120_000, second)      # behind the first job, on the helper
+    gate.set()
+    assert j1.result().startswith("pcground-kernel")
+    assert queued.result().startswith("pcground-kernel")
+    assert order == ["first", "second"]
+    assert deferred.result() == threading.current_thread().name
+    # a small cloud or a cap of 1: deferred as run_beside defers
+    assert rt.queue_beside(10, second).result() == threading.current_thread().name
+    rt.set_kernel_threads(1)
+    assert rt.queue_beside(120_000, second).result() == threading.current_thread().name
+
+
 def test_run_beside_works_in_a_forked_child(two_free_cores):
     import multiprocessing as mp
 

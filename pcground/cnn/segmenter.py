@@ -557,13 +557,30 @@ class CNNSegmenter(GroundSegmenter):
 
     def _cells_beside(self, cloud):
         """The refinement's cells of ``cloud`` started on a helper thread (beside the encoding
-        and the network) where a core is free; None without refinement."""
+        and the network) where a core is free; None without refinement. The cells started
+        during the detection (:meth:`_beside_detection`) where they are of this cloud's
+        points."""
         if self.refine_height is None:
             return None
+        early = cloud.meta.get("_cells")
+        if early is not None and early[0] is cloud.xyz:
+            return early[1]
         from ..runtime import run_beside
         from .inference import refine_cells
 
         return run_beside(len(cloud), refine_cells, cloud.xyz)
+
+    def _beside_detection(self, sub):
+        """The refinement's cells of the valid points, queued on the helper thread behind the
+        detection's ground-plane fit: both are done while the detection recovers the rings,
+        and the encoding then runs with the helper idle. Taken where the network sees these
+        points as they are (no levelling or shift: ``_cells_beside``)."""
+        if self.refine_height is None:
+            return {}
+        from ..runtime import queue_beside
+        from .inference import refine_cells
+
+        return {"_cells": (sub.xyz, queue_beside(len(sub), refine_cells, sub.xyz))}
 
     def _coverage(self, setup) -> str | None:
         """Why the main weights do not cover the detected sensor (None: they do); the answer
@@ -722,7 +739,9 @@ class CNNSegmenter(GroundSegmenter):
                 batch.append((i, c, net_cloud, setup))
         if batch:
             nets = [b[2] for b in batch]
-            scores = [self._refine(nc, sc) for nc, sc in zip(nets, self._scores(nets))]
+            cells = [self._cells_beside(nc) for nc in nets]   # (started during the detection)
+            scores = [self._refine(nc, sc, cc) for nc, sc, cc in
+                      zip(nets, self._scores(nets), cells)]
             total = (time.perf_counter() - t0) * 1e3
             for (i, c, _, setup), sub_score in zip(batch, scores):
                 s = np.zeros(len(c), np.float32)

@@ -82,6 +82,38 @@ def test_refine_scores_takes_the_cells_computed_beforehand():
         refine_scores(xyz[:-1], score, 0.5, 0.3)
 
 
+def test_cnn_takes_the_refinement_cells_started_during_the_detection(urban_scan,
+                                                                     monkeypatch):
+    """The CNN starts the refinement's cells of the valid points during the detection and
+    takes them where the network sees those very points; where it levels or shifts them
+    (a mounting outside what training covered) it computes the cells of what it sees."""
+    import pcground
+    from pcground.cnn import inference
+    from pcground.cnn.segmenter import HEIGHT_ENVELOPE
+
+    seen = []
+    real = inference.refine_cells
+    monkeypatch.setattr(inference, "refine_cells", lambda xyz: seen.append(xyz) or real(xyz))
+    cloud = urban_scan[0]
+    seg = pcground.make_segmenter("cnn")
+    if seg.refine_height is None:
+        pytest.skip("the default weights run without the refinement")
+    a = seg.segment(cloud)
+    assert len(seen) == 1 and len(seen[0]) == int(a.valid.sum())
+    off = pcground.make_segmenter("cnn", refine_height=0)
+    seen.clear()
+    off.segment(cloud)
+    assert seen == []                                   # no refinement: no cells at all
+    # the same scan from a sensor mounted higher than the training's envelope: levelled and
+    # shifted for the network, so the cells of the early job are not of its points
+    high = cloud.xyz - np.float32([0.0, 0.0, HEIGHT_ENVELOPE + 1.0])
+    seen.clear()
+    b = seg.segment(np.c_[high, cloud.intensity])
+    assert len(seen) == 2 and seen[1] is not seen[0]
+    np.testing.assert_array_equal(b.score, pcground.make_segmenter("cnn").segment(
+        np.c_[high, cloud.intensity]).score)
+
+
 def test_cnn_refine_height_parameter(small_cloud):
     pytest.importorskip("torch")
     import pcground
