@@ -279,6 +279,10 @@ def kernels(module: str, *names: str) -> Any:
 
 
 _handles: dict[tuple[str, str, str], Any] = {}
+#: (running, wait) of this process's kernel helper (:mod:`.prewarm` sets them when it starts
+#: one): ``running()`` whether it still compiles, ``wait(module, name)`` waits where it is
+#: compiling that kernel (:func:`.prewarm.wait_for_helper`).
+_helper: tuple[Callable[[], bool], Callable[[str, str], Any]] | None = None
 
 
 class _Cold:
@@ -296,9 +300,9 @@ class _Cold:
 
     def __call__(self, *args):
         if not self._waited:
-            from . import prewarm
-
-            prewarm.wait_for_helper(self.module, self.name)
+            helper = _helper
+            if helper is not None:
+                helper[1](self.module, self.name)
             self._waited = True
             _handles[(_target(), self.module, self.name)] = self.disp
         return self.disp(*args)
@@ -314,9 +318,8 @@ def _handle(module: str, name: str) -> Any:
     mod, record, _ = _load()
     if mod is None:
         disp = getattr(importlib.import_module(f"pcground._kernels.{module}"), name)
-        from . import prewarm
-
-        return _Cold(disp, module, name) if prewarm.helper_running() else disp
+        helper = _helper
+        return _Cold(disp, module, name) if helper is not None and helper[0]() else disp
     compiled = []
     for ex in record.get("exports", ()):
         if ex["module"] == module and ex["name"] == name:

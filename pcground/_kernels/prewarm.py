@@ -206,6 +206,9 @@ def start(method: str) -> bool:
                 log.debug("no kernel helper for %s: %s", method, why)
                 return False
             proc = _state["proc"] = _spawn(method)
+            from . import aot
+
+            aot._helper = (helper_running, wait_for_helper)   # (its JIT handles wait for it)
         threading.Thread(target=_reap, args=(proc, method), daemon=True,
                          name="pcground-prewarm-reaper").start()
         log.info("numba's cache is empty: compiling %s's kernels in a helper process too "

@@ -351,8 +351,7 @@ def test_kernels_wait_once_for_the_helper_then_are_the_dispatcher(monkeypatch):
     waits = []
     monkeypatch.setattr(aot, "_load", lambda: (None, {}, "off"))
     monkeypatch.setattr(aot, "_handles", {})
-    monkeypatch.setattr(prewarm, "helper_running", lambda: True)
-    monkeypatch.setattr(prewarm, "wait_for_helper", lambda m, n: waits.append((m, n)))
+    monkeypatch.setattr(aot, "_helper", (lambda: True, lambda m, n: waits.append((m, n))))
     k = aot.kernels("encoding", "bin_points")
     assert isinstance(k, aot._Cold) and k.disp is bin_points
     assert k.py_func is bin_points.py_func             # the dispatcher's attributes
@@ -363,7 +362,17 @@ def test_kernels_wait_once_for_the_helper_then_are_the_dispatcher(monkeypatch):
     assert waits == [("encoding", "bin_points")]
     assert aot.kernels("encoding", "bin_points") is not k    # the dispatcher from now on
     assert k(3) == "done" and waits == [("encoding", "bin_points")]   # waited once
-    # no helper running: the dispatcher itself from the start
-    monkeypatch.setattr(prewarm, "helper_running", lambda: False)
-    monkeypatch.setattr(aot, "_handles", {})
-    assert aot.kernels("encoding", "bin_points") is bin_points
+    # no helper running, or none started: the dispatcher itself from the start
+    for helper in ((lambda: False, None), None):
+        monkeypatch.setattr(aot, "_helper", helper)
+        monkeypatch.setattr(aot, "_handles", {})
+        assert aot.kernels("encoding", "bin_points") is bin_points
+
+
+def test_starting_the_helper_hands_its_wait_to_the_kernels(fake):
+    from pcground._kernels import aot
+
+    mp, spawned = fake
+    mp.setattr(aot, "_helper", None)
+    assert prewarm.start("cnn") is True
+    assert aot._helper == (prewarm.helper_running, prewarm.wait_for_helper)
