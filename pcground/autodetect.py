@@ -1155,8 +1155,8 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         Called with no arguments once the mounting's ground-plane fit has been handed to the
         helper thread (:func:`pcground.runtime.run_beside`), before the ring structure is
         searched: a caller's own work queued there (:func:`pcground.runtime.queue_beside`)
-        runs after the fit, beside the search.
-        Not called where nothing is detected (a setup resolved already, too few points).
+        runs after the fit, beside the search. Not called where nothing is detected (a setup
+        resolved already, too few points).
 
     Returns
     -------

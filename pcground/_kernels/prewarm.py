@@ -270,14 +270,13 @@ def _write_mark(path: str | None, kernel: str | None) -> None:
     """Name ``kernel`` in the mark file (None: remove it); atomically, never failing."""
     if path is None:
         return
+    from ..io._atomic import atomic_write_text
+
     try:
         if kernel is None:
             os.remove(path)
-            return
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            f.write(kernel)
-        os.replace(tmp, path)
+        else:
+            atomic_write_text(path, kernel)
     except OSError:
         pass
 
