@@ -548,6 +548,48 @@ def test_wrap_rings_maps_through_a_table_as_map_rings_does():
         assert bad == want_bad
 
 
+def _wrap_rings_reference(xyz, valid, ref_cos, ref_sin):
+    """The wrap count by its definition: the diamond angle of every valid point with
+    |x| + |y| > 0, a new ring where it falls by more than 2 from one such point to the next."""
+    x0, y0 = xyz[:, 0].astype(np.float64), xyz[:, 1].astype(np.float64)
+    x, y = x0 * ref_cos + y0 * ref_sin, y0 * ref_cos - x0 * ref_sin
+    s = np.abs(x) + np.abs(y)
+    use = valid & (s > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = np.where(y >= 0, 1.0 - x / s, 3.0 + x / s)[use]
+    step = np.zeros(len(xyz), np.int64)
+    step[np.flatnonzero(use)[1:]] = (a[:-1] - a[1:]) > 2.0
+    return np.cumsum(step).astype(np.int32)
+
+
+def test_wrap_rings_counts_wraps_as_the_diamond_angle_defines_them():
+    """The kernel divides only where the angle can fall by more than half a turn (from y < 0
+    to y >= 0); its rings are those of the angle computed at every point: gaps of up to half
+    a turn, points on the reference axis (y == 0 on either side), at the origin, invalid ones,
+    a scan that starts below the axis, and points where the turn reverses."""
+    from pcground._kernels.rings import wrap_rings
+
+    rng = np.random.default_rng(11)
+    for trial in range(20):
+        turns = int(rng.integers(1, 8))
+        az = np.concatenate([np.sort(rng.uniform(-np.pi, np.pi, 200)) for _ in range(turns)])
+        keep = rng.uniform(size=az.size) > rng.uniform(0, 0.6)   # gaps
+        az = az[keep]
+        r = rng.uniform(0.5, 40, az.size)
+        xyz = np.c_[r * np.cos(az), r * np.sin(az), rng.normal(size=az.size)]
+        k = rng.integers(0, az.size, 12)
+        xyz[k[:4], 1] = 0.0                 # on the axis, in front and behind
+        xyz[k[4:6], :2] = 0.0               # at the origin
+        xyz[k[6:8], 1] = -0.0
+        xyz[k[8:], :] = np.nan              # invalid
+        xyz = xyz.astype(np.float32)
+        valid = np.isfinite(xyz).all(1) & (rng.uniform(size=len(xyz)) > 0.05)
+        ref = float(rng.uniform(-np.pi, np.pi)) if trial % 2 else 0.0
+        c, s = float(np.cos(ref)), float(np.sin(ref))
+        raw, _, _ = wrap_rings(xyz, valid, c, s, np.zeros(0, np.int64), 0)
+        np.testing.assert_array_equal(raw, _wrap_rings_reference(xyz, valid, c, s))
+
+
 def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
     """lowest_two on the sample gathered from the cloud (float64) gives the cells of the
     cloud's float32 coordinates (numba's float() of a float32 stays float32) and each cell's

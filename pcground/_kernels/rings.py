@@ -81,8 +81,13 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     mapped = np.empty(n if m else 0, dtype=np.int32)
     bad = 0
     ring = 0
-    have_prev = False
-    prev = 0.0
+    # the previous point's rotated x, its |x| + |y| and whether its y < 0. The diamond angle
+    # is 1 - x / s in [0, 2] where y >= 0 and 3 + x / s in [2, 4] where y < 0, so it can fall
+    # by more than 2 only from a point with y < 0 to one with y >= 0: the two divisions are
+    # made there only (the same expressions, so the same wraps)
+    px = 0.0
+    ps = 1.0
+    pneg = False   # False before the first point: no wrap there
     t = _mapped_id(table, 0, n_beams)   # the current ring's mapped id (-1: none)
     for i in range(n):
         if valid[i]:
@@ -92,12 +97,13 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
             y = y0 * ref_cos - x0 * ref_sin
             s = abs(x) + abs(y)
             if s > 0.0:
-                a = 1.0 - x / s if y >= 0.0 else 3.0 + x / s
-                if have_prev and prev - a > 2.0:
+                neg = y < 0.0
+                if pneg and not neg and (3.0 + px / ps) - (1.0 - x / s) > 2.0:
                     ring += 1
                     t = _mapped_id(table, ring, n_beams)
-                prev = a
-                have_prev = True
+                px = x
+                ps = s
+                pneg = neg
         out[i] = ring
         if m:
             mapped[i] = t
