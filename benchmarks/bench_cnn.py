@@ -68,6 +68,25 @@ def pw_mask(pts):
     return m
 
 
+def pw_kept():
+    """Patchwork++ as one instance kept across frames (as a sequence runs it: its adaptive
+    thresholds and buffers carry over), a callable like :func:`pw_mask`. The benchmark's
+    reference makes a new instance per frame (DESIGN.md: one per unrelated frame); this one
+    shows how much of Patchwork++'s time that costs."""
+    import pypatchworkpp
+
+    p = pypatchworkpp.Parameters()
+    p.verbose = False
+    pw = pypatchworkpp.patchworkpp(p)
+
+    def run(pts):
+        pw.estimateGround(np.ascontiguousarray(pts, np.float32))
+        m = np.zeros(len(pts), bool)
+        m[np.asarray(pw.getGroundIndices(), np.int64)] = True
+        return m
+    return run
+
+
 def pw_ms(clouds, repeat: int) -> float:
     return float(np.median([median_ms(lambda c=c: pw_mask(c.to_numpy()), repeat)
                             for c in clouds]))
@@ -267,6 +286,12 @@ def interleaved(models: list[str], clouds, rounds: int) -> dict:
           + " (median of per-pair ratios)", flush=True)
     for m, acc in stages.items():
         print(f"  {m}: {stage_line(acc, pw)}", flush=True)
+    # the same engines against one Patchwork++ instance kept across the frames
+    defaults = {m: timed(segs[m], {}) for m in models}
+    kept, pw_k = alternate(defaults, pw_kept(), arrays, rounds)
+    print(f"  against one Patchwork++ instance kept across the frames (as on a sequence; "
+          f"{pw_k:.2f} ms against {pw:.2f} ms new per frame): " + "; ".join(
+              f"{m} {v:.2f}x" for m, v in kept.items()), flush=True)
     return out
 
 

@@ -8,6 +8,7 @@ import importlib
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -278,6 +279,41 @@ def test_each_engine_alternates_with_the_reference_on_its_own():
     assert names[per_engine:] == ["ref", "b"] * (per_engine // 2)
     for (r, fa), (e, fb) in zip(calls[::2], calls[1::2]):
         assert r == "ref" and e in "ab" and fa == fb
+
+
+def test_the_kept_patchwork_reference_makes_one_instance(monkeypatch):
+    """bench_cnn's second reference: one Patchwork++ instance for every frame (as on a
+    sequence), against pw_mask's new instance per frame; both give the ground indices' mask."""
+    import types
+
+    with _benchmarks_on_path():
+        bench_cnn = importlib.import_module("bench_cnn")
+    made = []
+
+    class FakePW:
+        def __init__(self, params):
+            made.append(self)
+            self.n = 0
+
+        def estimateGround(self, pts):
+            assert pts.dtype == np.float32 and pts.flags.c_contiguous
+            self.n = len(pts)
+
+        def getGroundIndices(self):
+            return np.arange(0, self.n, 2)
+
+    fake = types.SimpleNamespace(Parameters=lambda: types.SimpleNamespace(verbose=True),
+                                 patchworkpp=FakePW)
+    monkeypatch.setitem(sys.modules, "pypatchworkpp", fake)
+    run = bench_cnn.pw_kept()
+    frames = [np.zeros((5, 4), np.float64), np.zeros((4, 4), np.float32)]
+    masks = [run(f) for f in frames for _ in range(2)]
+    assert len(made) == 1
+    assert [m.tolist() for m in masks[::2]] == [[True, False, True, False, True],
+                                                [True, False, True, False]]
+    for f in frames:
+        bench_cnn.pw_mask(f)
+    assert len(made) == 3   # a new instance per call
 
 
 def test_stage_line_reads_the_stages_and_what_they_leave():
