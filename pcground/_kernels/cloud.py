@@ -12,7 +12,7 @@ from numba import njit
 def copy_xyz(a: np.ndarray) -> np.ndarray:
     """A C-contiguous float32 (N, 3) copy of the float32 (N, 3) view ``a`` (any strides)."""
     n = a.shape[0]
-    out = np.empty((n, 3), dtype=np.float32)
+    out = np.empty(n * 3, dtype=np.float32).reshape((n, 3))
     for i in range(n):
         out[i, 0] = a[i, 0]
         out[i, 1] = a[i, 1]
@@ -45,7 +45,7 @@ def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     intensity, and the valid rows (finite, not all-zero coordinates and a finite intensity,
     as :func:`valid_rows`): bool (N,)."""
     n = a.shape[0]
-    xyz = np.empty((n, 3), dtype=np.float32)
+    xyz = np.empty(n * 3, dtype=np.float32).reshape((n, 3))
     inten = np.empty(n, dtype=np.float32)
     valid = np.empty(n, dtype=np.bool_)
     for i in range(n):

@@ -18,7 +18,13 @@ def _atan2_f32(y, x):
     vectorise. Callers decide values near a bin edge with ``math.atan2``."""
     ax = abs(x)
     ay = abs(y)
-    a = min(ax, ay) / max(max(ax, ay), np.float32(1e-30))
+    # min / max written out (as numba's builtins compute them: the second value where it
+    # compares below / above the first): the builtins are implementations that every
+    # process compiles on first use
+    lo = ay if ay < ax else ax
+    hi = ay if ay > ax else ax
+    tiny = np.float32(1e-30)
+    a = lo / (tiny if tiny > hi else hi)
     s = a * a
     r = (((((np.float32(-0.0117212) * s + np.float32(0.05265332)) * s
             - np.float32(0.11643287)) * s + np.float32(0.19354346)) * s
@@ -66,7 +72,8 @@ def _bin_index(xyz, rings, valid, n_rings, columns, pos, rng, index):
         f = np.float64(pos[i])
         c = int(f)
         frac = f - c
-        c = max(0, min(c, top))
+        c = top if top < c else c
+        c = c if c > 0 else 0
         ok = (valid[i] and r >= 0 and r < n_rings and math.isfinite(rng[i])
               and math.isfinite(xyz[i, 2]))
         edge = frac < margin or frac > 1.0 - margin
@@ -94,8 +101,10 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
     n = xyz.shape[0]
     nb = n_rings * columns
     index = np.empty(n, dtype=np.int32)
-    sums = np.zeros((nb, 3), dtype=np.float64)
-    counts = np.zeros(nb, dtype=np.int32)
+    sums = np.empty(nb * 3, dtype=np.float64).reshape((nb, 3))
+    sums[:] = 0.0
+    counts = np.empty(nb, dtype=np.int32)
+    counts[:] = 0
     pos = np.empty(n, dtype=np.float32)
     rng = np.empty(n, dtype=np.float64)
     _azimuth_positions(xyz, columns, pos, rng)
@@ -118,7 +127,8 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
         if b < 0:  # near a column edge: decided exactly
             c = int(math.floor((math.atan2(np.float64(xyz[i, 1]), np.float64(xyz[i, 0]))
                                 + _PI) / width))
-            b = rings[i] * columns + max(0, min(c, columns - 1))
+            c = columns - 1 if columns - 1 < c else c
+            b = rings[i] * columns + (c if c > 0 else 0)
             index[i] = b
         if b != cur:
             if cur >= 0:
@@ -216,7 +226,8 @@ def finish_image(sums, counts, height_norm, out, valid):
                 out[0, r, c] = 0.0
                 out[1, r, c] = 0.0
                 out[2, r, c] = 0.0
-    row_has = np.zeros(n_rings, dtype=np.bool_)
+    row_has = np.empty(n_rings, dtype=np.bool_)
+    row_has[:] = False
     for r in range(n_rings):
         first = -1
         for c in range(columns):
@@ -268,8 +279,10 @@ def bin_z_range(xyz, index, n_bins):
     """Height span (max z - min z, metres) of the points of every flat bin, float32
     (n_bins,); 0 for bins without a point. ``index``: :func:`bin_points`' flat bin of every
     point (-1: none)."""
-    lo = np.full(n_bins, np.inf, dtype=np.float32)
-    hi = np.full(n_bins, -np.inf, dtype=np.float32)
+    lo = np.empty(n_bins, dtype=np.float32)
+    lo[:] = np.inf
+    hi = np.empty(n_bins, dtype=np.float32)
+    hi[:] = -np.inf
     for i in range(index.shape[0]):
         b = index[i]
         if b < 0 or b >= n_bins:
@@ -279,7 +292,8 @@ def bin_z_range(xyz, index, n_bins):
             lo[b] = z
         if z > hi[b]:
             hi[b] = z
-    out = np.zeros(n_bins, dtype=np.float32)
+    out = np.empty(n_bins, dtype=np.float32)
+    out[:] = 0.0
     for b in range(n_bins):
         if hi[b] >= lo[b]:
             out[b] = hi[b] - lo[b]
@@ -307,7 +321,7 @@ def backproject_k(pred, index, fill):
     n = index.shape[0]
     kch = pred.shape[0]
     size = pred.shape[1]
-    out = np.empty((n, kch), dtype=np.float32)
+    out = np.empty(n * kch, dtype=np.float32).reshape((n, kch))
     for i in range(n):
         k = index[i]
         if k >= 0 and k < size:

@@ -14,7 +14,7 @@ def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_m
     """Indices (int64, ascending) of every ``step``-th point that is valid with horizontal
     range in [r_min, r_max]."""
     n = xyz.shape[0]
-    step = max(1, step)
+    step = step if step > 1 else 1
     out = np.empty(n // step + 1, dtype=np.int64)
     k = 0
     for i in range(0, n, step):
@@ -42,7 +42,8 @@ def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: in
     for c in range(n_cells):
         low1[c] = -1
         low2[c] = -1
-    count = np.zeros(n_cells, dtype=np.int64)
+    count = np.empty(n_cells, dtype=np.int64)
+    count[:] = 0
     two_pi = 2.0 * math.pi
     for i in range(p.shape[0]):
         # float32, as the cloud's coordinates are (the range and the sector in float32)
@@ -96,12 +97,18 @@ def tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: i
     ``t_r`` eliminated in closed form; rings with fewer than ``min_count`` points do not
     count. Returns (m (3, 3), b (3,), per-ring counts (n,)), float64 sums in one pass."""
     # per ring: count, sum d^2, sum a d (a = 1, x, y), sum z d, sum a b, sum a z
-    cnt = np.zeros(n)
-    sdd = np.zeros(n)
-    ad = np.zeros((n, 3))
-    zd = np.zeros(n)
-    ab = np.zeros((n, 6))   # 11, 1x, 1y, xx, xy, yy
-    az = np.zeros((n, 3))
+    cnt = np.empty(n, dtype=np.float64)
+    cnt[:] = 0.0
+    sdd = np.empty(n, dtype=np.float64)
+    sdd[:] = 0.0
+    ad = np.empty(n * 3, dtype=np.float64).reshape((n, 3))
+    ad[:] = 0.0
+    zd = np.empty(n, dtype=np.float64)
+    zd[:] = 0.0
+    ab = np.empty(n * 6, dtype=np.float64).reshape((n, 6))   # 11, 1x, 1y, xx, xy, yy
+    ab[:] = 0.0
+    az = np.empty(n * 3, dtype=np.float64).reshape((n, 3))
+    az[:] = 0.0
     for j in range(idx.shape[0]):
         i = idx[j]
         r = rings[i]
@@ -126,8 +133,10 @@ def tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: i
         az[r, 0] += z
         az[r, 1] += x * z
         az[r, 2] += y * z
-    m = np.zeros((3, 3))
-    b = np.zeros(3)
+    m = np.empty(3 * 3, dtype=np.float64).reshape((3, 3))
+    m[:] = 0.0
+    b = np.empty(3, dtype=np.float64)
+    b[:] = 0.0
     for r in range(n):
         if cnt[r] < min_count or not sdd[r] > 0.0:   # (all at d = 0: no slope to eliminate)
             continue
@@ -137,8 +146,8 @@ def tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: i
             for c in range(3):
                 # the (a, c) product's column of ab: 0 1 2 / 1 3 4 / 2 4 5 (an index, not
                 # an array literal: that is a 0.2 s compile of its own in a cold first call)
-                lo = min(a, c)
-                m[a, c] += ab[r, 3 * lo - lo * (lo - 1) // 2 + max(a, c) - lo] \
+                lo = c if c < a else a
+                m[a, c] += ab[r, 3 * lo - lo * (lo - 1) // 2 + (c if c > a else a) - lo] \
                     - ad[r, a] * ad[r, c] / s
     return m, b, cnt
 
@@ -154,7 +163,8 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
     than 0.5 m below: -2; ties: the earlier). Returns (normal, offset, hypotheses kept); no
     hypothesis kept: a zero normal."""
     k = tri.shape[0]
-    hyp = np.zeros((k, 4))          # nx, ny, nz, offset
+    hyp = np.empty(k * 4, dtype=np.float64).reshape((k, 4))          # nx, ny, nz, offset
+    hyp[:] = 0.0
     score = np.empty(k, dtype=np.int64)
     for h in range(k):
         score[h] = -(1 << 40)
@@ -188,11 +198,13 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
         score[h] = _plane_score(seeds, nx, ny, nz, off, 0.15)
         n_keep += 1
     if n_keep == 0:
-        return np.zeros(3), 0.0, 0
+        none = np.empty(3, dtype=np.float64)
+        none[:] = 0.0
+        return none, 0.0, 0
     # the n_top best by the seeds (ties: the earlier), decided on p (ties: the earlier)
     best_h = -1
     best_full = 0
-    for _ in range(min(n_top, n_keep)):
+    for _ in range(n_keep if n_keep < n_top else n_top):
         t = 0   # the first best, as np.argmax (whose implementation compiles for 0.13 s)
         for h in range(1, k):
             if score[h] > score[t]:
@@ -221,14 +233,16 @@ def plane_moments(p: np.ndarray, normal: np.ndarray, c: float, tol: float,
     """Count, mean (3,) and scatter matrix (3, 3) of the points ``p`` within ``tol`` of the
     plane ``normal . q = c`` (two passes: the scatter about the mean)."""
     n = 0
-    mean = np.zeros(3)
+    mean = np.empty(3, dtype=np.float64)
+    mean[:] = 0.0
     for q in range(p.shape[0]):
         dd = p[q, 0] * normal[0] + p[q, 1] * normal[1] + p[q, 2] * normal[2] - c
         if abs(dd) < tol:
             n += 1
             for a in range(3):
                 mean[a] += p[q, a]
-    scatter = np.zeros((3, 3))
+    scatter = np.empty(3 * 3, dtype=np.float64).reshape((3, 3))
+    scatter[:] = 0.0
     if n == 0:
         return 0, mean, scatter
     for a in range(3):
@@ -264,7 +278,8 @@ def _smallest_eigvec(a: np.ndarray) -> np.ndarray:
     a11 = a[1, 1]
     a12 = a[1, 2]
     a22 = a[2, 2]
-    out = np.zeros(3)
+    out = np.empty(3, dtype=np.float64)
+    out[:] = 0.0
     out[2] = 1.0
     q = (a00 + a11 + a22) / 3.0
     b00 = a00 - q
@@ -276,7 +291,8 @@ def _smallest_eigvec(a: np.ndarray) -> np.ndarray:
     p = math.sqrt(p2)
     r = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
          + a02 * (a01 * a12 - b11 * a02)) / (2.0 * p2 * p)   # det((a - q I) / p) / 2
-    r = min(1.0, max(-1.0, r))
+    r = r if r > -1.0 else -1.0
+    r = r if r < 1.0 else 1.0
     lam = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)   # the smallest
     r0x = a00 - lam
     r1y = a11 - lam
@@ -347,12 +363,13 @@ def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: i
         for c in range(n_cells):
             if low1[c] >= 0:
                 m += 1
-    zero = np.zeros(3)
+    zero = np.empty(3, dtype=np.float64)
+    zero[:] = 0.0
     if m < 3:
         return 1, zero, 0.0, 0
     if m >= tri_all.shape[0]:
         return 3, zero, 0.0, 0
-    seeds = np.empty((m, 3))
+    seeds = np.empty(m * 3, dtype=np.float64).reshape((m, 3))
     j = 0
     for c in range(n_cells):
         i = (low2[c] if count[c] >= 3 else -1) if second else low1[c]
@@ -389,8 +406,10 @@ def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.
     k = cands.shape[0]
     m = p.shape[0]
     nb = int(180.0 / bin_deg) + 2
-    h = np.zeros(nb, dtype=np.int64)
-    out = np.zeros(k)
+    h = np.empty(nb, dtype=np.int64)
+    h[:] = 0
+    out = np.empty(k, dtype=np.float64)
+    out[:] = 0.0
     to_bin = 180.0 / math.pi / bin_deg
     for c in range(k):
         cx, cy, cz = cands[c, 0], cands[c, 1], cands[c, 2]
@@ -405,7 +424,8 @@ def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.
         s = 0.0
         for b in range(nb):
             s += float(h[b]) * float(h[b])
-        out[c] = s / max(float(m) * float(m), 1.0)
+        mm = float(m) * float(m)
+        out[c] = s / (1.0 if 1.0 > mm else mm)
     return out
 
 
@@ -489,11 +509,13 @@ def ring_medians_spread(el, r, n, min_count):
         Median over the finite values of |el - its ring's median| (inf when there is none).
     """
     m = el.shape[0]
-    cnt = np.zeros(n, dtype=np.int64)
+    cnt = np.empty(n, dtype=np.int64)
+    cnt[:] = 0
     for j in range(m):
         if 0 <= r[j] < n and math.isfinite(el[j]):
             cnt[r[j]] += 1
-    start = np.zeros(n + 1, dtype=np.int64)
+    start = np.empty(n + 1, dtype=np.int64)
+    start[:] = 0
     for q in range(n):
         start[q + 1] = start[q] + cnt[q]
     fill = start[:n].copy()
@@ -503,7 +525,7 @@ def ring_medians_spread(el, r, n, min_count):
         if 0 <= q < n and math.isfinite(el[j]):
             grouped[fill[q]] = el[j]
             fill[q] += 1
-    med = np.empty(n)
+    med = np.empty(n, dtype=np.float64)
     for q in range(n):
         # a selection, not a sort
         med[q] = _median_of(grouped[start[q]:start[q + 1]]) if cnt[q] >= min_count else np.nan

@@ -55,7 +55,8 @@ def assign_cells(xyz, r_edges, n_sectors):
     n = xyz.shape[0]
     n_cells = (r_edges.shape[0] - 1) * n_sectors
     cell = np.empty(n, dtype=np.int32)
-    start = np.zeros(n_cells + 1, dtype=np.int64)
+    start = np.empty(n_cells + 1, dtype=np.int64)
+    start[:] = 0
     for i in range(n):
         k = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
         cell[i] = k
@@ -133,8 +134,10 @@ def _fit_planes(xyz, score, threshold, cell, start, min_points, inlier, iteratio
             py[j] = xyz[i, 1]
             pz[j] = xyz[i, 2]
             fill[k] = j + 1
-    planes = np.zeros((n_cells, 3), dtype=np.float64)
-    have = np.zeros(n_cells, dtype=np.bool_)
+    planes = np.empty(n_cells * 3, dtype=np.float64).reshape((n_cells, 3))
+    planes[:] = 0.0
+    have = np.empty(n_cells, dtype=np.bool_)
+    have[:] = False
     for k in range(n_cells):
         lo = start[k]
         hi = fill[k]
@@ -244,7 +247,7 @@ def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, in
         if k >= 0 and have[k] and s > 0.0:
             g = (top - _above(xyz, i, planes, k)) / band
             if g < 1.0:
-                s = s * np.float32(max(g, 0.0))
+                s = s * np.float32(0.0 if 0.0 > g else g)
         out[i] = s
     return out
 
@@ -276,7 +279,8 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
     """
     n_rows = valid.shape[0]
     cols = valid.shape[1]
-    out = np.zeros((n_rows, cols), dtype=np.bool_)
+    out = np.empty(n_rows * cols, dtype=np.bool_).reshape((n_rows, cols))
+    out[:] = False
     # Three passes: top-down, the nearest measured bin above every bin is the last measured
     # one of its column (kept per column), which gives the rise test; bottom-up the same for
     # the fall; the slope tests, with the caller's ranges, only for the few bins that pass
@@ -285,11 +289,15 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
     # branch predictor learns). (Few array kinds: each new one costs numba's first compile.)
     if dist.shape[0] != n_rows or dist.shape[1] != cols:
         raise ValueError("steep bins: the ranges' shape differs from the image's")
-    last = np.zeros(cols)     # the row of the last measured bin of each column, as a float
-    last_z = np.zeros(cols)   # its height, metres
+    # the row of the last measured bin of each column (as a float) and its height, metres
+    last = np.empty(cols, dtype=np.float64)
+    last[:] = 0.0
+    last_z = np.empty(cols, dtype=np.float64)
+    last_z[:] = 0.0
     for c in range(cols):
         last[c] = -(reach + 1.0)
-    cand = np.zeros((n_rows, cols), dtype=np.bool_)
+    cand = np.empty(n_rows * cols, dtype=np.bool_).reshape((n_rows, cols))
+    cand[:] = False
     for r in range(n_rows):
         rf = np.float64(r)
         for c in range(cols):
