@@ -12,9 +12,10 @@ else numba's JIT dispatchers.
 numba's cache keeps a kernel's machine code, not the implementations of the numpy functions and
 builtins it calls: a process that compiles a kernel compiles those as well, once per argument
 types (20-170 ms each). The kernels of the default method's first call therefore allocate with
-a 1-D ``np.empty`` of an explicit dtype (``.reshape`` for 2-D, ``a[:] = 0`` for zeros) and write
-minima / maxima out as comparisons: no ``np.zeros`` / ``np.full`` / ``np.argmax``, no ``min`` /
-``max`` (``tests/_kernels/test_first_compile.py`` checks the source).
+a 1-D ``np.empty`` of an explicit dtype (``.reshape`` for 2-D, ``a[:] = 0`` for zeros), write
+minima / maxima out as comparisons and truncate with ``np.int64(x)``: no ``np.zeros`` /
+``np.full`` / ``np.argmax``, no ``min`` / ``max`` / ``int``
+(``tests/_kernels/test_first_compile.py`` checks the source).
 """
 
 import os as _os

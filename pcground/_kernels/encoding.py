@@ -70,7 +70,7 @@ def _bin_index(xyz, rings, valid, n_rings, columns, pos, rng, index):
     for i in range(n):
         r = rings[i]
         f = np.float64(pos[i])
-        c = int(f)
+        c = np.int64(f)
         frac = f - c
         c = top if top < c else c
         c = c if c > 0 else 0
@@ -125,7 +125,7 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
         if b == -1:
             continue
         if b < 0:  # near a column edge: decided exactly
-            c = int(math.floor((math.atan2(np.float64(xyz[i, 1]), np.float64(xyz[i, 0]))
+            c = np.int64(math.floor((math.atan2(np.float64(xyz[i, 1]), np.float64(xyz[i, 0]))
                                 + _PI) / width))
             c = columns - 1 if columns - 1 < c else c
             b = rings[i] * columns + (c if c > 0 else 0)

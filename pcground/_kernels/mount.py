@@ -49,10 +49,10 @@ def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: in
         # float32, as the cloud's coordinates are (the range and the sector in float32)
         x = np.float32(p[i, 0])
         y = np.float32(p[i, 1])
-        ri = int((math.sqrt(x * x + y * y) - r_min) / r_cell)
+        ri = np.int64((math.sqrt(x * x + y * y) - r_min) / r_cell)
         if ri < 0 or ri >= n_rad:
             continue
-        si = int((math.atan2(y, x) + math.pi) / two_pi * n_sec)
+        si = np.int64((math.atan2(y, x) + math.pi) / two_pi * n_sec)
         if si >= n_sec:
             si = n_sec - 1
         if si < 0:
@@ -405,7 +405,7 @@ def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.
     (M, 3) float64 points."""
     k = cands.shape[0]
     m = p.shape[0]
-    nb = int(180.0 / bin_deg) + 2
+    nb = np.int64(180.0 / bin_deg) + 2
     h = np.empty(nb, dtype=np.int64)
     h[:] = 0
     out = np.empty(k, dtype=np.float64)
@@ -417,7 +417,7 @@ def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.
         for q in range(m):
             dx = p[q, 0] - cx
             dy = p[q, 1] - cy
-            b = int((math.atan2(p[q, 2] - cz, math.sqrt(dx * dx + dy * dy)) + 0.5 * math.pi)
+            b = np.int64((math.atan2(p[q, 2] - cz, math.sqrt(dx * dx + dy * dy)) + 0.5 * math.pi)
                     * to_bin)
             if 0 <= b < nb:
                 h[b] += 1

@@ -24,7 +24,7 @@ def _cell_of(x, y, r2_edges, n_sectors):
         a = y / (x + y) if x >= 0.0 else 1.0 - x / (y - x)
     else:
         a = 2.0 - y / (-x - y) if x < 0.0 else 3.0 + x / (x - y)
-    s = int(a * (n_sectors / 4.0))
+    s = np.int64(a * (n_sectors / 4.0))
     if s >= n_sectors:
         s = n_sectors - 1
     return k * n_sectors + s

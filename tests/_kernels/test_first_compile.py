@@ -5,9 +5,10 @@ numba caches a kernel's machine code on disk, but not the implementations of the
 functions and builtins it calls: a process that compiles a kernel (an empty cache) compiles
 each of those too, once per argument types. In a cold first call of the CNN they were 37
 compiles, 1.8 s of 9.5 s (docs/speed.md, 2026-12-24): ``np.zeros`` (with its fill), a 2-D
-``np.empty``, ``np.empty`` without a dtype, ``np.full``, ``np.argmax`` and the ``min`` / ``max``
-builtins. The kernels allocate with a 1-D ``np.empty`` of an explicit dtype (reshaped where 2-D,
-zeroed by ``a[:] = 0``) and write minima / maxima out as comparisons.
+``np.empty``, ``np.empty`` without a dtype, ``np.full``, ``np.argmax`` and the ``min`` /
+``max`` / ``int`` builtins. The kernels allocate with a 1-D ``np.empty`` of an explicit dtype
+(reshaped where 2-D, zeroed by ``a[:] = 0``), write minima / maxima out as comparisons and
+truncate with ``np.int64(x)`` (a cast).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def avoided_calls(source: str) -> list[str]:
                 continue
             f = node.func
             what = None
-            if isinstance(f, ast.Name) and f.id in ("min", "max"):
+            if isinstance(f, ast.Name) and f.id in ("min", "max", "int"):
                 what = f"builtin {f.id}()"
             elif (isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name)
                   and f.value.id == "np"):
@@ -79,7 +80,7 @@ def k(n, a, b):
     z = np.empty(n)
     w = np.full(n, 1.0)
     i = np.argmax(x)
-    return min(a, b) + max(a, b)
+    return min(a, b) + max(a, b) + int(a)
 
 def not_a_kernel(n):
     return np.zeros(n), min(1, 2)
@@ -88,8 +89,9 @@ def not_a_kernel(n):
 def fine(n):
     a = np.empty(n * 3, dtype=np.float32).reshape((n, 3))
     a[:] = 0
-    return np.empty(n, np.int64)
+    return np.empty(n, np.int64), np.int64(2.5)
 '''
-    found = [f.split(" ", 1)[1] for f in avoided_calls(src)]
-    assert found == ["np.zeros", "np.empty of a shape tuple", "np.empty without a dtype",
-                     "np.full", "np.argmax", "builtin min()", "builtin max()"]
+    found = sorted(f.split(" ", 1)[1] for f in avoided_calls(src))
+    assert found == sorted(["np.zeros", "np.empty of a shape tuple", "np.empty without a dtype",
+                            "np.full", "np.argmax", "builtin min()", "builtin max()",
+                            "builtin int()"])
