@@ -126,7 +126,7 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
             continue
         if b < 0:  # near a column edge: decided exactly
             c = np.int64(math.floor((math.atan2(np.float64(xyz[i, 1]), np.float64(xyz[i, 0]))
-                                + _PI) / width))
+                                     + _PI) / width))
             c = columns - 1 if columns - 1 < c else c
             b = rings[i] * columns + (c if c > 0 else 0)
             index[i] = b

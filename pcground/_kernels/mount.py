@@ -418,7 +418,7 @@ def elevation_sharpness(p: np.ndarray, cands: np.ndarray, bin_deg: float) -> np.
             dx = p[q, 0] - cx
             dy = p[q, 1] - cy
             b = np.int64((math.atan2(p[q, 2] - cz, math.sqrt(dx * dx + dy * dy)) + 0.5 * math.pi)
-                    * to_bin)
+                         * to_bin)
             if 0 <= b < nb:
                 h[b] += 1
         s = 0.0
