@@ -409,13 +409,18 @@ def frame_threads(n_items: int) -> int:
     :class:`ThreadPolicy` reading, reused for 50 ms) less the helper threads busy with
     :func:`run_beside` jobs, up to the cap of :func:`set_kernel_threads` /
     :data:`KERNEL_THREADS_ENV`."""
+    # helper threads busy with a job of run_beside cannot take a part
+    return _threads_for(n_items, int(_pool_state.get("beside", 0)))
+
+
+def _threads_for(n_items: int, busy: int) -> int:
+    """:func:`frame_threads` with ``busy`` helper threads taken."""
     if n_items < SPLIT_MIN_POINTS:
         return 1
     cap = _kernel_cap()
     if cap <= 1:
         return 1
-    # helper threads busy with a job of run_beside cannot take a part
-    idle = _cores_now() - int(_pool_state.get("beside", 0))
+    idle = _cores_now() - busy
     return max(1, min(cap, _frame_policy().next(), idle, n_items // (SPLIT_MIN_POINTS // 2)))
 
 
@@ -471,11 +476,4 @@ def queue_beside(n_items: int, fn, *args, **kwargs) -> _Deferred:
     the CNN's refinement cells behind the detection's ground-plane fit, both done while the
     calling thread recovers the rings. Deferred to ``.result()`` where :func:`run_beside`
     would defer it with an idle helper (a small cloud, one free core, a cap of 1)."""
-    return _Deferred(fn, args, kwargs, _helper_allowed(n_items))
-
-
-def _helper_allowed(n_items: int) -> bool:
-    """Whether :func:`frame_threads` would allow two threads with no helper busy."""
-    if n_items < SPLIT_MIN_POINTS or _kernel_cap() <= 1:
-        return False
-    return min(_frame_policy().next(), _cores_now(), n_items // (SPLIT_MIN_POINTS // 2)) > 1
+    return _Deferred(fn, args, kwargs, _threads_for(n_items, 0) > 1)

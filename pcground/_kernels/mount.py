@@ -35,13 +35,10 @@ def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: in
     this pass reads no scattered points): the index of the lowest and of the second-lowest
     point (-1 where none) and the point count."""
     n_cells = n_rad * n_sec
-    # (filled in loops: each np.full of another fill type is an implementation that numba
-    # compiles in a cold first call, 0.1 s)
     low1 = np.empty(n_cells, dtype=np.int64)
+    low1[:] = -1
     low2 = np.empty(n_cells, dtype=np.int64)
-    for c in range(n_cells):
-        low1[c] = -1
-        low2[c] = -1
+    low2[:] = -1
     count = np.empty(n_cells, dtype=np.int64)
     count[:] = 0
     two_pi = 2.0 * math.pi
@@ -166,8 +163,7 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
     hyp = np.empty(k * 4, dtype=np.float64).reshape((k, 4))          # nx, ny, nz, offset
     hyp[:] = 0.0
     score = np.empty(k, dtype=np.int64)
-    for h in range(k):
-        score[h] = -(1 << 40)
+    score[:] = -(1 << 40)
     n_keep = 0
     for h in range(k):
         i, j, m = tri[h, 0], tri[h, 1], tri[h, 2]
