@@ -53,7 +53,7 @@ from .sensors import SensorProfile, custom_sensor, get_sensor, list_sensors
 
 __all__ = ["SensorSetup", "SetupTracker", "DetectionError", "detect_setup", "beam_structure",
            "optical_centre", "fit_ground_plane", "match_profile",
-           "roll_pitch_of_normal", "detected_rings",
+           "roll_pitch_of_normal", "detected_rings", "start_plane_fit",
            "AUTO", "CONE_TOLERANCE_DEG", "PROFILE_MATCH_DEG", "ORIGIN_DEADBAND"]
 
 log = logging.getLogger(__name__)
@@ -200,6 +200,15 @@ def _subsample(idx: np.ndarray, n: int) -> np.ndarray:
     return idx[:: int(np.ceil(idx.size / n))]
 
 
+def _stride(n_points: int, n: int) -> int:
+    """The stride of :func:`_strided` through ``n_points`` points for about ``n``: coprime
+    with 2, 3 and 5."""
+    step = max(1, n_points // (2 * n))
+    while step > 1 and (step % 2 == 0 or step % 3 == 0 or step % 5 == 0):
+        step += 1
+    return step
+
+
 def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: int,
              ) -> np.ndarray:
     """Indices of about ``n`` valid points with horizontal range in [r_min, r_max]: a stride
@@ -208,9 +217,7 @@ def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: 
     from ._kernels import kernels
     near_sample = kernels("mount", "near_sample")
 
-    step = max(1, xyz.shape[0] // (2 * n))
-    while step > 1 and (step % 2 == 0 or step % 3 == 0 or step % 5 == 0):
-        step += 1
+    step = _stride(xyz.shape[0], n)
     idx = near_sample(xyz, valid, step, float(r_min), float(r_max))
     if idx.size < n // 4 and step > 1:  # sparse in that ring: look at every point
         idx = near_sample(xyz, valid, 1, float(r_min), float(r_max))
@@ -846,6 +853,59 @@ def _plane_sample(xyz: np.ndarray, valid: np.ndarray, *, r_min: float = 2.0,
     return xyz[idx].astype(np.float64)
 
 
+def start_plane_fit(points: Any) -> Any:
+    """The ground-plane fit of :func:`detect_setup` started on a helper thread straight from
+    a raw point array, before :func:`pcground.as_cloud` copies it (so that the helper's start
+    and the fit run beside the copy instead of after it); None where that does not apply.
+
+    It applies to what :func:`pcground.as_cloud` splits in one kernel pass: a float32 ndarray
+    (N, 4) or (N, 5) of at least :data:`pcground.cloud.KERNEL_POINTS` rows (a KITTI scan), and
+    only where its kernel compiles nothing (:func:`pcground._kernels.aot.ready`: compiled
+    ahead, or in numba's cache) and :func:`pcground.runtime.run_beside` starts a helper
+    thread. The sample is the
+    one :func:`_plane_sample` takes from the copy and its valid rows, point for point
+    (:func:`pcground._kernels.mount.plane_sample_rows`), so the fit is the same. Pass the
+    returned job to :func:`detect_setup` (``plane=``) with the cloud made of these points.
+    """
+    from .cloud import KERNEL_POINTS
+
+    if not (isinstance(points, np.ndarray) and points.dtype == np.float32 and points.ndim == 2
+            and points.shape[1] in (4, 5) and points.shape[0] >= KERNEL_POINTS):
+        return None
+    from ._kernels.aot import ready
+
+    if not ready("mount", "plane_sample_rows", points, 1, 2.0, 25.0, _PLANE_POINTS):
+        return None
+    job = run_beside(points.shape[0], _fit_rows, points)
+    return job if job.started else None
+
+
+def _fit_rows(points: np.ndarray, *, r_min: float = 2.0, r_max: float = 25.0,
+              ) -> tuple[np.ndarray, float, int] | None:
+    """:func:`_fit_plane_sample` of the sample of :func:`start_plane_fit`; None where it
+    has fewer than 50 points (:func:`detect_setup` then takes the usual path, whose
+    :func:`_plane_sample` names the problem)."""
+    from ._kernels import kernels
+
+    p = kernels("mount", "plane_sample_rows")(points, _stride(points.shape[0], _PLANE_POINTS),
+                                              float(r_min), float(r_max), _PLANE_POINTS)
+    return _fit_plane_sample(p, r_min=r_min, r_max=r_max) if p.shape[0] >= 50 else None
+
+
+class _EarlyPlane:
+    """The plane job of :func:`start_plane_fit` as :func:`detect_setup` uses it: where its
+    sample was too small, the usual path on the cloud (which raises the detection's error)."""
+
+    def __init__(self, job: Any, xyz: np.ndarray, valid: np.ndarray) -> None:
+        self._job, self._xyz, self._valid = job, xyz, valid
+
+    def result(self):
+        out = self._job.result()
+        if out is None:
+            return _fit_plane_sample(_plane_sample(self._xyz, self._valid))
+        return out
+
+
 def _fit_plane_sample(p: np.ndarray, *, r_min: float = 2.0, r_max: float = 25.0,
                      max_tilt_deg: float = 20.0, seed: int = 0,
                      ) -> tuple[np.ndarray, float, int]:
@@ -1132,7 +1192,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
                  sensor_height: float | None = None, roll_deg: float | None = None,
                  pitch_deg: float | None = None, need_rings: bool = True,
                  tracker: SetupTracker | None = None,
-                 then: Callable[[], None] | None = None) -> SensorSetup:
+                 then: Callable[[], None] | None = None, plane: Any = None) -> SensorSetup:
     """Resolve the sensor of one scan: given values win, the rest is detected.
 
     Parameters
@@ -1157,6 +1217,9 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         searched: a caller's own work queued there (:func:`pcground.runtime.queue_beside`)
         runs after the fit, beside the search. Not called where nothing is detected (a setup
         resolved already, too few points).
+    plane : job, optional
+        The ground-plane fit started already on the points of ``cloud`` (the array it was
+        made from, :func:`start_plane_fit`): taken instead of starting one here.
 
     Returns
     -------
@@ -1201,7 +1264,9 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
     # the ground plane does not depend on the ring structure: fitted on a helper thread
     # beside it where a core is free
     plane_job = None
-    if need_plane:
+    if need_plane and plane is not None:
+        plane_job = _EarlyPlane(plane, c.xyz, c.valid)
+    elif need_plane:
         try:   # the sample gathered here: the helper thread reads none of the cloud
             plane_job = run_beside(n_valid, _fit_plane_sample, _plane_sample(c.xyz, c.valid))
         except DetectionError as err:

@@ -229,6 +229,9 @@ class GroundSegmenter:
             from .io import read_cloud
 
             cloud = read_cloud(cloud)
+        # a raw KITTI-style array: the detection's ground-plane fit starts on a helper thread
+        # now, beside the input's copy (autodetect.start_plane_fit)
+        plane = self._early_plane(cloud)
         c = as_cloud(cloud)
         timings: dict[str, float] = {"input": (time.perf_counter() - t0) * 1e3}
         n = len(c)
@@ -241,7 +244,7 @@ class GroundSegmenter:
         if n_valid:
             sub = c if n_valid == n else c.subset(valid)
             if self.detects_sensor:
-                sub = self._with_setup(c, sub, valid, n_valid, timings)
+                sub = self._with_setup(c, sub, valid, n_valid, timings, plane)
             out = self._segment(sub, timings)
             if len(out) == 3:
                 s, m, info = out
@@ -268,8 +271,26 @@ class GroundSegmenter:
         return {k: getattr(self.config, k, None)
                 for k in ("sensor", "sensor_height", "roll_deg", "pitch_deg")}
 
+    def _early_plane(self, cloud: Any) -> Any:
+        """The detection's ground-plane fit started from the raw array ``cloud``
+        (:func:`pcground.autodetect.start_plane_fit`) where this method detects the mounting
+        (not every one of sensor_height, roll_deg and pitch_deg given), from this
+        segmenter's second frame on (a first call compiles no kernel for it); else None."""
+        if not (self.detects_sensor and isinstance(cloud, np.ndarray)):
+            return None
+        if not self.__dict__.get("_segmented"):
+            self.__dict__["_segmented"] = True
+            return None
+        from .autodetect import _given, start_plane_fit
+
+        kw = self._detect_kwargs()
+        if all(_given(kw.get(k)) for k in ("sensor_height", "roll_deg", "pitch_deg")):
+            return None
+
+        return start_plane_fit(cloud)
+
     def _with_setup(self, c: Cloud, sub: Cloud, valid: np.ndarray, n_valid: int,
-                    timings: dict[str, float]) -> Cloud:
+                    timings: dict[str, float], plane: Any = None) -> Cloud:
         from .autodetect import detect_setup
 
         t0 = time.perf_counter()
@@ -284,7 +305,7 @@ class GroundSegmenter:
 
         kw = self._detect_kwargs()
         setup = detect_setup(c, kw.pop("sensor", None), need_rings=self.needs_rings,
-                             tracker=self.setup_tracker, then=start, **kw)
+                             tracker=self.setup_tracker, then=start, plane=plane, **kw)
         start()   # where the detection had nothing to detect
         if n_valid != len(c):
             setup = setup.subset(valid)

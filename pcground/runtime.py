@@ -451,6 +451,11 @@ class _Deferred:
             self._future = _executor().submit(fn, *args, **kwargs)
             self._future.add_done_callback(_beside_done)
 
+    @property
+    def started(self) -> bool:
+        """Whether the call runs on a helper thread (else it runs in :meth:`result`)."""
+        return self._future is not None
+
     def result(self):
         if self._future is not None:
             return self._future.result()

@@ -71,6 +71,11 @@ def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
     shuffled = as_cloud(points[order])
     # the input boundary's other kernel path: x, y, z as a strided view (copied, then checked)
     as_cloud(points[:, :3])
+    # the detection's plane fit from the raw rows (autodetect.start_plane_fit, a segmenter's
+    # later frames): run here, since a helper thread starts it only where a core is free
+    from .autodetect import _fit_rows
+
+    _fit_rows(points)
     out: dict[str, float] = {}
     for name in names:
         params = {"backend": backend} if name == "cnn" and backend else {}

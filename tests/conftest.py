@@ -60,3 +60,17 @@ def patchworkpp_mask(pts):
     mask = np.zeros(len(pts), bool)
     mask[np.asarray(pw.getGroundIndices(), dtype=np.int64)] = True
     return mask
+
+
+@pytest.fixture
+def two_free_cores(monkeypatch):
+    """A machine with two cores, both free (the helper-thread decisions made deterministic)."""
+    from pcground import runtime
+
+    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
+    monkeypatch.setitem(runtime._pool_state, "policy", runtime.ThreadPolicy(2))
+    monkeypatch.delitem(runtime._pool_state, "cores", raising=False)
+    monkeypatch.delitem(runtime._pool_state, "cap", raising=False)
+    monkeypatch.delenv(runtime.KERNEL_THREADS_ENV, raising=False)
+    yield runtime
+    runtime.set_kernel_threads(None)

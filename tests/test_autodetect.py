@@ -985,3 +985,119 @@ def test_a_low_sensor_among_walls_is_not_turned_over():
                              mount=sim.Mount(height=0.3))
     s = detect_setup(cloud.to_numpy(("intensity",)))
     assert abs(s.roll_deg) < 1.0 and s.height == pytest.approx(0.3, abs=0.05)
+
+
+@pytest.fixture
+def rows_kernel_ready(two_free_cores):
+    """The raw-rows plane sample's kernel compiled in this process (numba's JIT) or ahead, so
+    that start_plane_fit applies (it starts nothing that would compile)."""
+    from pcground._kernels import aot, kernels
+
+    kernels("mount", "plane_sample_rows")(np.zeros((8, 4), np.float32), 1, 2.0, 25.0, 10)
+    aot._jit_ready.clear()
+    yield two_free_cores
+    aot._jit_ready.clear()
+
+
+def _raw(cloud) -> np.ndarray:
+    """x, y, z, intensity of a simulated scan as one float32 (N, 4) array (a KITTI scan)."""
+    return np.ascontiguousarray(np.column_stack([cloud.xyz, cloud.intensity]), np.float32)
+
+
+def _raw_variants(a: np.ndarray):
+    rng = np.random.default_rng(0)
+    nan_rows = a.copy()
+    nan_rows[rng.integers(0, len(a), 3000)] = np.nan
+    bad = a.copy()
+    bad[rng.integers(0, len(a), 2000), 3] = np.inf      # invalid by its intensity
+    bad[rng.integers(0, len(a), 2000), :3] = 0.0        # all-zero coordinates
+    sparse = a[np.hypot(a[:, 0], a[:, 1]) > 24.0]       # few points in 2-25 m: every point
+    ring = np.column_stack([a, np.arange(len(a)) % 64]).astype(np.float32)   # (N, 5)
+    wide = np.column_stack([a, a]).astype(np.float32)[:, :4]   # rows of a wider array
+    return {"plain": a, "nan rows": nan_rows, "invalid rows": bad, "sparse": sparse,
+            "(N, 5)": ring, "strided": wide}
+
+
+def test_plane_sample_from_the_raw_rows_is_the_sample_of_the_copy(kitti_like):
+    """plane_sample_rows gives the very sample _plane_sample takes from as_cloud's copy and
+    its valid rows, point for point (so the early fit is the detection's fit)."""
+    from pcground._kernels import kernels
+    from pcground.autodetect import _PLANE_POINTS, _plane_sample, _stride
+
+    rows = kernels("mount", "plane_sample_rows")
+    for name, a in _raw_variants(_raw(kitti_like[0])).items():
+        c = as_cloud(a)
+        got = rows(a, _stride(len(a), _PLANE_POINTS), 2.0, 25.0, _PLANE_POINTS)
+        ref = _plane_sample(c.xyz, c.valid)
+        assert got.dtype == np.float64 and got.shape[1] == 3, name
+        np.testing.assert_array_equal(got, ref, err_msg=name)
+    far = _raw(kitti_like[0])
+    far = far[np.hypot(far[:, 0], far[:, 1]) > 26.0]
+    assert rows(far, _stride(len(far), _PLANE_POINTS), 2.0, 25.0, _PLANE_POINTS).shape == (0, 3)
+
+
+def test_plane_fit_started_from_the_raw_array_is_the_detections(kitti_like, rows_kernel_ready):
+    """start_plane_fit runs the fit on the helper thread from the raw array; detect_setup
+    with it gives the setup it detects alone; it does not apply to other inputs or without
+    a free core."""
+    from pcground.autodetect import start_plane_fit
+
+    a = _raw(kitti_like[0])
+    for name, b in _raw_variants(a).items():
+        if name in ("sparse", "strided"):
+            continue   # too few points for the ring structure; rows of another layout
+        job = start_plane_fit(b)
+        assert job is not None and job.started, name
+        alone, early = detect_setup(as_cloud(b)), detect_setup(as_cloud(b), plane=job)
+        _same_setup(alone, early)
+        assert early.details["plane_inliers"] == alone.details["plane_inliers"], name
+    for other in (a.astype(np.float64), a[:, :3].copy(), a[:1000], as_cloud(a), list(a[:5])):
+        assert start_plane_fit(other) is None
+    rows_kernel_ready.set_kernel_threads(1)
+    assert start_plane_fit(a) is None
+
+
+def test_an_early_plane_fit_without_enough_points_raises_the_detections_error(kitti_like,
+                                                                             rows_kernel_ready):
+    from pcground.autodetect import start_plane_fit
+
+    a = _raw(kitti_like[0])
+    far = np.concatenate([a[np.hypot(a[:, 0], a[:, 1]) > 26.0]] * 8)   # nothing in 2-25 m
+    assert len(far) >= 20000
+    with pytest.raises(DetectionError) as alone:
+        detect_setup(as_cloud(far))
+    with pytest.raises(DetectionError) as early:
+        detect_setup(as_cloud(far), plane=start_plane_fit(far))
+    assert str(early.value) == str(alone.value)
+    assert "sensor_height" in str(early.value)
+
+
+def test_segment_starts_the_plane_fit_before_the_input_copy(kitti_like, rows_kernel_ready,
+                                                            monkeypatch):
+    """A segmenter given a raw KITTI-style array fits the ground plane from it on the helper
+    thread from its second frame on (the same result as from the Cloud); not where the
+    mounting is given."""
+    import pcground.autodetect as ad
+
+    calls = []
+    real = ad._fit_rows
+    monkeypatch.setattr(ad, "_fit_rows", lambda p: calls.append(len(p)) or real(p))
+    a = _raw(kitti_like[0])
+    seg = pcground.make_segmenter("polar_grid")
+    first = seg.segment(a)
+    assert calls == []   # a segmenter's first frame: the detection's own fit
+    got = seg.segment(a)
+    assert calls == [len(a)]
+    np.testing.assert_array_equal(got.score, first.score)
+    ref_seg = pcground.make_segmenter("polar_grid")
+    ref_seg.segment(as_cloud(a))
+    ref = ref_seg.segment(as_cloud(a))   # tracked, as the second frame above
+    assert calls == [len(a)]   # a Cloud: the detection's own fit
+    np.testing.assert_array_equal(got.mask, ref.mask)
+    np.testing.assert_array_equal(got.score, ref.score)
+    assert got.params["detected"] == ref.params["detected"]
+    given = pcground.make_segmenter("polar_grid", sensor_height=1.73, roll_deg=0.0,
+                                    pitch_deg=0.0)
+    given.segment(a)
+    given.segment(a)
+    assert calls == [len(a)]

@@ -167,20 +167,6 @@ def test_tune_malloc_reuses_freed_blocks():
     assert own == 0
 
 
-@pytest.fixture
-def two_free_cores(monkeypatch):
-    """A machine with two cores, both free (the helper-thread decisions made deterministic)."""
-    from pcground import runtime
-
-    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
-    monkeypatch.setitem(runtime._pool_state, "policy", runtime.ThreadPolicy(2))
-    monkeypatch.delitem(runtime._pool_state, "cores", raising=False)
-    monkeypatch.delitem(runtime._pool_state, "cap", raising=False)
-    monkeypatch.delenv(runtime.KERNEL_THREADS_ENV, raising=False)
-    yield runtime
-    runtime.set_kernel_threads(None)
-
-
 def test_frame_threads_by_size_cap_and_environment(two_free_cores, monkeypatch):
     rt = two_free_cores
     assert rt.frame_threads(rt.SPLIT_MIN_POINTS - 1) == 1

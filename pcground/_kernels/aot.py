@@ -49,7 +49,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["kernels", "build", "status", "reset", "jit_only", "aot_dir", "FORMAT"]
+__all__ = ["kernels", "ready", "build", "status", "reset", "jit_only", "aot_dir", "FORMAT"]
 
 #: Version of the record written beside a compiled library.
 FORMAT = 1
@@ -279,6 +279,38 @@ def kernels(module: str, *names: str) -> Any:
 
 
 _handles: dict[tuple[str, str, str], Any] = {}
+#: (target, module, name) -> whether numba's JIT holds the kernel (:func:`ready`)
+_jit_ready: dict[tuple[str, str, str], bool] = {}
+
+
+def ready(module: str, name: str, *args: Any) -> bool:
+    """Whether calling the kernel ``name`` of ``pcground._kernels.<module>`` with ``args`` now
+    runs machine code that exists already, so that the call compiles nothing: a compiled-ahead
+    entry fits the arguments, or (no library in use) numba's JIT holds the kernel, compiled in
+    this process or in its cache on disk (decided once per process). For work that is worth
+    starting early only where it compiles nothing
+    (:func:`pcground.autodetect.start_plane_fit`)."""
+    handle = kernels(module, name)
+    if isinstance(handle, _Kernel):   # a library in use: no numba import here
+        keys = tuple(map(_argkey, args))
+        return any(len(params) == len(keys) and all(map(_fits, keys, params))
+                   for params, _ in handle._compiled)
+    key = (_target(), module, name)
+    got = _jit_ready.get(key)
+    if got is None:
+        disp = getattr(handle, "disp", handle)   # a _Cold's dispatcher
+        got = bool(disp.signatures) or jit_cache_empty(disp) is False
+        _jit_ready[key] = got
+    return got
+
+
+def jit_cache_empty(disp: Any) -> bool | None:
+    """Whether numba's cache on disk holds nothing current for the JIT dispatcher ``disp``
+    (None: cannot tell)."""
+    try:
+        return len(disp._cache._cache_file._load_index()) == 0
+    except Exception:  # noqa: BLE001 - another numba's internals: do not guess
+        return None
 #: (running, wait) of this process's kernel helper (:mod:`.prewarm` sets them when it starts
 #: one): ``running()`` whether it still compiles, ``wait(module, name)`` waits where it is
 #: compiling that kernel (:func:`.prewarm.wait_for_helper`).
@@ -517,3 +549,4 @@ def reset() -> None:
     with _lock:
         _state.clear()
         _handles.clear()
+        _jit_ready.clear()

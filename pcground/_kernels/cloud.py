@@ -38,6 +38,16 @@ def valid_rows(xyz: np.ndarray, intensity: np.ndarray, use_intensity: bool) -> n
     return out
 
 
+@njit(cache=True, nogil=True, inline="always")
+def row_valid(x, y, z, v) -> bool:
+    """Whether a row of an (N, K >= 4) point array is valid: finite, not all-zero coordinates
+    and a finite intensity (the rule of :func:`split_points`; the detection's plane sample read
+    straight from the rows, :func:`pcground._kernels.mount.plane_sample_rows`, applies it
+    too)."""
+    return (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+            and (x != 0 or y != 0 or z != 0) and math.isfinite(v))
+
+
 @njit(cache=True, nogil=True)
 def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One pass over a float32 (N, K >= 4) point array (any strides; columns x, y, z,
@@ -57,6 +67,5 @@ def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         xyz[i, 1] = y
         xyz[i, 2] = z
         inten[i] = v
-        valid[i] = (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
-                    and (x != 0 or y != 0 or z != 0) and math.isfinite(v))
+        valid[i] = row_valid(x, y, z, v)
     return xyz, inten, valid

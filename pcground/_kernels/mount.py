@@ -7,6 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .cloud import row_valid
+
 
 @njit(cache=True, nogil=True)
 def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_max: float,
@@ -25,6 +27,52 @@ def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_m
             out[k] = i
             k += 1
     return out[:k]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _near_rows(a, step, r_min, r_max, out):
+    """:func:`near_sample` over the rows of a raw point array ``a`` (validity by
+    :func:`pcground._kernels.cloud.row_valid`), written into ``out``; the count."""
+    n = a.shape[0]
+    k = 0
+    for i in range(0, n, step):
+        if not row_valid(a[i, 0], a[i, 1], a[i, 2], a[i, 3]):
+            continue
+        d = math.sqrt(float(a[i, 0]) ** 2 + float(a[i, 1]) ** 2)
+        if r_min <= d <= r_max:
+            out[k] = i
+            k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def plane_sample_rows(a: np.ndarray, step: int, r_min: float, r_max: float, n_want: int,
+                      ) -> np.ndarray:
+    """The detection's ground-plane sample read straight from a float32 (N, K >= 4) point
+    array (any strides; columns x, y, z, intensity, ...), before the input boundary copies
+    it: the same points as :func:`near_sample` over the copy and its valid rows
+    (:func:`pcground._kernels.cloud.split_points`), then every ``step``-th one again where
+    fewer than ``n_want // 4`` were found, thinned to about ``n_want`` (every
+    ``ceil(count / n_want)``-th), gathered as float64 (M, 3)
+    (:func:`pcground.autodetect._plane_sample`)."""
+    n = a.shape[0]
+    step = step if step > 1 else 1
+    idx = np.empty(n // step + 1, dtype=np.int64)
+    k = _near_rows(a, step, r_min, r_max, idx)
+    if k < n_want // 4 and step > 1:  # sparse in that ring: every point
+        idx = np.empty(n + 1, dtype=np.int64)
+        k = _near_rows(a, 1, r_min, r_max, idx)
+    every = 1
+    if k > n_want:
+        every = (k + n_want - 1) // n_want
+    m = (k + every - 1) // every
+    p = np.empty(m * 3, dtype=np.float64).reshape((m, 3))
+    for j in range(m):
+        i = idx[j * every]
+        p[j, 0] = np.float64(a[i, 0])
+        p[j, 1] = np.float64(a[i, 1])
+        p[j, 2] = np.float64(a[i, 2])
+    return p
 
 
 @njit(cache=True, nogil=True)

@@ -105,10 +105,9 @@ def _dispatcher(module: str, name: str) -> Any:
 
 def _cold(disp: Any) -> bool | None:
     """Whether numba's cache holds nothing current for ``disp`` (None: cannot tell)."""
-    try:
-        return len(disp._cache._cache_file._load_index()) == 0
-    except Exception:  # noqa: BLE001 - another numba's internals: do not guess
-        return None
+    from .aot import jit_cache_empty
+
+    return jit_cache_empty(disp)
 
 
 def _python() -> str | None:

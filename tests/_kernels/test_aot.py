@@ -265,3 +265,36 @@ def test_build_is_atomic_replaces_the_old_library_and_restores_pycc(tmp_path, is
     second = aot.build(tmp_path, modules=("lzf",))
     assert second["library"] != first["library"]
     assert not Path(first["library"]).exists() and Path(second["library"]).is_file()
+
+
+def test_ready_says_whether_a_call_would_compile(isolated):
+    """ready(): a library in use answers by its entries' fit to the arguments (without
+    numba); numba's JIT by the signatures it holds in this process or in its cache."""
+    params = (("f4", 2, "C", False), "i8")
+    handle = aot._Kernel("mount", "near_sample", [(params, lambda *a: None)])
+    isolated.setattr(aot, "kernels", lambda module, name: handle)
+    a = np.zeros((8, 4), np.float32)
+    ro = a.copy()
+    ro.flags.writeable = False
+    assert aot.ready("mount", "near_sample", a, 3)
+    assert not aot.ready("mount", "near_sample", a.astype(np.float64), 3)
+    assert not aot.ready("mount", "near_sample", a[::2], 3)   # strided: layout A
+    assert not aot.ready("mount", "near_sample", ro, 3)
+    assert not aot.ready("mount", "near_sample", a, 3.0)
+
+    class Dispatcher:
+        signatures: list = []
+
+    disp = Dispatcher()
+    isolated.setattr(aot, "kernels", lambda module, name: disp)
+    cold = {"mount": True}
+    isolated.setattr(aot, "jit_cache_empty", lambda d: cold["mount"])
+    assert not aot.ready("mount", "near_sample", a, 3)   # nothing compiled, nothing cached
+    cold["mount"] = False
+    assert not aot.ready("mount", "near_sample", a, 3)   # decided once per process
+    aot.reset()
+    assert aot.ready("mount", "near_sample", a, 3)       # in numba's cache on disk
+    aot.reset()
+    disp.signatures = ["(array(float32, 2d, C), int64)"]
+    cold["mount"] = True
+    assert aot.ready("mount", "near_sample", a, 3)       # compiled in this process
