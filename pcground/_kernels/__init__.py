@@ -38,6 +38,12 @@ if "numba" not in _sys.modules and not _os.environ.get("NUMBA_CACHE_DIR"):
 def kernels(module: str, *names: str):
     """The kernels ``names`` of ``pcground._kernels.<module>``, compiled ahead where a library
     for this CPU and these sources exists, else numba's JIT (:mod:`pcground._kernels.aot`)."""
-    from .aot import kernels as _kernels
+    fn = _aot_kernels[0]
+    if fn is None:   # imported on the first call (every kernel call of the pipeline asks)
+        from .aot import kernels as fn
 
-    return _kernels(module, *names)
+        _aot_kernels[0] = fn
+    return fn(module, *names)
+
+
+_aot_kernels: list = [None]

@@ -73,7 +73,15 @@ def aot_dir() -> Path:
 
 
 def _target() -> str:
-    return os.environ.get("NUMBA_CPU_NAME") or "host"
+    """``NUMBA_CPU_NAME``, else ``host``: read once (every kernel call asks), again after
+    :func:`reset`."""
+    t = _target_seen[0]
+    if t is None:
+        t = _target_seen[0] = os.environ.get("NUMBA_CPU_NAME") or "host"
+    return t
+
+
+_target_seen: list[str | None] = [None]
 
 
 def _module_name(target: str) -> str:
@@ -193,6 +201,11 @@ def status() -> dict:
 
 # ------------------------------------------------------------------------------ dispatching
 def _argkey(a: Any) -> tuple | str | None:
+    t = type(a)   # the common argument types first (a kernel call keys every argument)
+    if t is float:
+        return "f8"
+    if t is int:
+        return "i8" if -(2 ** 63) <= a < 2 ** 63 else None
     if isinstance(a, np.ndarray):
         dt = _DTYPES.get(a.dtype)
         f = a.flags
@@ -545,8 +558,10 @@ def jit_only() -> Iterator[None]:
 
 def reset() -> None:
     """Forget the loaded library and handed-out kernels (the next :func:`kernels` call looks
-    again: after a build, or a change of ``PCGROUND_AOT`` / ``PCGROUND_AOT_DIR``)."""
+    again: after a build, or a change of ``PCGROUND_AOT`` / ``PCGROUND_AOT_DIR`` /
+    ``NUMBA_CPU_NAME``)."""
     with _lock:
         _state.clear()
         _handles.clear()
         _jit_ready.clear()
+        _target_seen[0] = None

@@ -152,6 +152,8 @@ def test_argument_keys():
     assert aot._argkey(np.zeros(3, "U2")) is None
     assert aot._argkey(True) == "b1" and aot._argkey(np.bool_(False)) == "b1"
     assert aot._argkey(3) == "i8" and aot._argkey(2 ** 70) is None
+    assert aot._argkey(2 ** 63 - 1) == aot._argkey(-(2 ** 63)) == "i8"
+    assert aot._argkey(2 ** 63) is None and aot._argkey(-(2 ** 63) - 1) is None
     assert aot._argkey(1.5) == "f8" and aot._argkey(np.float32(1)) == "f4"
     assert aot._argkey(np.int32(1)) == "i4" and aot._argkey("x") is None
     assert aot._fits(("f4", 2, "A", False), ["f4", 2, "A", False])
