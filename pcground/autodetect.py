@@ -862,10 +862,10 @@ def start_plane_fit(points: Any) -> Any:
     (N, 4) or (N, 5) of at least :data:`pcground.cloud.KERNEL_POINTS` rows (a KITTI scan), and
     only where its kernel compiles nothing (:func:`pcground._kernels.aot.ready`: compiled
     ahead, or in numba's cache) and :func:`pcground.runtime.run_beside` starts a helper
-    thread. The sample is the
-    one :func:`_plane_sample` takes from the copy and its valid rows, point for point
-    (:func:`pcground._kernels.mount.plane_sample_rows`), so the fit is the same. Pass the
-    returned job to :func:`detect_setup` (``plane=``) with the cloud made of these points.
+    thread. The sample is the one :func:`_plane_sample` takes from the copy and its valid
+    rows, point for point (:func:`pcground._kernels.mount.plane_sample_rows`), so the fit is
+    the same. Pass the returned job to :func:`detect_setup` (``plane=``) with the cloud made
+    of these points.
     """
     from .cloud import KERNEL_POINTS
 

@@ -324,6 +324,8 @@ def jit_cache_empty(disp: Any) -> bool | None:
         return len(disp._cache._cache_file._load_index()) == 0
     except Exception:  # noqa: BLE001 - another numba's internals: do not guess
         return None
+
+
 #: (running, wait) of this process's kernel helper (:mod:`.prewarm` sets them when it starts
 #: one): ``running()`` whether it still compiles, ``wait(module, name)`` waits where it is
 #: compiling that kernel (:func:`.prewarm.wait_for_helper`).
