@@ -1004,6 +1004,11 @@ def _given(v: Any) -> bool:
     return v is not None and not (isinstance(v, str) and v.lower() == AUTO)
 
 
+def _needs_plane(sensor_height: Any, roll_deg: Any, pitch_deg: Any) -> bool:
+    """Whether :func:`detect_setup` fits the ground plane: unless all three are given."""
+    return not (_given(sensor_height) and _given(roll_deg) and _given(pitch_deg))
+
+
 def _nearest_beam(el: np.ndarray, prof: SensorProfile) -> np.ndarray:
     ref = np.asarray(prof.elevation_deg, dtype=np.float64)[::-1]  # ascending
     mids = 0.5 * (ref[1:] + ref[:-1])
@@ -1260,7 +1265,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
               ("pitch_deg", pitch_deg))} | {"origin_z": why, "rings": "profile"}, {})
     if given_prof is not None:
         sources["sensor"] = "given"
-    need_plane = not (_given(sensor_height) and _given(roll_deg) and _given(pitch_deg))
+    need_plane = _needs_plane(sensor_height, roll_deg, pitch_deg)
     # the ground plane does not depend on the ring structure: fitted on a helper thread
     # beside it where a core is free
     plane_job = None

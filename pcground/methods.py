@@ -281,12 +281,11 @@ class GroundSegmenter:
         if not self.__dict__.get("_segmented"):
             self.__dict__["_segmented"] = True
             return None
-        from .autodetect import _given, start_plane_fit
+        from .autodetect import _needs_plane, start_plane_fit
 
         kw = self._detect_kwargs()
-        if all(_given(kw.get(k)) for k in ("sensor_height", "roll_deg", "pitch_deg")):
+        if not _needs_plane(kw["sensor_height"], kw["roll_deg"], kw["pitch_deg"]):
             return None
-
         return start_plane_fit(cloud)
 
     def _with_setup(self, c: Cloud, sub: Cloud, valid: np.ndarray, n_valid: int,

@@ -254,11 +254,15 @@ class _Kernel:
         try:
             fn = self._chosen[keys]
         except KeyError:
-            fn = next((f for params, f in self._compiled
-                       if len(params) == len(keys) and all(map(_fits, keys, params))), None)
+            fn = self._entry(keys)
             if len(self._chosen) < 64:   # the signatures a process meets: a handful
                 self._chosen[keys] = fn
         return fn(*args) if fn is not None else self.jit(*args)
+
+    def _entry(self, keys: tuple) -> Callable | None:
+        """The compiled entry point whose parameters fit the argument ``keys`` (None: none)."""
+        return next((f for params, f in self._compiled
+                     if len(params) == len(keys) and all(map(_fits, keys, params))), None)
 
     @property
     def jit(self) -> Callable:
@@ -305,9 +309,7 @@ def ready(module: str, name: str, *args: Any) -> bool:
     (:func:`pcground.autodetect.start_plane_fit`)."""
     handle = kernels(module, name)
     if isinstance(handle, _Kernel):   # a library in use: no numba import here
-        keys = tuple(map(_argkey, args))
-        return any(len(params) == len(keys) and all(map(_fits, keys, params))
-                   for params, _ in handle._compiled)
+        return handle._entry(tuple(map(_argkey, args))) is not None
     key = (_target(), module, name)
     got = _jit_ready.get(key)
     if got is None:

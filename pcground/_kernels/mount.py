@@ -54,7 +54,11 @@ def plane_sample_rows(a: np.ndarray, step: int, r_min: float, r_max: float, n_wa
     (:func:`pcground._kernels.cloud.split_points`), then every ``step``-th one again where
     fewer than ``n_want // 4`` were found, thinned to about ``n_want`` (every
     ``ceil(count / n_want)``-th), gathered as float64 (M, 3)
-    (:func:`pcground.autodetect._plane_sample`)."""
+    (:func:`pcground.autodetect._plane_sample`). :func:`pcground.autodetect._strided`'s rule
+    written out here, so that the helper thread running it holds the GIL only to start and
+    to return: the rule in Python around a bare index kernel (and numpy's gather) made the
+    calling thread's detection wait 0.04-0.2 ms longer for the plane, interleaved with
+    Patchwork++ (2026-12-24)."""
     n = a.shape[0]
     step = step if step > 1 else 1
     idx = np.empty(n // step + 1, dtype=np.int64)
