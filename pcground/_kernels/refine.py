@@ -57,10 +57,19 @@ def assign_cells(xyz, r_edges, n_sectors):
     cell = np.empty(n, dtype=np.int32)
     start = np.empty(n_cells + 1, dtype=np.int64)
     start[:] = 0
+    # the counts of runs of one cell (scan order), added when the cell changes: one count in
+    # memory per point made a chain of dependent stores and loads
+    cur = -1
+    run = 0
     for i in range(n):
         k = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
         cell[i] = k
-        start[k + 1] += 1   # k = -1 counts in start[0], cleared below
+        if k != cur:
+            start[cur + 1] += run   # k = -1 counts in start[0], cleared below
+            cur = k
+            run = 0
+        run += 1
+    start[cur + 1] += run
     start[0] = 0
     for k in range(n_cells):
         start[k + 1] += start[k]
@@ -76,7 +85,14 @@ def _plane_sums(px, py, pz, lo, hi, a0, b0, c0, every, inlier):
 
     Branch-free (a 0 / 1 weight per point) and compiled with reassociation (``fastmath``
     reassoc, nsz) so that the sums vectorise: their order of addition is the compiler's, the
-    same on every call on one machine. The points are float32 and every sum float64."""
+    same on every call on one machine. The points are float32 and every sum float64.
+
+    The loop runs over slices from 0: indexing from ``lo`` leaves numba's negative-index
+    wraparound in the loop (``lo`` is not known to be >= 0), which stops its vectorisation
+    (1.25 against 0.41 ns a point, 2026-12-24)."""
+    qx = px[lo:hi]
+    qy = py[lo:hi]
+    qz = pz[lo:hi]
     m = 0.0
     sx = 0.0
     sy = 0.0
@@ -86,10 +102,10 @@ def _plane_sums(px, py, pz, lo, hi, a0, b0, c0, every, inlier):
     syy = 0.0
     sxz = 0.0
     syz = 0.0
-    for j in range(lo, hi):
-        x = np.float64(px[j])
-        y = np.float64(py[j])
-        z = np.float64(pz[j])
+    for j in range(qx.shape[0]):
+        x = np.float64(qx[j])
+        y = np.float64(qy[j])
+        z = np.float64(qz[j])
         res = z - (a0 + b0 * x + c0 * y)
         w = 1.0 if (every or (res <= inlier and res >= -1.0)) else 0.0
         wx = w * x
@@ -121,19 +137,32 @@ def _fit_planes(xyz, score, threshold, cell, start, min_points, inlier, iteratio
     py = np.empty(m_all, dtype=np.float32)
     pz = np.empty(m_all, dtype=np.float32)
     fill = start[:n_cells].copy()
+    # the current cell's next slot and end kept in registers, stored when the cell changes:
+    # scan-ordered points come in runs of one cell, and a store and load of its slot per point
+    # made one chain of dependent memory accesses (0.145 -> 0.12 ms per KITTI frame)
+    cur = -1
+    j = 0
+    end = 0
     for i in range(n):
         k = cell[i]
         if k >= 0 and score[i] >= threshold:
-            if k >= n_cells:
-                raise ValueError("refine cells: a cell id beyond the cells' counts")
-            j = fill[k]
-            if j >= start[k + 1]:
+            if k != cur:
+                if k >= n_cells:
+                    raise ValueError("refine cells: a cell id beyond the cells' counts")
+                if cur >= 0:
+                    fill[cur] = j
+                cur = k
+                j = fill[k]
+                end = start[k + 1]
+            if j >= end:
                 raise ValueError("refine cells: more points in a cell than its count (cells "
                                  "of another cloud?)")
             px[j] = xyz[i, 0]
             py[j] = xyz[i, 1]
             pz[j] = xyz[i, 2]
-            fill[k] = j + 1
+            j += 1
+    if cur >= 0:
+        fill[cur] = j
     planes = np.empty(n_cells * 3, dtype=np.float64).reshape((n_cells, 3))
     planes[:] = 0.0
     have = np.empty(n_cells, dtype=np.bool_)

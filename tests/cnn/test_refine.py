@@ -82,6 +82,63 @@ def test_refine_scores_takes_the_cells_computed_beforehand():
         refine_scores(xyz[:-1], score, 0.5, 0.3)
 
 
+def _refine_reference(xyz, score, threshold, height, band=0.1, min_points=30, inlier=0.15):
+    """refine_scores in plain numpy: each cell's least-squares plane of its points scoring
+    >= threshold, refitted to the points from 1 m below to ``inlier`` above it until they stay
+    the same (at most REFINE_ITERATIONS refits), then the height gate."""
+    from pcground.cnn.inference import REFINE_ITERATIONS, refine_cells
+
+    cell, _ = refine_cells(xyz)
+    p = xyz.astype(np.float64)
+    out = score.copy()
+    for k in np.unique(cell[cell >= 0]):
+        members = np.flatnonzero(cell == k)
+        fit = members[score[members] >= threshold]
+        keep = np.ones(len(fit), bool)
+        plane = None
+        for _ in range(REFINE_ITERATIONS + 1):
+            if keep.sum() < min_points:
+                plane = None
+                break
+            q = p[fit[keep]]
+            new = np.linalg.lstsq(np.c_[np.ones(len(q)), q[:, :2]], q[:, 2], rcond=None)[0]
+            res = p[fit, 2] - (new[0] + new[1] * p[fit, 0] + new[2] * p[fit, 1])
+            plane, nxt = new, (res <= inlier) & (res >= -1.0)
+            if np.array_equal(nxt, keep):
+                break
+            keep = nxt
+        if plane is None:
+            continue
+        above = p[members, 2] - (plane[0] + plane[1] * p[members, 0] + plane[2] * p[members, 1])
+        gate = np.clip((height + band / 2 - above) / band, 0.0, 1.0)
+        out[members] = np.where(score[members] > 0, score[members] * gate, score[members])
+    return out.astype(np.float32)
+
+
+def test_refine_scores_match_their_reference_in_scan_order_and_shuffled():
+    """Scan order sends runs of points into one cell (the kernels keep a run's count and slot
+    in registers); shuffled, the cells change from point to point: the same planes and gate
+    both ways, and as the plain-numpy reference."""
+    from pcground.cnn.inference import refine_cells
+
+    xyz, _ = _scene(3)
+    rng = np.random.default_rng(3)
+    score = rng.uniform(0.2, 1.0, len(xyz)).astype(np.float32)
+    score[rng.random(len(xyz)) < 0.05] = 0.0
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])
+    order = np.lexsort((np.hypot(xyz[:, 0], xyz[:, 1]), np.round(az * 40)))  # runs of a cell
+    xs, ss = np.ascontiguousarray(xyz[order]), score[order]
+    cell, start = refine_cells(xs)
+    assert np.count_nonzero(np.diff(cell)) < len(cell) // 5   # mostly runs
+    np.testing.assert_array_equal(
+        start, np.r_[0, np.cumsum(np.bincount(cell[cell >= 0], minlength=start.size - 1))])
+    ordered = refine_scores(xs, ss, 0.5, 0.3)
+    shuffled = refine_scores(xyz, score, 0.5, 0.3)
+    np.testing.assert_allclose(ordered, shuffled[order], atol=2e-5)
+    np.testing.assert_allclose(shuffled, _refine_reference(xyz, score, 0.5, 0.3), atol=2e-5)
+    assert (shuffled < score - 0.5).sum() > 200   # the box's points gated: the test sees it
+
+
 def test_cnn_takes_the_refinement_cells_started_during_the_detection(urban_scan,
                                                                      monkeypatch):
     """The CNN starts the refinement's cells of the valid points during the detection and
