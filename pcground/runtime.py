@@ -27,6 +27,7 @@ elsewhere; nothing here imports torch.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -168,31 +169,78 @@ def available_cores() -> int:
     return max(1, n)
 
 
-def _read_proc(path: str) -> bytes:
-    """The first 512 bytes of a small /proc file (plain os calls: this runs before every
-    inference, and pathlib's text reading cost about three times as much)."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        return os.read(fd, 512)
-    finally:
-        os.close(fd)
+#: Descriptors kept open on this process's /proc files: ``"loadavg"`` and every thread's
+#: ``stat`` (by thread id); read with ``pread`` at offset 0, which gives the current content.
+_PROC_FDS: dict[str, int] = {}
+_PROC_LOCK = threading.Lock()
+
+
+def _forget_proc_fds() -> None:
+    """After a fork: the child's threads are others, and the lock may be held by a thread that
+    the child does not have."""
+    global _PROC_LOCK
+    _PROC_LOCK = threading.Lock()
+    for fd in _PROC_FDS.values():
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _PROC_FDS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_proc_fds)
+
+
+def _pread_kept(key: str, path: str) -> bytes:
+    """``path`` read through a descriptor kept open under ``key`` (opened on first use; one
+    that fails is closed, dropped and opened once more). Caller holds ``_PROC_LOCK``."""
+    for attempt in (0, 1):
+        fd = _PROC_FDS.get(key)
+        if fd is None:
+            fd = _PROC_FDS[key] = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+        try:
+            data = os.pread(fd, 512, 0)
+        except OSError:
+            data = b""
+        if data or attempt:
+            return data
+        with contextlib.suppress(OSError):   # a thread that ended (its id maybe reused)
+            os.close(fd)
+        del _PROC_FDS[key]
+    return b""  # pragma: no cover - the loop returns
+
+
+def _read_loadavg() -> bytes:
+    """``/proc/loadavg`` through a descriptor kept open (:func:`_pread_kept`): no ``open`` and
+    ``close`` per reading (4.5 against 1.3 us in a loop here; interleaved with Patchwork++ the
+    /proc readings took 1.6-2.8 % of an L03+deconv-inc frame in a py-spy profile, most of it
+    in ``open``, 2026-12-24)."""
+    with _PROC_LOCK:
+        return _pread_kept("loadavg", "/proc/loadavg")
 
 
 def _own_running_threads() -> int:
-    """Threads of this process in state R (running or runnable) now."""
+    """Threads of this process in state R (running or runnable) now: every thread's ``stat``,
+    each through a descriptor kept open while the thread is listed."""
     n = 0
     try:
-        for tid in os.listdir("/proc/self/task"):
+        tids = os.listdir("/proc/self/task")
+    except OSError:  # pragma: no cover - no procfs
+        return 1
+    with _PROC_LOCK:
+        for tid in tids:
             try:
-                stat = _read_proc(f"/proc/self/task/{tid}/stat")
-            except OSError:
+                stat = _pread_kept(tid, f"/proc/self/task/{tid}/stat")
+            except OSError:   # ended since the listing
                 continue
             # state is the field after the parenthesised command name
             end = stat.rfind(b")")
-            if stat[end + 2: end + 3] == b"R":
+            if end >= 0 and stat[end + 2: end + 3] == b"R":
                 n += 1
-    except OSError:  # pragma: no cover - no procfs
-        return 1
+        listed = set(tids)
+        for key in [k for k in _PROC_FDS if k != "loadavg" and k not in listed]:
+            with contextlib.suppress(OSError):
+                os.close(_PROC_FDS[key])
+            del _PROC_FDS[key]
     return max(n, 1)
 
 
@@ -205,7 +253,7 @@ def free_cores(cores: int | None = None) -> int:
     """
     total = available_cores() if cores is None else int(cores)
     try:
-        running = int(_read_proc("/proc/loadavg").split()[3].split(b"/")[0])
+        running = int(_read_loadavg().split()[3].split(b"/")[0])
     except (OSError, ValueError, IndexError):
         return max(1, total)
     # this process's own runnable threads are counted in ``running`` and are at least the

@@ -56,7 +56,11 @@ def test_available_cores_is_within_the_machine():
 
 @pytest.mark.skipif(not os.path.exists("/proc/loadavg"), reason="needs Linux /proc")
 def test_free_cores_drops_when_every_core_is_busy():
+    import pcground.runtime as rt
+
     n = available_cores()
+    free_cores()   # /proc/loadavg opened now, read again below through the same descriptor
+    assert "loadavg" in rt._PROC_FDS
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
     try:
         time.sleep(0.5)
@@ -68,20 +72,79 @@ def test_free_cores_drops_when_every_core_is_busy():
     assert seen == [1] * 5
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs Linux /proc")
+def test_own_running_threads_through_kept_descriptors():
+    """A thread busy outside the GIL counts as running, read through the descriptors kept
+    open on the threads' stat files; those of ended threads are closed, so short-lived
+    threads leave no descriptors behind; a forked child starts with none of its parent's."""
+    import threading
+
+    from numba import njit
+
+    import pcground.runtime as rt
+
+    @njit(nogil=True)
+    def spin(n):
+        s = 0.0
+        for i in range(n):
+            s += (i % 7) * 0.5
+        return s
+
+    spin(10)
+    stop = threading.Event()
+
+    def busy():
+        while not stop.is_set():
+            spin(2_000_000)
+
+    base = rt._own_running_threads()
+    th = threading.Thread(target=busy)
+    th.start()
+    try:
+        time.sleep(0.2)
+        seen = max(rt._own_running_threads() for _ in range(20))
+    finally:
+        stop.set()
+        th.join()
+    assert seen >= base + 1 and seen >= 2
+    tid = str(th.native_id)
+    for _ in range(200):   # the kernel lists a thread a moment after join() returns
+        if tid not in os.listdir("/proc/self/task"):
+            break
+        time.sleep(0.005)
+    rt._own_running_threads()
+    assert tid not in rt._PROC_FDS   # the ended thread's descriptor is closed
+    for _ in range(30):   # short-lived threads: the kept descriptors do not pile up
+        t = threading.Thread(target=time.sleep, args=(0.001,))
+        t.start()
+        rt._own_running_threads()
+        t.join()
+    rt._own_running_threads()
+    assert len(rt._PROC_FDS) <= len(os.listdir("/proc/self/task")) + 1   # + loadavg
+    kept = dict(rt._PROC_FDS)
+    assert all(os.fstat(fd) for fd in kept.values())   # open
+    pid = os.fork()
+    if pid == 0:   # the child: none of the parent's descriptors, readings still work
+        ok = not rt._PROC_FDS and rt._own_running_threads() >= 1 and rt.free_cores(2) >= 1
+        os._exit(0 if ok else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.WEXITSTATUS(status) == 0
+    assert rt._PROC_FDS == kept   # the parent's are kept
+
+
 def test_free_cores_counts_others_from_the_runnable_tasks(monkeypatch):
     import pcground.runtime as rt
 
     state = {"running": 1, "own": 1, "scans": 0}
 
-    def read(path):
-        assert path == "/proc/loadavg"
+    def read():
         return f"0.50 0.40 0.30 {state['running']}/120 4242\n".encode()
 
     def own():
         state["scans"] += 1
         return state["own"]
 
-    monkeypatch.setattr(rt, "_read_proc", read)
+    monkeypatch.setattr(rt, "_read_loadavg", read)
     monkeypatch.setattr(rt, "_own_running_threads", own)
     # one runnable task: the caller itself; its threads are not scanned
     assert free_cores(4) == 4 and state["scans"] == 0

@@ -449,12 +449,20 @@ def encode_frame(cloud, *, columns: int, n_rings: int, sensor: str | SensorProfi
     img = refill(encode(cloud, columns, sensor=prof, n_rings=n_rings, height_norm=height_norm,
                         extra=extra), fill)
     if img.rings.size:
-        if top is None or img.rings is not cloud.ring:
+        if top is None or not _same_data(img.rings, cloud.ring):
             top = int(img.rings.max())   # rings recovered or converted by the encoding
         if top >= n_rings:
             raise ValueError(f"cloud has ring ids up to {top} but {what} take {n_rings} rings "
                              f"({prof.name})")
     return img
+
+
+def _same_data(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether ``a`` and ``b`` view the same elements (the same memory, dtype, shape and
+    strides): e.g. the image's rings and the cloud's ring field they were taken from, so that
+    their maximum is read once (a pass over every point's ring)."""
+    return (a.shape == b.shape and a.dtype == b.dtype and a.strides == b.strides
+            and a.__array_interface__["data"][0] == b.__array_interface__["data"][0])
 
 
 #: Radial cell edges (metres) and azimuth sectors of :func:`refine_scores`' local planes.
