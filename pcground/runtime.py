@@ -212,8 +212,8 @@ def _pread_kept(key: str, path: str) -> bytes:
 def _read_loadavg() -> bytes:
     """``/proc/loadavg`` through a descriptor kept open (:func:`_pread_kept`): no ``open`` and
     ``close`` per reading (4.5 against 1.3 us in a loop here; interleaved with Patchwork++ the
-    /proc readings took 1.6-2.8 % of an L03+deconv-inc frame in a py-spy profile, most of it
-    in ``open``, 2026-12-24)."""
+    free-core readings took 2.1-2.8 % of an L03+deconv-inc frame in a py-spy profile, most of
+    it in ``open`` and ``close``, and 1.5 % with the descriptors kept, 2026-12-24)."""
     with _PROC_LOCK:
         return _pread_kept("loadavg", "/proc/loadavg")
 
