@@ -191,22 +191,22 @@ if hasattr(os, "register_at_fork"):
 
 
 def _pread_kept(key: str, path: str) -> bytes:
-    """``path`` read through a descriptor kept open under ``key`` (opened on first use; one
-    that fails is closed, dropped and opened once more). Caller holds ``_PROC_LOCK``."""
-    for attempt in (0, 1):
-        fd = _PROC_FDS.get(key)
-        if fd is None:
-            fd = _PROC_FDS[key] = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    """``path`` read through a descriptor kept open under ``key``: opened on first use, and
+    again where the kept one reads nothing (a thread that ended, its id maybe reused); an
+    ``open`` that fails raises ``OSError``. Caller holds ``_PROC_LOCK``."""
+    fd = _PROC_FDS.get(key)
+    if fd is not None:
         try:
             data = os.pread(fd, 512, 0)
         except OSError:
             data = b""
-        if data or attempt:
+        if data:
             return data
-        with contextlib.suppress(OSError):   # a thread that ended (its id maybe reused)
+        with contextlib.suppress(OSError):
             os.close(fd)
         del _PROC_FDS[key]
-    return b""  # pragma: no cover - the loop returns
+    fd = _PROC_FDS[key] = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    return os.pread(fd, 512, 0)
 
 
 def _read_loadavg() -> bytes:
