@@ -39,6 +39,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: The key of a method's ``info`` (:meth:`GroundSegmenter._segment`) that says its scores are
+#: numbers in [0, 1] already; popped, never in a result's params.
+SCORES_IN_RANGE = "_scores_in_range"
+
 #: Segmenters ``segment_ground`` keeps (least recently used dropped first).
 SEGMENTER_CACHE_SIZE = 8
 
@@ -250,11 +254,14 @@ class GroundSegmenter:
                 s, m, info = out
             else:
                 s, m = out
+            # a method that computed its scores from values it checked itself says so
+            # (SCORES_IN_RANGE), e.g. the CNN from its bins' probabilities: no pass here
+            in_range = bool(info.pop(SCORES_IN_RANGE, False))
             s = np.asarray(s, dtype=np.float32)
             m = np.asarray(m, dtype=bool)
             if s.shape != (n_valid,) or m.shape != (n_valid,):
                 raise RuntimeError(f"method {self.name!r} returned outputs of the wrong shape")
-            if not (s.min() >= 0.0 and s.max() <= 1.0):  # also catches NaN
+            if not (in_range or (s.min() >= 0.0 and s.max() <= 1.0)):  # also catches NaN
                 s = np.clip(np.nan_to_num(s, nan=0.0), 0.0, 1.0)
             if n_valid == n:
                 score, mask = s, m
@@ -333,7 +340,10 @@ class GroundSegmenter:
 
     def _segment(self, cloud: Cloud, timings: dict[str, float]) -> tuple:
         """(score, mask) or (score, mask, info) for a cloud of valid points; ``info`` (e.g.
-        ``{"detected": ...}``, what was detected for this frame) joins the result's params."""
+        ``{"detected": ...}``, what was detected for this frame) joins the result's params,
+        except the private key :data:`SCORES_IN_RANGE`: True where every score is known to
+        be a number in [0, 1] (else :meth:`segment` checks them and brings NaN to 0 and the
+        rest into [0, 1])."""
         raise NotImplementedError
 
     @property

@@ -427,6 +427,66 @@ def test_ransac_plane_and_moments():
     assert kept == 0
 
 
+def _ransac_reference(seeds, tri, p, cos_max, n_top):
+    """``mount.ransac_plane``'s rule in numpy: every hypothesis's unit normal (up), the kept
+    ones scored on the seeds, the ``n_top`` best (ties: the earlier) decided on ``p``."""
+    u = seeds[tri[:, 1]] - seeds[tri[:, 0]]
+    w = seeds[tri[:, 2]] - seeds[tri[:, 0]]
+    nrm = np.c_[u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1], u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2],
+                u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]]
+    length = np.sqrt((nrm ** 2).sum(1))
+    ok = length > 1e-9
+    length = np.where(nrm[:, 2] < 0, -length, length)
+    nrm = nrm / np.where(ok, length, 1.0)[:, None]
+    ok &= nrm[:, 2] >= cos_max
+    off = (nrm * seeds[tri[:, 0]]).sum(1)
+
+    def score(q, h, tol):
+        dd = q[:, 0] * nrm[h, 0] + q[:, 1] * nrm[h, 1] + q[:, 2] * nrm[h, 2] - off[h]
+        return int((np.abs(dd) < tol).sum() - 2 * (dd < -0.5).sum())
+
+    kept = np.flatnonzero(ok)
+    if not kept.size:
+        return None, 0
+    s = {h: score(seeds, h, 0.15) for h in kept}
+    top = sorted(kept, key=lambda h: (-s[h], h))[:n_top]
+    full = [score(p, h, 0.1) for h in top]
+    return top[int(np.argmax(full))], kept.size
+
+
+def test_ransac_plane_is_its_rule_in_numpy():
+    """The hypothesis ``ransac_plane`` takes, and how many it keeps, are the numpy rule's,
+    exactly (its scores read the coordinates as columns of their own), on noisy planes with
+    clutter, many ties and seeds that make degenerate or steep hypotheses."""
+    from pcground._kernels.mount import ransac_plane
+
+    rng = np.random.default_rng(11)
+    cos_max = float(np.cos(np.radians(20.0)))
+    for trial in range(12):
+        m = int(rng.integers(5, 200))
+        xy = rng.uniform(-20, 20, (m, 2))
+        z = -1.7 + rng.uniform(-0.05, 0.05) * xy[:, 0] + rng.normal(0, 0.05 * (trial % 3), m)
+        seeds = np.c_[xy, z]
+        seeds[: m // 5, 2] += rng.uniform(0.5, 3.0, m // 5)   # objects among the seeds
+        if trial % 4 == 3:
+            seeds[1] = seeds[0]   # a repeated seed: degenerate hypotheses
+        seeds = np.ascontiguousarray(seeds)
+        p = np.ascontiguousarray(np.r_[seeds, np.c_[rng.uniform(-20, 20, (3000, 2)),
+                                                   rng.uniform(-2.5, 1.0, 3000)]])
+        tri = rng.integers(0, m, (400, 3))
+        normal, off, kept = ransac_plane(seeds, tri, p, cos_max, 10)
+        best, n_kept = _ransac_reference(seeds, tri, p, cos_max, 10)
+        assert kept == n_kept
+        if best is None:
+            assert not normal.any()
+            continue
+        u, w = seeds[tri[best, 1]] - seeds[tri[best, 0]], seeds[tri[best, 2]] - seeds[tri[best, 0]]
+        ref = np.cross(u, w)
+        ref = ref / (np.linalg.norm(ref) * np.sign(ref[2]))
+        np.testing.assert_allclose(normal, ref, rtol=0, atol=1e-12)
+        assert abs(off - ref @ seeds[tri[best, 0]]) < 1e-9
+
+
 def test_smallest_eigvec_is_numpy_eigh_s():
     from pcground._kernels.mount import _smallest_eigvec
 

@@ -109,6 +109,34 @@ def test_large_clouds_take_the_kernel_path_with_the_same_result(columns):
             as_cloud(a)
 
 
+
+@pytest.mark.parametrize("case", ["unit", "8bit", "16bit", "tiny", "nan", "inf", "all_nan",
+                                  "minus_inf", "zeros", "negative"])
+def test_kernel_path_intensity_scale_is_the_rule_s(case):
+    """The kernel path takes the intensity's largest finite value from its copy pass; the
+    scale (and the intensities) are those of :func:`intensity_scale` on the column itself,
+    NaN / inf values and all-non-finite columns included."""
+    from pcground.cloud import KERNEL_POINTS, intensity_scale
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(KERNEL_POINTS + 3, 4)).astype(np.float32)
+    v = {"unit": rng.uniform(0, 0.97, len(a)), "8bit": rng.uniform(0, 250, len(a)),
+         "16bit": rng.uniform(0, 40000, len(a)), "tiny": rng.uniform(0, 0.012, len(a)),
+         "nan": rng.uniform(0, 200, len(a)), "inf": rng.uniform(0, 200, len(a)),
+         "all_nan": np.full(len(a), np.nan), "minus_inf": np.full(len(a), -np.inf),
+         "zeros": np.zeros(len(a)), "negative": rng.uniform(-3, -1, len(a))}[case]
+    a[:, 3] = v
+    if case == "nan":
+        a[::7, 3] = np.nan
+        a[3, 3] = 70000.0   # the largest finite value decides, past the NaN rows
+    if case == "inf":
+        a[::5, 3] = np.inf
+    c = as_cloud(a)
+    want = intensity_scale(a[:, 3])
+    assert c.meta.get("intensity_scale", 1.0) == want
+    np.testing.assert_array_equal(c.intensity, a[:, 3] if want == 1.0
+                                  else a[:, 3] / np.float32(want))
+
 def test_empty():
     c = as_cloud(np.zeros((0, 4), np.float32))
     assert len(c) == 0 and c.intensity.shape == (0,)

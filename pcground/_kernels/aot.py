@@ -250,14 +250,18 @@ class _Kernel:
         self._chosen: dict[tuple, Callable | None] = {}   # argument keys -> entry (None: JIT)
 
     def __call__(self, *args):
-        keys = tuple(map(_argkey, args))
+        fn = self._choose(tuple(map(_argkey, args)))
+        return fn(*args) if fn is not None else self.jit(*args)
+
+    def _choose(self, keys: tuple) -> Callable | None:
+        """:meth:`_entry` of the argument ``keys``, kept per keys."""
         try:
-            fn = self._chosen[keys]
+            return self._chosen[keys]
         except KeyError:
             fn = self._entry(keys)
             if len(self._chosen) < 64:   # the signatures a process meets: a handful
                 self._chosen[keys] = fn
-        return fn(*args) if fn is not None else self.jit(*args)
+            return fn
 
     def _entry(self, keys: tuple) -> Callable | None:
         """The compiled entry point whose parameters fit the argument ``keys`` (None: none)."""
@@ -309,7 +313,7 @@ def ready(module: str, name: str, *args: Any) -> bool:
     (:func:`pcground.autodetect.start_plane_fit`)."""
     handle = kernels(module, name)
     if isinstance(handle, _Kernel):   # a library in use: no numba import here
-        return handle._entry(tuple(map(_argkey, args))) is not None
+        return handle._choose(tuple(map(_argkey, args))) is not None
     key = (_target(), module, name)
     got = _jit_ready.get(key)
     if got is None:

@@ -638,6 +638,14 @@ def far_boost(prob: np.ndarray, img: RangeImage, gain: float,
     return out
 
 
+def _in_unit_range(p: np.ndarray) -> np.ndarray:
+    """``p`` where it holds numbers in [0, 1] only, else a copy with NaN as 0 and the rest
+    clipped into [0, 1]."""
+    if p.size and p.min() >= 0.0 and p.max() <= 1.0:   # (False with a NaN)
+        return p
+    return np.clip(np.nan_to_num(np.asarray(p, dtype=np.float32), nan=0.0), 0.0, 1.0)
+
+
 def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
                   sensor: str | SensorProfile, height_norm: float = 3.0,
                   what: str = "the weights", timings: dict | None = None,
@@ -646,7 +654,8 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     """Per-point ground probability of each cloud (valid points only): encode each, run the
     network once on the batch, back-project (points without a bin score 0); with ``steep``
     (angle in degrees, step in metres), the bins of :func:`steep_bins` score 0; with
-    ``far_gain`` > 0, far bins are raised first (:func:`far_boost`).
+    ``far_gain`` > 0, far bins are raised first (:func:`far_boost`). Every score is a number
+    in [0, 1]: a bin the engine gave NaN scores 0, one outside [0, 1] is clipped.
 
     Parameters
     ----------
@@ -677,6 +686,8 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     if steep is not None:
         probs = [np.where(steep_bins(im, *steep, dist=d), np.float32(0.0), p)
                  for p, im, d in zip(probs, imgs, dists)]
+    # numbers in [0, 1] (NaN: 0), checked on the bins, so the points' scores need no check
+    probs = [_in_unit_range(p) for p in probs]
     t3 = time.perf_counter()
     out = [backproject(p, im, fill=0.0) for p, im in zip(probs, imgs)]
     if timings is not None:

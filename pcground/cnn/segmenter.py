@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..methods import GroundSegmenter, MethodConfig
+from ..methods import SCORES_IN_RANGE, GroundSegmenter, MethodConfig
 from . import MODEL_NAMES
 from .inference import Engine, choose_precision, encode_frame, ground_scores, resolve_precision
 
@@ -699,11 +699,14 @@ class CNNSegmenter(GroundSegmenter):
                                                        sensor=setup.sensor)[0], cells, timings)
             return score, score >= net.threshold, {
                 "detected": setup.to_dict(), "engine": net.engine_info,
-                "weights_used": {"anybeam": net.weights_path, "reason": self._coverage(setup)}}
+                "weights_used": {"anybeam": net.weights_path, "reason": self._coverage(setup)},
+                SCORES_IN_RANGE: True}
         cells = self._cells_beside(net_cloud)
         score = self._refine(net_cloud, self._scores([net_cloud], timings)[0], cells, timings)
+        # ground_scores' bins in [0, 1], and the refinement's gate in [0, 1]
         return score, score >= self.threshold, {"detected": setup.to_dict(),
-                                                "engine": self.engine_info}
+                                                "engine": self.engine_info,
+                                                SCORES_IN_RANGE: True}
 
     @property
     def engine_info(self) -> dict[str, str]:
