@@ -320,13 +320,10 @@ def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | No
 
     tab = (np.zeros(0, np.int64) if table is None
            else np.ascontiguousarray(table, dtype=np.int64))
-    scan, top, n_bad = kernels("rings", "wrap_rings")(
+    scan, top, n_bad, counts = kernels("rings", "wrap_rings")(
         np.ascontiguousarray(xyz), np.ascontiguousarray(valid), float(np.cos(ref)),
         float(np.sin(ref)), tab, int(n_beams))
-    # the wrap counter never goes down: ring r's points are the run between the first
-    # positions of r and r + 1 (a search, not a pass over the points)
-    n_scan = int(scan[-1]) + 1 if scan.size else 0
-    counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
+    n_scan = counts.size   # the wrap counter never goes down: every count up to the last
     return (scan, n_scan, bool(n_scan and counts.min() < 0.05 * _median_small(counts)),
             (top, int(n_bad)) if table is not None else None)
 
@@ -1168,10 +1165,13 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
         return None
     fit_idx = _strided(xyz, valid, 4.0, 80.0, _TRACK_POINTS)
     r = raw[fit_idx]
-    ok = (r >= 0) & (r < n)
-    if int(ok.sum()) < 10 * n:
+    if mapped is None:   # a ring field's or the rows' ids: those in [0, n) only
+        ok = (r >= 0) & (r < n)
+        fit_idx, r = fit_idx[ok], r[ok]
+    # (else wrap counts, every one in [0, n))
+    if fit_idx.size < 10 * n:
         return None
-    med, spread = _ring_medians(xyz, fit_idx[ok], r[ok], n, rec.z0, rec.tilt)
+    med, spread = _ring_medians(xyz, fit_idx, r, n, rec.z0, rec.tilt)
     limit = RECUT_SPREAD_DEG if rec.source == "scan_order" else CONE_TOLERANCE_DEG
     if not spread <= limit:
         return None
