@@ -320,10 +320,13 @@ def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | No
 
     tab = (np.zeros(0, np.int64) if table is None
            else np.ascontiguousarray(table, dtype=np.int64))
-    scan, top, n_bad, counts = kernels("rings", "wrap_rings")(
+    scan, top, n_bad = kernels("rings", "wrap_rings")(
         np.ascontiguousarray(xyz), np.ascontiguousarray(valid), float(np.cos(ref)),
         float(np.sin(ref)), tab, int(n_beams))
-    n_scan = counts.size   # the wrap counter never goes down: every count up to the last
+    # the wrap counter never goes down: ring r's points are the run between the first
+    # positions of r and r + 1 (a search, not a pass over the points)
+    n_scan = int(scan[-1]) + 1 if scan.size else 0
+    counts = np.diff(np.searchsorted(scan, np.arange(n_scan + 1, dtype=scan.dtype)))
     return (scan, n_scan, bool(n_scan and counts.min() < 0.05 * _median_small(counts)),
             (top, int(n_bad)) if table is not None else None)
 

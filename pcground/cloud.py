@@ -179,7 +179,7 @@ INTENSITY_SCALES = (1.0, 255.0, 65535.0)
 TINY_INTENSITY = 1.0 / 16.0
 
 
-def intensity_scale(intensity: np.ndarray, top: float | None = None) -> float:
+def intensity_scale(intensity: np.ndarray) -> float:
     """The divisor that brings ``intensity`` to [0, 1], by the documented rule.
 
     The largest finite value decides: below :data:`TINY_INTENSITY` the values are "tiny
@@ -188,24 +188,16 @@ def intensity_scale(intensity: np.ndarray, top: float | None = None) -> float:
     (divisor 1); up to 255 they are 8-bit (255, KITTI-style readers and Velodyne/Ouster
     drivers); up to 65535 16-bit (65535); beyond that the maximum itself. NaN / inf values do
     not count (their points are invalid). An all-zero intensity stays as it is.
-
-    ``top``: the largest finite value of ``intensity`` where the caller has it (``-inf``:
-    none is finite), e.g. from the input boundary's copy, which then makes no pass here.
     """
     a = np.asarray(intensity)
     if a.size == 0:
         return 1.0
-    if top is not None:
-        top = float(top)
-        if not np.isfinite(top):   # no finite value
+    top = float(a.max())
+    if not np.isfinite(top):  # NaN / inf present: the largest finite value decides
+        fin = a[np.isfinite(a)]
+        if fin.size == 0:
             return 1.0
-    else:
-        top = float(a.max())
-        if not np.isfinite(top):  # NaN / inf present: the largest finite value decides
-            fin = a[np.isfinite(a)]
-            if fin.size == 0:
-                return 1.0
-            top = float(fin.max())
+        top = float(fin.max())
     if 0.0 < top < TINY_INTENSITY:
         return top
     for scale in INTENSITY_SCALES:
@@ -422,7 +414,6 @@ def as_cloud(
 
     found: dict[str, np.ndarray] = {}
     valid = None  # the valid rows, where a kernel found them with the copy
-    top = None    # the largest finite intensity, where that kernel found it
     if kind == "o3d_legacy":
         xyz, found = _from_o3d_legacy(obj)
     elif kind == "o3d_tensor":
@@ -448,7 +439,7 @@ def as_cloud(
                 # x, y, z, intensity and the valid rows in one kernel pass (a KITTI scan)
                 from ._kernels import kernels
 
-                xyz, found["intensity"], valid, top = kernels("cloud", "split_points")(a)
+                xyz, found["intensity"], valid = kernels("cloud", "split_points")(a)
             else:
                 xyz = a[:, :3] if a.shape[1] > 3 else a
                 if a.shape[1] >= 4:
@@ -472,17 +463,14 @@ def as_cloud(
     for name, value in found.items():
         out_attrs[name] = _attr_array(name, value, n)
     cloud = Cloud(xyz, out_attrs, None if valid is None else _readonly(valid), dict(meta or {}))
-    if not normalize_intensity:
-        return cloud
-    # the kernel's maximum is of the array's own intensity column, unless one was given
-    return _normalised(cloud, top if "intensity" not in extra else None)
+    return _normalised(cloud) if normalize_intensity else cloud
 
 
-def _normalised(cloud: Cloud, top: float | None = None) -> Cloud:
+def _normalised(cloud: Cloud) -> Cloud:
     inten = cloud.intensity
     if inten is None or inten.size == 0:
         return cloud
-    scale = intensity_scale(inten, top)
+    scale = intensity_scale(inten)
     if scale == 1.0:
         return cloud
     with np.errstate(invalid="ignore", over="ignore"):  # inf / NaN stay (their points invalid)

@@ -594,15 +594,14 @@ def test_wrap_rings_maps_through_a_table_as_map_rings_does():
     xyz = np.c_[10 * np.cos(az), 10 * np.sin(az), rng.normal(size=az.size)].astype(np.float32)
     valid = rng.uniform(size=az.size) > 0.1
     ref = (float(np.cos(-np.pi - 0.005)), float(np.sin(-np.pi - 0.005)))   # the scan's start
-    raw, none, bad, counts = wrap_rings(xyz, valid, *ref, np.zeros(0, np.int64), 0)
+    raw, none, bad = wrap_rings(xyz, valid, *ref, np.zeros(0, np.int64), 0)
     assert none.size == 0 and bad == 0 and int(raw[-1]) == turns - 1
-    np.testing.assert_array_equal(counts, np.bincount(raw))
     # a table that reverses the rings, one that leaves a ring out (-1), one too short and
     # one with an id beyond the beam count: each as map_rings maps the ids
     for table, n_beams in ((np.arange(turns)[::-1].copy(), turns),
                            (np.array([0, 1, -1, 3, 4, 5]), turns),
                            (np.arange(4), turns), (np.arange(turns), 4)):
-        r2, mapped, bad, _ = wrap_rings(xyz, valid, *ref, table.astype(np.int64), n_beams)
+        r2, mapped, bad = wrap_rings(xyz, valid, *ref, table.astype(np.int64), n_beams)
         want, want_bad = map_rings(raw, table.astype(np.int64), n_beams)
         np.testing.assert_array_equal(r2, raw)
         np.testing.assert_array_equal(mapped, want)
@@ -647,30 +646,8 @@ def test_wrap_rings_counts_wraps_as_the_diamond_angle_defines_them():
         valid = np.isfinite(xyz).all(1) & (rng.uniform(size=len(xyz)) > 0.05)
         ref = float(rng.uniform(-np.pi, np.pi)) if trial % 2 else 0.0
         c, s = float(np.cos(ref)), float(np.sin(ref))
-        raw, _, _, counts = wrap_rings(xyz, valid, c, s, np.zeros(0, np.int64), 0)
+        raw, _, _ = wrap_rings(xyz, valid, c, s, np.zeros(0, np.int64), 0)
         np.testing.assert_array_equal(raw, _wrap_rings_reference(xyz, valid, c, s))
-        np.testing.assert_array_equal(counts, np.bincount(raw))
-
-
-def test_wrap_rings_counts_every_ring_past_its_first_table_size():
-    """The per-ring counts, within the kernel's table of 1024 ring starts and past it
-    (hundreds or thousands of short sweeps, rings of one point and invalid runs among them),
-    and none for no points."""
-    from pcground._kernels.rings import wrap_rings
-
-    rng = np.random.default_rng(12)
-    for n_sweeps, least in ((700, 300), (3000, 1100)):
-        sizes = rng.integers(1, 40, n_sweeps)
-        az = np.concatenate([np.sort(rng.uniform(-np.pi, np.pi, k)) for k in sizes])
-        xyz = np.c_[10 * np.cos(az), 10 * np.sin(az), np.zeros(az.size)].astype(np.float32)
-        valid = rng.uniform(size=az.size) > 0.02
-        raw, _, _, counts = wrap_rings(xyz, valid, 1.0, 0.0, np.zeros(0, np.int64), 0)
-        assert counts.size == int(raw[-1]) + 1 > least
-        np.testing.assert_array_equal(counts, np.bincount(raw))
-        assert counts.sum() == az.size
-    raw, _, _, counts = wrap_rings(np.zeros((0, 3), np.float32), np.zeros(0, bool), 1.0, 0.0,
-                                   np.zeros(0, np.int64), 0)
-    assert raw.size == 0 and counts.size == 0
 
 
 def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():

@@ -49,18 +49,15 @@ def row_valid(x, y, z, v) -> bool:
 
 
 @njit(cache=True, nogil=True)
-def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One pass over a float32 (N, K >= 4) point array (any strides; columns x, y, z,
     intensity, ...): a C-contiguous float32 (N, 3) copy of x, y, z, a float32 (N,) copy of the
-    intensity, the valid rows (finite, not all-zero coordinates and a finite intensity,
-    as :func:`valid_rows`): bool (N,), and the largest finite intensity (``-inf`` where none
-    is finite), which decides the intensity's scale
-    (:func:`pcground.cloud.intensity_scale`) without a pass of its own."""
+    intensity, and the valid rows (finite, not all-zero coordinates and a finite intensity,
+    as :func:`valid_rows`): bool (N,)."""
     n = a.shape[0]
     xyz = np.empty(n * 3, dtype=np.float32).reshape((n, 3))
     inten = np.empty(n, dtype=np.float32)
     valid = np.empty(n, dtype=np.bool_)
-    top = -np.inf
     for i in range(n):
         x = a[i, 0]
         y = a[i, 1]
@@ -71,6 +68,4 @@ def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, flo
         xyz[i, 2] = z
         inten[i] = v
         valid[i] = row_valid(x, y, z, v)
-        vf = np.float64(v)
-        top = vf if (vf > top and math.isfinite(v)) else top
-    return xyz, inten, valid, top
+    return xyz, inten, valid

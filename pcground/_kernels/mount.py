@@ -212,7 +212,6 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
     than 0.5 m below: -2; ties: the earlier). Returns (normal, offset, hypotheses kept); no
     hypothesis kept: a zero normal."""
     k = tri.shape[0]
-    sx, sy, sz = _columns(seeds)
     hyp = np.empty(k * 4, dtype=np.float64).reshape((k, 4))          # nx, ny, nz, offset
     hyp[:] = 0.0
     score = np.empty(k, dtype=np.int64)
@@ -244,14 +243,13 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
         hyp[h, 1] = ny
         hyp[h, 2] = nz
         hyp[h, 3] = off
-        score[h] = _plane_score(sx, sy, sz, nx, ny, nz, off, 0.15)
+        score[h] = _plane_score(seeds, nx, ny, nz, off, 0.15)
         n_keep += 1
     if n_keep == 0:
         none = np.empty(3, dtype=np.float64)
         none[:] = 0.0
         return none, 0.0, 0
     # the n_top best by the seeds (ties: the earlier), decided on p (ties: the earlier)
-    px, py, pz = _columns(p)
     best_h = -1
     best_full = 0
     for _ in range(n_keep if n_keep < n_top else n_top):
@@ -260,38 +258,21 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
             if score[h] > score[t]:
                 t = h
         score[t] = -(1 << 41)
-        f = _plane_score(px, py, pz, hyp[t, 0], hyp[t, 1], hyp[t, 2], hyp[t, 3], 0.1)
+        f = _plane_score(p, hyp[t, 0], hyp[t, 1], hyp[t, 2], hyp[t, 3], 0.1)
         if best_h < 0 or f > best_full:
             best_h, best_full = t, f
     return hyp[best_h, :3].copy(), hyp[best_h, 3], n_keep
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _plane_score(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, nx: float, ny: float,
-                 nz: float, off: float, tol: float) -> int:
-    """Points ``(qx, qy, qz)`` (float64 (M,) each) within ``tol`` of the plane minus twice
-    those more than 0.5 m below. Coordinates in arrays of their own, so that the loop
-    vectorises (over an (M, 3) array's rows it did not: the hypotheses' scores took 0.11
-    against 0.033 ms on the seeds of a KITTI frame, 2026-12-24)."""
+def _plane_score(q: np.ndarray, nx: float, ny: float, nz: float, off: float, tol: float
+                 ) -> int:
+    """Points of ``q`` within ``tol`` of the plane minus twice those more than 0.5 m below."""
     s = 0
-    for r in range(qx.shape[0]):
-        dd = qx[r] * nx + qy[r] * ny + qz[r] * nz - off
+    for r in range(q.shape[0]):
+        dd = q[r, 0] * nx + q[r, 1] * ny + q[r, 2] * nz - off
         s += (abs(dd) < tol) - 2 * (dd < -0.5)
     return s
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _columns(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The columns of a float64 (M, 3) array as three contiguous float64 (M,) arrays."""
-    m = q.shape[0]
-    qx = np.empty(m, dtype=np.float64)
-    qy = np.empty(m, dtype=np.float64)
-    qz = np.empty(m, dtype=np.float64)
-    for r in range(m):
-        qx[r] = q[r, 0]
-        qy[r] = q[r, 1]
-        qz[r] = q[r, 2]
-    return qx, qy, qz
 
 
 @njit(cache=True, nogil=True)

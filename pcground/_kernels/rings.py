@@ -43,8 +43,7 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: float,
-               table: np.ndarray, n_beams: int
-               ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+               table: np.ndarray, n_beams: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Ring id by counting azimuth wraps in scan order: a new ring starts where the azimuth,
     measured from the reference direction ``(ref_cos, ref_sin)``, falls by more than half a
     turn from one valid point to the next. Unlike front crossings this needs no return near
@@ -75,10 +74,6 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
         ``table[raw]`` (-1 outside the table or [0, n_beams)); empty without a table.
     n_bad : int
         How many points were mapped to -1.
-    counts : int64 (R,)
-        Points of every wrap count, R = ``raw[-1] + 1`` (empty without points), counted as
-        the wraps are made (a search through ``raw`` afterwards made a cache miss per
-        probe).
     """
     n = xyz.shape[0]
     m = table.shape[0]
@@ -94,11 +89,6 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     ps = 1.0
     pneg = False   # False before the first point: no wrap there
     t = _mapped_id(table, 0, n_beams)   # the current ring's mapped id (-1: none)
-    # where each of the first rings starts (the ring count is known at the end only; an
-    # array grown inside the loop made numba's JIT code of the whole loop 8x slower)
-    cap = 1024
-    starts = np.empty(cap, dtype=np.int64)
-    starts[0] = 0
     for i in range(n):
         if valid[i]:
             x0 = float(xyz[i, 0])
@@ -110,8 +100,6 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
                 neg = y < 0.0
                 if pneg and not neg and (3.0 + px / ps) - (1.0 - x / s) > 2.0:
                     ring += 1
-                    if ring < cap:
-                        starts[ring] = i
                     t = _mapped_id(table, ring, n_beams)
                 px = x
                 ps = s
@@ -120,16 +108,7 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
         if m:
             mapped[i] = t
             bad += t < 0
-    n_rings = ring + 1 if n else 0
-    counts = np.empty(n_rings, dtype=np.int64)
-    if n_rings <= cap:
-        for r in range(n_rings):
-            counts[r] = (starts[r + 1] if r + 1 < n_rings else n) - starts[r]
-    else:   # more rings than the table holds (no sensor has them): counted in a pass
-        counts[:] = 0
-        for i in range(n):
-            counts[out[i]] += 1
-    return out, mapped, bad, counts
+    return out, mapped, bad
 
 
 @njit(cache=True, nogil=True, inline="always")
