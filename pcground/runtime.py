@@ -27,6 +27,7 @@ elsewhere; nothing here imports torch.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import os
@@ -389,8 +390,8 @@ _BESIDE_LOCK = threading.Lock()
 
 
 def _reset_pool_after_fork() -> None:  # pragma: no cover - runs in forked children
-    # a forked child has none of the parent's threads: a stale executor would never run a task
-    _pool_state.pop("executor", None)
+    # a forked child has none of the parent's threads: stale helpers would never run a task
+    _pool_state.pop("helpers", None)
     _pool_state.pop("beside", None)
 
 
@@ -472,19 +473,89 @@ def _threads_for(n_items: int, busy: int) -> int:
     return max(1, min(cap, _frame_policy().next(), idle, n_items // (SPLIT_MIN_POINTS // 2)))
 
 
-def _executor():
-    ex = _pool_state.get("executor")
-    if ex is None:
-        from concurrent.futures import ThreadPoolExecutor
+class _Helpers:
+    """The helper threads of :func:`run_beside`: up to ``size`` daemon threads (named
+    ``pcground-kernel-<i>``, started as jobs need them) that take the jobs of one queue in
+    order.
 
-        ex = _pool_state["executor"] = ThreadPoolExecutor(
-            max_workers=max(1, available_cores() - 1), thread_name_prefix="pcground-kernel")
-    return ex
+    A lean stand-in for ``concurrent.futures.ThreadPoolExecutor``: a job is a ``deque``
+    entry, an idle thread waits on a lock of its own that the submitter releases, and the
+    job's result waits on a lock of the job's. Handing a job over after an idle gap (a frame
+    interleaved with other work) took 25-43 us against the executor's 60 us on the 2-core
+    EPYC (2026-12-24), twice per CNN frame.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = max(1, int(size))
+        self._jobs: collections.deque = collections.deque()
+        self._idle: list = []          # the wake locks of threads waiting for a job
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+
+    def submit(self, job: _Job) -> None:
+        with self._lock:
+            self._jobs.append(job)
+            wake = self._idle.pop() if self._idle else None
+            start = wake is None and len(self._threads) < self.size
+            if start:
+                lock = threading.Lock()
+                lock.acquire()
+                t = threading.Thread(target=self._run, args=(lock,), daemon=True,
+                                     name=f"pcground-kernel-{len(self._threads)}")
+                self._threads.append(t)
+        if wake is not None:
+            wake.release()
+        elif start:
+            t.start()
+
+    def _run(self, wake) -> None:
+        while True:
+            with self._lock:
+                job = self._jobs.popleft() if self._jobs else None
+                if job is None:
+                    self._idle.append(wake)
+            if job is None:
+                wake.acquire()   # released by the submitter that takes this thread
+                continue
+            job.run()
 
 
-def _beside_done(_future) -> None:
-    with _BESIDE_LOCK:
-        _pool_state["beside"] = max(0, int(_pool_state.get("beside", 0)) - 1)
+class _Job:
+    """One call handed to :class:`_Helpers`; :meth:`result` waits for it."""
+
+    __slots__ = ("_call", "_done", "_value", "_error")
+
+    def __init__(self, fn, args, kwargs) -> None:
+        self._call = (fn, args, kwargs)
+        self._done = threading.Lock()
+        self._done.acquire()
+        self._value = self._error = None
+
+    def run(self) -> None:
+        fn, args, kwargs = self._call
+        try:
+            self._value = fn(*args, **kwargs)
+        except BaseException as err:  # noqa: BLE001 - handed to result(), as a future does
+            self._error = err
+        finally:
+            self._call = None
+            with _BESIDE_LOCK:
+                _pool_state["beside"] = max(0, int(_pool_state.get("beside", 0)) - 1)
+            self._done.release()
+
+    def result(self):
+        with self._done:   # held until the job is done; then free for every later call
+            pass
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+def _helpers() -> _Helpers:
+    pool = _pool_state.get("helpers")
+    if pool is None:
+        pool = _pool_state["helpers"] = _Helpers(max(1, available_cores() - 1))
+    return pool
 
 
 class _Deferred:
@@ -492,21 +563,21 @@ class _Deferred:
 
     def __init__(self, fn, args, kwargs, started: bool) -> None:
         self._call = (fn, args, kwargs)
-        self._future = None
+        self._job = None
         if started:
             with _BESIDE_LOCK:
                 _pool_state["beside"] = int(_pool_state.get("beside", 0)) + 1
-            self._future = _executor().submit(fn, *args, **kwargs)
-            self._future.add_done_callback(_beside_done)
+            self._job = _Job(fn, args, kwargs)
+            _helpers().submit(self._job)
 
     @property
     def started(self) -> bool:
         """Whether the call runs on a helper thread (else it runs in :meth:`result`)."""
-        return self._future is not None
+        return self._job is not None
 
     def result(self):
-        if self._future is not None:
-            return self._future.result()
+        if self._job is not None:
+            return self._job.result()
         fn, args, kwargs = self._call
         return fn(*args, **kwargs)
 

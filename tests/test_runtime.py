@@ -343,3 +343,60 @@ def test_detection_is_the_same_with_and_without_the_helper_thread(two_free_cores
     two = detect_setup(pts)
     assert one.to_dict() == two.to_dict()
     assert np.array_equal(one.rings, two.rings)
+
+
+def test_helper_pool_runs_every_job_once_in_order_within_its_size():
+    """The helper pool behind run_beside: jobs start in the order they came, at most ``size``
+    at once, from any number of submitting threads; each result (or error) is the job's own,
+    and asking for it again gives it again."""
+    import threading
+
+    from pcground.runtime import _Helpers, _Job
+
+    pool = _Helpers(2)
+    gate = threading.Event()
+    running, peak, started = [0], [0], []
+    lock = threading.Lock()
+
+    def job(i):
+        with lock:
+            started.append(i)
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        gate.wait(5)
+        with lock:
+            running[0] -= 1
+        if i % 7 == 3:
+            raise LookupError(f"job {i}")
+        return i * i
+
+    jobs = [_Job(job, (i,), {}) for i in range(40)]
+    for j in jobs[:10]:
+        pool.submit(j)
+    # the other 30 from three threads at once
+    subs = [threading.Thread(target=lambda js=jobs[10 + k:40:3]: [pool.submit(j) for j in js])
+            for k in range(3)]
+    for t in subs:
+        t.start()
+    for t in subs:
+        t.join()
+    gate.set()
+    for i, j in enumerate(jobs):
+        if i % 7 == 3:
+            with pytest.raises(LookupError, match=f"job {i}$"):
+                j.result()
+            with pytest.raises(LookupError):
+                j.result()
+        else:
+            assert j.result() == i * i and j.result() == i * i
+    assert sorted(started) == list(range(40)) and set(started[:2]) == {0, 1}
+    assert peak[0] <= 2 and len(pool._threads) == 2
+    assert all(t.name.startswith("pcground-kernel-") for t in pool._threads)
+    # one helper: strictly one job after the other, in order
+    one, order = _Helpers(1), []
+    seq = [_Job(order.append, (i,), {}) for i in range(25)]
+    for j in seq:
+        one.submit(j)
+    for j in seq:
+        j.result()
+    assert order == list(range(25)) and len(one._threads) == 1
