@@ -256,7 +256,7 @@ class GroundSegmenter:
                 s, m = out
             # a method that computed its scores from values it checked itself says so
             # (SCORES_IN_RANGE), e.g. the CNN from its bins' probabilities: no pass here
-            in_range = bool(info.pop(SCORES_IN_RANGE, False))
+            in_range = SCORES_IN_RANGE in info and bool(info.pop(SCORES_IN_RANGE))
             s = np.asarray(s, dtype=np.float32)
             m = np.asarray(m, dtype=bool)
             if s.shape != (n_valid,) or m.shape != (n_valid,):

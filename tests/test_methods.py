@@ -171,3 +171,33 @@ def test_segment_every_real_file_kind(rel):
     np.testing.assert_array_equal(res.valid, cloud.valid)
     if "kitti" in rel:  # HDL-64E at 1.73 m, the default profile: a plausible ground share
         assert 0.2 < res.mask[res.valid].mean() < 0.8
+
+
+def test_scores_outside_the_unit_range_are_brought_into_it_unless_a_method_vouches(small_cloud):
+    """A method's NaN scores become 0 and the rest are clipped into [0, 1]; a method that
+    says its scores are in range already (the private SCORES_IN_RANGE key of its info, which
+    never reaches the params) skips that check."""
+    from pcground.methods import SCORES_IN_RANGE
+
+    class Wild(GroundSegmenter):
+        name = "wild_test"
+        Config = MethodConfig
+        vouch = False
+
+        def _segment(self, cloud, timings):
+            s = np.linspace(-1.0, 2.0, len(cloud)).astype(np.float32)
+            s[::5] = np.nan
+            return s, np.ones(len(cloud), bool), ({SCORES_IN_RANGE: True, "note": 1}
+                                                   if self.vouch else {"note": 1})
+
+    seg = Wild()
+    r = seg.segment(small_cloud)
+    ok = r.valid
+    want = np.linspace(-1.0, 2.0, int(ok.sum())).astype(np.float32)
+    want[::5] = np.nan
+    np.testing.assert_array_equal(r.score[ok], np.clip(np.nan_to_num(want, nan=0.0), 0, 1))
+    assert r.params["note"] == 1 and SCORES_IN_RANGE not in r.params
+    seg.vouch = True   # taken at its word: the scores as given
+    r = seg.segment(small_cloud)
+    assert np.isnan(r.score[ok]).sum() == np.isnan(want).sum() and np.nanmax(r.score[ok]) == 2.0
+    assert SCORES_IN_RANGE not in r.params
