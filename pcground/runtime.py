@@ -33,6 +33,7 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -386,13 +387,11 @@ KERNEL_THREADS_ENV = "PCGROUND_KERNEL_THREADS"
 SPLIT_MIN_POINTS = 50_000
 
 _pool_state: dict[str, object] = {}
-_BESIDE_LOCK = threading.Lock()
 
 
 def _reset_pool_after_fork() -> None:  # pragma: no cover - runs in forked children
     # a forked child has none of the parent's threads: stale helpers would never run a task
     _pool_state.pop("helpers", None)
-    _pool_state.pop("beside", None)
 
 
 if hasattr(os, "register_at_fork"):
@@ -459,7 +458,8 @@ def frame_threads(n_items: int) -> int:
     :func:`run_beside` jobs, up to the cap of :func:`set_kernel_threads` /
     :data:`KERNEL_THREADS_ENV`."""
     # helper threads busy with a job of run_beside cannot take a part
-    return _threads_for(n_items, int(_pool_state.get("beside", 0)))
+    pool = _pool_state.get("helpers")
+    return _threads_for(n_items, pool.busy if pool is not None else 0)
 
 
 def _threads_for(n_items: int, busy: int) -> int:
@@ -476,7 +476,7 @@ def _threads_for(n_items: int, busy: int) -> int:
 class _Helpers:
     """The helper threads of :func:`run_beside`: up to ``size`` daemon threads (named
     ``pcground-kernel-<i>``, started as jobs need them) that take the jobs of one queue in
-    order.
+    order. ``busy``: the jobs handed over and not yet done.
 
     A lean stand-in for ``concurrent.futures.ThreadPoolExecutor``: a job is a ``deque``
     entry, an idle thread waits on a lock of its own that the submitter releases, and the
@@ -491,9 +491,11 @@ class _Helpers:
         self._idle: list = []          # the wake locks of threads waiting for a job
         self._threads: list[threading.Thread] = []
         self._lock = threading.Lock()
+        self.busy = 0
 
     def submit(self, job: _Job) -> None:
         with self._lock:
+            self.busy += 1
             self._jobs.append(job)
             wake = self._idle.pop() if self._idle else None
             start = wake is None and len(self._threads) < self.size
@@ -517,7 +519,11 @@ class _Helpers:
             if job is None:
                 wake.acquire()   # released by the submitter that takes this thread
                 continue
-            job.run()
+            job.run(self._done)
+
+    def _done(self) -> None:
+        with self._lock:
+            self.busy -= 1
 
 
 class _Job:
@@ -531,7 +537,8 @@ class _Job:
         self._done.acquire()
         self._value = self._error = None
 
-    def run(self) -> None:
+    def run(self, finished: Callable[[], None]) -> None:
+        """Call the job, then ``finished`` (before a waiting :meth:`result` returns)."""
         fn, args, kwargs = self._call
         try:
             self._value = fn(*args, **kwargs)
@@ -539,8 +546,7 @@ class _Job:
             self._error = err
         finally:
             self._call = None
-            with _BESIDE_LOCK:
-                _pool_state["beside"] = max(0, int(_pool_state.get("beside", 0)) - 1)
+            finished()
             self._done.release()
 
     def result(self):
@@ -562,12 +568,9 @@ class _Deferred:
     """A call run on a helper thread (``started``) or, without one, when its result is asked."""
 
     def __init__(self, fn, args, kwargs, started: bool) -> None:
-        self._call = (fn, args, kwargs)
-        self._job = None
+        self._call = None if started else (fn, args, kwargs)
+        self._job = _Job(fn, args, kwargs) if started else None
         if started:
-            with _BESIDE_LOCK:
-                _pool_state["beside"] = int(_pool_state.get("beside", 0)) + 1
-            self._job = _Job(fn, args, kwargs)
             _helpers().submit(self._job)
 
     @property

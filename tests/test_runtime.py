@@ -391,6 +391,7 @@ def test_helper_pool_runs_every_job_once_in_order_within_its_size():
             assert j.result() == i * i and j.result() == i * i
     assert sorted(started) == list(range(40)) and set(started[:2]) == {0, 1}
     assert peak[0] <= 2 and len(pool._threads) == 2
+    assert pool.busy == 0   # every job counted as done
     assert all(t.name.startswith("pcground-kernel-") for t in pool._threads)
     # one helper: strictly one job after the other, in order
     one, order = _Helpers(1), []
