@@ -140,8 +140,9 @@ def encode(
         xyz = np.ascontiguousarray(xyz + np.float32([0.0, 0.0, height_offset]))
     inten = c.intensity if c.intensity is not None else np.zeros(len(c), np.float32)
     valid = np.ascontiguousarray(c.valid, dtype=np.bool_)
+    pos, rng = _positions(c, xyz, int(columns))
     index, sums, counts = bin_points(xyz, np.ascontiguousarray(inten, np.float32), rg, valid,
-                                     r_count, int(columns))
+                                     r_count, int(columns), pos, rng)
     data = np.empty((3 + len(extra), r_count, int(columns)), dtype=np.float32)
     vmask = np.empty((r_count, int(columns)), dtype=np.bool_)
     finish_image(sums, counts, float(height_norm), data[:3], vmask)
@@ -155,6 +156,24 @@ def encode(
         else:  # log_count
             data[3 + k] = np.log1p(counts.reshape(shape).astype(np.float32))
     return RangeImage(data, vmask, counts.reshape(shape), index, rg, float(height_norm))
+
+
+#: ``Cloud.meta`` key of azimuth positions computed ahead: ``(xyz, columns, job)``, ``job`` a
+#: :func:`pcground.runtime.queue_beside` job of the kernel ``azimuth_positions`` on ``xyz``
+#: (the CNN starts it during the sensor detection).
+AZIMUTH_AHEAD = "_azimuth"
+
+
+def _positions(c, xyz: np.ndarray, columns: int) -> tuple[np.ndarray, np.ndarray]:
+    """The fractional columns and horizontal ranges of ``xyz`` (the points :func:`encode`
+    bins): those computed ahead (:data:`AZIMUTH_AHEAD`) where they are of this very array and
+    column count, else computed now."""
+    from ._kernels import kernels
+
+    ahead = c.meta.get(AZIMUTH_AHEAD)
+    if ahead is not None and ahead[0] is xyz and ahead[1] == columns:
+        return ahead[2].result()
+    return kernels("encoding", "azimuth_positions")(xyz, columns)
 
 
 def check_extra(extra: Sequence[str]) -> tuple[str, ...]:

@@ -10,6 +10,7 @@ and adaptive state live in it). The method table is :mod:`pcground.registry`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -47,6 +48,13 @@ SCORES_IN_RANGE = "_scores_in_range"
 SEGMENTER_CACHE_SIZE = 8
 
 
+@functools.cache
+def _field_names(cls: type) -> tuple[str, ...]:
+    """The field names of the dataclass ``cls``, in order (``dataclasses.fields`` builds its
+    tuple on every call: a result's params are read once per frame)."""
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
 @dataclass(frozen=True)
 class MethodConfig:
     """Base of every method's frozen configuration dataclass.
@@ -56,11 +64,11 @@ class MethodConfig:
     """
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-dict view (JSON-friendly)."""
+        """Plain-dict view (JSON-friendly): a new dict (and new lists for tuples) each call."""
         out = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            out[f.name] = list(v) if isinstance(v, tuple) else v
+        for name in _field_names(type(self)):
+            v = getattr(self, name)
+            out[name] = list(v) if isinstance(v, tuple) else v
         return out
 
     def _check(self, name: str, ok: bool, what: str) -> None:

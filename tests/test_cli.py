@@ -134,7 +134,8 @@ def test_warmup_fills_an_empty_kernel_cache(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "cnn:" in out.stdout and "io:" in out.stdout and str(cache) in out.stdout
     names = {p.name.split("-")[0] for p in cache.rglob("*.nbi")}
-    for kernel in ("encoding.bin_points", "encoding.finish_image", "encoding.backproject_1",
+    for kernel in ("encoding.azimuth_positions", "encoding.bin_points", "encoding.finish_image",
+                   "encoding.backproject_1",
                    "rings.wrap_rings", "mount.near_sample", "mount.lowest_two",
                    "mount.map_rings", "mount.tilted_cone_system", "mount.ransac_plane",
                    "mount.plane_moments", "mount.plane_below", "cloud.copy_xyz",

@@ -206,3 +206,63 @@ def test_z_range_kernel_skips_indices_outside_the_image():
     index = np.array([0, 0, 2, -1, 9, 3], np.int32)
     out = z_range(xyz, index, 4)
     np.testing.assert_array_equal(out, np.float32([2.0, 0.0, 0.0, 0.0]))
+
+
+class _Job:
+    """A stand-in for a helper thread's job: counts the calls of ``result``."""
+
+    def __init__(self, value):
+        self.value, self.asked = value, 0
+
+    def result(self):
+        self.asked += 1
+        return self.value
+
+
+def test_encode_takes_azimuth_positions_computed_ahead_for_these_points_only(urban_scan):
+    """Positions computed ahead (``meta[AZIMUTH_AHEAD]``, the CNN's helper-thread job) are
+    used where they are of the very xyz array and column count that encode bins, and give the
+    image computed without them; otherwise encode computes its own."""
+    from pcground._kernels import kernels
+    from pcground.cloud import Cloud
+    from pcground.encoding import AZIMUTH_AHEAD
+
+    cloud = urban_scan[0]
+    plain = encode(cloud, 360)
+    pos, rng = kernels("encoding", "azimuth_positions")(cloud.xyz, 360)
+
+    def with_job(xyz, columns, value):
+        job = _Job(value)
+        return Cloud(cloud.xyz, cloud.attrs, cloud.valid,
+                     {**cloud.meta, AZIMUTH_AHEAD: (xyz, columns, job)}), job
+
+    ahead, job = with_job(cloud.xyz, 360, (pos, rng))
+    img = encode(ahead, 360)
+    assert job.asked == 1
+    for a, b in ((img.data, plain.data), (img.index, plain.index), (img.counts, plain.counts)):
+        np.testing.assert_array_equal(a, b)
+    # the job's values reach the kernel: positions of another length are refused there
+    short, job = with_job(cloud.xyz, 360, (pos[:-1], rng[:-1]))
+    with pytest.raises(ValueError, match="azimuth positions of another number of points"):
+        encode(short, 360)
+    # of another array (a copy), of another column count, with a height offset: not taken
+    for xyz, columns, kw in ((cloud.xyz.copy(), 360, {}), (cloud.xyz, 720, {}),
+                             (cloud.xyz, 360, {"height_offset": 0.5})):
+        other, job = with_job(xyz, columns, (pos[:-1], rng[:-1]))
+        np.testing.assert_array_equal(encode(other, 360, **kw).data,
+                                      encode(cloud, 360, **kw).data)
+        assert job.asked == 0
+
+
+def test_bin_points_refuses_positions_of_another_length():
+    from pcground._kernels import kernels
+
+    xyz = np.ones((5, 3), np.float32)
+    pos, rng = kernels("encoding", "azimuth_positions")(xyz, 8)
+    bin_points = kernels("encoding", "bin_points")
+    args = (xyz, np.zeros(5, np.float32), np.zeros(5, np.int32), np.ones(5, bool), 2, 8)
+    index, _, counts = bin_points(*args, pos, rng)
+    assert counts.sum() == 5 and (index == index[0]).all()
+    for p, r in ((pos[:4], rng), (pos, np.r_[rng, 0.0])):
+        with pytest.raises(ValueError, match="another number of points"):
+            bin_points(*args, p, r)

@@ -81,12 +81,27 @@ def _bin_index(xyz, rings, valid, n_rings, columns, pos, rng, index):
 
 
 @njit(cache=True, nogil=True)
-def bin_points(xyz, inten, rings, valid, n_rings, columns):
+def azimuth_positions(xyz, columns):
+    """Every point's fractional column (float32 (N,)) and horizontal range (float64 (N,),
+    metres) for ``columns`` azimuth bins: what :func:`bin_points` takes. It depends on the
+    points alone, so a caller may compute it beside other work
+    (:func:`pcground.runtime.queue_beside`)."""
+    n = xyz.shape[0]
+    pos = np.empty(n, dtype=np.float32)
+    rng = np.empty(n, dtype=np.float64)
+    _azimuth_positions(xyz, columns, pos, rng)
+    return pos, rng
+
+
+@njit(cache=True, nogil=True)
+def bin_points(xyz, inten, rings, valid, n_rings, columns, pos, rng):
     """Aggregate points into ring x column bins.
 
     Parameters
     ----------
     xyz : float32 (N, 3); inten : float32 (N,); rings : int32 (N,); valid : bool (N,)
+    pos : float32 (N,); rng : float64 (N,)
+        :func:`azimuth_positions` of ``xyz`` for ``columns``.
 
     Returns
     -------
@@ -105,9 +120,8 @@ def bin_points(xyz, inten, rings, valid, n_rings, columns):
     sums[:] = 0.0
     counts = np.empty(nb, dtype=np.int32)
     counts[:] = 0
-    pos = np.empty(n, dtype=np.float32)
-    rng = np.empty(n, dtype=np.float64)
-    _azimuth_positions(xyz, columns, pos, rng)
+    if pos.shape[0] != n or rng.shape[0] != n:
+        raise ValueError("bin points: azimuth positions of another number of points")
     # every point's bin in a branch-free pass of its own (the decisions that made one loop
     # over the points branch at every point), then the sums
     _bin_index(xyz, rings, valid, n_rings, columns, pos, rng, index)

@@ -461,8 +461,8 @@ def _same_data(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether ``a`` and ``b`` view the same elements (the same memory, dtype, shape and
     strides): e.g. the image's rings and the cloud's ring field they were taken from, so that
     their maximum is read once (a pass over every point's ring)."""
-    return (a.shape == b.shape and a.dtype == b.dtype and a.strides == b.strides
-            and a.__array_interface__["data"][0] == b.__array_interface__["data"][0])
+    return a is b or (a.shape == b.shape and a.dtype == b.dtype and a.strides == b.strides
+                      and a.__array_interface__["data"][0] == b.__array_interface__["data"][0])
 
 
 #: Radial cell edges (metres) and azimuth sectors of :func:`refine_scores`' local planes.

@@ -571,16 +571,24 @@ class CNNSegmenter(GroundSegmenter):
         return run_beside(len(cloud), refine_cells, cloud.xyz)
 
     def _beside_detection(self, sub):
-        """The refinement's cells of the valid points, queued on the helper thread behind the
-        detection's ground-plane fit: both are done while the detection recovers the rings,
-        and the encoding then runs with the helper idle. Taken where the network sees these
-        points as they are (no levelling or shift: ``_cells_beside``)."""
-        if self.refine_height is None:
-            return {}
+        """The encoding's azimuth positions (:data:`pcground.encoding.AZIMUTH_AHEAD`) and the
+        refinement's cells of the valid points, queued in this order on the helper thread
+        behind the detection's ground-plane fit: they are computed while the detection
+        recovers the rings. Taken where the network sees these points as they are (no
+        levelling or shift: ``_cells_beside``, :func:`pcground.encoding.encode`)."""
+        from .._kernels import kernels
+        from ..encoding import AZIMUTH_AHEAD
         from ..runtime import queue_beside
-        from .inference import refine_cells
 
-        return {"_cells": (sub.xyz, queue_beside(len(sub), refine_cells, sub.xyz))}
+        # the encoding's azimuth positions first (the encoding needs them before the
+        # refinement needs its cells)
+        out = {AZIMUTH_AHEAD: (sub.xyz, self.columns, queue_beside(
+            len(sub), kernels("encoding", "azimuth_positions"), sub.xyz, self.columns))}
+        if self.refine_height is not None:
+            from .inference import refine_cells
+
+            out["_cells"] = (sub.xyz, queue_beside(len(sub), refine_cells, sub.xyz))
+        return out
 
     def _coverage(self, setup) -> str | None:
         """Why the main weights do not cover the detected sensor (None: they do); the answer

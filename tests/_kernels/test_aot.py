@@ -102,8 +102,13 @@ def test_compiled_handles_are_used_and_equal_the_jit(full_library, isolated, urb
     inten = np.ascontiguousarray(cloud.intensity, np.float32)
     rings = np.ascontiguousarray(cloud.ring, np.int32)
     valid = np.ones(len(xyz), bool)
-    for a, b in zip(bin_points(xyz, inten, rings, valid, 64, 360),
-                    bin_points.jit(xyz, inten, rings, valid, 64, 360)):
+    azimuth = aot.kernels("encoding", "azimuth_positions")
+    assert isinstance(azimuth, aot._Kernel) and azimuth._compiled
+    pos, rng = azimuth(xyz, 360)
+    for a, b in zip((pos, rng), azimuth.jit(xyz, 360)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(bin_points(xyz, inten, rings, valid, 64, 360, pos, rng),
+                    bin_points.jit(xyz, inten, rings, valid, 64, 360, pos, rng)):
         np.testing.assert_array_equal(a, b)
 
 

@@ -171,6 +171,55 @@ def test_cnn_takes_the_refinement_cells_started_during_the_detection(urban_scan,
         np.c_[high, cloud.intensity]).score)
 
 
+def test_cnn_takes_the_azimuth_positions_started_during_the_detection(urban_scan,
+                                                                     monkeypatch):
+    """The CNN queues the encoding's azimuth positions of the valid points during the
+    detection, before the refinement's cells, and the encoding takes them where it bins those
+    very points; where the network sees levelled points it computes its own. The scores are
+    those of an encoding that computes every position itself."""
+    import pcground
+    from pcground import encoding, runtime
+    from pcground.cnn.segmenter import HEIGHT_ENVELOPE
+
+    real_positions, real_queue = encoding._positions, runtime.queue_beside
+    taken, queued = [], []
+
+    def positions(c, xyz, columns):
+        ahead = c.meta.get(encoding.AZIMUTH_AHEAD)
+        taken.append(None if ahead is None else (ahead[0] is xyz and ahead[1] == columns))
+        return real_positions(c, xyz, columns)
+
+    def queue(n, fn, *args):
+        queued.append(getattr(fn, "__name__", None) or fn.name)
+        return real_queue(n, fn, *args)
+
+    monkeypatch.setattr(encoding, "_positions", positions)
+    monkeypatch.setattr(runtime, "queue_beside", queue)
+    cloud = urban_scan[0]
+    seg = pcground.make_segmenter("cnn")
+    a = seg.segment(cloud)
+    assert taken == [True]
+    assert queued == ["azimuth_positions"] + (["refine_cells"] if seg.refine_height else [])
+    high = np.c_[cloud.xyz - np.float32([0.0, 0.0, HEIGHT_ENVELOPE + 1.0]), cloud.intensity]
+    taken.clear()
+    b = seg.segment(high)
+    assert taken == [False]
+    monkeypatch.setattr(encoding, "_positions", lambda c, xyz, columns: real_positions(
+        _without_ahead(c), xyz, columns))
+    for scan, res in ((cloud, a), (high, b)):
+        np.testing.assert_array_equal(res.score,
+                                      pcground.make_segmenter("cnn").segment(scan).score)
+
+
+def _without_ahead(c):
+    """``c`` without azimuth positions computed ahead."""
+    from pcground.cloud import Cloud
+    from pcground.encoding import AZIMUTH_AHEAD
+
+    return Cloud(c.xyz, c.attrs, c.valid,
+                 {k: v for k, v in c.meta.items() if k != AZIMUTH_AHEAD})
+
+
 def test_cnn_refine_height_parameter(small_cloud):
     pytest.importorskip("torch")
     import pcground
