@@ -1,7 +1,8 @@
 """The shipped CNNs on real frames beside Patchwork++: accuracy on held-out frames, speed on
 every CPU class this machine can stand in for, under load, and the first call.
 
-Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [--isa both]``.
+Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,stream,load,first-call]
+[--isa both]``.
 
 * ``accuracy``: the leave-one-source-out CV figures recorded in each shipped weights file
   (``bench_cv.py --train --install`` made them), beside Patchwork++'s per-source F1 measured
@@ -14,6 +15,11 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,load,first-call] [-
   ``backend="torch"`` where the default is onnxruntime) timed alternately with Patchwork++,
   frame by frame, each engine on its own (the median of the per-pair ratios: robust to a
   machine whose speed drifts between the rows).
+* ``stream``: frames as a sensor delivers them, 10 Hz: every timed call (Patchwork++ and
+  each model's default) comes after 100 ms idle, when the machine's other cores are asleep;
+  the median of the per-pair ratios, with pcground's idle-gap policy
+  (:func:`pcground.runtime.frame_begins`) and without it (``IDLE_GAP_S`` infinite: the helper
+  threads and every onnxruntime thread as within a run of frames).
 * ``load``: the same with one busy process started beside it: the default method's slowdown
   against Patchwork++'s slowdown (and the torch backend with adaptive and with a fixed
   all-cores thread count, the old behaviour), the methods taken in turn frame by frame.
@@ -306,6 +312,51 @@ def stage_line(acc: dict[str, list[float]], pw: float) -> str:
         f"{k} {v:.2f} ({v / pw:.3f}x)" for k, v in med.items()) + f"; total {total:.2f} ms"
 
 
+def stream(models: list[str], clouds, rounds: int, tag: str, gap_s: float = 0.1) -> dict:
+    """Each model's default and Patchwork++ as a 10 Hz stream runs them: every timed call
+    comes after ``gap_s`` of sleep (a frame every 100 ms leaves the machine idle in between;
+    the sleep is not timed), Patchwork++ and the model alternating frame by frame; the median
+    of the per-pair ratios, with the idle-gap policy of :func:`pcground.runtime.frame_begins`
+    and with it off (``IDLE_GAP_S`` infinite)."""
+    from pcground import runtime
+
+    segs = {m: pcground.make_segmenter("cnn", model=m, device="cpu") for m in models}
+    arrays = [c.to_numpy() for c in clouds]
+
+    def after_gap(fn, a) -> float:
+        time.sleep(gap_s)
+        t = time.perf_counter()
+        fn(a)
+        return (time.perf_counter() - t) * 1e3
+
+    print(f"\n## stream ({tag}): a frame every {gap_s * 1e3:.0f} ms (each call after "
+          f"{gap_s * 1e3:.0f} ms idle), {rounds} rounds x {len(arrays)} frames per engine",
+          flush=True)
+    print("| model | idle-gap policy | x Patchwork++ | ms | Patchwork++ ms |")
+    print("|---|---|---:|---:|---:|")
+    out = {}
+    gap = runtime.IDLE_GAP_S
+    try:
+        for policy in ("on", "off"):
+            runtime.IDLE_GAP_S = gap if policy == "on" else float("inf")
+            for m, seg in segs.items():
+                for a in arrays:   # warm-up, in the timed order
+                    after_gap(pw_mask, a)
+                    after_gap(seg.segment, a)
+                pw, ms = [], []
+                for _ in range(rounds):
+                    for a in arrays:
+                        pw.append(after_gap(pw_mask, a))
+                        ms.append(after_gap(seg.segment, a))
+                ratio = float(np.median(np.divide(ms, pw)))
+                out[(m, policy)] = ratio
+                print(f"| {m} ({seg.backend} {seg.precision}) | {policy} | {ratio:.2f} | "
+                      f"{float(np.median(ms)):.2f} | {float(np.median(pw)):.2f} |", flush=True)
+    finally:
+        runtime.IDLE_GAP_S = gap
+    return out
+
+
 def load(clouds, repeat: int, tag: str) -> None:
     """Slowdown of the default method and of Patchwork++ with one busy process beside them."""
     from pcground.runtime import available_cores
@@ -505,8 +556,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=10)
     ap.add_argument("--models", default=",".join(MODEL_NAMES[:3]))
-    ap.add_argument("--part", default="accuracy,speed,load,first-call",
-                    help="comma-separated: accuracy, speed, load, first-call")
+    ap.add_argument("--part", default="accuracy,speed,stream,load,first-call",
+                    help="comma-separated: accuracy, speed, stream, load, first-call")
     ap.add_argument("--isa", choices=("native", "avx2", "both"), default="both",
                     help="CPU class(es) to time: this CPU, AVX2-only (ISA limits), or both")
     ap.add_argument("--no-malloc-tuning", action="store_true",
@@ -528,7 +579,7 @@ def main() -> None:
               f"tune_malloc, for every row incl. Patchwork++): {'on' if tuned else 'off'}")
         if "accuracy" in parts:
             accuracy(models)
-    timed = parts & {"speed", "load", "first-call"}
+    timed = parts & {"speed", "stream", "load", "first-call"}
     if not timed:
         return
     from pcground.runtime import cpu_info
@@ -544,6 +595,8 @@ def main() -> None:
         clouds = [pcground.as_cloud(io.read_kitti_bin(p)) for p in frames[:4]]
         if "speed" in parts:
             speed(models, clouds, args.repeat, tag)
+        if "stream" in parts:
+            stream(models, clouds, max(2, args.repeat // 2), tag)
         if "load" in parts:
             load(clouds, args.repeat, tag)
         if "first-call" in parts:

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from . import runtime
 from .cloud import Cloud, as_cloud, input_kind
 from .registry import (
     DEFAULT_METHOD_PREFERENCE,
@@ -236,6 +237,15 @@ class GroundSegmenter:
         -------
         GroundResult
         """
+        # whether the frame comes after an idle gap (a stream's): where the other cores are
+        # asleep, its steps needed soon stay on this thread (runtime.frame_begins)
+        runtime.frame_begins()
+        try:
+            return self._segment_frame(cloud)
+        finally:
+            runtime.frame_ends()
+
+    def _segment_frame(self, cloud: Any) -> GroundResult:
         t0 = time.perf_counter()
         if isinstance(cloud, (str, os.PathLike)):  # a file: read it (any format of pcground.io)
             from .io import read_cloud

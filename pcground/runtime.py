@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["CpuInfo", "cpu_info", "available_cores", "free_cores", "ThreadPolicy",
            "tune_malloc", "MALLOC_ENV", "set_kernel_threads", "frame_threads", "run_beside",
-           "queue_beside", "KERNEL_THREADS_ENV"]
+           "queue_beside", "queue_late", "frame_begins", "frame_ends", "after_idle",
+           "KERNEL_THREADS_ENV", "IDLE_GAP_S"]
 
 # oneDNN's ISA names, weakest first (ONEDNN_MAX_CPU_ISA); the AMX / BF16 levels are the ones
 # that give bf16 convolutions their speed.
@@ -386,7 +387,56 @@ KERNEL_THREADS_ENV = "PCGROUND_KERNEL_THREADS"
 #: and the hand-over eats the rest.)
 SPLIT_MIN_POINTS = 50_000
 
+#: A frame that starts at least this long after the previous frame ended (seconds), the process
+#: having used less than half a core in between, comes after an idle gap (:func:`frame_begins`).
+IDLE_GAP_S = 0.010
+
 _pool_state: dict[str, object] = {}
+
+
+def frame_begins() -> bool:
+    """Note that a frame starts (:meth:`pcground.methods.GroundSegmenter.segment` calls it);
+    returns, and keeps for this frame's steps (:func:`after_idle`), whether it comes after an
+    idle gap: at least :data:`IDLE_GAP_S` since the last frame ended, in which this process
+    used less than half a core (a stream's frames 100 ms apart, not a dataset run frame after
+    frame or a frame after other work of the caller's).
+
+    After such a gap the machine's other cores are asleep, and a thread there starts late: on
+    the 2-core EPYC VM a helper thread's first job started 1.0-1.6 ms after it was handed over
+    (0.05-0.1 ms within a run of frames), and onnxruntime's second thread made L03+deconv-inc's
+    network 2.7-3.9 instead of 0.9 ms (one thread), the default's 4.6-5.4 against 3.3-4.0 ms
+    (2026-12-24, docs/speed.md). So after a gap the frame's steps that are needed soon run on
+    the calling thread (:func:`run_beside`, :func:`queue_beside`) and onnxruntime takes one
+    thread (:class:`pcground.cnn.inference.OnnxEngine` with ``threads=None``; torch's threads
+    were as fast after a gap with one thread as with two, so its policy stays); a step needed
+    late (:func:`queue_late`) still goes to a helper thread, waking its core in time."""
+    now, cpu = _clocks()
+    last = _pool_state.get("frame_end")
+    idle = False
+    if last is not None:
+        wall = now - last[0]
+        idle = wall >= IDLE_GAP_S and (cpu - last[1]) < 0.5 * wall
+    _pool_state["after_idle"] = idle
+    return idle
+
+
+def frame_ends() -> None:
+    """Note that a frame ended (see :func:`frame_begins`); outside a frame :func:`after_idle`
+    is False. (A hint for the frame's thread choices only: frames segmented at once on several
+    threads share it, which changes where their steps run, never their results.)"""
+    _pool_state["frame_end"] = _clocks()
+    _pool_state["after_idle"] = False
+
+
+def _clocks() -> tuple[float, float]:
+    """(wall-clock seconds, this process's CPU seconds, all its threads)."""
+    return time.perf_counter(), time.process_time()
+
+
+def after_idle() -> bool:
+    """Whether the frame under way came after an idle gap (:func:`frame_begins`; False before
+    the first frame and between frames)."""
+    return _pool_state.get("after_idle") is True
 
 
 def _reset_pool_after_fork() -> None:  # pragma: no cover - runs in forked children
@@ -592,8 +642,9 @@ def run_beside(n_items: int, fn, *args, **kwargs) -> _Deferred:
     with ``nogil=True`` (or other code that releases the GIL), so that it runs beside the
     caller: e.g. the sensor detection's ground-plane fit beside its ring-structure search
     (:func:`pcground.autodetect.detect_setup`, 4.2 instead of 5.1 ms per KITTI frame on the
-    development machine)."""
-    return _Deferred(fn, args, kwargs, frame_threads(n_items) > 1)
+    development machine). After an idle gap (:func:`after_idle`) it is deferred: the helper's
+    core would start it late."""
+    return _Deferred(fn, args, kwargs, frame_threads(n_items) > 1 and not after_idle())
 
 
 def queue_beside(n_items: int, fn, *args, **kwargs) -> _Deferred:
@@ -602,5 +653,14 @@ def queue_beside(n_items: int, fn, *args, **kwargs) -> _Deferred:
     second job when the first one ends sooner than the caller needs this one's result: e.g.
     the CNN's refinement cells behind the detection's ground-plane fit, both done while the
     calling thread recovers the rings. Deferred to ``.result()`` where :func:`run_beside`
-    would defer it with an idle helper (a small cloud, one free core, a cap of 1)."""
+    would defer it with an idle helper (a small cloud, one free core, a cap of 1), and after an
+    idle gap (:func:`after_idle`)."""
+    return _Deferred(fn, args, kwargs, _threads_for(n_items, 0) > 1 and not after_idle())
+
+
+def queue_late(n_items: int, fn, *args, **kwargs) -> _Deferred:
+    """:func:`queue_beside` for a step whose result the frame needs late (the CNN's refinement
+    cells, used after the network): queued on a helper thread also after an idle gap, where the
+    helper's core, asleep, wakes while the caller does the steps needed soon itself
+    (:func:`frame_begins`)."""
     return _Deferred(fn, args, kwargs, _threads_for(n_items, 0) > 1)

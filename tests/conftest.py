@@ -71,6 +71,7 @@ def two_free_cores(monkeypatch):
     monkeypatch.setitem(runtime._pool_state, "policy", runtime.ThreadPolicy(2))
     monkeypatch.delitem(runtime._pool_state, "cores", raising=False)
     monkeypatch.delitem(runtime._pool_state, "cap", raising=False)
+    monkeypatch.setitem(runtime._pool_state, "after_idle", False)
     monkeypatch.delenv(runtime.KERNEL_THREADS_ENV, raising=False)
     yield runtime
     runtime.set_kernel_threads(None)

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import importlib
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -416,3 +417,50 @@ def test_anybeam_cv_table_means(train_anybeam):
     # the copies: the mean of the KITTI sources' means (seq00's two frames count once)
     assert row["copies"] == pytest.approx({32: 0.8, 16: 0.7})
     assert "| m | 0.9100 | 0.8000 | 0.7000 | 0.6000 | 0.7525 | 0.8000 | 0.7000 |" in text
+
+
+def test_stream_times_every_call_after_a_sleep_with_the_policy_on_and_off(monkeypatch, capsys):
+    """bench_cnn's stream part: every timed call (Patchwork++'s and the model's, alternating on
+    the same frame) comes after a sleep that is not timed; the rows with the idle-gap policy
+    off run with runtime.IDLE_GAP_S infinite, which is restored afterwards."""
+    import types
+
+    from pcground import runtime
+
+    with _benchmarks_on_path():
+        bench_cnn = importlib.import_module("bench_cnn")
+    events = []
+    fake_time = types.SimpleNamespace(sleep=lambda s: events.append(("sleep", s)),
+                                      perf_counter=time.perf_counter)
+    monkeypatch.setattr(bench_cnn, "time", fake_time)
+    monkeypatch.setattr(bench_cnn, "pw_mask", lambda a: events.append(("pw", a)))
+
+    class FakeSeg:
+        backend, precision = "onnxruntime", "fp32"
+
+        def __init__(self, model):
+            self.model = model
+
+        def segment(self, a):
+            events.append(("seg", a, runtime.IDLE_GAP_S))
+
+    monkeypatch.setattr(bench_cnn.pcground, "make_segmenter",
+                        lambda method, model, device: FakeSeg(model))
+    clouds = [types.SimpleNamespace(to_numpy=lambda k=k: f"frame{k}") for k in range(2)]
+    gap = runtime.IDLE_GAP_S
+    out = bench_cnn.stream(["m1", "m2"], clouds, 3, "test", gap_s=0.25)
+    assert set(out) == {(m, p) for m in ("m1", "m2") for p in ("on", "off")}
+    assert runtime.IDLE_GAP_S == gap
+    calls = [e for e in events if e[0] != "sleep"]
+    # per model and policy: warm-up + 3 rounds over 2 frames, each a (pw, seg) pair
+    assert len(calls) == 2 * 2 * (1 + 3) * 2 * 2
+    for i, e in enumerate(events):
+        if e[0] != "sleep":
+            assert events[i - 1] == ("sleep", 0.25)   # every call right after a sleep
+    for p, s in zip(calls[::2], calls[1::2]):
+        assert p[0] == "pw" and s[0] == "seg" and p[1] == s[1]
+    gaps = [s[2] for s in calls[1::2]]
+    half = len(gaps) // 2
+    assert gaps[:half] == [gap] * half and gaps[half:] == [float("inf")] * half
+    table = capsys.readouterr().out
+    assert "| m1 (onnxruntime fp32) | on |" in table and "| m2 (onnxruntime fp32) | off |" in table

@@ -401,3 +401,80 @@ def test_helper_pool_runs_every_job_once_in_order_within_its_size():
     for j in seq:
         j.result()
     assert order == list(range(25)) and len(one._threads) == 1
+
+
+def test_frame_begins_after_an_idle_gap_only(monkeypatch):
+    """A frame comes after an idle gap when at least IDLE_GAP_S passed since the last frame
+    ended with the process using under half a core; not the first frame, not a frame right
+    after the last one or after the caller's own work; between frames after_idle is False."""
+    import pcground.runtime as rt
+
+    now = {"wall": 100.0, "cpu": 5.0}
+    monkeypatch.setattr(rt, "_clocks", lambda: (now["wall"], now["cpu"]))
+    monkeypatch.delitem(rt._pool_state, "frame_end", raising=False)
+    monkeypatch.setitem(rt._pool_state, "after_idle", False)
+    gap = rt.IDLE_GAP_S
+
+    def frame(wall_before, cpu_before):
+        now["wall"] += wall_before
+        now["cpu"] += cpu_before
+        idle = rt.frame_begins()
+        assert rt.after_idle() is idle
+        now["wall"] += 0.004   # the frame itself: busy
+        now["cpu"] += 0.004
+        rt.frame_ends()
+        assert rt.after_idle() is False
+        return idle
+
+    assert frame(1.0, 0.0) is False                   # the first frame: nothing to go by
+    assert frame(0.0, 0.0) is False                   # right after the last one
+    assert frame(gap * 0.5, 0.0) is False             # a gap shorter than IDLE_GAP_S
+    assert frame(gap * 10, 0.0) is True               # a stream's gap: asleep
+    assert frame(gap * 10, gap * 4.9) is True         # under half a core in the gap
+    assert frame(gap * 10, gap * 5.1) is False        # the caller busy in between (other work)
+    assert frame(0.1, 0.1) is False                   # e.g. Patchwork++ before the frame
+
+
+def test_helper_jobs_after_an_idle_gap(two_free_cores, monkeypatch):
+    """After an idle gap the steps needed soon run where their result is asked (run_beside,
+    queue_beside) and a step needed late still starts on a helper thread (queue_late); within
+    a run of frames all three start on the helper."""
+    import threading
+
+    rt = two_free_cores
+
+    def where():
+        return threading.current_thread().name
+
+    for idle in (False, True):
+        monkeypatch.setitem(rt._pool_state, "after_idle", idle)
+        soon = [rt.run_beside(120_000, where), rt.queue_beside(120_000, where)]
+        late = rt.queue_late(120_000, where)
+        assert [j.started for j in soon] == [not idle, not idle] and late.started
+        names = [j.result() for j in soon]
+        assert all(n.startswith("pcground-kernel") != idle for n in names), names
+        assert late.result().startswith("pcground-kernel")
+    # small clouds and a cap of 1 keep queue_late on the calling thread too
+    assert not rt.queue_late(10, where).started
+    rt.set_kernel_threads(1)
+    assert rt.queue_late(120_000, where).result() == threading.current_thread().name
+
+
+def test_segment_notes_every_frame_also_one_that_fails(urban_scan, monkeypatch):
+    """GroundSegmenter.segment marks each frame's start and end (runtime.frame_begins /
+    frame_ends), also where the frame raises, so a failed frame leaves after_idle False."""
+    import pcground
+    import pcground.runtime as rt
+
+    calls = []
+    real_begins, real_ends = rt.frame_begins, rt.frame_ends
+    monkeypatch.setattr(rt, "frame_begins", lambda: calls.append("begins") or real_begins())
+    monkeypatch.setattr(rt, "frame_ends", lambda: calls.append("ends") or real_ends())
+    seg = pcground.make_segmenter("height")
+    seg.segment(urban_scan[0])
+    assert calls == ["begins", "ends"]
+    calls.clear()
+    monkeypatch.setitem(rt._pool_state, "after_idle", True)
+    with pytest.raises(ValueError, match="shape"):
+        seg.segment(np.zeros((5, 7), np.float32))
+    assert calls == ["begins", "ends"] and rt.after_idle() is False

@@ -148,7 +148,9 @@ class OnnxEngine:
         ``logits`` (B, 2, R, C), :func:`export_onnx`).
     threads : int, optional
         Intra-op threads per call; None: every usable core
-        (:func:`pcground.runtime.available_cores`), also beside busy processes.
+        (:func:`pcground.runtime.available_cores`), also beside busy processes, but one in a
+        frame that comes after an idle gap (:func:`pcground.runtime.after_idle`: the other
+        cores asleep, a second thread starts late).
         onnxruntime's parallel loops are split into small tasks that idle threads take over,
         so a thread that shares a core with a busy process holds the others up little (unlike
         torch's OpenMP, whose engine sizes its threads to the free cores): measured on a 2-core
@@ -180,6 +182,8 @@ class OnnxEngine:
         self._onnx = bytes(onnx)
         self.source = source
         self.policy = ThreadPolicy(threads if threads is not None else available_cores())
+        # threads=None: one thread after an idle gap (runtime.after_idle), else every core
+        self.auto_threads = threads is None
         self.last_threads: int | None = None
         self._ort: dict[tuple[int, bool], object] = {}
         self.last_spinning: bool | None = None
@@ -231,10 +235,14 @@ class OnnxEngine:
         return sess
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
-        from ..runtime import cores_free_now
+        from ..runtime import after_idle, cores_free_now
 
         batch = np.ascontiguousarray(batch, dtype=np.float32)
         threads = self.policy.next()
+        if threads > 1 and self.auto_threads and after_idle():
+            # the other cores asleep after an idle gap: a second thread would start late
+            # (runtime.frame_begins)
+            threads = 1
         # spinning within the call where every thread has a core of its own: a thread then
         # wakes no sleeping one at each of the net's parallel loops (L03+deconv-inc 0.37
         # against 0.44 ms per frame on the 2-core development machine, 2026-12-24); beside a

@@ -565,10 +565,10 @@ class CNNSegmenter(GroundSegmenter):
         early = cloud.meta.get("_cells")
         if early is not None and early[0] is cloud.xyz:
             return early[1]
-        from ..runtime import run_beside
+        from ..runtime import queue_late
         from .inference import refine_cells
 
-        return run_beside(len(cloud), refine_cells, cloud.xyz)
+        return queue_late(len(cloud), refine_cells, cloud.xyz)
 
     def _beside_detection(self, sub):
         """The encoding's azimuth positions (:data:`pcground.encoding.AZIMUTH_AHEAD`) and the
@@ -578,7 +578,7 @@ class CNNSegmenter(GroundSegmenter):
         levelling or shift: ``_cells_beside``, :func:`pcground.encoding.encode`)."""
         from .._kernels import kernels
         from ..encoding import AZIMUTH_AHEAD
-        from ..runtime import queue_beside
+        from ..runtime import queue_beside, queue_late
 
         # the encoding's azimuth positions first (the encoding needs them before the
         # refinement needs its cells)
@@ -587,7 +587,8 @@ class CNNSegmenter(GroundSegmenter):
         if self.refine_height is not None:
             from .inference import refine_cells
 
-            out["_cells"] = (sub.xyz, queue_beside(len(sub), refine_cells, sub.xyz))
+            # needed last: on the helper also after an idle gap (runtime.queue_late)
+            out["_cells"] = (sub.xyz, queue_late(len(sub), refine_cells, sub.xyz))
         return out
 
     def _coverage(self, setup) -> str | None:
@@ -728,6 +729,15 @@ class CNNSegmenter(GroundSegmenter):
         """Segment several frames in one network pass (the paper's batch of 4). Frames the
         weights do not cover, and frames with too few valid points, are segmented one by one
         (:meth:`segment`)."""
+        from .. import runtime
+
+        runtime.frame_begins()
+        try:
+            return self._segment_batch(clouds)
+        finally:
+            runtime.frame_ends()
+
+    def _segment_batch(self, clouds) -> list:
         from ..cloud import as_cloud
         from ..methods import GroundResult
 

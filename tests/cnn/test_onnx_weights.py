@@ -189,15 +189,42 @@ def test_onnx_weights_errors(tmp_path):
         pcground.make_segmenter("cnn", backend="onnxruntime", device="cuda")
 
 
-def test_engines_record_their_thread_count(sim_cloud):
+def test_engines_record_their_thread_count(sim_cloud, monkeypatch):
+    from pcground import runtime
+
+    monkeypatch.setattr(runtime, "IDLE_GAP_S", float("inf"))   # no frame after an idle gap
     seg = pcground.make_segmenter("cnn", backend="onnxruntime", threads=1)
     seg.segment(sim_cloud)
     assert seg.engine.last_threads == 1
     auto = pcground.make_segmenter("cnn", backend="onnxruntime")
     auto.segment(sim_cloud)
+    assert auto.engine.last_threads == runtime.available_cores()
+
+
+def test_onnxruntime_takes_one_thread_after_an_idle_gap(sim_cloud, monkeypatch):
+    """threads=None: every core within a run of frames, one thread in a frame after an idle
+    gap (runtime.after_idle: the other cores asleep); a given count is kept either way. The
+    scores are the same."""
+    import time
+
     from pcground import runtime
 
-    assert auto.engine.last_threads == runtime.available_cores()
+    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
+    monkeypatch.setattr(runtime, "IDLE_GAP_S", 0.05)
+    auto = pcground.make_segmenter("cnn", backend="onnxruntime")
+    fixed = pcground.make_segmenter("cnn", backend="onnxruntime", threads=2)
+    scores = {}
+    for idle in (False, True):
+        for name, seg in (("auto", auto), ("fixed", fixed)):
+            seg.segment(sim_cloud)   # a frame just before: no gap
+            if idle:
+                time.sleep(0.08)     # a stream's gap, the process asleep
+            r = seg.segment(sim_cloud)
+            want = 1 if idle and name == "auto" else 2
+            assert seg.engine.last_threads == want, (name, idle)
+            scores[name, idle] = r.score
+    for key, s in scores.items():
+        np.testing.assert_array_equal(s, scores["auto", False], err_msg=str(key))
 
 
 def test_onnxruntime_threads_do_not_spin_between_calls(sim_cloud, monkeypatch):
@@ -227,6 +254,7 @@ def test_onnxruntime_keeps_every_core_beside_busy_processes(sim_cloud, monkeypat
     fewer threads were slower beside busy processes); torch's is."""
     from pcground import runtime
 
+    monkeypatch.setattr(runtime, "IDLE_GAP_S", float("inf"))   # no frame after an idle gap
     monkeypatch.setattr(runtime, "available_cores", lambda: 4)
     monkeypatch.setattr(runtime, "free_cores", lambda cores=None: 1)
     ort_seg = pcground.make_segmenter("cnn", backend="onnxruntime")

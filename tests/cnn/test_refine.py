@@ -174,14 +174,16 @@ def test_cnn_takes_the_refinement_cells_started_during_the_detection(urban_scan,
 def test_cnn_takes_the_azimuth_positions_started_during_the_detection(urban_scan,
                                                                      monkeypatch):
     """The CNN queues the encoding's azimuth positions of the valid points during the
-    detection, before the refinement's cells, and the encoding takes them where it bins those
-    very points; where the network sees levelled points it computes its own. The scores are
-    those of an encoding that computes every position itself."""
+    detection (a step needed soon: runtime.queue_beside), then the refinement's cells (needed
+    late: runtime.queue_late), and the encoding takes the positions where it bins those very
+    points; where the network sees levelled points it computes its own. The scores are those
+    of an encoding that computes every position itself."""
     import pcground
     from pcground import encoding, runtime
     from pcground.cnn.segmenter import HEIGHT_ENVELOPE
 
-    real_positions, real_queue = encoding._positions, runtime.queue_beside
+    real_positions = encoding._positions
+    real_queue = {"soon": runtime.queue_beside, "late": runtime.queue_late}
     taken, queued = [], []
 
     def positions(c, xyz, columns):
@@ -189,17 +191,21 @@ def test_cnn_takes_the_azimuth_positions_started_during_the_detection(urban_scan
         taken.append(None if ahead is None else (ahead[0] is xyz and ahead[1] == columns))
         return real_positions(c, xyz, columns)
 
-    def queue(n, fn, *args):
-        queued.append(getattr(fn, "__name__", None) or fn.name)
-        return real_queue(n, fn, *args)
+    def queue(when):
+        def q(n, fn, *args):
+            queued.append((getattr(fn, "__name__", None) or fn.name, when))
+            return real_queue[when](n, fn, *args)
+        return q
 
     monkeypatch.setattr(encoding, "_positions", positions)
-    monkeypatch.setattr(runtime, "queue_beside", queue)
+    monkeypatch.setattr(runtime, "queue_beside", queue("soon"))
+    monkeypatch.setattr(runtime, "queue_late", queue("late"))
     cloud = urban_scan[0]
     seg = pcground.make_segmenter("cnn")
     a = seg.segment(cloud)
     assert taken == [True]
-    assert queued == ["azimuth_positions"] + (["refine_cells"] if seg.refine_height else [])
+    assert queued == [("azimuth_positions", "soon")] + (
+        [("refine_cells", "late")] if seg.refine_height else [])
     high = np.c_[cloud.xyz - np.float32([0.0, 0.0, HEIGHT_ENVELOPE + 1.0]), cloud.intensity]
     taken.clear()
     b = seg.segment(high)
