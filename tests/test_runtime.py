@@ -478,3 +478,9 @@ def test_segment_notes_every_frame_also_one_that_fails(urban_scan, monkeypatch):
     with pytest.raises(ValueError, match="shape"):
         seg.segment(np.zeros((5, 7), np.float32))
     assert calls == ["begins", "ends"] and rt.after_idle() is False
+    # the CNN's batch of frames is one frame's worth of work: marked once around it
+    calls.clear()
+    cnn = pcground.make_segmenter("cnn")
+    out = cnn.segment_batch([urban_scan[0], urban_scan[0]])
+    assert len(out) == 2 and calls[0] == "begins" and calls[-1] == "ends"
+    assert calls.count("begins") == calls.count("ends") and rt.after_idle() is False
