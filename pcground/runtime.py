@@ -530,9 +530,10 @@ class _Helpers:
 
     A lean stand-in for ``concurrent.futures.ThreadPoolExecutor``: a job is a ``deque``
     entry, an idle thread waits on a lock of its own that the submitter releases, and the
-    job's result waits on a lock of the job's. Handing a job over after an idle gap (a frame
-    interleaved with other work) took 25-43 us against the executor's 60 us on the 2-core
-    EPYC (2026-12-24), twice per CNN frame.
+    job's result waits on a lock of the job's. Handing a job over after 12 ms of other work
+    (a frame interleaved with Patchwork++) took 25-43 us against the executor's 60 us on the
+    2-core EPYC (2026-12-24), twice per CNN frame. (After an idle gap, :func:`frame_begins`,
+    the helper's core wakes late whatever the pool.)
     """
 
     def __init__(self, size: int) -> None:
