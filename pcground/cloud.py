@@ -20,6 +20,7 @@ read through their public attributes.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -198,6 +199,13 @@ def intensity_scale(intensity: np.ndarray) -> float:
         if fin.size == 0:
             return 1.0
         top = float(fin.max())
+    return _scale_of_top(top)
+
+
+def _scale_of_top(top: float) -> float:
+    """:func:`intensity_scale` of values whose largest finite one is ``top`` (-inf: none)."""
+    if not math.isfinite(top):
+        return 1.0
     if 0.0 < top < TINY_INTENSITY:
         return top
     for scale in INTENSITY_SCALES:
@@ -414,6 +422,7 @@ def as_cloud(
 
     found: dict[str, np.ndarray] = {}
     valid = None  # the valid rows, where a kernel found them with the copy
+    scaled = None  # the intensity's divisor, where the kernel's copy was divided already
     if kind == "o3d_legacy":
         xyz, found = _from_o3d_legacy(obj)
     elif kind == "o3d_tensor":
@@ -439,7 +448,16 @@ def as_cloud(
                 # x, y, z, intensity and the valid rows in one kernel pass (a KITTI scan)
                 from ._kernels import kernels
 
-                xyz, found["intensity"], valid = kernels("cloud", "split_points")(a)
+                xyz, inten, valid, top = kernels("cloud", "split_points")(a)
+                if normalize_intensity:
+                    # the scale from the copy's own largest intensity (intensity_scale's
+                    # rule), divided in place in the kernel's fresh copy: no passes of
+                    # _normalised's
+                    scaled = _scale_of_top(top)
+                    if scaled != 1.0:
+                        with np.errstate(invalid="ignore", over="ignore"):
+                            np.divide(inten, np.float32(scaled), out=inten)
+                found["intensity"] = inten
             else:
                 xyz = a[:, :3] if a.shape[1] > 3 else a
                 if a.shape[1] >= 4:
@@ -462,8 +480,11 @@ def as_cloud(
     out_attrs: dict[str, np.ndarray] = {}
     for name, value in found.items():
         out_attrs[name] = _attr_array(name, value, n)
-    cloud = Cloud(xyz, out_attrs, None if valid is None else _readonly(valid), dict(meta or {}))
-    return _normalised(cloud) if normalize_intensity else cloud
+    meta = dict(meta or {})
+    if scaled is not None and scaled != 1.0:
+        meta["intensity_scale"] = meta.get("intensity_scale", 1.0) * scaled
+    cloud = Cloud(xyz, out_attrs, None if valid is None else _readonly(valid), meta)
+    return _normalised(cloud) if normalize_intensity and scaled is None else cloud
 
 
 def _normalised(cloud: Cloud) -> Cloud:

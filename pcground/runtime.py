@@ -526,7 +526,8 @@ def _threads_for(n_items: int, busy: int) -> int:
 class _Helpers:
     """The helper threads of :func:`run_beside`: up to ``size`` daemon threads (named
     ``pcground-kernel-<i>``, started as jobs need them) that take the jobs of one queue in
-    order. ``busy``: the jobs handed over and not yet done.
+    order. ``busy``: the jobs handed over and not yet done (by a helper, or by the caller
+    that asked for one no helper had begun, :class:`_Job`).
 
     A lean stand-in for ``concurrent.futures.ThreadPoolExecutor``: a job is a ``deque``
     entry, an idle thread waits on a lock of its own that the submitter releases, and the
@@ -545,6 +546,7 @@ class _Helpers:
         self.busy = 0
 
     def submit(self, job: _Job) -> None:
+        job.finished = self._done
         with self._lock:
             self.busy += 1
             self._jobs.append(job)
@@ -570,7 +572,7 @@ class _Helpers:
             if job is None:
                 wake.acquire()   # released by the submitter that takes this thread
                 continue
-            job.run(self._done)
+            job.run()
 
     def _done(self) -> None:
         with self._lock:
@@ -578,18 +580,32 @@ class _Helpers:
 
 
 class _Job:
-    """One call handed to :class:`_Helpers`; :meth:`result` waits for it."""
+    """One call handed to :class:`_Helpers`; :meth:`result` waits for it, or runs it on the
+    calling thread where no helper has begun it yet.
 
-    __slots__ = ("_call", "_done", "_value", "_error")
+    Whoever takes the job's claim first runs it: a helper thread when it reaches the job in
+    its queue, or :meth:`result` while the job still waits there (behind an earlier job, or
+    for a helper whose core has not woken), so a caller never waits for work that has not
+    begun. The helper then passes over the job."""
+
+    __slots__ = ("_call", "_claim", "_done", "_value", "_error", "finished")
 
     def __init__(self, fn, args, kwargs) -> None:
         self._call = (fn, args, kwargs)
+        self._claim = threading.Lock()   # taken by whoever runs the call
         self._done = threading.Lock()
         self._done.acquire()
         self._value = self._error = None
+        #: Called once the call has returned (or raised), on the thread that ran it, before
+        #: a waiting :meth:`result` returns (the pool's count of jobs not done).
+        self.finished: Callable[[], None] | None = None
 
-    def run(self, finished: Callable[[], None]) -> None:
-        """Call the job, then ``finished`` (before a waiting :meth:`result` returns)."""
+    @property
+    def taken(self) -> bool:
+        """Whether a thread has begun the call (or finished it)."""
+        return self._claim.locked()
+
+    def _run_claimed(self) -> None:
         fn, args, kwargs = self._call
         try:
             self._value = fn(*args, **kwargs)
@@ -597,12 +613,21 @@ class _Job:
             self._error = err
         finally:
             self._call = None
-            finished()
+            if self.finished is not None:
+                self.finished()
             self._done.release()
 
+    def run(self) -> None:
+        """On a helper thread: call the job unless :meth:`result` has taken it."""
+        if self._claim.acquire(blocking=False):
+            self._run_claimed()
+
     def result(self):
-        with self._done:   # held until the job is done; then free for every later call
-            pass
+        if self._claim.acquire(blocking=False):   # not begun: run here instead of waiting
+            self._run_claimed()
+        else:
+            with self._done:   # held until the job is done; then free for every later call
+                pass
         if self._error is not None:
             raise self._error
         return self._value

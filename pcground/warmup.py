@@ -81,7 +81,8 @@ def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
         params = {"backend": backend} if name == "cnn" and backend else {}
         t = time.perf_counter()
         seg = make_segmenter(name, **params)
-        for c in (cloud, bare, shuffled):
+        # bare twice: its second frame takes the tracked sensor's path (SetupTracker)
+        for c in (cloud, bare, bare, shuffled):
             seg.segment(c)
         out[name] = time.perf_counter() - t
         log.info("warmup %s: %.2f s", name, out[name])

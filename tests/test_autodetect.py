@@ -381,6 +381,39 @@ def test_ring_medians_spread_equals_the_numpy_reference():
     assert np.isnan(none).all() and inf == np.inf
 
 
+def test_tracked_medians_are_the_cone_elevations_medians_and_their_difference():
+    """The tracked sensor's check in one call: the medians and spread of ring_medians_spread
+    on cone_elevations of the points by their rings (ids outside [0, n) not counted, not
+    fitted), and the median |difference| to the remembered medians over the rings finite in
+    both (NaN where none is); remembered medians of the wrong length are refused."""
+    from pcground._kernels.mount import cone_elevations, ring_medians_spread, tracked_medians
+
+    rng = np.random.default_rng(3)
+    n_pts, n = 3000, 8
+    xyz = rng.normal(0, 20, (n_pts, 3)).astype(np.float32)
+    rings = rng.integers(0, n, n_pts).astype(np.int32)
+    rings[rings == 7] = 6          # ring 7 empty: NaN median
+    rings[:40] = -1                # ids outside [0, n)
+    rings[40:60] = n + 3
+    idx = np.arange(0, n_pts, 3, dtype=np.int64)
+    z0, gx, gy = 0.3, 0.01, -0.02
+    ref = rng.normal(-5, 3, n)
+    ref[2] = np.nan
+    med, spread, n_fit, n_both, diff = tracked_medians(xyz, idx, rings, n, z0, gx, gy, 3, ref)
+    want, want_spread = ring_medians_spread(cone_elevations(xyz, idx, z0, gx, gy),
+                                            rings[idx].astype(np.int64), n, 3)
+    assert np.array_equal(med, want, equal_nan=True) and spread == want_spread
+    r = rings[idx]
+    assert n_fit == int(((r >= 0) & (r < n)).sum())
+    both = np.isfinite(med) & np.isfinite(ref)
+    assert n_both == int(both.sum()) == n - 2
+    assert diff == float(np.median(np.abs(med[both] - ref[both])))
+    *_, none_both, nan = tracked_medians(xyz, idx, rings, n, z0, gx, gy, 3, np.full(n, np.nan))
+    assert none_both == 0 and np.isnan(nan)
+    with pytest.raises(ValueError, match="one per ring"):
+        tracked_medians(xyz, idx, rings, n, z0, gx, gy, 3, ref[:-1])
+
+
 def test_median_selection_equals_numpy_median():
     """The kernels' selection gives np.median exactly: odd and even counts, ties, sorted,
     reversed and constant runs, one value, none (NaN); it reorders only its own input."""
@@ -594,14 +627,15 @@ def test_wrap_rings_maps_through_a_table_as_map_rings_does():
     xyz = np.c_[10 * np.cos(az), 10 * np.sin(az), rng.normal(size=az.size)].astype(np.float32)
     valid = rng.uniform(size=az.size) > 0.1
     ref = (float(np.cos(-np.pi - 0.005)), float(np.sin(-np.pi - 0.005)))   # the scan's start
-    raw, none, bad = wrap_rings(xyz, valid, *ref, np.zeros(0, np.int64), 0)
+    raw, none, bad, n_rings, splinter = wrap_rings(xyz, valid, *ref, np.zeros(0, np.int64), 0)
     assert none.size == 0 and bad == 0 and int(raw[-1]) == turns - 1
+    assert n_rings == turns and not splinter
     # a table that reverses the rings, one that leaves a ring out (-1), one too short and
     # one with an id beyond the beam count: each as map_rings maps the ids
     for table, n_beams in ((np.arange(turns)[::-1].copy(), turns),
                            (np.array([0, 1, -1, 3, 4, 5]), turns),
                            (np.arange(4), turns), (np.arange(turns), 4)):
-        r2, mapped, bad = wrap_rings(xyz, valid, *ref, table.astype(np.int64), n_beams)
+        r2, mapped, bad, _, _ = wrap_rings(xyz, valid, *ref, table.astype(np.int64), n_beams)
         want, want_bad = map_rings(raw, table.astype(np.int64), n_beams)
         np.testing.assert_array_equal(r2, raw)
         np.testing.assert_array_equal(mapped, want)
@@ -646,8 +680,40 @@ def test_wrap_rings_counts_wraps_as_the_diamond_angle_defines_them():
         valid = np.isfinite(xyz).all(1) & (rng.uniform(size=len(xyz)) > 0.05)
         ref = float(rng.uniform(-np.pi, np.pi)) if trial % 2 else 0.0
         c, s = float(np.cos(ref)), float(np.sin(ref))
-        raw, _, _ = wrap_rings(xyz, valid, c, s, np.zeros(0, np.int64), 0)
-        np.testing.assert_array_equal(raw, _wrap_rings_reference(xyz, valid, c, s))
+        raw, _, _, n_rings, splinter = wrap_rings(xyz, valid, c, s, np.zeros(0, np.int64), 0)
+        want = _wrap_rings_reference(xyz, valid, c, s)
+        np.testing.assert_array_equal(raw, want)
+        # the ring count and the splinter test of the counts (every point, by its ring)
+        counts = np.bincount(want)
+        assert n_rings == counts.size
+        assert splinter == bool(counts.min() < 0.05 * np.median(counts))
+
+
+def test_wrap_rings_finds_a_splinter_ring_and_counts_an_empty_scan():
+    """A stray point at the scan's start azimuth late in a turn cuts a ring of three points
+    off it: a splinter against the median ring's points; without it none is, an invalid
+    stray point makes none, and an empty scan has no rings."""
+    from pcground._kernels.rings import wrap_rings
+
+    az = np.concatenate([np.linspace(-np.pi, np.pi, 100, endpoint=False) for _ in range(4)])
+    xyz = np.c_[10 * np.cos(az), 10 * np.sin(az), np.zeros(az.size)].astype(np.float32)
+    ref = (float(np.cos(-np.pi - 0.005)), float(np.sin(-np.pi - 0.005)))
+    none = np.zeros(0, np.int64)
+    valid = np.ones(len(xyz), bool)
+    *_, n_rings, splinter = wrap_rings(xyz, valid, *ref, none, 0)
+    assert (n_rings, splinter) == (4, False)
+    # a point at the start azimuth before the second turn's last two: a wrap there and one
+    # after them
+    stray = np.insert(xyz, 198, xyz[0] * np.float32(1.01), axis=0)
+    raw, _, _, n_rings, splinter = wrap_rings(stray, np.ones(len(stray), bool), *ref, none, 0)
+    np.testing.assert_array_equal(np.bincount(raw), [100, 98, 3, 100, 100])
+    assert n_rings == 5 and splinter
+    # an invalid stray point takes the current ring: no splinter
+    v = np.ones(len(stray), bool)
+    v[198] = False
+    assert wrap_rings(stray, v, *ref, none, 0)[3:] == (4, False)
+    empty = wrap_rings(np.zeros((0, 3), np.float32), np.zeros(0, bool), *ref, none, 0)
+    assert empty[0].size == 0 and empty[3:] == (0, False)
 
 
 def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
@@ -700,7 +766,8 @@ def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
 
 
 def test_the_sample_helpers_equal_numpy():
-    from pcground.autodetect import _first_valid, _median_above_zero, _median_small
+    from pcground._kernels.mount import _median_of
+    from pcground.autodetect import _first_valid, _median_above_zero
 
     rng = np.random.default_rng(7)
     for n in range(1, 40):
@@ -709,8 +776,8 @@ def test_the_sample_helpers_equal_numpy():
             if n % 2 == 0 and rng.uniform() < 0.3:   # exactly half above zero
                 z = np.r_[np.abs(z[: n // 2]) + 1e-3, -np.abs(z[n // 2:])]
             assert _median_above_zero(z) == bool(np.median(z) > 0), z
-            assert _median_small(z) == float(np.median(z))
-    assert np.isnan(_median_small(np.zeros(0)))
+            assert _median_of(z.copy()) == float(np.median(z))
+    assert np.isnan(_median_of(np.zeros(0)))
     for v in (np.zeros(0, bool), np.array([False, False]), np.array([False, True, True]),
               np.array([True, False])):
         assert _first_valid(v) == (int(np.argmax(v)) if v.size else 0)

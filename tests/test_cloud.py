@@ -109,7 +109,6 @@ def test_large_clouds_take_the_kernel_path_with_the_same_result(columns):
             as_cloud(a)
 
 
-
 @pytest.mark.parametrize("case", ["unit", "8bit", "16bit", "tiny", "nan", "inf", "all_nan",
                                   "minus_inf", "zeros", "negative"])
 def test_kernel_path_intensity_scale_is_the_rule_s(case):
@@ -136,6 +135,7 @@ def test_kernel_path_intensity_scale_is_the_rule_s(case):
     assert c.meta.get("intensity_scale", 1.0) == want
     np.testing.assert_array_equal(c.intensity, a[:, 3] if want == 1.0
                                   else a[:, 3] / np.float32(want))
+
 
 def test_empty():
     c = as_cloud(np.zeros((0, 4), np.float32))

@@ -263,6 +263,7 @@ def test_run_beside_runs_on_a_helper_thread_and_passes_errors(two_free_cores):
     j = rt.run_beside(120_000, job, 21)
     # while the job holds the helper thread, a frame may use one thread only
     assert rt.frame_threads(120_000) == 1
+    assert _wait_taken(j._job)   # begun there (a result() asked before would run it here)
     gate.set()
     value, where = j.result()
     assert value == 42 and where.startswith("pcground-kernel")
@@ -278,6 +279,24 @@ def test_run_beside_runs_on_a_helper_thread_and_passes_errors(two_free_cores):
     assert where == threading.current_thread().name
     with pytest.raises(ArithmeticError):
         rt.run_beside(10, boom).result()
+
+
+def _wait_taken(job, timeout=5.0):
+    import time
+
+    end = time.monotonic() + timeout
+    while not job.taken and time.monotonic() < end:
+        time.sleep(0.001)
+    return job.taken
+
+
+def _wait_idle(pool, timeout=5.0):
+    import time
+
+    end = time.monotonic() + timeout
+    while pool.busy and time.monotonic() < end:
+        time.sleep(0.001)
+    return pool.busy
 
 
 def test_queue_beside_runs_behind_a_busy_helper(two_free_cores):
@@ -301,8 +320,12 @@ def test_queue_beside_runs_behind_a_busy_helper(two_free_cores):
     j1 = rt.run_beside(120_000, first)
     deferred = rt.run_beside(120_000, second)      # the helper is busy: deferred
     queued = rt.queue_beside(120_000, second)      # behind the first job, on the helper
+    assert _wait_taken(j1._job)   # begun on the helper (else result() would run it here)
+    assert queued.started and not queued._job.taken   # queued behind the first job
     gate.set()
     assert j1.result().startswith("pcground-kernel")
+    _wait_idle(rt._helpers())   # the helper takes it next (a result() asked before would
+    assert queued._job.taken    # run it here: test_a_job_not_begun_runs_on_the_caller...)
     assert queued.result().startswith("pcground-kernel")
     assert order == ["first", "second"]
     assert deferred.result() == threading.current_thread().name
@@ -347,25 +370,28 @@ def test_detection_is_the_same_with_and_without_the_helper_thread(two_free_cores
 
 def test_helper_pool_runs_every_job_once_in_order_within_its_size():
     """The helper pool behind run_beside: jobs start in the order they came, at most ``size``
-    at once, from any number of submitting threads; each result (or error) is the job's own,
-    and asking for it again gives it again."""
+    at once on the helpers, from any number of submitting threads; each job runs once (on a
+    helper, or on the caller that asks for a job not begun), each result (or error) is the
+    job's own, and asking for it again gives it again."""
     import threading
 
     from pcground.runtime import _Helpers, _Job
 
     pool = _Helpers(2)
     gate = threading.Event()
-    running, peak, started = [0], [0], []
+    running, peak, started, where = [0], [0], [], {}
     lock = threading.Lock()
 
     def job(i):
+        helper = threading.current_thread().name.startswith("pcground-kernel-")
         with lock:
             started.append(i)
-            running[0] += 1
+            where[i] = helper
+            running[0] += helper
             peak[0] = max(peak[0], running[0])
         gate.wait(5)
         with lock:
-            running[0] -= 1
+            running[0] -= helper
         if i % 7 == 3:
             raise LookupError(f"job {i}")
         return i * i
@@ -390,17 +416,62 @@ def test_helper_pool_runs_every_job_once_in_order_within_its_size():
         else:
             assert j.result() == i * i and j.result() == i * i
     assert sorted(started) == list(range(40)) and set(started[:2]) == {0, 1}
+    assert where[0] and where[1]   # the first two on the helpers
     assert peak[0] <= 2 and len(pool._threads) == 2
-    assert pool.busy == 0   # every job counted as done
+    assert _wait_idle(pool) == 0   # every job counted as done, those the caller ran too
     assert all(t.name.startswith("pcground-kernel-") for t in pool._threads)
-    # one helper: strictly one job after the other, in order
+    # one helper and no caller asking: strictly one job after the other, in order
     one, order = _Helpers(1), []
-    seq = [_Job(order.append, (i,), {}) for i in range(25)]
+    hold = threading.Event()
+    first = _Job(lambda: (hold.wait(5), order.append(0)), (), {})
+    one.submit(first)
+    seq = [_Job(order.append, (i,), {}) for i in range(1, 25)]
     for j in seq:
         one.submit(j)
-    for j in seq:
-        j.result()
+    hold.set()
+    assert _wait_idle(one) == 0
     assert order == list(range(25)) and len(one._threads) == 1
+    assert all(j.taken for j in seq)
+
+
+def test_a_job_not_begun_runs_on_the_caller_that_asks_for_it():
+    """result() of a job still queued behind a busy helper runs it at once on the calling
+    thread (no wait for the helper); the helper then passes over it, so it runs once; a job
+    the helper has begun is waited for; an error raised on the caller comes back as one."""
+    import threading
+
+    from pcground.runtime import _Helpers, _Job
+
+    pool = _Helpers(1)
+    gate, begun = threading.Event(), threading.Event()
+    ran = []
+
+    def slow():
+        begun.set()
+        gate.wait(5)
+        ran.append(("slow", threading.current_thread().name))
+        return "slow"
+
+    def quick(x):
+        ran.append(("quick", threading.current_thread().name))
+        return x + 1
+
+    def bad():
+        raise KeyError("bad")
+
+    a, b, c = _Job(slow, (), {}), _Job(quick, (41,), {}), _Job(bad, (), {})
+    for j in (a, b, c):
+        pool.submit(j)
+    assert begun.wait(5) and a.taken and not b.taken
+    assert b.result() == 42 and b.result() == 42   # while the helper is still in ``slow``
+    assert ran == [("quick", threading.current_thread().name)]
+    with pytest.raises(KeyError, match="bad"):
+        c.result()
+    gate.set()
+    assert a.result() == "slow"
+    assert _wait_idle(pool) == 0
+    assert [r[0] for r in ran] == ["quick", "slow"]
+    assert ran[1][1].startswith("pcground-kernel-")
 
 
 def test_frame_begins_after_an_idle_gap_only(monkeypatch):
@@ -451,7 +522,9 @@ def test_helper_jobs_after_an_idle_gap(two_free_cores, monkeypatch):
         soon = [rt.run_beside(120_000, where), rt.queue_beside(120_000, where)]
         late = rt.queue_late(120_000, where)
         assert [j.started for j in soon] == [not idle, not idle] and late.started
-        names = [j.result() for j in soon]
+        # (a result asked before the helper begins a job runs it here: waited for)
+        names = [(j.started and _wait_taken(j._job), j.result())[1] for j in soon]
+        assert _wait_taken(late._job)
         assert all(n.startswith("pcground-kernel") != idle for n in names), names
         assert late.result().startswith("pcground-kernel")
     # small clouds and a cap of 1 keep queue_late on the calling thread too

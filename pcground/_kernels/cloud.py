@@ -49,15 +49,18 @@ def row_valid(x, y, z, v) -> bool:
 
 
 @njit(cache=True, nogil=True)
-def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """One pass over a float32 (N, K >= 4) point array (any strides; columns x, y, z,
     intensity, ...): a C-contiguous float32 (N, 3) copy of x, y, z, a float32 (N,) copy of the
-    intensity, and the valid rows (finite, not all-zero coordinates and a finite intensity,
-    as :func:`valid_rows`): bool (N,)."""
+    intensity, the valid rows (finite, not all-zero coordinates and a finite intensity, as
+    :func:`valid_rows`): bool (N,), and the largest finite intensity of every row, float
+    (-inf where none is finite), from which :func:`pcground.cloud.intensity_scale`'s rule
+    takes the scale without a pass of its own."""
     n = a.shape[0]
     xyz = np.empty(n * 3, dtype=np.float32).reshape((n, 3))
     inten = np.empty(n, dtype=np.float32)
     valid = np.empty(n, dtype=np.bool_)
+    top = np.float32(-np.inf)
     for i in range(n):
         x = a[i, 0]
         y = a[i, 1]
@@ -68,4 +71,6 @@ def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         xyz[i, 2] = z
         inten[i] = v
         valid[i] = row_valid(x, y, z, v)
-    return xyz, inten, valid
+        # +inf is not finite (NaN compares False): a select, so the copy stays branch-free
+        top = v if (v > top and v < np.float32(np.inf)) else top
+    return xyz, inten, valid, np.float64(top)

@@ -589,3 +589,42 @@ def ring_medians_spread(el, r, n, min_count):
     if nd == 0:
         return med, np.inf
     return med, _median_of(dev[:nd])
+
+
+@njit(cache=True, nogil=True)
+def tracked_medians(xyz, idx, rings, n, z0, gx, gy, min_count, ref):
+    """:func:`ring_medians_spread` of the points ``idx`` (int64 (M,)) by their ``rings``
+    (int32 (N,), of every point) seen from the apex ``z0`` of cones tilted by ``(gx, gy)``
+    (:func:`cone_elevations`), held against a remembered frame's medians ``ref`` (float64
+    (n,)), in one call: the check of a tracked sensor (:func:`pcground.autodetect.
+    _tracked_structure`).
+
+    Returns
+    -------
+    med : float64 (n,); spread : float
+        As :func:`ring_medians_spread` (ids outside [0, n) ignored).
+    n_fit : int
+        The points ``idx`` with a ring in [0, n).
+    n_both : int
+        Rings whose median here and in ``ref`` are both finite.
+    diff : float
+        Median over those rings of |med - ref| (NaN where there is none).
+    """
+    m = idx.shape[0]
+    if ref.shape[0] != n:
+        raise ValueError("tracked medians: the remembered medians are not one per ring")
+    el = cone_elevations(xyz, idx, z0, gx, gy)
+    r = np.empty(m, dtype=np.int64)
+    n_fit = 0
+    for j in range(m):
+        q = np.int64(rings[idx[j]])
+        r[j] = q
+        n_fit += 0 <= q < n
+    med, spread = ring_medians_spread(el, r, n, min_count)
+    d = np.empty(n, dtype=np.float64)
+    n_both = 0
+    for q in range(n):
+        if math.isfinite(med[q]) and math.isfinite(ref[q]):
+            d[n_both] = abs(med[q] - ref[q])
+            n_both += 1
+    return med, spread, n_fit, n_both, _median_of(d[:n_both])
