@@ -367,3 +367,25 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
             if rise > tan_angle * (dist[up, c] - d) and fall > tan_angle * (d - dist[dn, c]):
                 out[r, c] = True
     return out
+
+
+@njit(cache=True, nogil=True)
+def veto_steep(p, data, dist, valid, height_norm, tan_angle, step, reach):
+    """The network's bin probabilities ``p`` (float32 (R, C)) with the bins of
+    :func:`steep_bins` set to 0, and whether every value of the result is a number in [0, 1]
+    (False with a NaN): the vertical-surface veto and the range check of
+    :func:`pcground.cnn.inference.ground_scores` in one call. Other arguments as
+    :func:`steep_bins`; float32 (R, C), bool."""
+    if p.shape[0] != valid.shape[0] or p.shape[1] != valid.shape[1]:
+        raise ValueError("steep veto: the probabilities' shape differs from the image's")
+    steep = steep_bins(data, dist, valid, height_norm, tan_angle, step, reach)
+    n_rows = p.shape[0]
+    cols = p.shape[1]
+    out = np.empty(n_rows * cols, dtype=np.float32).reshape((n_rows, cols))
+    ok = True
+    for r in range(n_rows):
+        for c in range(cols):
+            v = np.float32(0.0) if steep[r, c] else p[r, c]
+            out[r, c] = v
+            ok = ok & (v >= 0.0) & (v <= 1.0)
+    return out, ok

@@ -646,6 +646,23 @@ def far_boost(prob: np.ndarray, img: RangeImage, gain: float,
     return out
 
 
+def _vetoed(p: np.ndarray, img: RangeImage, angle_deg: float, step: float,
+            dist: np.ndarray) -> np.ndarray:
+    """``p`` (float32 (R, C)) with the bins of :func:`steep_bins` at 0, as numbers in [0, 1]
+    (:func:`_in_unit_range`'s rule), from one kernel call where every value is one."""
+    from .._kernels import kernels
+
+    if not (np.isfinite(angle_deg) and 0.0 < angle_deg < 90.0):
+        raise ValueError(f"steep angle must be in (0, 90) degrees, got {angle_deg!r}")
+    if not (np.isfinite(step) and step >= 0.0):
+        raise ValueError(f"steep step must be a finite number >= 0 metres, got {step!r}")
+    out, ok = kernels("refine", "veto_steep")(
+        np.ascontiguousarray(p, dtype=np.float32), np.ascontiguousarray(img.data, np.float32),
+        dist, np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
+        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH)
+    return out if ok else _in_unit_range(out)
+
+
 def _in_unit_range(p: np.ndarray) -> np.ndarray:
     """``p`` where it holds numbers in [0, 1] only, else a copy with NaN as 0 and the rest
     clipped into [0, 1]."""
@@ -691,11 +708,11 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     dists = [bin_ranges(im) if steep is not None else None for im in imgs]
     if far_gain:
         probs = [far_boost(p, im, far_gain, d) for p, im, d in zip(probs, imgs, dists)]
-    if steep is not None:
-        probs = [np.where(steep_bins(im, *steep, dist=d), np.float32(0.0), p)
-                 for p, im, d in zip(probs, imgs, dists)]
-    # numbers in [0, 1] (NaN: 0), checked on the bins, so the points' scores need no check
-    probs = [_in_unit_range(p) for p in probs]
+    if steep is not None:   # the veto and the range check in one kernel call
+        probs = [_vetoed(p, im, *steep, d) for p, im, d in zip(probs, imgs, dists)]
+    else:
+        # numbers in [0, 1] (NaN: 0), checked on the bins, so the points' scores need no check
+        probs = [_in_unit_range(p) for p in probs]
     t3 = time.perf_counter()
     out = [backproject(p, im, fill=0.0) for p, im in zip(probs, imgs)]
     if timings is not None:

@@ -464,3 +464,36 @@ def test_far_gain_and_veto_with_the_ranges_given_are_the_same():
         far_boost(p, img, 1.5, dist[:, :3])
     with pytest.raises(ValueError, match="ranges' shape"):
         steep_bins(img, 30.0, 0.05, dist=np.ascontiguousarray(dist[:, :3]))
+
+
+def test_the_veto_kernel_is_the_steep_bins_at_zero_with_the_range_check():
+    """ground_scores' veto in one kernel call: the probabilities with the steep bins at 0,
+    and whether every value is in [0, 1]; a NaN or an out-of-range value outside the steep
+    bins goes through _in_unit_range (NaN 0, the rest clipped), one inside them is 0."""
+    from pcground.cnn.inference import _in_unit_range, _vetoed, bin_ranges, steep_bins
+
+    rng = np.random.default_rng(9)
+    d = rng.uniform(3.0, 70.0, (16, 40))
+    z = np.where(rng.uniform(size=d.shape) < 0.3, rng.uniform(0.2, 2.0, d.shape), -1.7)
+    valid = rng.uniform(size=d.shape) > 0.1
+    img = _image(z, d, valid)
+    steep = steep_bins(img, 30.0, 0.05)
+    assert steep.any() and not steep.all()
+    p = rng.uniform(size=img.shape).astype(np.float32)
+    got = _vetoed(p, img, 30.0, 0.05, bin_ranges(img))
+    np.testing.assert_array_equal(got, np.where(steep, np.float32(0.0), p))
+    assert got.dtype == np.float32
+    bad = p.copy()
+    r, c = np.argwhere(~steep)[:3].T
+    bad[r[0], c[0]], bad[r[1], c[1]], bad[r[2], c[2]] = np.nan, 1.5, -0.25
+    got = _vetoed(bad, img, 30.0, 0.05, bin_ranges(img))
+    np.testing.assert_array_equal(got, _in_unit_range(np.where(steep, np.float32(0.0), bad)))
+    assert got[r[0], c[0]] == 0.0 and got[r[1], c[1]] == 1.0 and got[r[2], c[2]] == 0.0
+    inside = p.copy()
+    inside[steep] = np.nan   # vetoed: 0, and the check passes
+    np.testing.assert_array_equal(_vetoed(inside, img, 30.0, 0.05, bin_ranges(img)),
+                                  np.where(steep, np.float32(0.0), p))
+    with pytest.raises(ValueError, match="probabilities' shape"):
+        _vetoed(p[:, :5], img, 30.0, 0.05, bin_ranges(img))
+    with pytest.raises(ValueError, match="steep angle"):
+        _vetoed(p, img, 95.0, 0.05, bin_ranges(img))
