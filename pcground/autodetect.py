@@ -260,29 +260,29 @@ def _score_structure(xyz: np.ndarray, fit_idx: np.ndarray, rings: np.ndarray, n:
         return None
     idx, r = fit_idx[ok], r[ok]
     z0, gx, gy = _tilted_cone_fit(xyz, idx, rings, n)
-    med, spread = _ring_medians(xyz, idx, rings, n, z0, (gx, gy))[:2]
+    med, spread, _, _ = _ring_medians(xyz, idx, r, n, z0, (gx, gy))
     return _Structure(rings, n, source, z0, med, spread, ordered, (gx, gy))
 
 
-def _ring_medians(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int, z0: float,
-                  tilt: tuple[float, float], ref: np.ndarray | None = None,
-                  ) -> tuple[np.ndarray, float, int, int, float]:
-    """Median elevation of each of the ``n`` rings of the points ``idx`` (``rings``: the
-    ring of every point; ids outside [0, n) not counted) seen from the apex ``z0`` of cones
-    tilted by ``tilt``, the structure's spread, the points of ``idx`` with an id in [0, n),
-    and against the medians ``ref`` of a remembered frame (float64 (n,); None: none) the rings
-    finite in both and the median |difference| over them (NaN where none): one kernel call,
-    :func:`pcground._kernels.mount.tracked_medians` (its numpy reference:
-    tests/test_autodetect.py). The full search and a tracked sensor's check take the same
-    kernel, so a frame after the first compiles none of its own."""
+#: No remembered medians (:func:`_ring_medians`).
+_NO_MEDIANS = np.zeros(0, np.float64)
+
+
+def _ring_medians(xyz: np.ndarray, idx: np.ndarray, r: np.ndarray, n: int, z0: float,
+                  tilt: tuple[float, float], ref: np.ndarray = _NO_MEDIANS,
+                  ) -> tuple[np.ndarray, float, int, float]:
+    """Median elevation of each of the ``n`` rings (``r``: the ring of each point ``idx``)
+    seen from the apex ``z0`` of cones tilted by ``tilt``, and the structure's spread, in one
+    pass (its numpy reference: tests/test_autodetect.py); against a remembered frame's
+    medians ``ref`` (float64 (n,)) also the rings finite in both and the median |difference|
+    over them (NaN where none: a tracked sensor's check, without numpy steps of its own)."""
     from ._kernels import kernels
 
-    if ref is None:
-        ref = np.full(n, np.nan)
-    med, spread, n_fit, n_both, diff = kernels("mount", "tracked_medians")(
-        xyz, np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(rings, np.int32),
-        int(n), float(z0), float(tilt[0]), float(tilt[1]), 3, ref)
-    return med, float(spread), int(n_fit), int(n_both), float(diff)
+    el = kernels("mount", "cone_elevations")(xyz, np.ascontiguousarray(idx, dtype=np.int64),
+                                             float(z0), float(tilt[0]), float(tilt[1]))
+    med, spread, n_both, diff = kernels("mount", "ring_medians_spread")(
+        el, np.ascontiguousarray(r, dtype=np.int64), int(n), 3, ref)
+    return med, float(spread), int(n_both), float(diff)
 
 
 def _organised_rows(c: Cloud) -> np.ndarray | None:
@@ -301,6 +301,16 @@ def _scan_start(xyz: np.ndarray, valid: np.ndarray) -> float:
     return float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
 
 
+def _median_small(v: np.ndarray) -> float:
+    """``np.median`` of a short array (a ring count's worth), without its overhead."""
+    s = np.sort(v, axis=None)
+    n = s.size
+    if n == 0:
+        return float("nan")
+    h = n // 2
+    return float(s[h]) if n % 2 else float((s[h - 1] + s[h]) / 2)
+
+
 def _first_valid(valid: np.ndarray) -> int:
     """Index of the first True of ``valid`` (0 when none), as ``np.argmax``, without its pass
     over the array where the first point is valid."""
@@ -317,12 +327,13 @@ def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | No
 
     tab = (np.zeros(0, np.int64) if table is None
            else np.ascontiguousarray(table, dtype=np.int64))
-    # the ring count and the splinter test come from the pass itself (each ring's points
-    # counted as it ends)
-    scan, top, n_bad, n_scan, splinter = kernels("rings", "wrap_rings")(
+    # each ring's points counted by the pass itself, as each ring ends
+    scan, top, n_bad, counts = kernels("rings", "wrap_rings")(
         np.ascontiguousarray(xyz), np.ascontiguousarray(valid), math.cos(ref), math.sin(ref),
         tab, int(n_beams))
-    return scan, int(n_scan), bool(splinter), (top, int(n_bad)) if table is not None else None
+    n_scan = counts.shape[0]
+    return (scan, n_scan, bool(n_scan and counts.min() < 0.05 * _median_small(counts)),
+            (top, int(n_bad)) if table is not None else None)
 
 
 def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,
@@ -1161,13 +1172,16 @@ def _tracked_structure(c: Cloud, rec: _Tracked) -> _Structure | None:
     if n != rec.n:
         return None
     fit_idx = _strided(xyz, valid, 4.0, 80.0, _TRACK_POINTS)
-    # the medians of the fit points with ids in [0, n) (a ring field's or the rows' may lie
-    # outside; wrap counts do not), their spread and their difference to the remembered
-    # ones, in one kernel call
-    med, spread, n_fit, n_both, diff = _ring_medians(xyz, fit_idx, raw, n, rec.z0, rec.tilt,
-                                                     rec.medians)
-    if n_fit < 10 * n:
+    r = raw[fit_idx]
+    if mapped is None:   # a ring field's or the rows' ids: those in [0, n) only
+        ok = (r >= 0) & (r < n)
+        fit_idx, r = fit_idx[ok], r[ok]
+    # (else wrap counts, every one in [0, n))
+    if fit_idx.size < 10 * n:
         return None
+    # the medians, their spread and their difference to the remembered ones in one call
+    med, spread, n_both, diff = _ring_medians(xyz, fit_idx, r, n, rec.z0, rec.tilt,
+                                              rec.medians)
     limit = RECUT_SPREAD_DEG if rec.source == "scan_order" else CONE_TOLERANCE_DEG
     if not spread <= limit:
         return None

@@ -106,12 +106,11 @@ def _warmup(methods: Sequence[str] | None, backend: str | None) -> dict:
 
 def _other_paths(cloud, bare) -> None:
     """The annotation tool's flood, ring recovery with the sensor given, the CNN's per-column
-    fill, multi-channel back-projection, the steep bins on their own (the CNN's veto calls
-    them inside its kernel) and polar_grid's square grid (Asvadi et al.)."""
+    fill, multi-channel back-projection and polar_grid's square grid (Asvadi et al.)."""
     import numpy as np
 
     from .annotate import FloodIndex, flood
-    from .cnn.inference import encode_frame, steep_bins
+    from .cnn.inference import encode_frame
     from .encoding import backproject
     from .methods import make_segmenter
     from .rings import rings_of
@@ -121,7 +120,6 @@ def _other_paths(cloud, bare) -> None:
     rings_of(bare, "HDL-64E")
     img = encode_frame(cloud, columns=360, n_rings=64, sensor="HDL-64E", fill="column")
     backproject(np.zeros((2,) + tuple(img.shape), np.float32), img)
-    steep_bins(img, 30.0, 0.04)
     make_segmenter("polar_grid", variant="asvadi").segment(cloud)
 
 

@@ -369,50 +369,44 @@ def test_ring_medians_spread_equals_the_numpy_reference():
     el = rng.normal(-8, 5, r.size)
     el[10:20] = np.nan
     el[30] = np.inf
-    med, spread = ring_medians_spread(el, r, n, 3)
+    none_ref = np.zeros(0)
+    med, spread, n_both, diff = ring_medians_spread(el, r, n, 3, none_ref)
+    assert n_both == 0 and np.isnan(diff)   # no remembered medians
     ref = _ring_medians(el, r, n)
     assert np.array_equal(med, ref, equal_nan=True)
     assert np.isnan(med[6:]).all() and np.isfinite(med[:6]).all()
     assert spread == _ring_spread(el, r, ref)
     bad = np.r_[r, -1, 9, 50]
-    med2, spread2 = ring_medians_spread(np.r_[el, 0.0, 0.0, 0.0], bad, n, 3)
+    med2, spread2, _, _ = ring_medians_spread(np.r_[el, 0.0, 0.0, 0.0], bad, n, 3, none_ref)
     assert np.array_equal(med2, med, equal_nan=True) and spread2 == spread
-    none, inf = ring_medians_spread(np.zeros(0), np.zeros(0, np.int64), n, 3)
+    none, inf, _, _ = ring_medians_spread(np.zeros(0), np.zeros(0, np.int64), n, 3, none_ref)
     assert np.isnan(none).all() and inf == np.inf
 
 
-def test_tracked_medians_are_the_cone_elevations_medians_and_their_difference():
-    """The tracked sensor's check in one call: the medians and spread of ring_medians_spread
-    on cone_elevations of the points by their rings (ids outside [0, n) not counted, not
-    fitted), and the median |difference| to the remembered medians over the rings finite in
-    both (NaN where none is); remembered medians of the wrong length are refused."""
-    from pcground._kernels.mount import cone_elevations, ring_medians_spread, tracked_medians
+def test_ring_medians_against_remembered_ones_give_their_difference():
+    """A tracked sensor's check in the medians' kernel call: the same medians and spread, the
+    rings finite here and in the remembered medians, and the median |difference| over them
+    (NaN where none is); remembered medians of the wrong length are refused."""
+    from pcground._kernels.mount import ring_medians_spread
 
     rng = np.random.default_rng(3)
-    n_pts, n = 3000, 8
-    xyz = rng.normal(0, 20, (n_pts, 3)).astype(np.float32)
-    rings = rng.integers(0, n, n_pts).astype(np.int32)
-    rings[rings == 7] = 6          # ring 7 empty: NaN median
-    rings[:40] = -1                # ids outside [0, n)
-    rings[40:60] = n + 3
-    idx = np.arange(0, n_pts, 3, dtype=np.int64)
-    z0, gx, gy = 0.3, 0.01, -0.02
+    n = 8
+    r = rng.integers(0, n, 3000).astype(np.int64)
+    r[r == 7] = 6          # ring 7 empty: NaN median
+    r[:40] = -1            # ids outside [0, n): ignored
+    el = rng.normal(-8, 5, r.size)
     ref = rng.normal(-5, 3, n)
     ref[2] = np.nan
-    med, spread, n_fit, n_both, diff = tracked_medians(xyz, idx, rings, n, z0, gx, gy, 3, ref)
-    want, want_spread = ring_medians_spread(cone_elevations(xyz, idx, z0, gx, gy),
-                                            rings[idx].astype(np.int64), n, 3)
+    med, spread, n_both, diff = ring_medians_spread(el, r, n, 3, ref)
+    want, want_spread, _, _ = ring_medians_spread(el, r, n, 3, np.zeros(0))
     assert np.array_equal(med, want, equal_nan=True) and spread == want_spread
-    r = rings[idx]
-    assert n_fit == int(((r >= 0) & (r < n)).sum())
     both = np.isfinite(med) & np.isfinite(ref)
     assert n_both == int(both.sum()) == n - 2
     assert diff == float(np.median(np.abs(med[both] - ref[both])))
-    *_, none_both, nan = tracked_medians(xyz, idx, rings, n, z0, gx, gy, 3, np.full(n, np.nan))
+    *_, none_both, nan = ring_medians_spread(el, r, n, 3, np.full(n, np.nan))
     assert none_both == 0 and np.isnan(nan)
     with pytest.raises(ValueError, match="one per ring"):
-        tracked_medians(xyz, idx, rings, n, z0, gx, gy, 3, ref[:-1])
-
+        ring_medians_spread(el, r, n, 3, ref[:-1])
 
 def test_median_selection_equals_numpy_median():
     """The kernels' selection gives np.median exactly: odd and even counts, ties, sorted,
@@ -627,15 +621,15 @@ def test_wrap_rings_maps_through_a_table_as_map_rings_does():
     xyz = np.c_[10 * np.cos(az), 10 * np.sin(az), rng.normal(size=az.size)].astype(np.float32)
     valid = rng.uniform(size=az.size) > 0.1
     ref = (float(np.cos(-np.pi - 0.005)), float(np.sin(-np.pi - 0.005)))   # the scan's start
-    raw, none, bad, n_rings, splinter = wrap_rings(xyz, valid, *ref, np.zeros(0, np.int64), 0)
+    raw, none, bad, counts = wrap_rings(xyz, valid, *ref, np.zeros(0, np.int64), 0)
     assert none.size == 0 and bad == 0 and int(raw[-1]) == turns - 1
-    assert n_rings == turns and not splinter
+    np.testing.assert_array_equal(counts, np.bincount(raw))
     # a table that reverses the rings, one that leaves a ring out (-1), one too short and
     # one with an id beyond the beam count: each as map_rings maps the ids
     for table, n_beams in ((np.arange(turns)[::-1].copy(), turns),
                            (np.array([0, 1, -1, 3, 4, 5]), turns),
                            (np.arange(4), turns), (np.arange(turns), 4)):
-        r2, mapped, bad, _, _ = wrap_rings(xyz, valid, *ref, table.astype(np.int64), n_beams)
+        r2, mapped, bad, _ = wrap_rings(xyz, valid, *ref, table.astype(np.int64), n_beams)
         want, want_bad = map_rings(raw, table.astype(np.int64), n_beams)
         np.testing.assert_array_equal(r2, raw)
         np.testing.assert_array_equal(mapped, want)
@@ -680,41 +674,41 @@ def test_wrap_rings_counts_wraps_as_the_diamond_angle_defines_them():
         valid = np.isfinite(xyz).all(1) & (rng.uniform(size=len(xyz)) > 0.05)
         ref = float(rng.uniform(-np.pi, np.pi)) if trial % 2 else 0.0
         c, s = float(np.cos(ref)), float(np.sin(ref))
-        raw, _, _, n_rings, splinter = wrap_rings(xyz, valid, c, s, np.zeros(0, np.int64), 0)
+        raw, _, _, counts = wrap_rings(xyz, valid, c, s, np.zeros(0, np.int64), 0)
         want = _wrap_rings_reference(xyz, valid, c, s)
         np.testing.assert_array_equal(raw, want)
-        # the ring count and the splinter test of the counts (every point, by its ring)
-        counts = np.bincount(want)
-        assert n_rings == counts.size
-        assert splinter == bool(counts.min() < 0.05 * np.median(counts))
+        # every ring's points (the invalid ones with the ring they take)
+        assert counts.dtype == np.int64
+        np.testing.assert_array_equal(counts, np.bincount(want))
 
 
-def test_wrap_rings_finds_a_splinter_ring_and_counts_an_empty_scan():
+def test_wrap_finds_a_splinter_ring_from_the_pass_counts():
     """A stray point at the scan's start azimuth late in a turn cuts a ring of three points
-    off it: a splinter against the median ring's points; without it none is, an invalid
-    stray point makes none, and an empty scan has no rings."""
+    off it: the pass counts it, and _wrap calls it a splinter against the median ring's
+    points; without it none is, an invalid stray point makes none, and an empty scan has no
+    rings."""
     from pcground._kernels.rings import wrap_rings
+    from pcground.autodetect import _wrap
 
     az = np.concatenate([np.linspace(-np.pi, np.pi, 100, endpoint=False) for _ in range(4)])
     xyz = np.c_[10 * np.cos(az), 10 * np.sin(az), np.zeros(az.size)].astype(np.float32)
-    ref = (float(np.cos(-np.pi - 0.005)), float(np.sin(-np.pi - 0.005)))
-    none = np.zeros(0, np.int64)
+    start = -np.pi - 0.005
     valid = np.ones(len(xyz), bool)
-    *_, n_rings, splinter = wrap_rings(xyz, valid, *ref, none, 0)
+    _, n_rings, splinter, _ = _wrap(xyz, valid, start)
     assert (n_rings, splinter) == (4, False)
     # a point at the start azimuth before the second turn's last two: a wrap there and one
     # after them
     stray = np.insert(xyz, 198, xyz[0] * np.float32(1.01), axis=0)
-    raw, _, _, n_rings, splinter = wrap_rings(stray, np.ones(len(stray), bool), *ref, none, 0)
-    np.testing.assert_array_equal(np.bincount(raw), [100, 98, 3, 100, 100])
-    assert n_rings == 5 and splinter
+    ref = (float(np.cos(start)), float(np.sin(start)))
+    counts = wrap_rings(stray, np.ones(len(stray), bool), *ref, np.zeros(0, np.int64), 0)[3]
+    np.testing.assert_array_equal(counts, [100, 98, 3, 100, 100])
+    assert _wrap(stray, np.ones(len(stray), bool), start)[1:3] == (5, True)
     # an invalid stray point takes the current ring: no splinter
     v = np.ones(len(stray), bool)
     v[198] = False
-    assert wrap_rings(stray, v, *ref, none, 0)[3:] == (4, False)
-    empty = wrap_rings(np.zeros((0, 3), np.float32), np.zeros(0, bool), *ref, none, 0)
-    assert empty[0].size == 0 and empty[3:] == (0, False)
-
+    assert _wrap(stray, v, start)[1:3] == (4, False)
+    empty = _wrap(np.zeros((0, 3), np.float32), np.zeros(0, bool), start)
+    assert empty[0].size == 0 and empty[1:3] == (0, False)
 
 def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
     """lowest_two on the sample gathered from the cloud (float64) gives the cells of the
@@ -767,7 +761,7 @@ def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
 
 def test_the_sample_helpers_equal_numpy():
     from pcground._kernels.mount import _median_of
-    from pcground.autodetect import _first_valid, _median_above_zero
+    from pcground.autodetect import _first_valid, _median_above_zero, _median_small
 
     rng = np.random.default_rng(7)
     for n in range(1, 40):
@@ -777,7 +771,8 @@ def test_the_sample_helpers_equal_numpy():
                 z = np.r_[np.abs(z[: n // 2]) + 1e-3, -np.abs(z[n // 2:])]
             assert _median_above_zero(z) == bool(np.median(z) > 0), z
             assert _median_of(z.copy()) == float(np.median(z))
-    assert np.isnan(_median_of(np.zeros(0)))
+            assert _median_small(z) == float(np.median(z))
+    assert np.isnan(_median_of(np.zeros(0))) and np.isnan(_median_small(np.zeros(0)))
     for v in (np.zeros(0, bool), np.array([False, False]), np.array([False, True, True]),
               np.array([True, False])):
         assert _first_valid(v) == (int(np.argmax(v)) if v.size else 0)

@@ -540,13 +540,15 @@ def _median_of(a):
 
 
 @njit(cache=True, nogil=True)
-def ring_medians_spread(el, r, n, min_count):
-    """Median elevation per ring and the ring structure's spread, in one pass.
+def ring_medians_spread(el, r, n, min_count, ref):
+    """Median elevation per ring and the ring structure's spread, in one pass; against the
+    medians ``ref`` of a remembered frame (a tracked sensor's check) also how far they moved.
 
     Parameters
     ----------
     el : float64 (M,) elevations, degrees; r : int64 (M,) their ring ids;
-    n : int, ring count; min_count : int, fewest finite values for a ring's median.
+    n : int, ring count; min_count : int, fewest finite values for a ring's median;
+    ref : float64 (n,), or (0,) for none.
 
     Returns
     -------
@@ -555,6 +557,10 @@ def ring_medians_spread(el, r, n, min_count):
         outside [0, n) are ignored).
     spread : float
         Median over the finite values of |el - its ring's median| (inf when there is none).
+    n_both : int
+        Rings whose median here and in ``ref`` are both finite (0 without ``ref``).
+    diff : float
+        Median over those rings of |med - ref| (NaN where there is none).
     """
     m = el.shape[0]
     cnt = np.empty(n, dtype=np.int64)
@@ -577,6 +583,16 @@ def ring_medians_spread(el, r, n, min_count):
     for q in range(n):
         # a selection, not a sort
         med[q] = _median_of(grouped[start[q]:start[q + 1]]) if cnt[q] >= min_count else np.nan
+    if ref.shape[0] != 0 and ref.shape[0] != n:
+        raise ValueError("ring medians: the remembered medians are not one per ring")
+    # (the remembered medians' differences first: _median_of reorders its argument)
+    d = np.empty(ref.shape[0], dtype=np.float64)
+    n_both = 0
+    for q in range(ref.shape[0]):
+        if math.isfinite(med[q]) and math.isfinite(ref[q]):
+            d[n_both] = abs(med[q] - ref[q])
+            n_both += 1
+    diff = _median_of(d[:n_both])
     dev = np.empty(m, dtype=np.float64)
     nd = 0
     for j in range(m):
@@ -587,44 +603,6 @@ def ring_medians_spread(el, r, n, min_count):
                 dev[nd] = v
                 nd += 1
     if nd == 0:
-        return med, np.inf
-    return med, _median_of(dev[:nd])
+        return med, np.inf, n_both, diff
+    return med, _median_of(dev[:nd]), n_both, diff
 
-
-@njit(cache=True, nogil=True)
-def tracked_medians(xyz, idx, rings, n, z0, gx, gy, min_count, ref):
-    """:func:`ring_medians_spread` of the points ``idx`` (int64 (M,)) by their ``rings``
-    (int32 (N,), of every point) seen from the apex ``z0`` of cones tilted by ``(gx, gy)``
-    (:func:`cone_elevations`), held against a remembered frame's medians ``ref`` (float64
-    (n,)), in one call: the check of a tracked sensor (:func:`pcground.autodetect.
-    _tracked_structure`).
-
-    Returns
-    -------
-    med : float64 (n,); spread : float
-        As :func:`ring_medians_spread` (ids outside [0, n) ignored).
-    n_fit : int
-        The points ``idx`` with a ring in [0, n).
-    n_both : int
-        Rings whose median here and in ``ref`` are both finite.
-    diff : float
-        Median over those rings of |med - ref| (NaN where there is none).
-    """
-    m = idx.shape[0]
-    if ref.shape[0] != n:
-        raise ValueError("tracked medians: the remembered medians are not one per ring")
-    el = cone_elevations(xyz, idx, z0, gx, gy)
-    r = np.empty(m, dtype=np.int64)
-    n_fit = 0
-    for j in range(m):
-        q = np.int64(rings[idx[j]])
-        r[j] = q
-        n_fit += 0 <= q < n
-    med, spread = ring_medians_spread(el, r, n, min_count)
-    d = np.empty(n, dtype=np.float64)
-    n_both = 0
-    for q in range(n):
-        if math.isfinite(med[q]) and math.isfinite(ref[q]):
-            d[n_both] = abs(med[q] - ref[q])
-            n_both += 1
-    return med, spread, n_fit, n_both, _median_of(d[:n_both])

@@ -282,8 +282,11 @@ def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, in
 
 
 @njit(cache=True, nogil=True)
-def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
-    """Bins of a range image that lie on a steep surface: bool (R, C).
+def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach, p):
+    """Bins of a range image that lie on a steep surface: bool (R, C); the network's bin
+    probabilities ``p`` (float32 (R, C); empty: none) are set to 0 there in place (the
+    vertical-surface veto of :func:`pcground.cnn.inference.ground_scores`, without a pass of
+    its own).
 
     A measured bin (``valid``) is steep when the nearest measured bin above it in its column
     (within ``reach`` rows; rows top-down, so "above" is a smaller row) rises more than
@@ -305,11 +308,16 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
         Metres.
     reach : int
         Rows searched on each side for a measured bin.
+    p : float32 (R, C) or (0, 0)
+        Written: 0 at the steep bins.
     """
     n_rows = valid.shape[0]
     cols = valid.shape[1]
     out = np.empty(n_rows * cols, dtype=np.bool_).reshape((n_rows, cols))
     out[:] = False
+    with_p = p.shape[0] != 0 or p.shape[1] != 0
+    if with_p and (p.shape[0] != n_rows or p.shape[1] != cols):
+        raise ValueError("steep veto: the probabilities' shape differs from the image's")
     # Three passes: top-down, the nearest measured bin above every bin is the last measured
     # one of its column (kept per column), which gives the rise test; bottom-up the same for
     # the fall; the slope tests, with the caller's ranges, only for the few bins that pass
@@ -348,9 +356,7 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
             n_cand += k
             last[c] = rf if v else last[c]
             last_z[c] = z if v else last_z[c]
-    if n_cand == 0:
-        return out
-    for r in range(n_rows):
+    for r in range(n_rows if n_cand else 0):
         for c in range(cols):
             if not cand[r, c]:
                 continue
@@ -366,26 +372,7 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach):
             d = dist[r, c]
             if rise > tan_angle * (dist[up, c] - d) and fall > tan_angle * (d - dist[dn, c]):
                 out[r, c] = True
+                if with_p:
+                    p[r, c] = 0.0
     return out
 
-
-@njit(cache=True, nogil=True)
-def veto_steep(p, data, dist, valid, height_norm, tan_angle, step, reach):
-    """The network's bin probabilities ``p`` (float32 (R, C)) with the bins of
-    :func:`steep_bins` set to 0, and whether every value of the result is a number in [0, 1]
-    (False with a NaN): the vertical-surface veto and the range check of
-    :func:`pcground.cnn.inference.ground_scores` in one call. Other arguments as
-    :func:`steep_bins`; float32 (R, C), bool."""
-    if p.shape[0] != valid.shape[0] or p.shape[1] != valid.shape[1]:
-        raise ValueError("steep veto: the probabilities' shape differs from the image's")
-    steep = steep_bins(data, dist, valid, height_norm, tan_angle, step, reach)
-    n_rows = p.shape[0]
-    cols = p.shape[1]
-    out = np.empty(n_rows * cols, dtype=np.float32).reshape((n_rows, cols))
-    ok = True
-    for r in range(n_rows):
-        for c in range(cols):
-            v = np.float32(0.0) if steep[r, c] else p[r, c]
-            out[r, c] = v
-            ok = ok & (v >= 0.0) & (v <= 1.0)
-    return out, ok

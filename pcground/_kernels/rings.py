@@ -5,8 +5,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .mount import _median_of
-
 
 @njit(cache=True, nogil=True)
 def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -46,7 +44,7 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
 @njit(cache=True, nogil=True)
 def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: float,
                table: np.ndarray, n_beams: int
-               ) -> tuple[np.ndarray, np.ndarray, int, int, bool]:
+               ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """Ring id by counting azimuth wraps in scan order: a new ring starts where the azimuth,
     measured from the reference direction ``(ref_cos, ref_sin)``, falls by more than half a
     turn from one valid point to the next. Unlike front crossings this needs no return near
@@ -77,12 +75,10 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
         ``table[raw]`` (-1 outside the table or [0, n_beams)); empty without a table.
     n_bad : int
         How many points were mapped to -1.
-    n_rings : int
-        Wrap counts seen: ``raw[-1] + 1`` (0 without points).
-    splinter : bool
-        Whether a ring is a splinter: it holds fewer than 5 % of the median ring's points
-        (every point counted, the invalid ones with the ring they take; the median of the
-        counts as ``np.median`` gives it), e.g. a stray point.
+    counts : int64 (raw[-1] + 1,)
+        Every ring's points (the invalid ones counted with the ring they take), counted as
+        the pass goes (empty without points): the ring count and the splinter test of
+        :func:`pcground.autodetect._wrap` without a search through ``raw``.
     """
     n = xyz.shape[0]
     m = table.shape[0]
@@ -99,7 +95,7 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     pneg = False   # False before the first point: no wrap there
     t = _mapped_id(table, 0, n_beams)   # the current ring's mapped id (-1: none)
     # each ring's point count, stored when the next ring starts (at most one ring a point)
-    counts = np.empty(n + 1, dtype=np.float64)
+    counts = np.empty(n + 1, dtype=np.int64)
     first = 0   # the current ring's first point
     for i in range(n):
         if valid[i]:
@@ -123,13 +119,9 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
             mapped[i] = t
             bad += t < 0
     if n == 0:
-        return out, mapped, bad, 0, False
+        return out, mapped, bad, counts[:0]
     counts[ring] = n - first
-    n_rings = ring + 1
-    fewest = counts[0]
-    for q in range(1, n_rings):
-        fewest = counts[q] if counts[q] < fewest else fewest
-    return out, mapped, bad, n_rings, fewest < 0.05 * _median_of(counts[:n_rings])
+    return out, mapped, bad, counts[:ring + 1]
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -594,7 +594,11 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float,
     return kernels("refine", "steep_bins")(
         data, bin_ranges(img) if dist is None else dist,
         np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
-        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH)
+        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH, _NO_PROBS)
+
+
+#: :func:`steep_bins`' kernel without bin probabilities to veto.
+_NO_PROBS = np.zeros((0, 0), np.float32)
 
 
 #: Horizontal range (metres) beyond which :func:`far_boost` raises the ground odds.
@@ -648,19 +652,25 @@ def far_boost(prob: np.ndarray, img: RangeImage, gain: float,
 
 def _vetoed(p: np.ndarray, img: RangeImage, angle_deg: float, step: float,
             dist: np.ndarray) -> np.ndarray:
-    """``p`` (float32 (R, C)) with the bins of :func:`steep_bins` at 0, as numbers in [0, 1]
-    (:func:`_in_unit_range`'s rule), from one kernel call where every value is one."""
+    """``p`` (float32 (R, C), the engine's fresh output: written in place) with the bins of
+    :func:`steep_bins` at 0, as numbers in [0, 1] (:func:`_in_unit_range`): the kernel sets
+    the steep bins itself, so the veto makes no pass of its own."""
     from .._kernels import kernels
 
     if not (np.isfinite(angle_deg) and 0.0 < angle_deg < 90.0):
         raise ValueError(f"steep angle must be in (0, 90) degrees, got {angle_deg!r}")
     if not (np.isfinite(step) and step >= 0.0):
         raise ValueError(f"steep step must be a finite number >= 0 metres, got {step!r}")
-    out, ok = kernels("refine", "veto_steep")(
-        np.ascontiguousarray(p, dtype=np.float32), np.ascontiguousarray(img.data, np.float32),
-        dist, np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
-        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH)
-    return out if ok else _in_unit_range(out)
+    if not (p.dtype == np.float32 and p.flags.c_contiguous and p.flags.writeable):
+        p = np.array(p, dtype=np.float32)   # a copy of its own to write
+    if p.shape != img.shape:
+        raise ValueError(f"steep veto: the probabilities' shape {p.shape} differs from the "
+                         f"image's {img.shape}")
+    kernels("refine", "steep_bins")(
+        np.ascontiguousarray(img.data, np.float32), dist,
+        np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
+        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH, p)
+    return _in_unit_range(p)
 
 
 def _in_unit_range(p: np.ndarray) -> np.ndarray:
@@ -685,7 +695,9 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     Parameters
     ----------
     engine : callable
-        (B, C, R, W) float32 -> (B, R, W) probabilities, e.g. an :class:`Engine`.
+        (B, C, R, W) float32 -> (B, R, W) probabilities, e.g. an :class:`Engine`. Its output
+        is taken as a fresh array: with ``steep`` the veto writes its zeros into it (a
+        read-only output is copied first).
     clouds : sequence of Cloud
         All points valid (callers pass ``cloud.subset(cloud.valid)``).
     timings : dict, optional

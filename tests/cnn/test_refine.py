@@ -467,9 +467,10 @@ def test_far_gain_and_veto_with_the_ranges_given_are_the_same():
 
 
 def test_the_veto_kernel_is_the_steep_bins_at_zero_with_the_range_check():
-    """ground_scores' veto in one kernel call: the probabilities with the steep bins at 0,
-    and whether every value is in [0, 1]; a NaN or an out-of-range value outside the steep
-    bins goes through _in_unit_range (NaN 0, the rest clipped), one inside them is 0."""
+    """ground_scores' veto inside the steep bins' kernel: the probabilities with the steep
+    bins at 0, in place where they are writable (a read-only array is copied, not written);
+    a NaN or an out-of-range value outside the steep bins goes through _in_unit_range (NaN 0,
+    the rest clipped), one inside them is 0."""
     from pcground.cnn.inference import _in_unit_range, _vetoed, bin_ranges, steep_bins
 
     rng = np.random.default_rng(9)
@@ -493,6 +494,13 @@ def test_the_veto_kernel_is_the_steep_bins_at_zero_with_the_range_check():
     inside[steep] = np.nan   # vetoed: 0, and the check passes
     np.testing.assert_array_equal(_vetoed(inside, img, 30.0, 0.05, bin_ranges(img)),
                                   np.where(steep, np.float32(0.0), p))
+    frozen = p.copy()
+    frozen.flags.writeable = False
+    out = _vetoed(frozen, img, 30.0, 0.05, bin_ranges(img))
+    np.testing.assert_array_equal(out, np.where(steep, np.float32(0.0), p))
+    np.testing.assert_array_equal(frozen, p)   # not written
+    mine = p.copy()
+    assert _vetoed(mine, img, 30.0, 0.05, bin_ranges(img)) is mine   # written in place
     with pytest.raises(ValueError, match="probabilities' shape"):
         _vetoed(p[:, :5], img, 30.0, 0.05, bin_ranges(img))
     with pytest.raises(ValueError, match="steep angle"):
