@@ -301,6 +301,12 @@ def _scan_start(xyz: np.ndarray, valid: np.ndarray) -> float:
     return float(np.arctan2(xyz[first, 1], xyz[first, 0])) - np.radians(0.3)
 
 
+def _first_valid(valid: np.ndarray) -> int:
+    """Index of the first True of ``valid`` (0 when none), as ``np.argmax``, without its pass
+    over the array where the first point is valid."""
+    return 0 if valid.size == 0 or valid[0] else int(np.argmax(valid))
+
+
 def _median_small(v: np.ndarray) -> float:
     """``np.median`` of a short array (a ring count's worth), without its overhead."""
     s = np.sort(v, axis=None)
@@ -309,12 +315,6 @@ def _median_small(v: np.ndarray) -> float:
         return float("nan")
     h = n // 2
     return float(s[h]) if n % 2 else float((s[h - 1] + s[h]) / 2)
-
-
-def _first_valid(valid: np.ndarray) -> int:
-    """Index of the first True of ``valid`` (0 when none), as ``np.argmax``, without its pass
-    over the array where the first point is valid."""
-    return 0 if valid.size == 0 or valid[0] else int(np.argmax(valid))
 
 
 def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | None = None,

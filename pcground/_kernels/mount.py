@@ -605,4 +605,3 @@ def ring_medians_spread(el, r, n, min_count, ref):
     if nd == 0:
         return med, np.inf, n_both, diff
     return med, _median_of(dev[:nd]), n_both, diff
-

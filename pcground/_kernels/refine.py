@@ -375,4 +375,3 @@ def steep_bins(data, dist, valid, height_norm, tan_angle, step, reach, p):
                 if with_p:
                     p[r, c] = 0.0
     return out
-

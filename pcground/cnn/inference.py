@@ -571,18 +571,21 @@ STEEP_REACH = 2
 
 
 def steep_bins(img: RangeImage, angle_deg: float, step: float,
-               dist: np.ndarray | None = None) -> np.ndarray:
+               dist: np.ndarray | None = None, veto: np.ndarray | None = None) -> np.ndarray:
     """The bins of ``img`` on a steep surface (bool (R, C)): a measured bin whose nearest
     measured bins above and below in its column (within :data:`STEEP_REACH` rows) both differ
     from it in height by more than ``step`` metres at a slope steeper than ``angle_deg``
     degrees from horizontal -- a wall, a fence, a vehicle's side, wherever it meets the
     ground. The CNN's vertical-surface veto (``CNNConfig.steep_deg``) scores them 0.
     ``dist``: the bins' ranges, :func:`bin_ranges` of ``img``, where the caller has them.
+    ``veto``: bin probabilities (float32 (R, C), C-contiguous, writable) set to 0 at those
+    bins in place, in the same kernel call.
 
     Raises
     ------
     ValueError
-        ``angle_deg`` outside (0, 90) or ``step`` not a finite number >= 0.
+        ``angle_deg`` outside (0, 90) or ``step`` not a finite number >= 0; ``veto`` not a
+        writable C-contiguous float32 array of the image's shape.
     """
     from .._kernels import kernels
 
@@ -590,11 +593,18 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float,
         raise ValueError(f"steep angle must be in (0, 90) degrees, got {angle_deg!r}")
     if not (np.isfinite(step) and step >= 0.0):
         raise ValueError(f"steep step must be a finite number >= 0 metres, got {step!r}")
+    if veto is not None and not (isinstance(veto, np.ndarray) and veto.dtype == np.float32
+                                 and veto.ndim == 2 and veto.flags.c_contiguous
+                                 and veto.flags.writeable):
+        raise ValueError("steep veto: the probabilities must be a writable, C-contiguous "
+                         f"float32 (R, C) array, got {type(veto).__name__} "
+                         f"{getattr(veto, 'dtype', '')} {getattr(veto, 'shape', '')}")
     data = np.ascontiguousarray(img.data, dtype=np.float32)
     return kernels("refine", "steep_bins")(
         data, bin_ranges(img) if dist is None else dist,
         np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
-        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH, _NO_PROBS)
+        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH,
+        _NO_PROBS if veto is None else veto)
 
 
 #: :func:`steep_bins`' kernel without bin probabilities to veto.
@@ -655,21 +665,9 @@ def _vetoed(p: np.ndarray, img: RangeImage, angle_deg: float, step: float,
     """``p`` (float32 (R, C), the engine's fresh output: written in place) with the bins of
     :func:`steep_bins` at 0, as numbers in [0, 1] (:func:`_in_unit_range`): the kernel sets
     the steep bins itself, so the veto makes no pass of its own."""
-    from .._kernels import kernels
-
-    if not (np.isfinite(angle_deg) and 0.0 < angle_deg < 90.0):
-        raise ValueError(f"steep angle must be in (0, 90) degrees, got {angle_deg!r}")
-    if not (np.isfinite(step) and step >= 0.0):
-        raise ValueError(f"steep step must be a finite number >= 0 metres, got {step!r}")
     if not (p.dtype == np.float32 and p.flags.c_contiguous and p.flags.writeable):
         p = np.array(p, dtype=np.float32)   # a copy of its own to write
-    if p.shape != img.shape:
-        raise ValueError(f"steep veto: the probabilities' shape {p.shape} differs from the "
-                         f"image's {img.shape}")
-    kernels("refine", "steep_bins")(
-        np.ascontiguousarray(img.data, np.float32), dist,
-        np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
-        float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH, p)
+    steep_bins(img, angle_deg, step, dist=dist, veto=p)
     return _in_unit_range(p)
 
 
@@ -720,7 +718,7 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     dists = [bin_ranges(im) if steep is not None else None for im in imgs]
     if far_gain:
         probs = [far_boost(p, im, far_gain, d) for p, im, d in zip(probs, imgs, dists)]
-    if steep is not None:   # the veto and the range check in one kernel call
+    if steep is not None:   # the veto written into the bins by the steep bins' kernel
         probs = [_vetoed(p, im, *steep, d) for p, im, d in zip(probs, imgs, dists)]
     else:
         # numbers in [0, 1] (NaN: 0), checked on the bins, so the points' scores need no check

@@ -505,3 +505,5 @@ def test_the_veto_kernel_is_the_steep_bins_at_zero_with_the_range_check():
         _vetoed(p[:, :5], img, 30.0, 0.05, bin_ranges(img))
     with pytest.raises(ValueError, match="steep angle"):
         _vetoed(p, img, 95.0, 0.05, bin_ranges(img))
+    with pytest.raises(ValueError, match="writable, C-contiguous float32"):
+        steep_bins(img, 30.0, 0.05, veto=p.astype(np.float64))
