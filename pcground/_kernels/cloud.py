@@ -38,7 +38,7 @@ def valid_rows(xyz: np.ndarray, intensity: np.ndarray, use_intensity: bool) -> n
     return out
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def row_valid(x, y, z, v) -> bool:
     """Whether a row of an (N, K >= 4) point array is valid: finite, not all-zero coordinates
     and a finite intensity (the rule of :func:`split_points`; the detection's plane sample read

@@ -11,7 +11,7 @@ _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _atan2_f32(y, x):
     """``atan2(y, x)`` of float32 values in float32, branch-free: a degree-11 odd minimax
     polynomial for atan on [0, 1] (error < 3e-6 rad, measured), so that loops over it

@@ -11,7 +11,7 @@ from numba import njit
 from .encoding import _azimuth_positions
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _column(pos, columns):
     """Integer column of a fractional azimuth position, clamped to [0, columns - 1]."""
     c = int(pos)

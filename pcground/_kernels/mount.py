@@ -29,7 +29,7 @@ def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_m
     return out[:k]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _near_rows(a, step, r_min, r_max, out):
     """:func:`near_sample` over the rows of a raw point array ``a`` (validity by
     :func:`pcground._kernels.cloud.row_valid`), written into ``out``; the count."""
@@ -264,7 +264,7 @@ def ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: flo
     return hyp[best_h, :3].copy(), hyp[best_h, 3], n_keep
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _plane_score(q: np.ndarray, nx: float, ny: float, nz: float, off: float, tol: float
                  ) -> int:
     """Points of ``q`` within ``tol`` of the plane minus twice those more than 0.5 m below."""

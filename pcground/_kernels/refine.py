@@ -7,7 +7,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _cell_of(x, y, r2_edges, n_sectors):
     """Cell of a point: radial bin by squared range, azimuth sector by the "diamond angle"
     (a monotonic stand-in for atan2 in [0, 4): one division, no trigonometry)."""
@@ -30,7 +30,7 @@ def _cell_of(x, y, r2_edges, n_sectors):
     return k * n_sectors + s
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _above(xyz, i, planes, k):
     """Height of point ``i`` above the plane of cell ``k``, float64."""
     return np.float64(xyz[i, 2]) - (planes[k, 0] + planes[k, 1] * np.float64(xyz[i, 0])

@@ -124,7 +124,7 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     return out, mapped, bad, counts[:ring + 1]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _mapped_id(table, ring, n_beams):
     """``table[ring]``, -1 outside the table or [0, n_beams)."""
     t = table[ring] if ring < table.shape[0] else -1

@@ -9,6 +9,11 @@ compiles, 1.8 s of 9.5 s (docs/speed.md, 2026-12-24): ``np.zeros`` (with its fil
 ``max`` / ``int`` builtins. The kernels allocate with a 1-D ``np.empty`` of an explicit dtype
 (reshaped where 2-D, zeroed by ``a[:] = 0``), write minima / maxima out as comparisons and
 truncate with ``np.int64(x)`` (a cast).
+
+No kernel there is declared ``inline="always"``: numba's own inlining types and lowers the
+callee's IR again inside every caller, and LLVM inlines small callees anyway. Without it the
+first call's kernels compiled 0.7-1.4 s faster in all (three pairs of cold processes,
+docs/speed.md, 2026-12-24 23:50), and ran as fast.
 """
 
 from __future__ import annotations
@@ -41,6 +46,12 @@ def avoided_calls(source: str) -> list[str]:
     for fn in ast.walk(ast.parse(source)):
         if not (isinstance(fn, ast.FunctionDef) and any(map(_is_njit, fn.decorator_list))):
             continue
+        for dec in fn.decorator_list:
+            if isinstance(dec, ast.Call) and _is_njit(dec) and any(
+                    k.arg == "inline" and not (isinstance(k.value, ast.Constant)
+                                               and k.value.value == "never")
+                    for k in dec.keywords):
+                found.append(f"{fn.name}:{dec.lineno} numba inlining")
         for node in ast.walk(fn):
             if not isinstance(node, ast.Call):
                 continue
@@ -82,6 +93,14 @@ def k(n, a, b):
     i = np.argmax(x)
     return min(a, b) + max(a, b) + int(a)
 
+@njit(cache=True, inline="always")
+def inlined(a):
+    return a
+
+@njit(inline="never")
+def not_inlined(a):
+    return a
+
 def not_a_kernel(n):
     return np.zeros(n), min(1, 2)
 
@@ -94,4 +113,4 @@ def fine(n):
     found = sorted(f.split(" ", 1)[1] for f in avoided_calls(src))
     assert found == sorted(["np.zeros", "np.empty of a shape tuple", "np.empty without a dtype",
                             "np.full", "np.argmax", "builtin min()", "builtin max()",
-                            "builtin int()"])
+                            "builtin int()", "numba inlining"])
