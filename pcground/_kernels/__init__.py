@@ -14,10 +14,10 @@ builtins it calls: a process that compiles a kernel compiles those as well, once
 types (20-170 ms each). The kernels of the default method's first call therefore allocate with
 a 1-D ``np.empty`` of an explicit dtype (``.reshape`` for 2-D, ``a[:] = 0`` for zeros), write
 minima / maxima out as comparisons and truncate with ``np.int64(x)``: no ``np.zeros`` /
-``np.full`` / ``np.argmax``, no ``min`` / ``max`` / ``int``; and no kernel there asks numba to
-inline it (``inline="always"`` types and lowers the callee again inside every caller, while
-LLVM inlines small callees anyway) (``tests/_kernels/test_first_compile.py`` checks the
-source).
+``np.full`` / ``np.argmax``, no ``min`` / ``max`` / ``int``, no ``**`` (numba's integer power);
+and no kernel there asks numba to inline it (``inline="always"`` types and lowers the callee
+again inside every caller, while LLVM inlines small callees anyway).
+``tests/_kernels/test_first_compile.py`` checks the source.
 """
 
 import os as _os

@@ -22,7 +22,11 @@ def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_m
     for i in range(0, n, step):
         if not valid[i]:
             continue
-        d = math.sqrt(float(xyz[i, 0]) ** 2 + float(xyz[i, 1]) ** 2)
+        # float() of a float32 is a float32 in numba: the squares and the root in float32
+        # (written as products: ``**`` compiles numba's integer power in every process)
+        x = float(xyz[i, 0])
+        y = float(xyz[i, 1])
+        d = math.sqrt(x * x + y * y)
         if r_min <= d <= r_max:
             out[k] = i
             k += 1
@@ -38,7 +42,9 @@ def _near_rows(a, step, r_min, r_max, out):
     for i in range(0, n, step):
         if not row_valid(a[i, 0], a[i, 1], a[i, 2], a[i, 3]):
             continue
-        d = math.sqrt(float(a[i, 0]) ** 2 + float(a[i, 1]) ** 2)
+        x = float(a[i, 0])
+        y = float(a[i, 1])
+        d = math.sqrt(x * x + y * y)   # as near_sample
         if r_min <= d <= r_max:
             out[k] = i
             k += 1

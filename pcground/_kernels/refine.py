@@ -51,7 +51,11 @@ def assign_cells(xyz, r_edges, n_sectors):
         Points in the cells before each cell (K cells; ``start[K]``: all points in cells),
         where :func:`gate_scores` sorts a cell's fitting points.
     """
-    r2_edges = r_edges * np.abs(r_edges)
+    # the signed squared edges, in a loop: an array expression compiles numba's broadcasting
+    # helpers in every process
+    r2_edges = np.empty(r_edges.shape[0], dtype=np.float64)
+    for k in range(r_edges.shape[0]):
+        r2_edges[k] = r_edges[k] * abs(r_edges[k])
     n = xyz.shape[0]
     n_cells = (r_edges.shape[0] - 1) * n_sectors
     cell = np.empty(n, dtype=np.int32)

@@ -8,7 +8,8 @@ compiles, 1.8 s of 9.5 s (docs/speed.md, 2026-12-24): ``np.zeros`` (with its fil
 ``np.empty``, ``np.empty`` without a dtype, ``np.full``, ``np.argmax`` and the ``min`` /
 ``max`` / ``int`` builtins. The kernels allocate with a 1-D ``np.empty`` of an explicit dtype
 (reshaped where 2-D, zeroed by ``a[:] = 0``), write minima / maxima out as comparisons and
-truncate with ``np.int64(x)`` (a cast).
+truncate with ``np.int64(x)`` (a cast); squares are products (``x ** 2`` compiles numba's
+integer power, 58 ms).
 
 No kernel there is declared ``inline="always"``: numba's own inlining types and lowers the
 callee's IR again inside every caller, and LLVM inlines small callees anyway. Without it the
@@ -53,6 +54,9 @@ def avoided_calls(source: str) -> list[str]:
                     for k in dec.keywords):
                 found.append(f"{fn.name}:{dec.lineno} numba inlining")
         for node in ast.walk(fn):
+            if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow):
+                found.append(f"{fn.name}:{node.lineno} the power operator")
+                continue
             if not isinstance(node, ast.Call):
                 continue
             f = node.func
@@ -91,7 +95,7 @@ def k(n, a, b):
     z = np.empty(n)
     w = np.full(n, 1.0)
     i = np.argmax(x)
-    return min(a, b) + max(a, b) + int(a)
+    return min(a, b) + max(a, b) + int(a) + a ** 2
 
 @njit(cache=True, inline="always")
 def inlined(a):
@@ -113,4 +117,4 @@ def fine(n):
     found = sorted(f.split(" ", 1)[1] for f in avoided_calls(src))
     assert found == sorted(["np.zeros", "np.empty of a shape tuple", "np.empty without a dtype",
                             "np.full", "np.argmax", "builtin min()", "builtin max()",
-                            "builtin int()", "numba inlining"])
+                            "builtin int()", "numba inlining", "the power operator"])
