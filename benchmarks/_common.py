@@ -23,6 +23,12 @@ def kitti_frames() -> list[Path]:
     return frames
 
 
+#: The environment of a child process that times this CPU as an AVX2-only one: oneDNN (torch's
+#: convolutions, OpenVINO's CPU plugin), ATen and the numba kernels limited to AVX2.
+AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
+            "NUMBA_CPU_NAME": "haswell"}
+
+
 def median_ms(fn, repeat: int) -> float:
     """Median wall time of ``fn()`` in milliseconds over ``repeat`` calls (after one warm-up)."""
     fn()

@@ -51,15 +51,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import DATA, cpu_caps, kitti_frames, machine, median_ms
+from _common import AVX2_ENV, DATA, cpu_caps, kitti_frames, machine, median_ms
 
 import pcground
 from pcground import io
 from pcground.cnn import MODEL_NAMES
 from pcground.evaluation import semantickitti_gt
-
-AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
-            "NUMBA_CPU_NAME": "haswell"}
 
 
 def pw_mask(pts):
