@@ -29,6 +29,22 @@ AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
             "NUMBA_CPU_NAME": "haswell"}
 
 
+#: How a child process of :data:`AVX2_ENV` names its half of a run.
+CHILD_TAG = "AVX2-only (ISA-limited child)"
+
+
+def isa_halves(isa: str, child: bool) -> tuple[bool, bool]:
+    """(time here, start an AVX2-only child) for ``--isa`` ``native`` / ``avx2`` / ``both``:
+    a child times itself only, and a CPU that is of the AVX2 class already needs no child."""
+    from pcground.runtime import cpu_info
+
+    here = isa in ("native", "both") or child
+    avx2 = isa in ("avx2", "both") and not child
+    if avx2 and cpu_info().effective_isa == "AVX2":
+        return True, False
+    return here, avx2
+
+
 def median_ms(fn, repeat: int) -> float:
     """Median wall time of ``fn()`` in milliseconds over ``repeat`` calls (after one warm-up)."""
     fn()

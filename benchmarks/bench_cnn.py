@@ -51,7 +51,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import AVX2_ENV, DATA, cpu_caps, kitti_frames, machine, median_ms
+from _common import (
+    AVX2_ENV,
+    CHILD_TAG,
+    DATA,
+    cpu_caps,
+    isa_halves,
+    kitti_frames,
+    machine,
+    median_ms,
+)
 
 import pcground
 from pcground import io
@@ -579,15 +588,9 @@ def main() -> None:
     timed = parts & {"speed", "stream", "load", "first-call"}
     if not timed:
         return
-    from pcground.runtime import cpu_info
-
-    native = cpu_info()
-    run_native = args.isa in ("native", "both") or args.child
-    want_avx2 = args.isa in ("avx2", "both") and not args.child
-    if want_avx2 and native.effective_isa == "AVX2":
-        run_native, want_avx2 = True, False   # this CPU is the AVX2 class
+    run_native, want_avx2 = isa_halves(args.isa, args.child)
     if run_native:
-        tag = "this CPU" if not args.child else "AVX2-only (ISA-limited child)"
+        tag = "this CPU" if not args.child else CHILD_TAG
         frames = kitti_frames()
         clouds = [pcground.as_cloud(io.read_kitti_bin(p)) for p in frames[:4]]
         if "speed" in parts:

@@ -33,7 +33,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import AVX2_ENV, cpu_caps, kitti_frames, machine, median_ms, patchworkpp_ms
+from _common import (
+    AVX2_ENV,
+    CHILD_TAG,
+    cpu_caps,
+    isa_halves,
+    kitti_frames,
+    machine,
+    median_ms,
+    patchworkpp_ms,
+)
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "pcground" / "cnn" / "weights"
 #: Largest difference of an fp32 engine's log-odds from onnxruntime's that is not marked WRONG.
@@ -180,19 +189,15 @@ def main() -> None:
     ap.add_argument("--isa", choices=("native", "avx2", "both"), default="both")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    from pcground.runtime import cpu_info, tune_malloc
+    from pcground.runtime import tune_malloc
 
     tune_malloc()   # as bench_cnn.py: Patchwork++ under the same allocator settings
     models = args.models.split(",")
     if not args.child:
         print(f"machine: {machine()}")
-    native = cpu_info()
-    run_native = args.isa in ("native", "both") or args.child
-    want_avx2 = args.isa in ("avx2", "both") and not args.child
-    if want_avx2 and native.effective_isa == "AVX2":
-        run_native, want_avx2 = True, False   # this CPU is the AVX2 class
+    run_native, want_avx2 = isa_halves(args.isa, args.child)
     if run_native:
-        run(models, args.repeat, "AVX2-only (ISA-limited child)" if args.child else "this CPU")
+        run(models, args.repeat, CHILD_TAG if args.child else "this CPU")
     if want_avx2:
         sys.stdout.flush()
         subprocess.run([sys.executable, __file__, "--child", "--models", args.models,
