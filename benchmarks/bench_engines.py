@@ -91,8 +91,8 @@ def _rows(model: str, x: np.ndarray, threads: int, repeat: int) -> list[tuple[st
 
     onnx = (WEIGHTS / f"{model}.onnx").read_bytes()
     default = ort.SessionOptions().graph_optimization_level
-    run = _onnxruntime(onnx, threads)
-    ref = run(x)
+    pipeline = _onnxruntime(onnx, threads)
+    ref = pipeline(x)
     rows = []
 
     def add(label: str, fn, out, fp32: bool = True) -> None:
@@ -106,7 +106,7 @@ def _rows(model: str, x: np.ndarray, threads: int, repeat: int) -> list[tuple[st
         mark = " WRONG" if fp32 and not diff <= FP32_TOLERANCE else ""
         rows.append((label, ms, f"{diff:.1e}{mark}"))
 
-    add(f"onnxruntime ({default.name}: the pipeline's engine)", lambda: run(x), ref)
+    add(f"onnxruntime ({default.name}: the pipeline's engine)", lambda: pipeline(x), ref)
     basic = _onnxruntime(onnx, threads, ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)
     add("onnxruntime, basic graph optimisations only", lambda: basic(x), basic(x))
     try:
@@ -176,9 +176,10 @@ def run(models: list[str], repeat: int, tag: str) -> None:
               f"{repeat}:\n\n| engine | ms | x Patchwork++ | largest difference from "
               "onnxruntime's log-odds |\n|---|---:|---:|---|")
         for label, ms, diff in _rows(model, x, threads, repeat):
-            ratio = f"{ms / pw:.3f}x" if ms == ms else "-"
-            print(f"| {label} | {ms:.2f} | {ratio} | {diff} |" if ms == ms
-                  else f"| {label} | - | - | - |")
+            if np.isnan(ms):   # not run: the label says why
+                print(f"| {label} | - | - | - |")
+            else:
+                print(f"| {label} | {ms:.2f} | {ms / pw:.3f}x | {diff} |")
         sys.stdout.flush()
 
 

@@ -482,7 +482,7 @@ def as_cloud(
         out_attrs[name] = _attr_array(name, value, n)
     meta = dict(meta or {})
     if scaled is not None and scaled != 1.0:
-        meta["intensity_scale"] = meta.get("intensity_scale", 1.0) * scaled
+        meta = _with_scale(meta, scaled)
     cloud = Cloud(xyz, out_attrs, None if valid is None else _readonly(valid), meta)
     return _normalised(cloud) if normalize_intensity and scaled is None else cloud
 
@@ -496,5 +496,9 @@ def _normalised(cloud: Cloud) -> Cloud:
         return cloud
     with np.errstate(invalid="ignore", over="ignore"):  # inf / NaN stay (their points invalid)
         attrs = {**cloud.attrs, "intensity": _readonly(inten / np.float32(scale))}
-    return Cloud(cloud.xyz, attrs, cloud.valid,
-                 {**cloud.meta, "intensity_scale": cloud.meta.get("intensity_scale", 1.0) * scale})
+    return Cloud(cloud.xyz, attrs, cloud.valid, _with_scale(cloud.meta, scale))
+
+
+def _with_scale(meta: dict, scale: float) -> dict:
+    """``meta`` with the intensity's divisor ``scale`` folded into ``intensity_scale``."""
+    return {**meta, "intensity_scale": meta.get("intensity_scale", 1.0) * scale}
