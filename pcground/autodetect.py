@@ -336,17 +336,80 @@ def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | No
             (top, int(n_bad)) if table is not None else None)
 
 
+def _tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,
+                       min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 3 x 3 normal equations of ``z = z0 + gx x + gy y + t_r d`` over the points ``idx``
+    (ring ids ``rings[idx]`` in [0, n); ``d`` the horizontal range), the ring slopes ``t_r``
+    eliminated in closed form; rings with fewer than ``min_count`` points, or with all their
+    points at ``d = 0``, do not count.
+
+    numpy, not a kernel: a detection computes it once per sensor (a tracked sensor's frames
+    skip it), so numba's compile of it (0.6-0.8 s) would be all of its cost, on a first
+    call's path. Each point's terms are float32 products (the points' precision); every sum
+    is the float64 sum in point order (``np.bincount``) and ring order (``np.cumsum``), the
+    order of the loop it replaces.
+
+    Parameters
+    ----------
+    xyz : float32 (N, 3)
+    idx : int (M,)
+        The points taken.
+    rings : int (N,)
+        Ring id of every point; ids outside [0, n) are left out.
+    n : int
+        Ring count.
+    min_count : int
+
+    Returns
+    -------
+    m : float64 (3, 3)
+    b : float64 (3,)
+        ``m @ (z0, gx, gy) = b``.
+    counts : float64 (n,)
+        Points of each ring taken.
+    """
+    idx = np.asarray(idx)
+    r = np.asarray(rings)[idx]
+    ok = (r >= 0) & (r < n)
+    r = r[ok].astype(np.intp)
+    # the terms in float32, the points' precision, as the kernel this replaces took them
+    p = np.asarray(xyz)[idx[ok]].astype(np.float32)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    d = np.sqrt(x * x + y * y)
+
+    def per_ring(w: np.ndarray) -> np.ndarray:
+        return np.bincount(r, weights=w.astype(np.float64), minlength=n)[:n]
+
+    counts = np.bincount(r, minlength=n)[:n].astype(np.float64)
+    sdd = per_ring(d * d)
+    keep = (counts >= min_count) & (sdd > 0.0)   # (all at d = 0: no slope to eliminate)
+    s = sdd[keep]
+    ad = np.stack([per_ring(d)[keep], per_ring(x * d)[keep], per_ring(y * d)[keep]])
+    zd = per_ring(z * d)[keep]
+    az = np.stack([per_ring(z)[keep], per_ring(x * z)[keep], per_ring(y * z)[keep]])
+    # the sums of a, b over 1, x, y (1 * 1: the count)
+    ab = {(0, 0): counts[keep], (0, 1): per_ring(x)[keep], (0, 2): per_ring(y)[keep],
+          (1, 1): per_ring(x * x)[keep], (1, 2): per_ring(x * y)[keep],
+          (2, 2): per_ring(y * y)[keep]}
+    m = np.zeros((3, 3))
+    b = np.zeros(3)
+    if s.size:
+        # each ring's terms, summed in ring order (cumsum adds in order; + 0.0 as the loop's
+        # first addition to 0.0)
+        b[:] = np.cumsum((az - ad * zd / s).T, axis=0)[-1] + 0.0
+        for a in range(3):
+            for c in range(3):
+                m[a, c] = np.cumsum(ab[min(a, c), max(a, c)] - ad[a] * ad[c] / s)[-1] + 0.0
+    return m, b, counts
+
+
 def _tilted_cone_fit(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: int,
                      ) -> tuple[float, float, float]:
     """Least squares of ``z = z0 + gx x + gy y + t_r d`` over the points ``idx`` (one slope
     per ring; the shared intercept and, for cones tilted against the cloud's z axis by small
     angles, the shared gradient): the ring slopes are eliminated in closed form, leaving a
-    3 x 3 system (one kernel pass, :func:`pcground._kernels.mount.tilted_cone_system`)."""
-    from ._kernels import kernels
-    tilted_cone_system = kernels("mount", "tilted_cone_system")
-
-    m, b, _ = tilted_cone_system(xyz, np.ascontiguousarray(idx, dtype=np.int64),
-                                 np.ascontiguousarray(rings, dtype=np.int32), int(n), 5)
+    3 x 3 system (:func:`_tilted_cone_system`)."""
+    m, b, _ = _tilted_cone_system(xyz, idx, rings, int(n), 5)
 
     def level():
         p = xyz[idx].astype(np.float64)
@@ -1031,19 +1094,32 @@ def _accept(built: SensorProfile | None, err: float, worst: float) -> bool:
     return built is not None and err <= PROFILE_MATCH_DEG and worst <= PROFILE_MAX_DEG
 
 
+def _map_rings(raw: np.ndarray, table: np.ndarray, n_beams: int) -> tuple[np.ndarray, int]:
+    """``table[raw[i]]`` for every point (int32 (N,)), -1 where ``raw[i]`` is outside the
+    table or the entry outside [0, n_beams); and the count of those -1 points.
+
+    numpy, not a kernel: a detection maps the rings once per sensor (a tracked sensor's ring
+    pass maps them itself, :func:`pcground._kernels.rings.wrap_rings`), so numba's compile
+    of it would be all of its cost, on a first call's path."""
+    raw = np.asarray(raw)
+    table = np.asarray(table, dtype=np.int64)
+    inside = (raw >= 0) & (raw < table.shape[0])
+    top = np.full(raw.shape, -1, dtype=np.int64)
+    top[inside] = table[raw[inside]]
+    bad = (top < 0) | (top >= n_beams)
+    top[bad] = -1
+    return top.astype(np.int32), int(np.count_nonzero(bad))
+
+
 def _rings_from_structure(c: Cloud, st: _Structure, prof: SensorProfile, top_of_raw: np.ndarray,
                           place: np.ndarray | None, z0: float) -> np.ndarray:
-    from ._kernels import kernels
-    map_rings = kernels("mount", "map_rings")
-
     table = np.asarray(top_of_raw, dtype=np.int64)
     if place is not None:
         table = np.where(table >= 0, place[np.clip(table, 0, None)], -1)
     if st.mapped is not None and place is None:
         top, n_bad = st.mapped   # mapped by the ring pass itself (a tracked sensor)
     else:
-        top, n_bad = map_rings(np.ascontiguousarray(st.rings, dtype=np.int32),
-                               np.ascontiguousarray(table), int(prof.n_beams))
+        top, n_bad = _map_rings(st.rings, table, int(prof.n_beams))
     if n_bad:  # points of a beam that was not measured: the nearest beam by elevation
         bad = np.flatnonzero(top < 0)
         top[bad] = _nearest_beam(np.nan_to_num(_elevations(c.xyz, bad, z0)), prof)

@@ -294,10 +294,10 @@ def test_patchwork_sensor_height_auto(kitti_like):
 # --- the detection kernels (pcground._kernels.mount) against plain numpy ---------------------
 
 def test_tilted_cone_system_is_the_least_squares_fit():
-    """The kernel's 3 x 3 system gives the same (z0, gx, gy) as a full least-squares solve
-    with one slope per ring; rings with fewer than 5 points and ids out of range are left
-    out."""
-    from pcground._kernels.mount import tilted_cone_system
+    """The detection's 3 x 3 system gives the same (z0, gx, gy) as a full least-squares
+    solve with one slope per ring; rings with fewer than 5 points and ids out of range are
+    left out."""
+    from pcground.autodetect import _tilted_cone_system as tilted_cone_system
 
     rng = np.random.default_rng(4)
     n_rings, m = 6, 3000
@@ -612,8 +612,8 @@ def test_plane_below_in_one_call_is_its_steps():
 
 
 def test_wrap_rings_maps_through_a_table_as_map_rings_does():
-    from pcground._kernels.mount import map_rings
     from pcground._kernels.rings import wrap_rings
+    from pcground.autodetect import _map_rings as map_rings
 
     rng = np.random.default_rng(5)
     turns = 6
@@ -778,10 +778,60 @@ def test_the_sample_helpers_equal_numpy():
         assert _first_valid(v) == (int(np.argmax(v)) if v.size else 0)
 
 
+def test_tilted_cone_system_sums_as_its_loop_does():
+    """The system is the loop's to the last bit: float32 terms per point, float64 sums in point
+    order per ring, then in ring order (the numba kernel it replaced gave exactly these)."""
+    from pcground.autodetect import _tilted_cone_system as tilted_cone_system
+
+    rng = np.random.default_rng(11)
+    m, n = 400, 5
+    xyz = (rng.normal(size=(m, 3)) * [20, 20, 2]).astype(np.float32)
+    rings = rng.integers(-1, n + 1, m).astype(np.int32)
+    idx = rng.choice(m, 300).astype(np.int64)      # repeats and any order
+    cnt = np.zeros(n)
+    s = np.zeros((n, 14))   # dd, d, xd, yd, zd, x, y, xx, xy, yy, z, xz, yz
+    for i in idx:
+        r = rings[i]
+        if not 0 <= r < n:
+            continue
+        x, y, z = xyz[i]
+        d = np.sqrt(x * x + y * y)
+        cnt[r] += 1.0
+        for k, t in enumerate((d * d, d, x * d, y * d, z * d, x, y, x * x, x * y, y * y, z,
+                               x * z, y * z)):
+            s[r, k] += np.float64(t)
+    col = {(0, 0): None, (0, 1): 5, (0, 2): 6, (1, 1): 7, (1, 2): 8, (2, 2): 9}
+    want_m, want_b = np.zeros((3, 3)), np.zeros(3)
+    for r in range(n):
+        if cnt[r] < 5 or not s[r, 0] > 0.0:
+            continue
+        ad = (s[r, 1], s[r, 2], s[r, 3])
+        for a in range(3):
+            want_b[a] += s[r, 10 + a] - ad[a] * s[r, 4] / s[r, 0]
+            for c in range(3):
+                k = col[min(a, c), max(a, c)]
+                want_m[a, c] += (cnt[r] if k is None else s[r, k]) - ad[a] * ad[c] / s[r, 0]
+    mat, b, counts = tilted_cone_system(xyz, idx, rings, n, 5)
+    np.testing.assert_array_equal(counts, cnt)
+    np.testing.assert_array_equal(mat, want_m)
+    np.testing.assert_array_equal(b, want_b)
+
+
+def test_map_rings_maps_ids_and_counts_misses():
+    from pcground.autodetect import _map_rings
+
+    raw = np.array([0, 1, 2, 3, -1, 7, 2], np.int32)
+    table = np.array([2, -1, 0, 9], np.int64)
+    top, n_bad = _map_rings(raw, table, 4)
+    assert top.dtype == np.int32
+    np.testing.assert_array_equal(top, [2, -1, 0, -1, -1, -1, 0])
+    assert n_bad == 4
+
+
 def test_tilted_cone_system_skips_rings_without_range():
     """Points all on the z axis (d = 0) leave no ring slope to eliminate: the ring is left out,
     never a division by zero."""
-    from pcground._kernels.mount import tilted_cone_system
+    from pcground.autodetect import _tilted_cone_system as tilted_cone_system
 
     xyz = np.c_[np.zeros(20), np.zeros(20), np.arange(20.0)].astype(np.float32)
     mat, b, cnt = tilted_cone_system(xyz, np.arange(20, dtype=np.int64),

@@ -137,7 +137,7 @@ def test_warmup_fills_an_empty_kernel_cache(tmp_path):
     for kernel in ("encoding.azimuth_positions", "encoding.bin_points", "encoding.finish_image",
                    "encoding.backproject_1",
                    "rings.wrap_rings", "mount.near_sample", "mount.lowest_two",
-                   "mount.map_rings", "mount.tilted_cone_system", "mount.ransac_plane",
+                   "mount.cone_elevations", "mount.ring_medians_spread", "mount.ransac_plane",
                    "mount.plane_moments", "mount.plane_below", "cloud.copy_xyz",
                    "cloud.split_points", "cloud.valid_rows", "refine.gate_scores",
                    "refine.assign_cells",

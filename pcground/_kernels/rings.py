@@ -54,7 +54,7 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     take the current ring.
 
     With a non-empty ``table`` the same pass also maps every id through it, as
-    :func:`pcground._kernels.mount.map_rings` does (a sensor tracked from frame to frame
+    :func:`pcground.autodetect._map_rings` does (a sensor tracked from frame to frame
     knows its table before the pass).
 
     Parameters
