@@ -387,7 +387,7 @@ def _tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: 
     ad = np.stack([per_ring(d)[keep], per_ring(x * d)[keep], per_ring(y * d)[keep]])
     zd = per_ring(z * d)[keep]
     az = np.stack([per_ring(z)[keep], per_ring(x * z)[keep], per_ring(y * z)[keep]])
-    # the sums of a, b over 1, x, y (1 * 1: the count)
+    # the sums of a b over a, b in 1, x, y with a <= b (1 * 1: the count)
     ab = {(0, 0): counts[keep], (0, 1): per_ring(x)[keep], (0, 2): per_ring(y)[keep],
           (1, 1): per_ring(x * x)[keep], (1, 2): per_ring(x * y)[keep],
           (2, 2): per_ring(y * y)[keep]}
@@ -395,11 +395,10 @@ def _tilted_cone_system(xyz: np.ndarray, idx: np.ndarray, rings: np.ndarray, n: 
     b = np.zeros(3)
     if s.size:
         # each ring's terms, summed in ring order (cumsum adds in order; + 0.0 as the loop's
-        # first addition to 0.0)
+        # first addition to 0.0); m is symmetric, its products commute exactly
         b[:] = np.cumsum((az - ad * zd / s).T, axis=0)[-1] + 0.0
-        for a in range(3):
-            for c in range(3):
-                m[a, c] = np.cumsum(ab[min(a, c), max(a, c)] - ad[a] * ad[c] / s)[-1] + 0.0
+        for (a, c), sums in ab.items():
+            m[a, c] = m[c, a] = np.cumsum(sums - ad[a] * ad[c] / s)[-1] + 0.0
     return m, b, counts
 
 
