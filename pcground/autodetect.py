@@ -277,10 +277,17 @@ def _ring_medians(xyz: np.ndarray, idx: np.ndarray, r: np.ndarray, n: int, z0: f
     medians ``ref`` (float64 (n,)) also the rings finite in both and the median |difference|
     over them (NaN where none: a tracked sensor's check, without numpy steps of its own)."""
     from ._kernels import kernels
+    from ._kernels.aot import helper_compiles
 
     el = kernels("mount", "cone_elevations")(xyz, np.ascontiguousarray(idx, dtype=np.int64),
                                              float(z0), float(tilt[0]), float(tilt[1]))
-    med, spread, n_both, diff = kernels("mount", "ring_medians_spread")(
+    if helper_compiles("mount", "ring_medians_spread"):
+        # a cold numba cache: the kernel helper compiles this kernel after the first call's
+        # others; until then its numpy form (the same results)
+        from ._numpy_forms import ring_medians_spread
+    else:
+        ring_medians_spread = kernels("mount", "ring_medians_spread")
+    med, spread, n_both, diff = ring_medians_spread(
         el, np.ascontiguousarray(r, dtype=np.int64), int(n), 3, ref)
     return med, float(spread), int(n_both), float(diff)
 
@@ -1037,12 +1044,20 @@ def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float,
     below the sensor (normal within ``max_tilt_deg`` of +z), in one call of
     :func:`pcground._kernels.mount.plane_below` (the seeds, RANSAC, then two total
     least-squares refits; no Python in between, so that a helper thread holds the GIL only
-    to start and to return)."""
+    to start and to return); while the kernel helper process compiles that kernel, in
+    :func:`pcground._numpy_forms.plane_below` (the same results)."""
     from ._kernels import kernels
+    from ._kernels.aot import helper_compiles
 
     n_rad = math.ceil((r_max - r_min) / 2.0)
     n_sec = 16
-    status, n_vec, c, inl = kernels("mount", "plane_below")(
+    if helper_compiles("mount", "plane_below"):
+        # a cold numba cache: the kernel helper compiles the fit's kernel after the first
+        # call's others; until then its numpy form (the same results, no compiling here)
+        from ._numpy_forms import plane_below as fit
+    else:
+        fit = kernels("mount", "plane_below")
+    status, n_vec, c, inl = fit(
         p, float(r_min), 2.0, int(n_rad), n_sec, _hypothesis_table(int(seed), n_rad * n_sec),
         float(np.cos(np.radians(max_tilt_deg))), 10)
     if status == 1:

@@ -447,8 +447,15 @@ def as_cloud(
                     and "intensity" not in extra):
                 # x, y, z, intensity and the valid rows in one kernel pass (a KITTI scan)
                 from ._kernels import kernels
+                from ._kernels.aot import helper_compiles
 
-                xyz, inten, valid, top = kernels("cloud", "split_points")(a)
+                if helper_compiles("cloud", "split_points"):
+                    # a cold numba cache: the kernel helper compiles this kernel after the
+                    # first call's others; until then its numpy form (the same results)
+                    from ._numpy_forms import split_points
+                else:
+                    split_points = kernels("cloud", "split_points")
+                xyz, inten, valid, top = split_points(a)
                 if normalize_intensity:
                     # the scale from the copy's own largest intensity (intensity_scale's
                     # rule), divided in place in the kernel's fresh copy: no passes of

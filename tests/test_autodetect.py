@@ -712,30 +712,33 @@ def test_wrap_finds_a_splinter_ring_from_the_pass_counts():
 
 def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
     """lowest_two on the sample gathered from the cloud (float64) gives the cells of the
-    cloud's float32 coordinates (numba's float() of a float32 stays float32) and each cell's
-    two lowest points by (z, index), points exactly on the sector edges and on the axes
-    included."""
+    cloud's float32 coordinates (numba's float() of a float32 stays float32; the azimuth by
+    the encoding's float32 polynomial, which pcground._numpy_forms reproduces) and each
+    cell's two lowest points by (z, index), points exactly on the sector edges and on the axes
+    included; away from the edges the sectors are math.atan2's."""
     import math
 
     from numba import njit
 
+    from pcground._kernels.encoding import _atan2_f32
     from pcground._kernels.mount import lowest_two
 
     @njit(cache=False)
-    def cells_by_atan2(xyz, r_min, r_cell, n_rad, n_sec):
+    def cells(xyz, r_min, r_cell, n_rad, n_sec, poly):
         out = np.full(xyz.shape[0], -1, dtype=np.int64)
         for i in range(xyz.shape[0]):
             x = float(xyz[i, 0])   # float32, as numba's float() of a float32 is
             y = float(xyz[i, 1])
             ri = int((math.sqrt(x * x + y * y) - r_min) / r_cell)
             if 0 <= ri < n_rad:
-                si = int((math.atan2(y, x) + math.pi) / (2.0 * math.pi) * n_sec)
+                az = _atan2_f32(y, x) if poly else math.atan2(y, x)
+                si = int((az + math.pi) / (2.0 * math.pi) * n_sec)
                 out[i] = ri * n_sec + min(n_sec - 1, max(0, si))
         return out
 
     def reference(xyz, r_min, r_cell, n_rad, n_sec):
-        """The cells by math.atan2; per cell the lowest two points by (z, index)."""
-        cell = cells_by_atan2(xyz, r_min, r_cell, n_rad, n_sec)
+        """The cells by the polynomial; per cell the lowest two points by (z, index)."""
+        cell = cells(xyz, r_min, r_cell, n_rad, n_sec, True)
         low1 = np.full(n_rad * n_sec, -1, np.int64)
         low2 = low1.copy()
         inside = np.flatnonzero(cell >= 0)
@@ -757,6 +760,13 @@ def test_lowest_two_of_a_gathered_sample_are_those_of_the_cloud():
     got = lowest_two(p.astype(np.float64), 2.0, 2.0, 12, 16)
     for a, b in zip(got, reference(p, 2.0, 2.0, 12, 16)):
         np.testing.assert_array_equal(a, b)
+    # the polynomial's sectors are atan2's but within its error (< 3e-6 rad) of an edge
+    az = np.arctan2(p[:, 1].astype(np.float64), p[:, 0].astype(np.float64))
+    off_edge = np.abs((az + np.pi) / (2 * np.pi / 16) - np.round((az + np.pi) / (2 * np.pi / 16)))
+    far = off_edge * (2 * np.pi / 16) > 1e-5
+    by_poly, by_atan2 = cells(p, 2.0, 2.0, 12, 16, True), cells(p, 2.0, 2.0, 12, 16, False)
+    assert far.sum() > 19000 and np.array_equal(by_poly[far], by_atan2[far])
+    assert not np.array_equal(by_poly, by_atan2)   # the edge points: this test reaches them
 
 
 def test_the_sample_helpers_equal_numpy():

@@ -49,7 +49,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["kernels", "ready", "build", "status", "reset", "jit_only", "aot_dir", "FORMAT"]
+__all__ = ["kernels", "ready", "helper_compiles", "build", "status", "reset", "jit_only",
+           "aot_dir", "FORMAT"]
 
 #: Version of the record written beside a compiled library.
 FORMAT = 1
@@ -321,6 +322,24 @@ def ready(module: str, name: str, *args: Any) -> bool:
         got = bool(disp.signatures) or jit_cache_empty(disp) is False
         _jit_ready[key] = got
     return got
+
+
+def helper_compiles(module: str, name: str) -> bool:
+    """Whether this process's kernel helper (:mod:`.prewarm`) is still running and numba's
+    JIT does not hold the kernel ``name`` of ``pcground._kernels.<module>`` yet (not compiled
+    in this process, nothing in numba's cache): a caller with a compile-free form of the
+    kernel runs that form instead of compiling the kernel beside the helper, which compiles
+    it after the first call's other kernels (:data:`.prewarm.DEFERRED`). False at once where
+    no helper was started (a compiled-ahead library in use, a warm cache, one core); where
+    one runs, one small read of numba's cache index per call."""
+    helper = _helper
+    if helper is None or not helper[0]():
+        return False
+    handle = kernels(module, name)
+    disp = getattr(handle, "disp", handle)   # a _Cold's dispatcher
+    if isinstance(handle, _Kernel) or getattr(disp, "signatures", None):
+        return False
+    return jit_cache_empty(disp) is True
 
 
 def jit_cache_empty(disp: Any) -> bool | None:

@@ -9,6 +9,10 @@ from numba import njit
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
+#: :func:`_atan2_f32`'s odd polynomial for atan on [0, 1]: ``((((c0 s + c1) s + c2) s + c3) s
+#: + c4) s a + c5 a`` with ``s = a * a``, evaluated in float32 in that order
+#: (:func:`pcground._numpy_forms.atan2_f32` evaluates it the same way).
+ATAN_POLY = (-0.0117212, 0.05265332, -0.11643287, 0.19354346, -0.33262347, 0.99997726)
 
 
 @njit(cache=True, nogil=True)
@@ -26,9 +30,9 @@ def _atan2_f32(y, x):
     tiny = np.float32(1e-30)
     a = lo / (tiny if tiny > hi else hi)
     s = a * a
-    r = (((((np.float32(-0.0117212) * s + np.float32(0.05265332)) * s
-            - np.float32(0.11643287)) * s + np.float32(0.19354346)) * s
-          - np.float32(0.33262347)) * s * a + np.float32(0.99997726) * a)
+    c = ATAN_POLY
+    r = (((((np.float32(c[0]) * s + np.float32(c[1])) * s + np.float32(c[2])) * s
+           + np.float32(c[3])) * s + np.float32(c[4])) * s * a + np.float32(c[5]) * a)
     r = np.float32(0.5 * _PI) - r if ay > ax else r
     r = np.float32(_PI) - r if x < 0 else r
     return -r if y < 0 else r

@@ -8,6 +8,7 @@ import numpy as np
 from numba import njit
 
 from .cloud import row_valid
+from .encoding import _atan2_f32
 
 
 @njit(cache=True, nogil=True)
@@ -101,13 +102,15 @@ def lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: in
     count[:] = 0
     two_pi = 2.0 * math.pi
     for i in range(p.shape[0]):
-        # float32, as the cloud's coordinates are (the range and the sector in float32)
+        # float32, as the cloud's coordinates are (the range and the sector in float32; the
+        # azimuth by the encoding's polynomial, plain float32 arithmetic, so that
+        # pcground._numpy_forms computes the same cells)
         x = np.float32(p[i, 0])
         y = np.float32(p[i, 1])
         ri = np.int64((math.sqrt(x * x + y * y) - r_min) / r_cell)
         if ri < 0 or ri >= n_rad:
             continue
-        si = np.int64((math.atan2(y, x) + math.pi) / two_pi * n_sec)
+        si = np.int64((_atan2_f32(y, x) + math.pi) / two_pi * n_sec)
         if si >= n_sec:
             si = n_sec - 1
         if si < 0:

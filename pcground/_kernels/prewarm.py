@@ -18,6 +18,12 @@ compiled twice). Beyond that the caller never waits for the helper and its resul
 depend on it: a kernel the helper has not started is compiled by the caller as before. numba
 writes its cache files atomically, so the two processes can share the folder.
 
+A few kernels have a compile-free form that gives the same values (:data:`DEFERRED`:
+:mod:`pcground._numpy_forms`). While the helper runs, the
+caller computes those in that form instead of compiling them, and the helper compiles them
+after the others, so that the first call waits for the rest only; later frames use the
+kernel once it is in the cache.
+
 The kernels of each method's first call and their argument types are listed in
 ``first_call.json`` beside this module, recorded from a run of each method on a simulated
 HDL-64E scan given as an N x 4 float32 array (the common raw input, as a KITTI ``.bin``):
@@ -61,7 +67,7 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 __all__ = ["start", "manifest", "compile_kernels", "wait_for_helper", "helper_running", "ENV",
-           "MANIFEST", "FORMAT", "MARK_NAME"]
+           "MANIFEST", "FORMAT", "MARK_NAME", "DEFERRED"]
 
 #: Environment variable: ``0`` never starts the helper process.
 ENV = "PCGROUND_PREWARM"
@@ -229,27 +235,56 @@ def _numba_type(key: Any) -> Any:
     return types.Array(from_dtype(np.dtype(dt)), int(ndim), str(layout), readonly=bool(readonly))
 
 
+#: Kernels that a caller does not compile while its helper runs: it computes their results
+#: in a compile-free form of the same values instead (:func:`.aot.helper_compiles`), so the
+#: helper compiles them last, after the kernels the two processes share out: the detection's
+#: ground-plane fit, the input boundary's pass and the ring medians (:mod:`pcground.
+#: _numpy_forms`; about 3.5 s of compiling with their callees on the 2-core EPYC).
+DEFERRED = frozenset({("mount", "plane_below"), ("cloud", "split_points"),
+                      ("mount", "ring_medians_spread")})
+
+
 def compile_kernels(method: str, parent: int | None = None) -> list[str]:
     """Compile ``method``'s first-call kernels (:func:`manifest`) into numba's cache, the last
-    first, until one is found cached already or ``parent`` (a process id) has gone, each
-    named in :data:`MARK_NAME` while it compiles. Returns the kernels compiled here
-    (``module.name``)."""
-    done = []
+    first, until one is found cached already or ``parent`` (a process id) has gone, then the
+    :data:`DEFERRED` ones of the list; each named in :data:`MARK_NAME` while it compiles.
+    Returns the kernels compiled here (``module.name``).
+
+    The deferred kernels are compiled even where ``parent`` has gone meanwhile (a process
+    that segmented one frame and ended): the caller computed them in numpy, and a later
+    process would otherwise find the cache warm but for them and compile them in its first
+    call. Nothing is compiled where ``parent`` has gone before the first kernel."""
+    done: list[str] = []
     mark = _mark_path()
+    entries = manifest().get(method, ())
+    later = [e for e in entries if (e[0], e[1]) in DEFERRED]
+    if parent is not None and os.getppid() != parent:
+        return done
     try:
-        for module, name, keys in reversed(manifest().get(method, ())):
+        for module, name, keys in reversed(entries):
             if parent is not None and os.getppid() != parent:
                 break
-            disp = _dispatcher(module, name)
-            hits = sum(disp.stats.cache_hits.values())
-            _write_mark(mark, f"{module}.{name}")
-            disp.compile(tuple(_numba_type(k) for k in keys))
-            if sum(disp.stats.cache_hits.values()) > hits:
+            if (module, name) in DEFERRED:
+                continue
+            if _compile(mark, module, name, keys):
                 break  # the caller got here first
             done.append(f"{module}.{name}")
+        for module, name, keys in later:
+            if not _compile(mark, module, name, keys):
+                done.append(f"{module}.{name}")
     finally:
         _write_mark(mark, None)
     return done
+
+
+def _compile(mark: str | None, module: str, name: str, keys: list) -> bool:
+    """Compile one kernel of the list (named in the mark file meanwhile); True where numba
+    loaded it from its cache instead (another process compiled it first)."""
+    disp = _dispatcher(module, name)
+    hits = sum(disp.stats.cache_hits.values())
+    _write_mark(mark, f"{module}.{name}")
+    disp.compile(tuple(_numba_type(k) for k in keys))
+    return sum(disp.stats.cache_hits.values()) > hits
 
 
 #: The file (in numba's cache folder) that names the kernel a helper is compiling

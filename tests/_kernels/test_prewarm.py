@@ -92,7 +92,11 @@ def test_the_helper_compiles_what_the_method_then_loads(tmp_path, scan_file):
     run = [sys.executable, "-m", "pcground._kernels.prewarm", "--compile", "height"]
     first = subprocess.run(run, env=env, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr
-    assert json.loads(first.stdout) == [f"{m}.{n}" for m, n, _ in reversed(listed)]
+    # the list from its end, then the kernels a caller computes in numpy meanwhile
+    later = [f"{m}.{n}" for m, n, _ in listed if (m, n) in prewarm.DEFERRED]
+    assert later, "the height method's first call has no deferred kernel"
+    assert json.loads(first.stdout) == [f"{m}.{n}" for m, n, _ in reversed(listed)
+                                        if (m, n) not in prewarm.DEFERRED] + later
     again = subprocess.run(run, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout) == []
@@ -342,6 +346,49 @@ def test_the_helper_names_each_kernel_while_it_compiles_it(tmp_path, monkeypatch
     assert prewarm.compile_kernels("m") == ["b.two", "a.one"]
     assert seen == ["b.two", "a.one"]
     assert not (tmp_path / prewarm.MARK_NAME).exists()   # removed at the end
+
+
+def test_the_helper_compiles_the_deferred_kernels_after_the_meeting(tmp_path, monkeypatch):
+    """The kernels of :data:`prewarm.DEFERRED` are skipped on the way from the end of the
+    list and compiled once the helper meets a kernel the caller compiled (or reaches the
+    front), in the list's order; none after the parent has gone."""
+    compiled, cached = [], {"b.two"}
+
+    class Disp:
+        def __init__(self, key):
+            self.key = key
+            self.stats = type("S", (), {"cache_hits": {"sig": 0}})()
+
+        def compile(self, sig):
+            if self.key in cached:
+                self.stats.cache_hits["sig"] += 1
+            else:
+                compiled.append(self.key)
+
+    monkeypatch.setattr(prewarm, "_mark_path", lambda: None)
+    monkeypatch.setattr(prewarm, "_dispatcher", lambda module, name: Disp(f"{module}.{name}"))
+    monkeypatch.setattr(prewarm, "_numba_type", lambda key: key)
+    monkeypatch.setattr(prewarm, "DEFERRED", frozenset({("a", "one"), ("c", "three")}))
+    monkeypatch.setitem(prewarm._state, "manifest", {"m": [
+        ["a", "one", []], ["b", "two", []], ["c", "three", []], ["d", "four", []]]})
+    # from the end: d.four compiled, c.three skipped, b.two cached (the meeting); then the
+    # deferred ones in the list's order
+    assert prewarm.compile_kernels("m") == ["d.four", "a.one", "c.three"]
+    assert compiled == ["d.four", "a.one", "c.three"]
+    compiled.clear()
+    cached.clear()   # nothing cached: the whole list, the deferred ones last
+    assert prewarm.compile_kernels("m") == ["d.four", "b.two", "a.one", "c.three"]
+    compiled.clear()
+    assert prewarm.compile_kernels("m", parent=-1) == [] and compiled == []   # gone at once
+    # the parent gone during the walk (a process that segmented one frame and ended): the
+    # walk stops there, and the deferred kernels are compiled all the same (it computed them
+    # in numpy; the next process finds them cached)
+    real = os.getppid()
+    ppids = iter([real, real, -5])   # a fourth question would raise StopIteration
+    monkeypatch.setattr(prewarm.os, "getppid", lambda: next(ppids))
+    cached.add("b.two")
+    compiled.clear()
+    assert prewarm.compile_kernels("m", parent=real) == ["d.four", "a.one", "c.three"]
 
 
 def test_kernels_wait_once_for_the_helper_then_are_the_dispatcher(monkeypatch):

@@ -1,0 +1,249 @@
+"""numpy forms of the first call's largest numba kernels, with the kernels' results bit for
+bit: for a process whose numba cache is empty, while the kernel helper process compiles.
+
+A process whose numba cache is empty compiles every kernel of its first call (6-9 s for the
+default CNN on the 2-core EPYC, docs/speed.md), sharing the work out with the kernel helper
+process (:mod:`pcground._kernels.prewarm`). For the kernels here the caller does not wait for a
+compile at all: while the helper runs and the kernel is neither compiled nor cached
+(:func:`pcground._kernels.aot.helper_compiles`), it computes the kernel's results in numpy,
+and the helper compiles the kernel after the first call's other kernels
+(:data:`pcground._kernels.prewarm.DEFERRED`). A few milliseconds more per frame on those
+frames, against seconds of compiling:
+
+* :func:`plane_below`: the detection's ground-plane fit (:func:`pcground._kernels.mount.
+  plane_below` and its callees, 2.3 s of compiling);
+* :func:`split_points`: the input boundary's pass (:func:`pcground._kernels.cloud.
+  split_points`, 0.5-0.8 s);
+* :func:`ring_medians_spread`: the ring structure's medians
+  (:func:`pcground._kernels.mount.ring_medians_spread`, 0.7-1.1 s).
+
+Every step does the kernel's arithmetic in the kernel's order and precision: the plane fit's
+cells from float32 coordinates (the azimuth by the encoding's float32 polynomial,
+:func:`atan2_f32`), the lowest points by (height, index), the hypotheses' normals and scores
+element for element, the moments as sequential sums (``np.add.accumulate`` from 0.0, not
+numpy's pairwise ``sum``) and the eigenvector by the kernel's own scalar code run as Python
+(its ``py_func``: IEEE double arithmetic and the C library's ``acos`` / ``cos``, as the
+compiled code calls them); the medians are order statistics (``np.median``'s, which the
+kernels' selection reproduces). ``tests/test_numpy_forms.py`` checks the results against the
+kernels', bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["atan2_f32", "plane_below", "split_points", "ring_medians_spread"]
+
+
+def atan2_f32(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """:func:`pcground._kernels.encoding._atan2_f32` of float32 arrays: the same float32
+    operations in the same order (the same values, bit for bit)."""
+    from ._kernels.encoding import _PI, ATAN_POLY
+
+    f = np.float32
+    ax = np.abs(x)
+    ay = np.abs(y)
+    lo = np.where(ay < ax, ay, ax)
+    hi = np.where(ay > ax, ay, ax)
+    tiny = f(1e-30)
+    a = lo / np.where(tiny > hi, tiny, hi)
+    s = a * a
+    c = ATAN_POLY
+    r = (((((f(c[0]) * s + f(c[1])) * s + f(c[2])) * s + f(c[3])) * s + f(c[4])) * s * a
+         + f(c[5]) * a)
+    r = np.where(ay > ax, f(0.5 * _PI) - r, r)
+    r = np.where(x < 0, f(_PI) - r, r)
+    return np.where(y < 0, -r, r)
+
+
+def _lowest_two(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pcground._kernels.mount.lowest_two`: per polar cell the index of the lowest and
+    second-lowest point (by height, then index: the kernel's scan keeps the earlier of equal
+    heights) and the count."""
+    n_cells = n_rad * n_sec
+    x = p[:, 0].astype(np.float32)
+    y = p[:, 1].astype(np.float32)
+    ri = ((np.sqrt(x * x + y * y).astype(np.float64) - r_min) / r_cell).astype(np.int64)
+    si = ((atan2_f32(y, x).astype(np.float64) + math.pi) / (2.0 * math.pi)
+          * n_sec).astype(np.int64)
+    si = np.where(si >= n_sec, n_sec - 1, si)
+    si = np.where(si < 0, 0, si)
+    idx = np.flatnonzero((ri >= 0) & (ri < n_rad))
+    cell = ri[idx] * n_sec + si[idx]
+    count = np.bincount(cell, minlength=n_cells).astype(np.int64)
+    low1 = np.full(n_cells, -1, dtype=np.int64)
+    low2 = np.full(n_cells, -1, dtype=np.int64)
+    if idx.size:
+        order = np.lexsort((idx, p[idx, 2], cell))
+        c_sorted, i_sorted = cell[order], idx[order]
+        first = np.flatnonzero(np.r_[True, c_sorted[1:] != c_sorted[:-1]])
+        low1[c_sorted[first]] = i_sorted[first]
+        nxt = first + 1
+        has = nxt < c_sorted.size
+        has[has] = c_sorted[nxt[has]] == c_sorted[first[has]]
+        low2[c_sorted[first[has]]] = i_sorted[nxt[has]]
+    return low1, low2, count
+
+
+def _scores(q: np.ndarray, nrm: np.ndarray, off: np.ndarray, tol: float) -> np.ndarray:
+    """:func:`pcground._kernels.mount._plane_score` of the points ``q`` for every plane
+    (rows of ``nrm`` (K, 3), ``off`` (K,)): int64 (K,)."""
+    dd = (q[:, 0][None, :] * nrm[:, 0][:, None] + q[:, 1][None, :] * nrm[:, 1][:, None]
+          + q[:, 2][None, :] * nrm[:, 2][:, None] - off[:, None])
+    return ((np.abs(dd) < tol).sum(1) - 2 * (dd < -0.5).sum(1)).astype(np.int64)
+
+
+def _ransac_plane(seeds: np.ndarray, tri: np.ndarray, p: np.ndarray, cos_max: float,
+                  n_top: int) -> tuple[np.ndarray, float, int]:
+    """:func:`pcground._kernels.mount.ransac_plane`."""
+    i, j, m = tri[:, 0], tri[:, 1], tri[:, 2]
+    u0 = seeds[j, 0] - seeds[i, 0]
+    u1 = seeds[j, 1] - seeds[i, 1]
+    u2 = seeds[j, 2] - seeds[i, 2]
+    w0 = seeds[m, 0] - seeds[i, 0]
+    w1 = seeds[m, 1] - seeds[i, 1]
+    w2 = seeds[m, 2] - seeds[i, 2]
+    nx = u1 * w2 - u2 * w1
+    ny = u2 * w0 - u0 * w2
+    nz = u0 * w1 - u1 * w0
+    length = np.sqrt(nx * nx + ny * ny + nz * nz)
+    keep = length > 1e-9
+    length = np.where(keep, np.where(nz < 0, -length, length), 1.0)
+    nx = nx / length
+    ny = ny / length
+    nz = nz / length
+    keep &= ~(nz < cos_max)
+    kept = np.flatnonzero(keep)
+    if kept.size == 0:
+        return np.zeros(3), 0.0, 0
+    nrm = np.stack([nx[kept], ny[kept], nz[kept]], axis=1)
+    off = nrm[:, 0] * seeds[i[kept], 0] + nrm[:, 1] * seeds[i[kept], 1] \
+        + nrm[:, 2] * seeds[i[kept], 2]
+    score = _scores(seeds, nrm, off, 0.15)
+    # the kernel takes the n_top best by the seeds one by one, the first of equal scores
+    # first: a stable sort by descending score
+    top = np.argsort(-score, kind="stable")[:min(kept.size, n_top)]
+    full = _scores(p, nrm[top], off[top], 0.1)
+    best = top[int(np.argmax(full))]   # the first of the best (the kernel keeps the earlier)
+    return nrm[best].copy(), float(off[best]), int(kept.size)
+
+
+def _seq_sum(v: np.ndarray) -> float:
+    """``v``'s sum added up in order from 0.0, as the kernel's loop does."""
+    return float(np.add.accumulate(np.r_[0.0, v])[-1])
+
+
+def _plane_moments(p: np.ndarray, normal: np.ndarray, c: float, tol: float,
+                   ) -> tuple[int, np.ndarray, np.ndarray]:
+    """:func:`pcground._kernels.mount.plane_moments`."""
+    dd = p[:, 0] * normal[0] + p[:, 1] * normal[1] + p[:, 2] * normal[2] - c
+    q = p[np.abs(dd) < tol]
+    n = q.shape[0]
+    mean = np.zeros(3)
+    scatter = np.zeros((3, 3))
+    if n == 0:
+        return 0, mean, scatter
+    for a in range(3):
+        mean[a] = _seq_sum(q[:, a]) / n
+    e = q - mean
+    for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)):
+        scatter[a, b] = scatter[b, a] = _seq_sum(e[:, a] * e[:, b])
+    return n, mean, scatter
+
+
+def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: int,
+                tri_all: np.ndarray, cos_max: float, n_top: int,
+                ) -> tuple[int, np.ndarray, float, int]:
+    """:func:`pcground._kernels.mount.plane_below` (the same arguments and results, the
+    same values bit for bit)."""
+    from ._kernels.mount import _smallest_eigvec
+
+    eigvec = _smallest_eigvec.py_func
+    low1, low2, count = _lowest_two(p, r_min, r_cell, n_rad, n_sec)
+    second = int(np.count_nonzero((count >= 3) & (low2 >= 0))) >= 6
+    if second:
+        pick = np.where(count >= 3, low2, -1)
+    else:
+        pick = low1
+    pick = pick[pick >= 0]
+    m = pick.size
+    if m < 3:
+        return 1, np.zeros(3), 0.0, 0
+    if m >= tri_all.shape[0]:
+        return 3, np.zeros(3), 0.0, 0
+    seeds = np.ascontiguousarray(p[pick])
+    normal, off, kept = _ransac_plane(seeds, tri_all[m], p, cos_max, n_top)
+    if kept == 0:
+        return 2, np.zeros(3), 0.0, 0
+    inl = 0
+    for tol in (0.2, 0.1):
+        cnt, mean, scatter = _plane_moments(p, normal, off, tol)
+        if cnt < 10:
+            break
+        cand = np.asarray(eigvec(scatter), dtype=np.float64)
+        if not cand[2] > 0.0:
+            cand = -cand
+        if cand[2] < cos_max:
+            break
+        normal = cand
+        off = float(mean[0] * cand[0] + mean[1] * cand[1] + mean[2] * cand[2])
+        inl = cnt
+    return 0, normal, off, inl
+
+
+def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """:func:`pcground._kernels.cloud.split_points` of a float32 (N, K >= 4) array: the
+    C-contiguous x, y, z copy, the intensity copy, the valid rows and the largest finite
+    intensity (-inf where none; of equal largest values the first, as the kernel's scan)."""
+    xyz = a[:, :3].copy(order="C")
+    inten = np.array(a[:, 3], dtype=np.float32, copy=True, order="C")
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    valid = (np.isfinite(x) & np.isfinite(y) & np.isfinite(z) & np.isfinite(inten)
+             & ((x != 0) | (y != 0) | (z != 0)))
+    below_inf = inten[inten < np.float32(np.inf)]   # NaN compares False: left out too
+    if below_inf.size == 0:
+        return xyz, inten, valid, float("-inf")
+    top = below_inf.max()
+    if top == 0:   # +0 and -0: the kernel keeps the first it met
+        top = below_inf[np.flatnonzero(below_inf == 0)[0]]
+    return xyz, inten, valid, float(np.float64(top))
+
+
+def _median(v: np.ndarray) -> float:
+    """``np.median`` of float64 values (NaN for none), as the kernels' ``_median_of``."""
+    if v.size == 0:
+        return float("nan")
+    return float(np.median(v))
+
+
+def ring_medians_spread(el: np.ndarray, r: np.ndarray, n: int, min_count: int,
+                        ref: np.ndarray) -> tuple[np.ndarray, float, int, float]:
+    """:func:`pcground._kernels.mount.ring_medians_spread`: the median elevation of every
+    ring, the spread, and against ``ref`` the rings finite in both and the median |move|."""
+    inside = (r >= 0) & (r < n)
+    use = inside & np.isfinite(el)
+    rr, ee = r[use], el[use]
+    cnt = np.bincount(rr, minlength=n) if rr.size else np.zeros(n, dtype=np.int64)
+    med = np.full(n, np.nan)
+    if rr.size:
+        order = np.lexsort((ee, rr))
+        ee, rr = ee[order], rr[order]
+        start = np.r_[0, np.cumsum(cnt)]
+        for q in np.flatnonzero(cnt >= min_count):
+            g = ee[start[q]:start[q + 1]]
+            k = g.size // 2
+            if g.size:
+                med[q] = g[k] if g.size % 2 else 0.5 * (g[k - 1] + g[k])
+    if ref.shape[0] != 0 and ref.shape[0] != n:
+        raise ValueError("ring medians: the remembered medians are not one per ring")
+    both = np.isfinite(med[:ref.shape[0]]) & np.isfinite(ref)
+    n_both = int(np.count_nonzero(both))
+    diff = _median(np.abs(med[:ref.shape[0]][both] - ref[both]))
+    dev = np.abs(el[inside] - med[r[inside]])
+    dev = dev[np.isfinite(dev)]
+    if dev.size == 0:
+        return med, float("inf"), n_both, diff
+    return med, _median(dev), n_both, diff

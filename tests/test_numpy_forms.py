@@ -1,0 +1,260 @@
+"""The numpy forms of the first call's largest kernels (pcground._numpy_forms): the kernels'
+results bit for bit, and used only while the kernel helper compiles those kernels."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from pcground import _numpy_forms as nf
+from pcground._kernels import prewarm
+from pcground.autodetect import _hypothesis_table
+
+
+def _bits(v):
+    """A value's bytes, so that -0.0 / 0.0 and NaN payloads count as different."""
+    a = np.asarray(v)
+    return a.dtype.str, a.shape, a.tobytes()
+
+
+def _same(got, want):
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        if isinstance(w, float) or isinstance(g, float):
+            assert _bits(np.float64(g)) == _bits(np.float64(w)), (g, w)
+        elif isinstance(w, (int, np.integer)):
+            assert int(g) == int(w) and not isinstance(g, float)
+        else:
+            assert _bits(g) == _bits(w), (g, w)
+
+
+def test_atan2_f32_is_the_kernels():
+    import numba
+
+    from pcground._kernels.encoding import _atan2_f32
+
+    @numba.njit
+    def loop(y, x):
+        out = np.empty(y.size, np.float32)
+        for i in range(y.size):
+            out[i] = _atan2_f32(y[i], x[i])
+        return out
+
+    rng = np.random.default_rng(0)
+    n = 400_000
+    y = (rng.normal(size=n) * rng.uniform(0, 100, n)).astype(np.float32)
+    x = rng.normal(size=n).astype(np.float32)
+    y[:500], x[250:750], x[1000:1500], y[2000:2500] = 0, 0, -0.0, -0.0
+    x[3000:3500] = y[3000:3500]          # the diagonals: |y| == |x|
+    x[4000:4500] = -y[4000:4500]
+    assert _bits(nf.atan2_f32(y, x)) == _bits(loop(y, x))
+
+
+def _planes(rng):
+    """Samples as the detection fits them: planes tilted 0-14 deg with clutter, a few points
+    on cell edges, repeated points, heights tied."""
+    out = []
+    for k, tilt in enumerate((0.0, 3.0, 8.0, 14.0, 2.0, 0.5)):
+        n_pts = int(rng.integers(300, 7000))
+        nrm = np.array([np.sin(np.radians(tilt)), 0.03 * (k % 3), np.cos(np.radians(tilt))])
+        nrm /= np.linalg.norm(nrm)
+        r = rng.uniform(2, 25, n_pts)
+        if k == 4:
+            r[: n_pts // 4] = np.round(r[: n_pts // 4] / 2.0) * 2.0   # on the radial edges
+        az = rng.uniform(-np.pi, np.pi, n_pts)
+        if k == 5:
+            az[: n_pts // 4] = np.round(az[: n_pts // 4] / (np.pi / 8)) * (np.pi / 8)
+        x, y = r * np.cos(az), r * np.sin(az)
+        z = (-1.73 - nrm[0] * x - nrm[1] * y) / nrm[2] + rng.normal(0, 0.02, n_pts)
+        z[: n_pts // 6] += rng.uniform(0.3, 2.5, n_pts // 6)
+        if k == 3:
+            z = np.round(z, 1)   # many tied heights
+        p = np.c_[x, y, z]
+        if k == 2:
+            p[1::7] = p[::7][: p[1::7].shape[0]]   # repeated points
+        out.append(np.ascontiguousarray(p, dtype=np.float64))
+    return out
+
+
+def test_plane_below_is_the_kernels():
+    from pcground._kernels.mount import plane_below
+
+    rng = np.random.default_rng(5)
+    cos_max = float(np.cos(np.radians(20.0)))
+    samples = _planes(rng)
+    wall = np.c_[rng.uniform(-5, 5, 400), np.full(400, 6.0), rng.uniform(-3, 3, 400)]
+    steep = np.c_[rng.uniform(-20, 20, (3000, 2))]
+    steep = np.c_[steep, steep[:, 0]]                                # a 45 deg slope
+    cases = [(p, seed, n_rad) for p in samples for seed in (0, 3) for n_rad in (12,)]
+    cases += [(samples[0], 0, 4), (samples[1], 1, 24),
+              (np.ascontiguousarray(samples[0][:2]), 0, 12),        # too few seeds: 1
+              (np.ascontiguousarray(steep), 0, 12),                  # nothing within 20 deg: 2
+              (np.ascontiguousarray(wall), 0, 12)]
+    statuses = set()
+    for p, seed, n_rad in cases:
+        for rows in (n_rad * 16, 40):           # a table too short for the seeds: 3
+            table = _hypothesis_table(seed, rows)
+            args = (p, 2.0, 2.0, n_rad, 16, table, cos_max, 10)
+            want = plane_below(*args)
+            _same(nf.plane_below(*args), want)
+            statuses.add(int(want[0]))
+    assert statuses == {0, 1, 2, 3}
+
+
+def test_plane_below_is_the_kernels_on_simulated_scans():
+    from pcground import sim
+    from pcground._kernels.mount import plane_below
+    from pcground.autodetect import _plane_sample
+
+    cos_max = float(np.cos(np.radians(20.0)))
+    for k, sensor in enumerate(("HDL-64E", "VLP-16", "HDL-32E", "OS1-64")):
+        cloud, _ = sim.scan(sim.scenes.urban(seed=k), sensor=sensor, seed=k)
+        p = _plane_sample(cloud.xyz, cloud.valid)
+        args = (p, 2.0, 2.0, 12, 16, _hypothesis_table(0, 192), cos_max, 10)
+        want = plane_below(*args)
+        assert want[0] == 0
+        _same(nf.plane_below(*args), want)
+
+
+def test_split_points_is_the_kernels():
+    from pcground._kernels.cloud import split_points
+
+    rng = np.random.default_rng(2)
+    for k in range(8):
+        a = rng.normal(scale=20, size=(int(rng.integers(1, 3000)), 4 + k % 2))
+        a = a.astype(np.float32)
+        bad = rng.random(a.shape) < 0.05
+        a[bad] = rng.choice(np.float32([np.nan, np.inf, -np.inf, 0.0, -0.0]), bad.sum())
+        a[rng.random(a.shape[0]) < 0.05, :3] = 0.0
+        if k == 3:
+            a[:, 3] = rng.choice(np.float32([0.0, -0.0, np.nan]), a.shape[0])   # top: +-0
+        if k == 4:
+            a[:, 3] = np.float32(np.nan)                                       # none finite
+        if k == 5:
+            a = a[::2]                                                          # strided
+        _same(nf.split_points(a), split_points(a))
+    a = np.float32([[1, 2, 3, -0.0], [1, 2, 3, 0.0]])
+    assert str(nf.split_points(a)[3]) == str(split_points(a)[3]) == "-0.0"
+    assert str(nf.split_points(a[::-1])[3]) == "0.0"
+
+
+def test_ring_medians_spread_is_the_kernels():
+    from pcground._kernels.mount import ring_medians_spread
+
+    rng = np.random.default_rng(4)
+    none = np.zeros(0, np.float64)
+    for k in range(12):
+        m, n = int(rng.integers(0, 4000)), int(rng.integers(1, 70))
+        el = rng.normal(scale=8, size=m)
+        if k % 3 == 1:
+            el = np.round(el, 1)                        # ties: even counts' middle pairs
+        el[rng.random(m) < 0.05] = np.nan
+        r = rng.integers(-2, n + 2, m)                  # ids outside [0, n) ignored
+        ref = none if k % 2 else np.where(rng.random(n) < 0.2, np.nan, rng.normal(scale=8, size=n))
+        for min_count in (3, 1, 0):
+            want = ring_medians_spread(el.copy(), r, n, min_count, ref)
+            _same(nf.ring_medians_spread(el.copy(), r, n, min_count, ref), want)
+    # no finite deviation: inf; a remembered medians' array of the wrong length: an error
+    _same(nf.ring_medians_spread(np.full(5, np.nan), np.zeros(5, np.int64), 2, 3, none),
+          ring_medians_spread(np.full(5, np.nan), np.zeros(5, np.int64), 2, 3, none))
+    for fn in (nf.ring_medians_spread, ring_medians_spread):
+        with pytest.raises(ValueError, match="one per ring"):
+            fn(np.zeros(4), np.zeros(4, np.int64), 3, 1, np.zeros(2))
+
+
+def test_helper_compiles_only_while_a_helper_runs_and_the_kernel_is_cold(monkeypatch):
+    from pcground._kernels import aot
+
+    monkeypatch.setattr(aot, "_load", lambda: (None, {}, "off"))
+    monkeypatch.setattr(aot, "_handles", {})
+    for helper in (None, (lambda: False, None)):
+        monkeypatch.setattr(aot, "_helper", helper)
+        assert aot.helper_compiles("mount", "plane_below") is False
+    monkeypatch.setattr(aot, "_helper", (lambda: True, lambda m, n: None))
+    monkeypatch.setattr(aot, "jit_cache_empty", lambda disp: True)
+    # this process holds the kernel (the tests above compiled it): never the numpy form
+    assert aot.helper_compiles("mount", "plane_below") is False
+
+    class Cold:
+        signatures: list = []
+
+    monkeypatch.setattr(aot, "kernels", lambda module, name: Cold())
+    assert aot.helper_compiles("mount", "plane_below") is True
+    for cache in (False, None):   # in the cache already, or no telling: the kernel
+        monkeypatch.setattr(aot, "jit_cache_empty", lambda disp, c=cache: c)
+        assert aot.helper_compiles("mount", "plane_below") is False
+
+
+def test_every_deferred_kernel_has_a_numpy_form():
+    for module, name in prewarm.DEFERRED:
+        assert callable(getattr(nf, name)), f"{module}.{name}"
+    listed = {(m, n) for m, n, _ in prewarm.manifest()["cnn"]}
+    assert prewarm.DEFERRED <= listed
+
+
+@pytest.mark.skipif(os.cpu_count() is None or os.cpu_count() < 2,
+                    reason="the kernel helper needs two cores")
+def test_a_cold_first_call_uses_the_numpy_forms_and_gives_the_kernels_results(tmp_path):
+    """A process with an empty numba cache: its first call compiles none of the deferred
+    kernels and runs their numpy forms; the helper compiles them afterwards; a segmenter made
+    then runs the kernels (loaded from the cache) and gives the same mask and scores."""
+    env = dict(os.environ, PCGROUND_AOT="0", NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    for k in ("PCGROUND_PREWARM", "PCGROUND_KERNEL_THREADS", "NUMBA_CPU_NAME"):
+        env.pop(k, None)
+    code = textwrap.dedent("""
+        import json, sys
+        import numpy as np
+        from numba.core import event
+        import pcground
+        from pcground import _numpy_forms as nf
+        from pcground._kernels import aot, prewarm
+        from pcground.warmup import first_call_scan
+
+        compiled, used = [], []
+        class L(event.Listener):
+            def on_start(self, ev):
+                f = ev.data["dispatcher"].py_func
+                compiled.append((f.__module__.rsplit(".", 1)[1], f.__name__))
+            def on_end(self, ev):
+                pass
+        event.register("numba:compile", L())
+        for name in ("plane_below", "split_points", "ring_medians_spread"):
+            fn = getattr(nf, name)
+            setattr(nf, name, lambda *a, _f=fn, _n=name: used.append(_n) or _f(*a))
+        points = first_call_scan()
+        first = pcground.make_segmenter("cnn").segment(points)
+        helper = prewarm._state["proc"] is not None
+        first_compiled = list(compiled)
+        if helper:
+            prewarm._state["proc"].wait(timeout=600)
+        compiled.clear()
+        used_first = list(used)
+        used.clear()
+        again = pcground.make_segmenter("cnn").segment(points)
+        print(json.dumps({
+            "helper": helper, "used_first": sorted(set(used_first)), "used_again": used,
+            "compiled_first": sorted(set(map(tuple, first_compiled))),
+            "compiled_again": sorted(set(map(tuple, compiled))),
+            "same_mask": bool(np.array_equal(first.mask, again.mask)),
+            "same_score": first.score.tobytes() == again.score.tobytes(),
+            "cold_after": [aot.jit_cache_empty(getattr(__import__(
+                "pcground._kernels." + m, fromlist=[n]), n)) for m, n in prewarm.DEFERRED]}))
+    """)
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=900)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["helper"], "no kernel helper started"
+    deferred = {tuple(d) for d in prewarm.DEFERRED}
+    assert not deferred & {tuple(c) for c in out["compiled_first"]}, out["compiled_first"]
+    assert set(out["used_first"]) == {n for _, n in deferred}
+    # the helper compiled them into the cache: the next segmenter loads, runs the kernels
+    assert out["cold_after"] == [False] * len(deferred)
+    assert out["used_again"] == [] and out["compiled_again"] == []
+    assert out["same_mask"] and out["same_score"]
