@@ -15,7 +15,11 @@ frames, against seconds of compiling:
 * :func:`split_points`: the input boundary's pass (:func:`pcground._kernels.cloud.
   split_points`, 0.5-0.8 s);
 * :func:`ring_medians_spread`: the ring structure's medians
-  (:func:`pcground._kernels.mount.ring_medians_spread`, 0.7-1.1 s).
+  (:func:`pcground._kernels.mount.ring_medians_spread`, 0.7-1.1 s);
+* :func:`wrap_rings`: the ring recovery's pass (:func:`pcground._kernels.rings.wrap_rings`,
+  0.4-0.7 s);
+* :func:`near_sample`: the detection's near points (:func:`pcground._kernels.mount.
+  near_sample`, 0.2-0.4 s).
 
 Every step does the kernel's arithmetic in the kernel's order and precision: the plane fit's
 cells from float32 coordinates (the azimuth by the encoding's float32 polynomial,
@@ -34,7 +38,8 @@ import math
 
 import numpy as np
 
-__all__ = ["atan2_f32", "plane_below", "split_points", "ring_medians_spread"]
+__all__ = ["atan2_f32", "plane_below", "split_points", "ring_medians_spread", "near_sample",
+           "wrap_rings"]
 
 
 def atan2_f32(y: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -247,3 +252,52 @@ def ring_medians_spread(el: np.ndarray, r: np.ndarray, n: int, min_count: int,
     if dev.size == 0:
         return med, float("inf"), n_both, diff
     return med, _median(dev), n_both, diff
+
+
+def near_sample(xyz: np.ndarray, valid: np.ndarray, step: int, r_min: float, r_max: float,
+                ) -> np.ndarray:
+    """:func:`pcground._kernels.mount.near_sample`: int64 indices of every ``step``-th point
+    that is valid with horizontal range (float32, as the kernel's) in [r_min, r_max]."""
+    idx = np.arange(0, xyz.shape[0], step if step > 1 else 1, dtype=np.int64)
+    idx = idx[valid[idx]]
+    x = xyz[idx, 0].astype(np.float32)
+    y = xyz[idx, 1].astype(np.float32)
+    d = np.sqrt(x * x + y * y).astype(np.float64)   # compared in float64, as the kernel's
+    return idx[(d >= r_min) & (d <= r_max)]
+
+
+def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: float,
+               table: np.ndarray, n_beams: int,
+               ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """:func:`pcground._kernels.rings.wrap_rings`: the wrap count of every point, its id
+    mapped through ``table`` (empty: none), the points mapped to -1 and every ring's point
+    count. A wrap is the kernel's: from one valid point of non-zero rotated x, y to the next,
+    the diamond angle falling by more than 2, with the kernel's expressions (evaluated, as
+    there, only where y turns from negative to not negative)."""
+    n = xyz.shape[0]
+    m = table.shape[0]
+    k = np.flatnonzero(valid)
+    x0 = xyz[k, 0].astype(np.float64)
+    y0 = xyz[k, 1].astype(np.float64)
+    x = x0 * ref_cos + y0 * ref_sin
+    y = y0 * ref_cos - x0 * ref_sin
+    s = np.abs(x) + np.abs(y)
+    keep = s > 0.0
+    if not keep.all():
+        k, x, y, s = k[keep], x[keep], y[keep], s[keep]
+    neg = y < 0.0
+    c = np.flatnonzero(neg[:-1] & ~neg[1:])   # from y < 0 to y >= 0: the only wraps
+    fall = (3.0 + x[c] / s[c]) - (1.0 - x[c + 1] / s[c + 1]) > 2.0
+    starts = k[c[fall] + 1]                   # the first point of every ring after the 0th
+    counts = np.diff(np.r_[0, starts, n]).astype(np.int64)
+    if n == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32), 0, np.zeros(0, np.int64)
+    out = np.repeat(np.arange(counts.size, dtype=np.int32), counts)
+    if not m:
+        return out, np.zeros(0, dtype=np.int32), 0, counts
+    ids = np.arange(counts.size)
+    t = np.full(counts.size, -1, dtype=np.int64)
+    inside = ids < m
+    t[inside] = table[ids[inside]]
+    t = np.where((t >= 0) & (t < n_beams), t, -1).astype(np.int32)
+    return out, np.repeat(t, counts), int(counts[t < 0].sum()), counts

@@ -215,7 +215,13 @@ def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: 
     through the cloud (coprime with every beam count of :data:`FIRING_BEAMS`, so every laser
     is sampled) filtered in one kernel pass."""
     from ._kernels import kernels
-    near_sample = kernels("mount", "near_sample")
+    from ._kernels.aot import helper_compiles
+
+    if helper_compiles("mount", "near_sample"):
+        # a cold cache: the numpy form, as for the plane fit
+        from ._numpy_forms import near_sample
+    else:
+        near_sample = kernels("mount", "near_sample")
 
     step = _stride(xyz.shape[0], n)
     idx = near_sample(xyz, valid, step, float(r_min), float(r_max))
@@ -331,11 +337,17 @@ def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | No
     point); with ``table`` (int64), the rings mapped through it in the same pass, as
     :func:`_rings_from_structure` maps them (``(ids, count of -1 ids)``), else None."""
     from ._kernels import kernels
+    from ._kernels.aot import helper_compiles
 
     tab = (np.zeros(0, np.int64) if table is None
            else np.ascontiguousarray(table, dtype=np.int64))
+    if helper_compiles("rings", "wrap_rings"):
+        # a cold cache: the numpy form, as for the plane fit
+        from ._numpy_forms import wrap_rings
+    else:
+        wrap_rings = kernels("rings", "wrap_rings")
     # each ring's points counted by the pass itself, as each ring ends
-    scan, top, n_bad, counts = kernels("rings", "wrap_rings")(
+    scan, top, n_bad, counts = wrap_rings(
         np.ascontiguousarray(xyz), np.ascontiguousarray(valid), math.cos(ref), math.sin(ref),
         tab, int(n_beams))
     n_scan = counts.shape[0]

@@ -49,9 +49,11 @@ def warmup(methods: Sequence[str] | None = None, *, backend: str | None = None) 
     ValueError
         An unknown method (the message lists the valid ones).
     """
-    from ._kernels.aot import jit_only
+    from ._kernels.aot import jit_only, kernels_compiled
 
-    with jit_only():  # numba's own kernels, also where a compiled-ahead library exists
+    # numba's own kernels, also where a compiled-ahead library exists, and never a numpy form
+    # beside a kernel helper: every kernel of the path compiled here and recorded
+    with jit_only(), kernels_compiled():
         return _warmup(methods, backend)
 
 

@@ -173,22 +173,65 @@ def test_helper_compiles_only_while_a_helper_runs_and_the_kernel_is_cold(monkeyp
 
     monkeypatch.setattr(aot, "_load", lambda: (None, {}, "off"))
     monkeypatch.setattr(aot, "_handles", {})
-    for helper in (None, (lambda: False, None)):
-        monkeypatch.setattr(aot, "_helper", helper)
-        assert aot.helper_compiles("mount", "plane_below") is False
-    monkeypatch.setattr(aot, "_helper", (lambda: True, lambda m, n: None))
     monkeypatch.setattr(aot, "jit_cache_empty", lambda disp: True)
-    # this process holds the kernel (the tests above compiled it): never the numpy form
-    assert aot.helper_compiles("mount", "plane_below") is False
+    monkeypatch.setattr(aot, "_compiling_now", lambda: False)
 
     class Cold:
         signatures: list = []
 
     monkeypatch.setattr(aot, "kernels", lambda module, name: Cold())
+    for helper in (None, (lambda: False, None)):   # no helper here nor elsewhere
+        monkeypatch.setattr(aot, "_helper", helper)
+        assert aot.helper_compiles("mount", "plane_below") is False
+        # another process's helper compiling into this cache folder: the numpy form
+        monkeypatch.setattr(aot, "_compiling_now", lambda: True)
+        assert aot.helper_compiles("mount", "plane_below") is True
+        monkeypatch.setattr(aot, "_compiling_now", lambda: False)
+    monkeypatch.setattr(aot, "_helper", (lambda: True, lambda m, n: None))
+    assert aot.helper_compiles("mount", "plane_below") is True
+    monkeypatch.setattr(aot, "kernels", lambda module, name: type("Held", (), {
+        "signatures": ["a signature"]})())
+    # this process holds the kernel: never the numpy form
+    assert aot.helper_compiles("mount", "plane_below") is False
+    monkeypatch.setattr(aot, "kernels", lambda module, name: Cold())
+    with aot.kernels_compiled():   # a warm-up: the kernels themselves, to record them
+        with aot.kernels_compiled():
+            assert aot.helper_compiles("mount", "plane_below") is False
+        assert aot.helper_compiles("mount", "plane_below") is False
     assert aot.helper_compiles("mount", "plane_below") is True
     for cache in (False, None):   # in the cache already, or no telling: the kernel
         monkeypatch.setattr(aot, "jit_cache_empty", lambda disp, c=cache: c)
         assert aot.helper_compiles("mount", "plane_below") is False
+
+
+def test_the_kernels_ask_the_helpers_mark_file():
+    from pcground._kernels import aot
+
+    assert aot._compiling_now is prewarm.compiling_now   # set when prewarm is imported
+
+
+def test_compiling_now_reads_the_mark_file(tmp_path, monkeypatch):
+    """A helper compiles now where the mark file names a kernel, is recent, and its writer
+    lives: not where it is missing, empty, stale or left by a process that has gone."""
+    import time
+
+    mark = tmp_path / prewarm.MARK_NAME
+    monkeypatch.setattr(prewarm, "_mark_path", lambda: str(mark))
+    assert prewarm.compiling_now() is False                       # no mark
+    prewarm._write_mark(str(mark), "mount.plane_below")
+    assert prewarm.compiling_now() is True                        # this process wrote it
+    assert prewarm._read_mark(str(mark)) == "mount.plane_below"
+    old = time.time() - prewarm.MARK_STALE_S - 5
+    os.utime(mark, (old, old))
+    assert prewarm.compiling_now() is False                       # stale
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    mark.write_text(f"mount.plane_below\n{int(gone.stdout)}\n")
+    assert prewarm.compiling_now() is False                       # its writer has ended
+    mark.write_text("mount.plane_below\n")
+    assert prewarm.compiling_now() is False                       # no writer named
+    prewarm._write_mark(str(mark), None)
+    assert prewarm.compiling_now() is False
 
 
 def test_every_deferred_kernel_has_a_numpy_form():
@@ -224,7 +267,7 @@ def test_a_cold_first_call_uses_the_numpy_forms_and_gives_the_kernels_results(tm
             def on_end(self, ev):
                 pass
         event.register("numba:compile", L())
-        for name in ("plane_below", "split_points", "ring_medians_spread"):
+        for name in sorted({n for _, n in prewarm.DEFERRED}):
             fn = getattr(nf, name)
             setattr(nf, name, lambda *a, _f=fn, _n=name: used.append(_n) or _f(*a))
         points = first_call_scan()
@@ -258,3 +301,38 @@ def test_a_cold_first_call_uses_the_numpy_forms_and_gives_the_kernels_results(tm
     assert out["cold_after"] == [False] * len(deferred)
     assert out["used_again"] == [] and out["compiled_again"] == []
     assert out["same_mask"] and out["same_score"]
+
+
+def test_near_sample_is_the_kernels():
+    from pcground._kernels.mount import near_sample
+
+    rng = np.random.default_rng(8)
+    for _ in range(6):
+        n = int(rng.integers(0, 5000))
+        xyz = (rng.normal(scale=15, size=(n, 3))).astype(np.float32)
+        valid = rng.random(n) < 0.9
+        for step, r_min, r_max in ((1, 2.0, 25.0), (7, 0.1, 9.3), (0, 3.3, 3.3), (13, 30, 1)):
+            _same([nf.near_sample(xyz, valid, step, r_min, r_max)],
+                  [near_sample(xyz, valid, step, r_min, r_max)])
+
+
+def test_wrap_rings_is_the_kernels():
+    from pcground import sim
+    from pcground._kernels.rings import wrap_rings
+
+    rng = np.random.default_rng(9)
+    clouds = []
+    for k, sensor in enumerate(("HDL-64E", "VLP-16", "OS1-64")):
+        c, _ = sim.scan(sim.scenes.urban(seed=k), sensor=sensor, seed=k)
+        clouds.append((c.xyz, c.valid))
+    xyz = rng.normal(size=(3000, 3)).astype(np.float32)
+    xyz[::50] = 0.0                                   # points at the origin: s == 0
+    clouds += [(xyz, rng.random(3000) < 0.8), (xyz[:0], np.zeros(0, bool)),
+               (xyz[:1], np.ones(1, bool))]
+    for xyz, valid in clouds:
+        xyz, valid = np.ascontiguousarray(xyz), np.ascontiguousarray(valid)
+        for ref in (0.0, 1.3, -2.9):
+            for table, n_beams in ((np.zeros(0, np.int64), 0), (np.arange(80) - 3, 64),
+                                   (np.arange(5)[::-1].copy(), 4)):
+                args = (xyz, valid, float(np.cos(ref)), float(np.sin(ref)), table, n_beams)
+                _same(nf.wrap_rings(*args), wrap_rings(*args))

@@ -49,8 +49,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["kernels", "ready", "helper_compiles", "build", "status", "reset", "jit_only",
-           "aot_dir", "FORMAT"]
+__all__ = ["kernels", "ready", "helper_compiles", "kernels_compiled", "build", "status", "reset",
+           "jit_only", "aot_dir", "FORMAT"]
 
 #: Version of the record written beside a compiled library.
 FORMAT = 1
@@ -325,21 +325,52 @@ def ready(module: str, name: str, *args: Any) -> bool:
 
 
 def helper_compiles(module: str, name: str) -> bool:
-    """Whether this process's kernel helper (:mod:`.prewarm`) is still running and numba's
-    JIT does not hold the kernel ``name`` of ``pcground._kernels.<module>`` yet (not compiled
-    in this process, nothing in numba's cache): a caller with a compile-free form of the
-    kernel runs that form instead of compiling the kernel beside the helper, which compiles
-    it after the first call's other kernels (:data:`.prewarm.DEFERRED`). False at once where
-    no helper was started (a compiled-ahead library in use, a warm cache, one core); where
-    one runs, one small read of numba's cache index per call."""
-    helper = _helper
-    if helper is None or not helper[0]():
+    """Whether a kernel helper (:mod:`.prewarm`: this process's, or another process's that
+    compiles into the same cache folder) is running while numba's JIT does not hold the
+    kernel ``name`` of ``pcground._kernels.<module>`` yet (not compiled in this process,
+    nothing in numba's cache): a caller with a compile-free form of the kernel runs that form
+    instead of compiling the kernel beside the helper, which compiles it after the first
+    call's other kernels (:data:`.prewarm.DEFERRED`). False at once with a compiled-ahead
+    library in use, inside :func:`kernels_compiled` and once this process holds the kernel;
+    before that, one ``stat`` of the helper's mark file where no helper runs, and a small
+    read of numba's cache index where one does."""
+    if _forms_off[0]:
         return False
     handle = kernels(module, name)
-    disp = getattr(handle, "disp", handle)   # a _Cold's dispatcher
-    if isinstance(handle, _Kernel) or getattr(disp, "signatures", None):
+    if isinstance(handle, _Kernel):
         return False
+    disp = getattr(handle, "disp", handle)   # a _Cold's dispatcher
+    if getattr(disp, "signatures", None):
+        return False
+    helper = _helper
+    if not (helper is not None and helper[0]()):
+        elsewhere = _compiling_now
+        if elsewhere is None or not elsewhere():
+            return False
     return jit_cache_empty(disp) is True
+
+
+#: Whether any process's kernel helper compiles into numba's cache folder now
+#: (:func:`.prewarm.compiling_now`, set when :mod:`.prewarm` is imported; None before).
+_compiling_now: Callable[[], bool] | None = None
+
+#: Depth of :func:`kernels_compiled` blocks: above 0, :func:`helper_compiles` is False.
+_forms_off = [0]
+
+
+@contextlib.contextmanager
+def kernels_compiled() -> Iterator[None]:
+    """Within the block, :func:`helper_compiles` is False: every kernel call runs (and where
+    needed compiles) the kernel itself, never a numpy form beside the helper. For a warm-up,
+    whose point is that the dispatchers compile and record every signature of the path
+    (:func:`build` compiles ahead what they hold)."""
+    with _lock:
+        _forms_off[0] += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _forms_off[0] -= 1
 
 
 def jit_cache_empty(disp: Any) -> bool | None:

@@ -67,7 +67,7 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 __all__ = ["start", "manifest", "compile_kernels", "wait_for_helper", "helper_running", "ENV",
-           "MANIFEST", "FORMAT", "MARK_NAME", "DEFERRED"]
+           "MANIFEST", "FORMAT", "MARK_NAME", "DEFERRED", "compiling_now"]
 
 #: Environment variable: ``0`` never starts the helper process.
 ENV = "PCGROUND_PREWARM"
@@ -238,10 +238,12 @@ def _numba_type(key: Any) -> Any:
 #: Kernels that a caller does not compile while its helper runs: it computes their results
 #: in a compile-free form of the same values instead (:func:`.aot.helper_compiles`), so the
 #: helper compiles them last, after the kernels the two processes share out: the detection's
-#: ground-plane fit, the input boundary's pass and the ring medians (:mod:`pcground.
-#: _numpy_forms`; about 3.5 s of compiling with their callees on the 2-core EPYC).
+#: ground-plane fit, near points and ring medians, the input boundary's pass and the ring
+#: recovery's (:mod:`pcground._numpy_forms`; about 4.5 s of compiling with their callees on
+#: the 2-core EPYC).
 DEFERRED = frozenset({("mount", "plane_below"), ("cloud", "split_points"),
-                      ("mount", "ring_medians_spread")})
+                      ("mount", "ring_medians_spread"), ("rings", "wrap_rings"),
+                      ("mount", "near_sample")})
 
 
 def compile_kernels(method: str, parent: int | None = None) -> list[str]:
@@ -288,7 +290,8 @@ def _compile(mark: str | None, module: str, name: str, keys: list) -> bool:
 
 
 #: The file (in numba's cache folder) that names the kernel a helper is compiling
-#: (``module.name``); absent or empty when it compiles none.
+#: (``module.name``, then the helper's process id on a line of its own); absent or empty when
+#: it compiles none.
 MARK_NAME = ".pcground-prewarm.compiling"
 
 
@@ -301,7 +304,8 @@ def _mark_path() -> str | None:
 
 
 def _write_mark(path: str | None, kernel: str | None) -> None:
-    """Name ``kernel`` in the mark file (None: remove it); atomically, never failing."""
+    """Name ``kernel`` in the mark file, with this process's id on a second line (None:
+    remove it); atomically, never failing."""
     if path is None:
         return
     from ..io._atomic import atomic_write_text
@@ -310,17 +314,70 @@ def _write_mark(path: str | None, kernel: str | None) -> None:
         if kernel is None:
             os.remove(path)
         else:
-            atomic_write_text(path, kernel)
+            atomic_write_text(path, f"{kernel}\n{os.getpid()}\n")
     except OSError:
         pass
 
 
 def _read_mark(path: str) -> str:
+    """The kernel the mark file names ("" where there is none)."""
+    return _mark_of(path)[0]
+
+
+def _mark_of(path: str) -> tuple[str, int | None]:
+    """The mark file's kernel and writer's process id ("", None where unreadable)."""
     try:
         with open(path) as f:
-            return f.read()
+            lines = f.read().splitlines()
     except OSError:
-        return ""
+        return "", None
+    kernel = lines[0] if lines else ""
+    try:
+        return kernel, int(lines[1])
+    except (IndexError, ValueError):
+        return kernel, None
+
+
+#: A mark file older than this (seconds) is a helper's that died: no kernel compiles that
+#: long (the longest, with its callees, takes 2-3 s on the 2-core EPYC).
+MARK_STALE_S = 120.0
+
+
+def compiling_now() -> bool:
+    """Whether a kernel helper, this process's or another process's, is compiling into
+    numba's cache folder at this moment: the mark file names a kernel, was written within
+    :data:`MARK_STALE_S` seconds, and the process that wrote it is alive. A process that
+    starts while another's helper still compiles the :data:`DEFERRED` kernels runs their numpy
+    forms too (:func:`.aot.helper_compiles`) rather than compile them beside it. One ``stat``
+    where no helper compiles."""
+    path = _mark_path()
+    if path is None:
+        return False
+    try:
+        age = time.time() - os.stat(path).st_mtime
+    except OSError:
+        return False
+    if not age < MARK_STALE_S:
+        return False
+    kernel, pid = _mark_of(path)
+    if not kernel or pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:   # alive, another user's
+        return True
+    return True
+
+
+def _register() -> None:
+    from . import aot
+
+    aot._compiling_now = compiling_now
+
+
+_register()
 
 
 def helper_running() -> bool:

@@ -298,7 +298,7 @@ def test_the_caller_waits_for_the_kernel_the_helper_is_compiling(tmp_path, monke
     monkeypatch.setitem(prewarm._state, "proc", proc)
     assert prewarm.helper_running()
     prewarm._write_mark(str(mark), "encoding.bin_points")
-    assert mark.read_text() == "encoding.bin_points"
+    assert mark.read_text() == f"encoding.bin_points\n{os.getpid()}\n"
     t0 = time.monotonic()
     assert prewarm.wait_for_helper("refine", "gate_scores") is False   # another kernel
     assert time.monotonic() - t0 < 0.05
