@@ -214,14 +214,9 @@ def _strided(xyz: np.ndarray, valid: np.ndarray, r_min: float, r_max: float, n: 
     """Indices of about ``n`` valid points with horizontal range in [r_min, r_max]: a stride
     through the cloud (coprime with every beam count of :data:`FIRING_BEAMS`, so every laser
     is sampled) filtered in one kernel pass."""
-    from ._kernels import kernels
-    from ._kernels.aot import helper_compiles
+    from ._kernels import kernel_or_form
 
-    if helper_compiles("mount", "near_sample"):
-        # a cold cache: the numpy form, as for the plane fit
-        from ._numpy_forms import near_sample
-    else:
-        near_sample = kernels("mount", "near_sample")
+    near_sample = kernel_or_form("mount", "near_sample")   # numpy while a helper compiles it
 
     step = _stride(xyz.shape[0], n)
     idx = near_sample(xyz, valid, step, float(r_min), float(r_max))
@@ -282,18 +277,12 @@ def _ring_medians(xyz: np.ndarray, idx: np.ndarray, r: np.ndarray, n: int, z0: f
     pass (its numpy reference: tests/test_autodetect.py); against a remembered frame's
     medians ``ref`` (float64 (n,)) also the rings finite in both and the median |difference|
     over them (NaN where none: a tracked sensor's check, without numpy steps of its own)."""
-    from ._kernels import kernels
-    from ._kernels.aot import helper_compiles
+    from ._kernels import kernel_or_form, kernels
 
     el = kernels("mount", "cone_elevations")(xyz, np.ascontiguousarray(idx, dtype=np.int64),
                                              float(z0), float(tilt[0]), float(tilt[1]))
-    if helper_compiles("mount", "ring_medians_spread"):
-        # a cold numba cache: the kernel helper compiles this kernel after the first call's
-        # others; until then its numpy form (the same results)
-        from ._numpy_forms import ring_medians_spread
-    else:
-        ring_medians_spread = kernels("mount", "ring_medians_spread")
-    med, spread, n_both, diff = ring_medians_spread(
+    # (numpy while a kernel helper compiles it)
+    med, spread, n_both, diff = kernel_or_form("mount", "ring_medians_spread")(
         el, np.ascontiguousarray(r, dtype=np.int64), int(n), 3, ref)
     return med, float(spread), int(n_both), float(diff)
 
@@ -336,18 +325,13 @@ def _wrap(xyz: np.ndarray, valid: np.ndarray, ref: float, table: np.ndarray | No
     count; whether a ring is a splinter (under 5 % of the median ring's points: a stray
     point); with ``table`` (int64), the rings mapped through it in the same pass, as
     :func:`_rings_from_structure` maps them (``(ids, count of -1 ids)``), else None."""
-    from ._kernels import kernels
-    from ._kernels.aot import helper_compiles
+    from ._kernels import kernel_or_form
 
     tab = (np.zeros(0, np.int64) if table is None
            else np.ascontiguousarray(table, dtype=np.int64))
-    if helper_compiles("rings", "wrap_rings"):
-        # a cold cache: the numpy form, as for the plane fit
-        from ._numpy_forms import wrap_rings
-    else:
-        wrap_rings = kernels("rings", "wrap_rings")
-    # each ring's points counted by the pass itself, as each ring ends
-    scan, top, n_bad, counts = wrap_rings(
+    # each ring's points counted by the pass itself, as each ring ends (numpy while a kernel
+    # helper compiles it)
+    scan, top, n_bad, counts = kernel_or_form("rings", "wrap_rings")(
         np.ascontiguousarray(xyz), np.ascontiguousarray(valid), math.cos(ref), math.sin(ref),
         tab, int(n_beams))
     n_scan = counts.shape[0]
@@ -1058,18 +1042,12 @@ def _plane_below(p: np.ndarray, r_min: float, r_max: float, max_tilt_deg: float,
     least-squares refits; no Python in between, so that a helper thread holds the GIL only
     to start and to return); while the kernel helper process compiles that kernel, in
     :func:`pcground._numpy_forms.plane_below` (the same results)."""
-    from ._kernels import kernels
-    from ._kernels.aot import helper_compiles
+    from ._kernels import kernel_or_form
 
     n_rad = math.ceil((r_max - r_min) / 2.0)
     n_sec = 16
-    if helper_compiles("mount", "plane_below"):
-        # a cold numba cache: the kernel helper compiles the fit's kernel after the first
-        # call's others; until then its numpy form (the same results, no compiling here)
-        from ._numpy_forms import plane_below as fit
-    else:
-        fit = kernels("mount", "plane_below")
-    status, n_vec, c, inl = fit(
+    # (numpy while a kernel helper compiles it: the first call of a cold cache)
+    status, n_vec, c, inl = kernel_or_form("mount", "plane_below")(
         p, float(r_min), 2.0, int(n_rad), n_sec, _hypothesis_table(int(seed), n_rad * n_sec),
         float(np.cos(np.radians(max_tilt_deg))), 10)
     if status == 1:

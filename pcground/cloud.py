@@ -446,16 +446,10 @@ def as_cloud(
             if (a.shape[1] >= 4 and a.dtype == np.float32 and a.shape[0] >= KERNEL_POINTS
                     and "intensity" not in extra):
                 # x, y, z, intensity and the valid rows in one kernel pass (a KITTI scan)
-                from ._kernels import kernels
-                from ._kernels.aot import helper_compiles
+                from ._kernels import kernel_or_form
 
-                if helper_compiles("cloud", "split_points"):
-                    # a cold numba cache: the kernel helper compiles this kernel after the
-                    # first call's others; until then its numpy form (the same results)
-                    from ._numpy_forms import split_points
-                else:
-                    split_points = kernels("cloud", "split_points")
-                xyz, inten, valid, top = split_points(a)
+                # (numpy while a kernel helper compiles it: the first call of a cold cache)
+                xyz, inten, valid, top = kernel_or_form("cloud", "split_points")(a)
                 if normalize_intensity:
                     # the scale from the copy's own largest intensity (intensity_scale's
                     # rule), divided in place in the kernel's fresh copy: no passes of

@@ -48,4 +48,19 @@ def kernels(module: str, *names: str):
     return fn(module, *names)
 
 
+def kernel_or_form(module: str, name: str):
+    """The kernel ``name`` of ``pcground._kernels.<module>`` (:func:`kernels`), or, while a
+    kernel helper process compiles it and this process does not hold it yet, its numpy form
+    (:mod:`pcground._numpy_forms`: the same results, nothing compiled here;
+    :func:`pcground._kernels.aot.helper_compiles`). For the kernels of
+    :data:`pcground._kernels.prewarm.DEFERRED`."""
+    from .aot import helper_compiles
+
+    if helper_compiles(module, name):
+        from .. import _numpy_forms
+
+        return getattr(_numpy_forms, name)
+    return kernels(module, name)
+
+
 _aot_kernels: list = [None]
