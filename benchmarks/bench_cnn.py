@@ -489,6 +489,23 @@ def _kernel_kind() -> str:
     return f"JIT ({st['reason']})"
 
 
+def _kernels_ready(tag: str) -> None:
+    """Where this process runs numba's JIT (no compiled-ahead library for its target), fill
+    numba's cache for the CNN's path before anything is timed (:func:`pcground.warmup.warmup`):
+    with kernels missing from the cache, the first segmenter would start a kernel helper
+    process, whose compiles share the cores with the timed frames and whose numpy forms of the
+    deferred kernels those frames would run (``pcground._kernels.prewarm``)."""
+    from pcground._kernels import aot
+    from pcground.warmup import warmup
+
+    if aot.status()["used"]:
+        return
+    t = time.perf_counter()
+    warmup(["cnn"])
+    print(f"({tag}: numba's JIT, its cache filled for the CNN before timing: "
+          f"{time.perf_counter() - t:.1f} s)", flush=True)
+
+
 def _aot_library(folder: str) -> str:
     """Build the ahead-of-time kernel library for this process's target (``NUMBA_CPU_NAME`` or
     the host) into ``folder``, in a child process (the JIT warm-up it needs uses the normal
@@ -593,6 +610,8 @@ def main() -> None:
         tag = "this CPU" if not args.child else CHILD_TAG
         frames = kitti_frames()
         clouds = [pcground.as_cloud(io.read_kitti_bin(p)) for p in frames[:4]]
+        if parts & {"speed", "stream", "load"}:
+            _kernels_ready(tag)
         if "speed" in parts:
             speed(models, clouds, args.repeat, tag)
         if "stream" in parts:

@@ -1,7 +1,7 @@
 """numpy forms of the first call's largest numba kernels, with the kernels' results bit for
 bit: for a process whose numba cache is empty, while the kernel helper process compiles.
 
-A process whose numba cache is empty compiles every kernel of its first call (6-9 s for the
+A process whose numba cache is empty compiles every kernel of its first call (8-12 s for the
 default CNN on the 2-core EPYC, docs/speed.md), sharing the work out with the kernel helper
 process (:mod:`pcground._kernels.prewarm`). For the kernels here the caller does not wait for a
 compile at all: while the helper runs and the kernel is neither compiled nor cached
@@ -12,14 +12,18 @@ frames, against seconds of compiling:
 
 * :func:`plane_below`: the detection's ground-plane fit (:func:`pcground._kernels.mount.
   plane_below` and its callees, 2.3 s of compiling);
-* :func:`split_points`: the input boundary's pass (:func:`pcground._kernels.cloud.
-  split_points`, 0.5-0.8 s);
+* :func:`split_rows4`: the input boundary's pass over a C-contiguous (N, 4) array
+  (:func:`pcground._kernels.cloud.split_rows4`, 1.0 s with numba's ``np.empty``;
+  :func:`split_points` for any strides, as :func:`pcground._kernels.cloud.split_points`);
 * :func:`ring_medians_spread`: the ring structure's medians
   (:func:`pcground._kernels.mount.ring_medians_spread`, 0.7-1.1 s);
 * :func:`wrap_rings`: the ring recovery's pass (:func:`pcground._kernels.rings.wrap_rings`,
   0.4-0.7 s);
 * :func:`near_sample`: the detection's near points (:func:`pcground._kernels.mount.
-  near_sample`, 0.2-0.4 s).
+  near_sample`, 0.2-0.4 s);
+* :func:`azimuth_positions`, :func:`bin_points`, :func:`finish_image`: the encoding
+  (:mod:`pcground._kernels.encoding`, 0.4-0.8, 0.7-1.1 and 0.6-0.8 s); the range channel's
+  log by a small kernel of its own (:func:`pcground._kernels.encoding.range_logs`, 0.15 s).
 
 Every step does the kernel's arithmetic in the kernel's order and precision: the plane fit's
 cells from float32 coordinates (the azimuth by the encoding's float32 polynomial,
@@ -28,8 +32,11 @@ element for element, the moments as sequential sums (``np.add.accumulate`` from 
 numpy's pairwise ``sum``) and the eigenvector by the kernel's own scalar code run as Python
 (its ``py_func``: IEEE double arithmetic and the C library's ``acos`` / ``cos``, as the
 compiled code calls them); the medians are order statistics (``np.median``'s, which the
-kernels' selection reproduces). ``tests/test_numpy_forms.py`` checks the results against the
-kernels', bit for bit.
+kernels' selection reproduces). The encoding's bins are decided as the kernel decides them
+(points within the edge margin of a column by ``math.atan2``, the C library's as the
+kernel's call), its sums are ``np.bincount``'s (weights added one by one in point order, in
+float64, from 0.0: the kernel's running sums) and its interpolations the kernel's float64
+weights. ``tests/test_numpy_forms.py`` checks the results against the kernels', bit for bit.
 """
 
 from __future__ import annotations
@@ -38,8 +45,14 @@ import math
 
 import numpy as np
 
-__all__ = ["atan2_f32", "plane_below", "split_points", "ring_medians_spread", "near_sample",
-           "wrap_rings"]
+__all__ = ["atan2_f32", "plane_below", "split_points", "split_rows4", "ring_medians_spread",
+           "near_sample", "wrap_rings", "azimuth_positions", "bin_points", "finish_image",
+           "SCALAR_LIBM"]
+
+#: Forms exact only where numba calls the C library's scalar functions: with numba's SVML
+#: (``icc_rt`` installed) a kernel's loop may take vectorised ones that round otherwise, so
+#: :func:`pcground._kernels.kernel_or_form` hands out the kernel there.
+SCALAR_LIBM = frozenset({"finish_image"})
 
 
 def atan2_f32(y: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -202,7 +215,7 @@ def plane_below(p: np.ndarray, r_min: float, r_cell: float, n_rad: int, n_sec: i
 def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """:func:`pcground._kernels.cloud.split_points` of a float32 (N, K >= 4) array: the
     C-contiguous x, y, z copy, the intensity copy, the valid rows and the largest finite
-    intensity (-inf where none; of equal largest values the first, as the kernel's scan)."""
+    intensity (-inf where none; +0.0 where it is zero, as the kernel's)."""
     xyz = a[:, :3].copy(order="C")
     inten = np.array(a[:, 3], dtype=np.float32, copy=True, order="C")
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
@@ -211,10 +224,18 @@ def split_points(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, flo
     below_inf = inten[inten < np.float32(np.inf)]   # NaN compares False: left out too
     if below_inf.size == 0:
         return xyz, inten, valid, float("-inf")
-    top = below_inf.max()
-    if top == 0:   # +0 and -0: the kernel keeps the first it met
-        top = below_inf[np.flatnonzero(below_inf == 0)[0]]
-    return xyz, inten, valid, float(np.float64(top))
+    # + 0.0: a largest value of zero is +0.0, as the kernels give it
+    return xyz, inten, valid, float(np.float64(below_inf.max())) + 0.0
+
+
+def split_rows4(flat: np.ndarray, bits: np.ndarray,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """:func:`pcground._kernels.cloud.split_rows4` of the flat float32 (4N,) view of a
+    C-contiguous (N, 4) point array (and its uint32 view ``bits``, which the kernel reads):
+    :func:`split_points` of the array."""
+    if bits.shape[0] != flat.shape[0]:
+        raise ValueError("split rows: the bit patterns are of another array")
+    return split_points(flat.reshape(-1, 4))
 
 
 def _median(v: np.ndarray) -> float:
@@ -301,3 +322,111 @@ def wrap_rings(xyz: np.ndarray, valid: np.ndarray, ref_cos: float, ref_sin: floa
     t[inside] = table[ids[inside]]
     t = np.where((t >= 0) & (t < n_beams), t, -1).astype(np.int32)
     return out, np.repeat(t, counts), int(counts[t < 0].sum()), counts
+
+
+def azimuth_positions(xyz: np.ndarray, columns: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pcground._kernels.encoding.azimuth_positions`: every point's fractional column
+    ``(atan2_f32(y, x) + pi) * C / (2 pi)`` in float32 (:func:`atan2_f32`) and its
+    horizontal range in float64."""
+    from ._kernels.encoding import _PI, _TWO_PI
+
+    xs = np.ascontiguousarray(xyz[:, 0], dtype=np.float32)
+    ys = np.ascontiguousarray(xyz[:, 1], dtype=np.float32)
+    pos = (atan2_f32(ys, xs) + np.float32(_PI)) * np.float32(columns / _TWO_PI)
+    x64 = xs.astype(np.float64)
+    y64 = ys.astype(np.float64)
+    return pos, np.sqrt(x64 * x64 + y64 * y64)
+
+
+def bin_points(xyz: np.ndarray, inten: np.ndarray, rings: np.ndarray, valid: np.ndarray,
+               n_rings: int, columns: int, pos: np.ndarray, rng: np.ndarray,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pcground._kernels.encoding.bin_points`: every point's flat bin (a point within
+    the edge margin of a column decided by ``math.atan2``, the C library's, as the kernel's
+    call), and every bin's sums of z, range and intensity in point order (``np.bincount``
+    adds its weights one by one, in float64, from 0.0: the kernel's running sums) and its
+    point count."""
+    from ._kernels.encoding import _PI, _TWO_PI
+
+    n = xyz.shape[0]
+    nb = n_rings * columns
+    if pos.shape[0] != n or rng.shape[0] != n:
+        raise ValueError("bin points: azimuth positions of another number of points")
+    f = pos.astype(np.float64)
+    with np.errstate(invalid="ignore"):   # NaN positions: invalid points, -1 below
+        c = f.astype(np.int64)
+    frac = f - c
+    c = np.maximum(np.minimum(c, columns - 1), 0)
+    r = rings.astype(np.int64)
+    ok = (valid & (r >= 0) & (r < n_rings) & np.isfinite(rng)
+          & np.isfinite(xyz[:, 2]))
+    margin = 1e-5 * columns / _TWO_PI
+    edge = (frac < margin) | (frac > 1.0 - margin)
+    index = np.where(ok & ~edge, r * columns + c, np.where(ok, -2, -1)).astype(np.int32)
+    width = _TWO_PI / columns
+    for i in np.flatnonzero(index == -2):
+        ce = math.floor((math.atan2(float(xyz[i, 1]), float(xyz[i, 0])) + _PI) / width)
+        ce = columns - 1 if columns - 1 < ce else ce
+        index[i] = r[i] * columns + (ce if ce > 0 else 0)
+    b = index[index >= 0]
+    use = index >= 0
+    sums = np.empty((nb, 3), dtype=np.float64)
+    sums[:, 0] = np.bincount(b, weights=xyz[use, 2].astype(np.float64), minlength=nb)
+    sums[:, 1] = np.bincount(b, weights=rng[use], minlength=nb)
+    sums[:, 2] = np.bincount(b, weights=inten[use].astype(np.float64), minlength=nb)
+    counts = np.bincount(b, minlength=nb).astype(np.int32)
+    return index, sums, counts
+
+
+def _interpolate(lo: np.ndarray, hi: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``float32((1 - t) * lo + t * hi)`` in float64 (the kernels' interpolation)."""
+    return ((1.0 - t) * lo.astype(np.float64) + t * hi.astype(np.float64)).astype(np.float32)
+
+
+def finish_image(sums: np.ndarray, counts: np.ndarray, height_norm: float, out: np.ndarray,
+                 valid: np.ndarray) -> None:
+    """:func:`pcground._kernels.encoding.finish_image`, in place: the bins' means, the range
+    channel's log by the kernel's own float32 ``log`` (:func:`pcground._kernels.encoding.
+    range_logs`, a small kernel: numpy's float32 and float64 logs round differently from the
+    C library's in some values), then the empty bins interpolated along the rings (circular),
+    and rings without a filled bin across the rings, with the kernel's float64 weights."""
+    from ._kernels.encoding import range_logs  # numba's JIT: not in the compiled-ahead set
+
+    n_rings, columns = out.shape[1], out.shape[2]
+    k = counts.reshape(n_rings, columns)
+    has = k > 0
+    valid[...] = has
+    out[...] = 0.0
+    kf = k[has].astype(np.float64)
+    s = sums.reshape(n_rings, columns, 3)[has]
+    out[0][has] = (s[:, 0] / kf / height_norm).astype(np.float32)
+    out[1][has] = range_logs((s[:, 1] / kf).astype(np.float32))
+    out[2][has] = (s[:, 2] / kf).astype(np.float32)
+    row_has = has.any(axis=1)
+    for r in np.flatnonzero(row_has & ~has.all(axis=1)):
+        filled = np.flatnonzero(has[r])
+        empty = np.flatnonzero(~has[r])
+        # the filled bins before and after every empty one, round the seam
+        at = np.searchsorted(filled, empty)
+        prev = filled[at - 1]                      # at == 0: the last one (index -1)
+        nxt = filled[at % filled.size]             # past the last: the first
+        gap = (nxt - prev) % columns
+        gap[gap == 0] = columns                    # one filled bin: round the whole ring
+        t = ((empty - prev) % columns) / gap
+        for ch in range(3):
+            out[ch, r, empty] = _interpolate(out[ch, r, prev], out[ch, r, nxt], t)
+    if not row_has.any() or row_has.all():
+        return
+    rows = np.flatnonzero(row_has)
+    for r in np.flatnonzero(~row_has):
+        at = np.searchsorted(rows, r)
+        up = rows[at - 1] if at > 0 else -1
+        dn = rows[at] if at < rows.size else n_rings
+        for ch in range(3):
+            if up >= 0 and dn < n_rings:
+                t = np.full(columns, (r - up) / (dn - up))
+                out[ch, r] = _interpolate(out[ch, up], out[ch, dn], t)
+            elif up >= 0:
+                out[ch, r] = out[ch, up]
+            else:
+                out[ch, r] = out[ch, dn]

@@ -449,7 +449,12 @@ def as_cloud(
                 from ._kernels import kernel_or_form
 
                 # (numpy while a kernel helper compiles it: the first call of a cold cache)
-                xyz, inten, valid, top = kernel_or_form("cloud", "split_points")(a)
+                if a.shape[1] == 4 and a.flags.c_contiguous:   # its loop vectorises
+                    flat = a.reshape(-1)
+                    xyz, inten, valid, top = kernel_or_form("cloud", "split_rows4")(
+                        flat, flat.view(np.uint32))
+                else:
+                    xyz, inten, valid, top = kernel_or_form("cloud", "split_points")(a)
                 if normalize_intensity:
                     # the scale from the copy's own largest intensity (intensity_scale's
                     # rule), divided in place in the kernel's fresh copy: no passes of

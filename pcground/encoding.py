@@ -122,8 +122,11 @@ def encode(
     if not np.isfinite(height_norm) or height_norm <= 0:
         raise ValueError(f"height_norm must be positive, got {height_norm!r}")
     extra = check_extra(extra)
-    from ._kernels import kernels
-    bin_points, finish_image = kernels("encoding", "bin_points", "finish_image")
+    from ._kernels import kernel_or_form, kernels
+
+    # (numpy forms while a kernel helper compiles them: the first call of a cold cache)
+    bin_points = kernel_or_form("encoding", "bin_points")
+    finish_image = kernel_or_form("encoding", "finish_image")
 
     c = as_cloud(cloud)
     prof = get_sensor(sensor)
@@ -168,12 +171,12 @@ def _positions(c, xyz: np.ndarray, columns: int) -> tuple[np.ndarray, np.ndarray
     """The fractional columns and horizontal ranges of ``xyz`` (the points :func:`encode`
     bins): those computed ahead (:data:`AZIMUTH_AHEAD`) where they are of this very array and
     column count, else computed now."""
-    from ._kernels import kernels
+    from ._kernels import kernel_or_form
 
     ahead = c.meta.get(AZIMUTH_AHEAD)
     if ahead is not None and ahead[0] is xyz and ahead[1] == columns:
         return ahead[2].result()
-    return kernels("encoding", "azimuth_positions")(xyz, columns)
+    return kernel_or_form("encoding", "azimuth_positions")(xyz, columns)
 
 
 def check_extra(extra: Sequence[str]) -> tuple[str, ...]:

@@ -139,7 +139,7 @@ def test_warmup_fills_an_empty_kernel_cache(tmp_path):
                    "rings.wrap_rings", "mount.near_sample", "mount.lowest_two",
                    "mount.cone_elevations", "mount.ring_medians_spread", "mount.ransac_plane",
                    "mount.plane_moments", "mount.plane_below", "cloud.copy_xyz",
-                   "cloud.split_points", "cloud.valid_rows", "refine.gate_scores",
+                   "cloud.split_rows4", "cloud.valid_rows", "refine.gate_scores",
                    "refine.assign_cells",
                    "lzf.lzf_decompress"):
         assert kernel in names, (kernel, sorted(names))

@@ -109,6 +109,51 @@ def test_large_clouds_take_the_kernel_path_with_the_same_result(columns):
             as_cloud(a)
 
 
+def test_split_rows4_is_split_points_bit_for_bit():
+    """The vectorised pass over a C-contiguous (N, 4) array (bit tests, an order key for the
+    largest intensity) gives what the scalar pass over any strides gives: copies, valid rows
+    (NaN, +-inf, all-zero rows of either sign, subnormals) and the largest finite intensity
+    (-inf where none, +0.0 where it is zero)."""
+    from pcground._kernels.cloud import split_points, split_rows4
+
+    rng = np.random.default_rng(11)
+    specials = np.float32([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-45, -1e-45, 3e38, -3e38])
+    for k in range(60):
+        a = rng.normal(scale=30, size=(int(rng.integers(0, 2000)), 4)).astype(np.float32)
+        bad = rng.random(a.shape) < 0.15
+        a[bad] = rng.choice(specials, bad.sum())
+        if k % 4 == 1:
+            a[:, 3] = rng.choice(np.float32([0.0, -0.0, np.nan, -np.inf, np.inf]), len(a))
+        if k % 4 == 2:
+            a[:, 3] = -np.abs(a[:, 3])
+        want = split_points(a)
+        flat = a.reshape(-1)
+        got = split_rows4(flat, flat.view(np.uint32))
+        for g, w in zip(got[:3], want[:3]):
+            assert g.dtype == w.dtype and g.shape == w.shape and g.tobytes() == w.tobytes()
+        assert str(got[3]) == str(want[3]) and isinstance(got[3], float)
+        finite = a[:, 3][np.isfinite(a[:, 3])]
+        assert got[3] == (finite.max() if finite.size else -np.inf)
+
+
+def test_strided_and_contiguous_inputs_give_the_same_cloud():
+    """A strided (N, 4) view takes the scalar pass, its contiguous copy the vectorised one:
+    the same cloud."""
+    from pcground.cloud import KERNEL_POINTS
+
+    rng = np.random.default_rng(3)
+    wide = rng.normal(scale=20, size=(KERNEL_POINTS + 5, 6)).astype(np.float32)
+    wide[::9, 1] = np.nan
+    wide[::13, :3] = 0
+    wide[:, 3] = rng.uniform(0, 200, len(wide))
+    view = wide[:, :4]
+    assert not view.flags.c_contiguous
+    one, two = as_cloud(view), as_cloud(np.ascontiguousarray(view))
+    for name in ("xyz", "valid", "intensity"):
+        assert getattr(one, name).tobytes() == getattr(two, name).tobytes(), name
+    assert one.meta["intensity_scale"] == two.meta["intensity_scale"] == 255.0
+
+
 @pytest.mark.parametrize("case", ["unit", "8bit", "16bit", "tiny", "nan", "inf", "all_nan",
                                   "minus_inf", "zeros", "negative"])
 def test_kernel_path_intensity_scale_is_the_rule_s(case):

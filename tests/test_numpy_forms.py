@@ -122,8 +122,8 @@ def test_plane_below_is_the_kernels_on_simulated_scans():
         _same(nf.plane_below(*args), want)
 
 
-def test_split_points_is_the_kernels():
-    from pcground._kernels.cloud import split_points
+def test_split_points_and_split_rows4_are_the_kernels():
+    from pcground._kernels.cloud import split_points, split_rows4
 
     rng = np.random.default_rng(2)
     for k in range(8):
@@ -139,9 +139,21 @@ def test_split_points_is_the_kernels():
         if k == 5:
             a = a[::2]                                                          # strided
         _same(nf.split_points(a), split_points(a))
-    a = np.float32([[1, 2, 3, -0.0], [1, 2, 3, 0.0]])
-    assert str(nf.split_points(a)[3]) == str(split_points(a)[3]) == "-0.0"
-    assert str(nf.split_points(a[::-1])[3]) == "0.0"
+        if a.shape[1] == 4 and a.flags.c_contiguous:
+            flat = a.reshape(-1)
+            _same(nf.split_rows4(flat, flat.view(np.uint32)),
+                  split_rows4(flat, flat.view(np.uint32)))
+    # a largest intensity of zero is +0.0 in every form, whatever the zeros' signs and order
+    for a in (np.float32([[1, 2, 3, -0.0], [1, 2, 3, 0.0]]), np.float32([[1, 2, 3, -0.0]])):
+        flat = a.reshape(-1)
+        for got in (nf.split_points(a), split_points(a), split_points(a[::-1]),
+                    nf.split_points(a[::-1]), nf.split_rows4(flat, flat.view(np.uint32)),
+                    split_rows4(flat, flat.view(np.uint32))):
+            assert str(got[3]) == "0.0"
+    with pytest.raises(ValueError, match="bit patterns"):
+        split_rows4(flat, flat[:2].view(np.uint32))
+    with pytest.raises(ValueError, match="bit patterns"):
+        nf.split_rows4(flat, flat[:2].view(np.uint32))
 
 
 def test_ring_medians_spread_is_the_kernels():
@@ -336,3 +348,103 @@ def test_wrap_rings_is_the_kernels():
                                    (np.arange(5)[::-1].copy(), 4)):
                 args = (xyz, valid, float(np.cos(ref)), float(np.sin(ref)), table, n_beams)
                 _same(nf.wrap_rings(*args), wrap_rings(*args))
+
+
+def _encoding_inputs():
+    """Clouds for the encoding's forms: simulated scans of three sensors with their rings,
+    and random points with NaN / inf coordinates, rings outside the image, points on column
+    edges (x or y zero, the +-180 deg seam) and an empty cloud."""
+    from pcground import sim
+    from pcground.rings import rings_of
+    from pcground.sensors import get_sensor
+
+    out = []
+    for k, sensor in enumerate(("HDL-64E", "VLP-16", "OS1-64")):
+        c, _ = sim.scan(sim.scenes.urban(seed=k), sensor=sensor, seed=k)
+        prof = get_sensor(sensor)
+        out.append((c.xyz, c.intensity, rings_of(c, prof), np.ascontiguousarray(c.valid),
+                    prof.n_beams))
+    rng = np.random.default_rng(12)
+    n = 4000
+    xyz = rng.normal(scale=20, size=(n, 3)).astype(np.float32)
+    xyz[::37, 0] = 0.0                                      # on a column edge
+    xyz[::41, 1] = 0.0
+    xyz[::43, 1] = -0.0                                     # the seam from both sides
+    xyz[::47, 0] = -np.abs(xyz[::47, 0])
+    bad = rng.random(xyz.shape) < 0.02
+    xyz[bad] = rng.choice(np.float32([np.nan, np.inf, -np.inf]), bad.sum())
+    rings = rng.integers(-3, 20, n).astype(np.int32)        # some outside [0, 16)
+    inten = rng.uniform(0, 1, n).astype(np.float32)
+    out.append((xyz, inten, rings, rng.random(n) < 0.9, 16))
+    out.append((xyz[:0], inten[:0], rings[:0], np.zeros(0, bool), 16))
+    return out
+
+
+def test_the_encodings_forms_are_the_kernels():
+    from pcground._kernels.encoding import azimuth_positions, bin_points
+
+    for xyz, inten, rings, valid, n_rings in _encoding_inputs():
+        for columns in (360, 512, 2048, 7, 1):
+            pos = azimuth_positions(xyz, columns)
+            _same(nf.azimuth_positions(xyz, columns), pos)
+            want = bin_points(xyz, inten, rings, valid, n_rings, columns, *pos)
+            assert (want[0] >= 0).any() or not xyz.size
+            _same(nf.bin_points(xyz, inten, rings, valid, n_rings, columns, *pos), want)
+            _finish_both(want[1], want[2], n_rings, columns)
+    with pytest.raises(ValueError, match="another number of points"):
+        nf.bin_points(xyz, inten, rings, valid, 16, 360, np.zeros(3, np.float32),
+                      np.zeros(3))
+
+
+def _finish_both(sums, counts, n_rings, columns, height_norm=3.0):
+    from pcground._kernels.encoding import finish_image
+
+    out, valid = np.empty((3, n_rings, columns), np.float32), np.empty((n_rings, columns), bool)
+    out2 = np.full((3, n_rings, columns), 9.0, np.float32)
+    valid2 = np.ones((n_rings, columns), bool)
+    finish_image(sums, counts, height_norm, out, valid)
+    nf.finish_image(sums, counts, height_norm, out2, valid2)
+    assert _bits(out) == _bits(out2) and _bits(valid) == _bits(valid2)
+
+
+def test_finish_image_is_the_kernels_on_sparse_images():
+    """Bins filled at random: full rings, rings of one filled bin, gaps over the seam, rings
+    without a bin (above, between and below filled ones), an image without a point, ranges
+    below the log's floor."""
+    rng = np.random.default_rng(13)
+    for k in range(40):
+        n_rings, columns = int(rng.integers(1, 20)), int(rng.integers(1, 50))
+        nb = n_rings * columns
+        counts = np.where(rng.random(nb) < rng.uniform(0, 1), rng.integers(1, 9, nb), 0)
+        counts = counts.astype(np.int32).reshape(n_rings, columns)
+        if k % 5 == 1 and n_rings > 2:
+            counts[rng.integers(0, n_rings, n_rings // 2)] = 0     # whole rings empty
+        if k % 5 == 2:
+            counts[:] = 0
+            counts[rng.integers(0, n_rings), rng.integers(0, columns)] = 3   # one bin
+        if k % 5 == 3:
+            counts[0] = 0
+            counts[-1] = 0
+        counts = counts.ravel()
+        sums = np.empty((nb, 3))
+        sums[:, 0] = rng.normal(size=nb) * counts
+        sums[:, 1] = rng.uniform(0, 90, nb) * counts
+        sums[:, 1][::7] = 1e-9                                   # below the floor
+        sums[:, 2] = rng.uniform(0, 1, nb) * counts
+        _finish_both(sums, counts, n_rings, columns, float(rng.uniform(0.5, 4)))
+    _finish_both(np.zeros((0, 3)), np.zeros(0, np.int32), 0, 0)
+
+
+def test_finish_images_form_is_not_handed_out_with_svml(monkeypatch):
+    """Where numba uses SVML, a kernel's loop may call vectorised logs that round otherwise:
+    kernel_or_form hands out the kernel itself for the forms of SCALAR_LIBM."""
+    import pcground._kernels as K
+    from pcground._kernels import aot
+
+    monkeypatch.setattr(aot, "helper_compiles", lambda module, name: True)
+    assert K.kernel_or_form("encoding", "finish_image") is nf.finish_image
+    assert K.kernel_or_form("encoding", "bin_points") is nf.bin_points
+    monkeypatch.setattr(K, "_svml", lambda: True)
+    assert K.kernel_or_form("encoding", "finish_image") is K.kernels("encoding",
+                                                                     "finish_image")
+    assert K.kernel_or_form("encoding", "bin_points") is nf.bin_points

@@ -59,8 +59,16 @@ def kernel_or_form(module: str, name: str):
     if helper_compiles(module, name):
         from .. import _numpy_forms
 
-        return getattr(_numpy_forms, name)
+        if not (name in _numpy_forms.SCALAR_LIBM and _svml()):
+            return getattr(_numpy_forms, name)
     return kernels(module, name)
+
+
+def _svml() -> bool:
+    """Whether numba uses Intel's SVML for vectorised math functions."""
+    from numba.core import config
+
+    return bool(getattr(config, "USING_SVML", False))
 
 
 _aot_kernels: list = [None]

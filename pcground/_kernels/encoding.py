@@ -293,6 +293,20 @@ def finish_image(sums, counts, height_norm, out, valid):
 
 
 @njit(cache=True, nogil=True)
+def range_logs(d):
+    """``log(max(d, 1e-6))`` of float32 bin ranges ``d`` (metres) in float32, as
+    :func:`finish_image` computes its range channel: for the numpy form of that kernel
+    (:func:`pcground._numpy_forms.finish_image`), whose numpy logs round differently from
+    the C library's in some values. A small kernel: 0.15 s to compile, against 0.6-0.7 s for
+    :func:`finish_image`."""
+    out = np.empty(d.shape[0], dtype=np.float32)
+    for i in range(d.shape[0]):
+        v = d[i]
+        out[i] = math.log(v if v > np.float32(1e-6) else np.float32(1e-6))
+    return out
+
+
+@njit(cache=True, nogil=True)
 def bin_z_range(xyz, index, n_bins):
     """Height span (max z - min z, metres) of the points of every flat bin, float32
     (n_bins,); 0 for bins without a point. ``index``: :func:`bin_points`' flat bin of every

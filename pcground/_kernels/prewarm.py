@@ -238,12 +238,13 @@ def _numba_type(key: Any) -> Any:
 #: Kernels that a caller does not compile while its helper runs: it computes their results
 #: in a compile-free form of the same values instead (:func:`.aot.helper_compiles`), so the
 #: helper compiles them last, after the kernels the two processes share out: the detection's
-#: ground-plane fit, near points and ring medians, the input boundary's pass and the ring
-#: recovery's (:mod:`pcground._numpy_forms`; about 4.5 s of compiling with their callees on
-#: the 2-core EPYC).
-DEFERRED = frozenset({("mount", "plane_below"), ("cloud", "split_points"),
+#: ground-plane fit, near points and ring medians, the input boundary's pass, the ring
+#: recovery's and the encoding's three (:mod:`pcground._numpy_forms`; about 7 s of compiling
+#: with their callees on the 2-core EPYC).
+DEFERRED = frozenset({("mount", "plane_below"), ("cloud", "split_rows4"),
                       ("mount", "ring_medians_spread"), ("rings", "wrap_rings"),
-                      ("mount", "near_sample")})
+                      ("mount", "near_sample"), ("encoding", "azimuth_positions"),
+                      ("encoding", "bin_points"), ("encoding", "finish_image")})
 
 
 def compile_kernels(method: str, parent: int | None = None) -> list[str]:

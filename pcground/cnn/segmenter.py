@@ -576,14 +576,15 @@ class CNNSegmenter(GroundSegmenter):
         behind the detection's ground-plane fit: they are computed while the detection
         recovers the rings. Taken where the network sees these points as they are (no
         levelling or shift: ``_cells_beside``, :func:`pcground.encoding.encode`)."""
-        from .._kernels import kernels
+        from .._kernels import kernel_or_form
         from ..encoding import AZIMUTH_AHEAD
         from ..runtime import queue_beside, queue_late
 
         # the encoding's azimuth positions first (the encoding needs them before the
         # refinement needs its cells)
         out = {AZIMUTH_AHEAD: (sub.xyz, self.columns, queue_beside(
-            len(sub), kernels("encoding", "azimuth_positions"), sub.xyz, self.columns))}
+            len(sub), kernel_or_form("encoding", "azimuth_positions"), sub.xyz,
+            self.columns))}
         if self.refine_height is not None:
             from .inference import refine_cells
 

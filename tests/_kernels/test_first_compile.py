@@ -63,6 +63,8 @@ def avoided_calls(source: str) -> list[str]:
             what = None
             if isinstance(f, ast.Name) and f.id in ("min", "max", "int"):
                 what = f"builtin {f.id}()"
+            elif isinstance(f, ast.Attribute) and f.attr == "view":
+                what = "an array's view()"
             elif (isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name)
                   and f.value.id == "np"):
                 if f.attr in AVOIDED_NP:
@@ -94,7 +96,7 @@ def k(n, a, b):
     y = np.empty((n, 3), dtype=np.float32)
     z = np.empty(n)
     w = np.full(n, 1.0)
-    i = np.argmax(x)
+    i = np.argmax(x) + z.view(np.int64)[0]
     return min(a, b) + max(a, b) + int(a) + a ** 2
 
 @njit(cache=True, inline="always")
@@ -117,4 +119,5 @@ def fine(n):
     found = sorted(f.split(" ", 1)[1] for f in avoided_calls(src))
     assert found == sorted(["np.zeros", "np.empty of a shape tuple", "np.empty without a dtype",
                             "np.full", "np.argmax", "builtin min()", "builtin max()",
-                            "builtin int()", "numba inlining", "the power operator"])
+                            "builtin int()", "numba inlining", "the power operator",
+                            "an array's view()"])
