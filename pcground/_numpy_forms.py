@@ -23,7 +23,9 @@ frames, against seconds of compiling:
   near_sample`, 0.2-0.4 s);
 * :func:`azimuth_positions`, :func:`bin_points`, :func:`finish_image`: the encoding
   (:mod:`pcground._kernels.encoding`, 0.4-0.8, 0.7-1.1 and 0.6-0.8 s); the range channel's
-  log by a small kernel of its own (:func:`pcground._kernels.encoding.range_logs`, 0.15 s).
+  log by a small kernel of its own (:func:`pcground._kernels.encoding.range_logs`, 0.15 s);
+* :func:`assign_cells`, :func:`steep_bins`: the refinement's cells and the vertical-surface
+  veto (:mod:`pcground._kernels.refine`, 0.4-0.5 and 0.7-1.0 s).
 
 Every step does the kernel's arithmetic in the kernel's order and precision: the plane fit's
 cells from float32 coordinates (the azimuth by the encoding's float32 polynomial,
@@ -47,7 +49,7 @@ import numpy as np
 
 __all__ = ["atan2_f32", "plane_below", "split_points", "split_rows4", "ring_medians_spread",
            "near_sample", "wrap_rings", "azimuth_positions", "bin_points", "finish_image",
-           "SCALAR_LIBM"]
+           "assign_cells", "steep_bins", "SCALAR_LIBM"]
 
 #: Forms exact only where numba calls the C library's scalar functions: with numba's SVML
 #: (``icc_rt`` installed) a kernel's loop may take vectorised ones that round otherwise, so
@@ -430,3 +432,74 @@ def finish_image(sums: np.ndarray, counts: np.ndarray, height_norm: float, out: 
                 out[ch, r] = out[ch, up]
             else:
                 out[ch, r] = out[ch, dn]
+
+
+def assign_cells(xyz: np.ndarray, r_edges: np.ndarray, n_sectors: int,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pcground._kernels.refine.assign_cells`: every point's cell (radial bin by the
+    squared range against the signed squared edges, sector by the kernel's diamond angle, in
+    float64 with the kernel's divisions) and the cells' start offsets."""
+    r2 = r_edges * np.abs(r_edges)
+    n_r = r2.shape[0] - 1
+    n_cells = n_r * n_sectors
+    x = xyz[:, 0].astype(np.float64)
+    y = xyz[:, 1].astype(np.float64)
+    d2 = x * x + y * y
+    inside = (d2 >= r2[0]) & (d2 < r2[n_r])    # NaN: outside
+    k = np.searchsorted(r2[1:], d2, side="right")   # the kernel's walk up the edges
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.where(y >= 0.0,
+                     np.where(x >= 0.0, y / (x + y), 1.0 - x / (y - x)),
+                     np.where(x < 0.0, 2.0 - y / (-x - y), 3.0 + x / (x - y)))
+        s = (a * (n_sectors / 4.0)).astype(np.int64)
+    s = np.where(s >= n_sectors, n_sectors - 1, s)
+    s = np.where(d2 == 0.0, 0, s)
+    cell = np.where(inside, k * n_sectors + s, -1).astype(np.int32)
+    start = np.zeros(n_cells + 1, dtype=np.int64)
+    start[1:] = np.cumsum(np.bincount(cell[cell >= 0], minlength=n_cells))
+    return cell, start
+
+
+def steep_bins(data: np.ndarray, dist: np.ndarray, valid: np.ndarray, height_norm: float,
+               tan_angle: float, step: float, reach: int, p: np.ndarray) -> np.ndarray:
+    """:func:`pcground._kernels.refine.steep_bins`: the steep bins (bool (R, C)), ``p`` set
+    to 0 there in place. The kernel's two passes row by row over every column at once (the
+    nearest measured bin above, then below, each within ``reach`` rows), its slope tests on
+    the candidates, all in float64 as there."""
+    n_rows, cols = valid.shape
+    with_p = p.shape[0] != 0 or p.shape[1] != 0
+    if with_p and (p.shape[0] != n_rows or p.shape[1] != cols):
+        raise ValueError("steep veto: the probabilities' shape differs from the image's")
+    if dist.shape[0] != n_rows or dist.shape[1] != cols:
+        raise ValueError("steep bins: the ranges' shape differs from the image's")
+    z = data[0].astype(np.float64) * height_norm
+    out = np.zeros((n_rows, cols), dtype=np.bool_)
+    cand = np.zeros((n_rows, cols), dtype=np.bool_)
+    up = np.zeros((n_rows, cols), dtype=np.int64)   # the row of the measured bin above
+    dn = np.zeros((n_rows, cols), dtype=np.int64)
+    last = np.full(cols, -(reach + 1.0))
+    last_z = np.zeros(cols)
+    for r in range(n_rows):
+        v = valid[r]
+        cand[r] = v & (r - last <= reach) & (last_z - z[r] > step)
+        up[r] = last.astype(np.int64)
+        last = np.where(v, float(r), last)
+        last_z = np.where(v, z[r], last_z)
+    last = np.full(cols, n_rows + reach + 1.0)
+    for r in range(n_rows - 1, -1, -1):   # last_z goes on from the first pass, as there
+        v = valid[r]
+        cand[r] = cand[r] & (last - r <= reach) & (z[r] - last_z > step)
+        dn[r] = last.astype(np.int64)
+        last = np.where(v, float(r), last)
+        last_z = np.where(v, z[r], last_z)
+    rr, cc = np.nonzero(cand)
+    if rr.size:
+        u, w = up[rr, cc], dn[rr, cc]
+        zc, d = z[rr, cc], dist[rr, cc]
+        rise = z[u, cc] - zc
+        fall = zc - z[w, cc]
+        steep = (rise > tan_angle * (dist[u, cc] - d)) & (fall > tan_angle * (d - dist[w, cc]))
+        out[rr[steep], cc[steep]] = True
+        if with_p:
+            p[rr[steep], cc[steep]] = 0.0
+    return out

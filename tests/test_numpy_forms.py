@@ -448,3 +448,60 @@ def test_finish_images_form_is_not_handed_out_with_svml(monkeypatch):
     assert K.kernel_or_form("encoding", "finish_image") is K.kernels("encoding",
                                                                      "finish_image")
     assert K.kernel_or_form("encoding", "bin_points") is nf.bin_points
+
+
+def test_assign_cells_is_the_kernels():
+    from pcground import sim
+    from pcground._kernels.refine import assign_cells
+    from pcground.cnn.inference import REFINE_R_EDGES, REFINE_SECTORS
+
+    rng = np.random.default_rng(14)
+    clouds = [sim.scan(sim.scenes.urban(seed=k), sensor=s, seed=k)[0].xyz
+              for k, s in enumerate(("HDL-64E", "VLP-16"))]
+    xyz = rng.normal(scale=40, size=(5000, 3)).astype(np.float32)
+    xyz[::31, :2] = 0.0                                  # on the axis: d2 == 0
+    xyz[::37, 0] = -0.0
+    xyz[::41, 1] = -0.0
+    xyz[::43, 0] = 4.0                                   # on a radial edge
+    xyz[::43, 1] = 0.0
+    xyz[::47, 0] = 1e-30                                 # d2 underflows to 0
+    xyz[::47, 1] = 0.0
+    bad = rng.random(xyz.shape) < 0.02
+    xyz[bad] = rng.choice(np.float32([np.nan, np.inf, -np.inf]), bad.sum())
+    clouds += [xyz, xyz[:0], xyz[:1]]
+    for edges, sectors in ((np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS),
+                           (np.array([-2.0, 0.0, 4.0, 4.0, 9.5, 30.0]), 7),
+                           (np.array([1.0, 2.0]), 1)):
+        for x in clouds:
+            x = np.ascontiguousarray(x)
+            _same(nf.assign_cells(x, edges, sectors), assign_cells(x, edges, sectors))
+
+
+def test_steep_bins_is_the_kernels():
+    from pcground._kernels.refine import steep_bins
+
+    rng = np.random.default_rng(15)
+    found = 0
+    for _ in range(30):
+        n_rows, cols = int(rng.integers(1, 40)), int(rng.integers(1, 60))
+        data = np.zeros((3, n_rows, cols), np.float32)
+        # heights with steps: walls between flat stretches, some above the threshold
+        data[0] = (rng.normal(size=(n_rows, cols)).cumsum(axis=0) / 3).astype(np.float32)
+        dist = rng.uniform(1, 60, (n_rows, cols))
+        dist[rng.random((n_rows, cols)) < 0.2] = dist.max()         # runs away from the sensor
+        valid = rng.random((n_rows, cols)) < rng.uniform(0.3, 1)
+        args = (data, dist, valid, 3.0, float(np.tan(np.radians(rng.uniform(20, 80)))),
+                float(rng.choice([0.0, 0.1, 0.3])), int(rng.integers(1, 4)))
+        want_p = rng.random((n_rows, cols)).astype(np.float32)
+        got_p = want_p.copy()
+        want = steep_bins(*args, want_p)
+        found += int(want.sum())
+        got = nf.steep_bins(*args, got_p)
+        assert _bits(got) == _bits(want) and _bits(got_p) == _bits(want_p)
+        none = np.zeros((0, 0), np.float32)
+        assert _bits(nf.steep_bins(*args, none)) == _bits(steep_bins(*args, none))
+    assert found > 50   # the images have steep bins to find
+    with pytest.raises(ValueError, match="probabilities' shape"):
+        nf.steep_bins(data, dist, valid, 3.0, 1.0, 0.1, 2, np.zeros((1, 1), np.float32))
+    with pytest.raises(ValueError, match="ranges' shape"):
+        nf.steep_bins(data, dist[:0], valid, 3.0, 1.0, 0.1, 2, np.zeros((0, 0), np.float32))

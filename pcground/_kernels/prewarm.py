@@ -239,12 +239,14 @@ def _numba_type(key: Any) -> Any:
 #: in a compile-free form of the same values instead (:func:`.aot.helper_compiles`), so the
 #: helper compiles them last, after the kernels the two processes share out: the detection's
 #: ground-plane fit, near points and ring medians, the input boundary's pass, the ring
-#: recovery's and the encoding's three (:mod:`pcground._numpy_forms`; about 7 s of compiling
-#: with their callees on the 2-core EPYC).
+#: recovery's, the encoding's three, the refinement's cells and the vertical-surface veto
+#: (:mod:`pcground._numpy_forms`; about 8 s of compiling with their callees on the 2-core
+#: EPYC).
 DEFERRED = frozenset({("mount", "plane_below"), ("cloud", "split_rows4"),
                       ("mount", "ring_medians_spread"), ("rings", "wrap_rings"),
                       ("mount", "near_sample"), ("encoding", "azimuth_positions"),
-                      ("encoding", "bin_points"), ("encoding", "finish_image")})
+                      ("encoding", "bin_points"), ("encoding", "finish_image"),
+                      ("refine", "assign_cells"), ("refine", "steep_bins")})
 
 
 def compile_kernels(method: str, parent: int | None = None) -> list[str]:

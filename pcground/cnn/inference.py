@@ -492,8 +492,10 @@ def refine_cells(xyz: np.ndarray) -> RefineCells:
     """The refinement cell of every point and the cells' point counts: what
     :func:`refine_scores` needs of the points alone, so a caller may compute it beside the
     encoding and the network (:func:`pcground.runtime.run_beside`)."""
-    from .._kernels import kernels
-    assign_cells = kernels("refine", "assign_cells")
+    from .._kernels import kernel_or_form
+
+    # (numpy while a kernel helper compiles it: the first call of a cold cache)
+    assign_cells = kernel_or_form("refine", "assign_cells")
 
     xyz = np.ascontiguousarray(xyz, dtype=np.float32)
     return RefineCells(*assign_cells(xyz, np.asarray(REFINE_R_EDGES, np.float64),
@@ -587,7 +589,7 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float,
         ``angle_deg`` outside (0, 90) or ``step`` not a finite number >= 0; ``veto`` not a
         writable C-contiguous float32 array of the image's shape.
     """
-    from .._kernels import kernels
+    from .._kernels import kernel_or_form
 
     if not (np.isfinite(angle_deg) and 0.0 < angle_deg < 90.0):
         raise ValueError(f"steep angle must be in (0, 90) degrees, got {angle_deg!r}")
@@ -600,7 +602,7 @@ def steep_bins(img: RangeImage, angle_deg: float, step: float,
                          f"float32 (R, C) array, got {type(veto).__name__} "
                          f"{getattr(veto, 'dtype', '')} {getattr(veto, 'shape', '')}")
     data = np.ascontiguousarray(img.data, dtype=np.float32)
-    return kernels("refine", "steep_bins")(
+    return kernel_or_form("refine", "steep_bins")(
         data, bin_ranges(img) if dist is None else dist,
         np.ascontiguousarray(img.valid, dtype=np.bool_), float(img.height_norm),
         float(np.tan(np.radians(angle_deg))), float(step), STEEP_REACH,
