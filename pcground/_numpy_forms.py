@@ -370,8 +370,8 @@ def bin_points(xyz: np.ndarray, inten: np.ndarray, rings: np.ndarray, valid: np.
         ce = math.floor((math.atan2(float(xyz[i, 1]), float(xyz[i, 0])) + _PI) / width)
         ce = columns - 1 if columns - 1 < ce else ce
         index[i] = r[i] * columns + (ce if ce > 0 else 0)
-    b = index[index >= 0]
     use = index >= 0
+    b = index[use]
     sums = np.empty((nb, 3), dtype=np.float64)
     sums[:, 0] = np.bincount(b, weights=xyz[use, 2].astype(np.float64), minlength=nb)
     sums[:, 1] = np.bincount(b, weights=rng[use], minlength=nb)
@@ -380,7 +380,7 @@ def bin_points(xyz: np.ndarray, inten: np.ndarray, rings: np.ndarray, valid: np.
     return index, sums, counts
 
 
-def _interpolate(lo: np.ndarray, hi: np.ndarray, t: np.ndarray) -> np.ndarray:
+def _interpolate(lo: np.ndarray, hi: np.ndarray, t: np.ndarray | float) -> np.ndarray:
     """``float32((1 - t) * lo + t * hi)`` in float64 (the kernels' interpolation)."""
     return ((1.0 - t) * lo.astype(np.float64) + t * hi.astype(np.float64)).astype(np.float32)
 
@@ -426,8 +426,7 @@ def finish_image(sums: np.ndarray, counts: np.ndarray, height_norm: float, out: 
         dn = rows[at] if at < rows.size else n_rings
         for ch in range(3):
             if up >= 0 and dn < n_rings:
-                t = np.full(columns, (r - up) / (dn - up))
-                out[ch, r] = _interpolate(out[ch, up], out[ch, dn], t)
+                out[ch, r] = _interpolate(out[ch, up], out[ch, dn], (r - up) / (dn - up))
             elif up >= 0:
                 out[ch, r] = out[ch, up]
             else:
