@@ -185,6 +185,7 @@ def test_helper_compiles_only_while_a_helper_runs_and_the_kernel_is_cold(monkeyp
 
     monkeypatch.setattr(aot, "_load", lambda: (None, {}, "off"))
     monkeypatch.setattr(aot, "_handles", {})
+    monkeypatch.setattr(aot, "_held", set())
     monkeypatch.setattr(aot, "jit_cache_empty", lambda disp: True)
     monkeypatch.setattr(aot, "_compiling_now", lambda: False)
 
@@ -205,6 +206,16 @@ def test_helper_compiles_only_while_a_helper_runs_and_the_kernel_is_cold(monkeyp
         "signatures": ["a signature"]})())
     # this process holds the kernel: never the numpy form
     assert aot.helper_compiles("mount", "plane_below") is False
+    # ... and remembers so: later calls do not list the dispatcher's overloads again
+    assert aot._held == {(aot._target(), "mount", "plane_below")}
+
+    def no_lookup(module, name):
+        raise AssertionError("a held kernel looked up again")
+
+    monkeypatch.setattr(aot, "kernels", no_lookup)
+    assert aot.helper_compiles("mount", "plane_below") is False
+    aot.reset()   # forgets it, with the kernels handed out
+    assert not aot._held
     monkeypatch.setattr(aot, "kernels", lambda module, name: Cold())
     with aot.kernels_compiled():   # a warm-up: the kernels themselves, to record them
         with aot.kernels_compiled():

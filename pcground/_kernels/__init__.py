@@ -54,9 +54,12 @@ def kernel_or_form(module: str, name: str):
     (:mod:`pcground._numpy_forms`: the same results, nothing compiled here;
     :func:`pcground._kernels.aot.helper_compiles`). For the kernels of
     :data:`pcground._kernels.prewarm.DEFERRED`."""
-    from .aot import helper_compiles
+    aot = _aot_module[0]
+    if aot is None:   # imported on the first call (a CNN frame asks ten times)
+        from . import aot
 
-    if helper_compiles(module, name):
+        _aot_module[0] = aot
+    if aot.helper_compiles(module, name):
         from .. import _numpy_forms
 
         if not (name in _numpy_forms.SCALAR_LIBM and _svml()):
@@ -72,3 +75,4 @@ def _svml() -> bool:
 
 
 _aot_kernels: list = [None]
+_aot_module: list = [None]

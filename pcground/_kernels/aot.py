@@ -303,6 +303,9 @@ def kernels(module: str, *names: str) -> Any:
 _handles: dict[tuple[str, str, str], Any] = {}
 #: (target, module, name) -> whether numba's JIT holds the kernel (:func:`ready`)
 _jit_ready: dict[tuple[str, str, str], bool] = {}
+#: (target, module, name) of the kernels that numba's JIT holds compiled in this process
+#: (:func:`helper_compiles` found them so; a dispatcher never drops an overload)
+_held: set[tuple[str, str, str]] = set()
 
 
 def ready(module: str, name: str, *args: Any) -> bool:
@@ -336,11 +339,17 @@ def helper_compiles(module: str, name: str) -> bool:
     read of numba's cache index where one does."""
     if _forms_off[0]:
         return False
+    key = (_target(), module, name)
+    if key in _held:
+        return False
     handle = kernels(module, name)
     if isinstance(handle, _Kernel):
         return False
     disp = getattr(handle, "disp", handle)   # a _Cold's dispatcher
     if getattr(disp, "signatures", None):
+        # held from now on: numba's ``signatures`` lists (and hashes) every overload, 5-10 us
+        # a call, and a CNN frame asks for its ten deferred kernels every time
+        _held.add(key)
         return False
     helper = _helper
     if not (helper is not None and helper[0]()):
@@ -622,4 +631,5 @@ def reset() -> None:
         _state.clear()
         _handles.clear()
         _jit_ready.clear()
+        _held.clear()
         _target_seen[0] = None
