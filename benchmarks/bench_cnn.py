@@ -22,7 +22,9 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,stream,load,first-c
   threads and every onnxruntime thread as within a run of frames).
 * ``load``: the same with one busy process started beside it: the default method's slowdown
   against Patchwork++'s slowdown (and the torch backend with adaptive and with a fixed
-  all-cores thread count, the old behaviour), the methods taken in turn frame by frame.
+  all-cores thread count, the old behaviour), the methods taken in turn frame by frame; idle
+  and loaded blocks alternate three times (``LOAD_CYCLES``), and each figure is the median
+  over the cycles of a loaded block against the idle block before it.
 * ``first-call``: a fresh process doing ``import pcground`` + ``segment_ground(frame)``, for
   each backend: numba's JIT with an empty cache (cold; the helper process of
   ``pcground._kernels.prewarm`` compiling the path's far end beside it) and a filled one
@@ -363,6 +365,25 @@ def stream(models: list[str], clouds, rounds: int, tag: str, gap_s: float = 0.1)
     return out
 
 
+#: Idle and loaded blocks of :func:`load`, taken in turn.
+LOAD_CYCLES = 3
+
+
+def load_slowdowns(cycles: list[tuple[dict, dict]], ref: str = "Patchwork++") -> dict:
+    """The figures of :func:`load` from its ``cycles`` ((idle, loaded) median ms per method,
+    one pair per cycle): per method, (idle ms, loaded ms, slowdown, slowdown over ``ref``'s,
+    that ratio in each cycle), the first four the medians over the cycles, each cycle's
+    slowdown taken against the idle block of its own cycle."""
+    out = {}
+    for k in cycles[0][0]:
+        slows = [lo[k] / id_[k] for id_, lo in cycles]
+        rel = [(lo[k] / id_[k]) / (lo[ref] / id_[ref]) for id_, lo in cycles]
+        out[k] = (float(np.median([c[0][k] for c in cycles])),
+                  float(np.median([c[1][k] for c in cycles])),
+                  float(np.median(slows)), float(np.median(rel)), rel)
+    return out
+
+
 def load(clouds, repeat: int, tag: str) -> None:
     """Slowdown of the default method and of Patchwork++ with one busy process beside them."""
     from pcground.runtime import available_cores
@@ -399,21 +420,30 @@ def load(clouds, repeat: int, tag: str) -> None:
                     times[k].append((time.perf_counter() - t) * 1e3)
         return {k: float(np.median(v)) for k, v in times.items()}
 
-    idle = measure()
-    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
-        time.sleep(0.5)
-        loaded = measure()
-    finally:
-        busy.kill()
-        busy.wait()
-    pw_slow = loaded["Patchwork++"] / idle["Patchwork++"]
+    # idle and loaded blocks in turn, LOAD_CYCLES times: each slowdown is a loaded block's
+    # median over the idle block just before it, so that a phase of the machine that slows
+    # one block (an idle Patchwork++ at 23.6 against 15.3 ms loaded, 2026-12-25 09:00) moves
+    # one cycle's figures, not the result: the median over the cycles
+    cycles = []
+    for _ in range(LOAD_CYCLES):
+        idle = measure()
+        busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            time.sleep(0.5)
+            loaded = measure()
+        finally:
+            busy.kill()
+            busy.wait()
+        cycles.append((idle, loaded))
     print(f"\n## under load ({tag}): one busy process beside, {ncores} usable cores")
-    print("| method | idle ms | loaded ms | slowdown | / Patchwork++'s slowdown |")
-    print("|---|---:|---:|---:|---:|")
-    for k in idle:
-        slow = loaded[k] / idle[k]
-        print(f"| {k} | {idle[k]:.2f} | {loaded[k]:.2f} | {slow:.2f} | {slow / pw_slow:.2f} |")
+    print(f"(idle and loaded blocks in turn, {LOAD_CYCLES} cycles: the median ms over the "
+          "cycles, and the median over the cycles of each cycle's slowdown and its ratio to "
+          "Patchwork++'s slowdown in that cycle)")
+    print("| method | idle ms | loaded ms | slowdown | / Patchwork++'s slowdown | cycles |")
+    print("|---|---:|---:|---:|---:|---|")
+    for k, (idle_ms, loaded_ms, slow, rel, each) in load_slowdowns(cycles).items():
+        print(f"| {k} | {idle_ms:.2f} | {loaded_ms:.2f} | {slow:.2f} | {rel:.2f} | "
+              + ", ".join(f"{r:.2f}" for r in each) + " |")
     print("(target: the default's slowdown <= 1.5x Patchwork++'s)")
 
 

@@ -282,6 +282,28 @@ def test_each_engine_alternates_with_the_reference_on_its_own():
         assert r == "ref" and e in "ab" and fa == fb
 
 
+def test_the_load_figures_take_each_cycle_against_its_own_idle_block():
+    """bench_cnn's load part: each cycle's slowdown is its loaded block over the idle block of
+    the same cycle, and one cycle in an odd phase of the machine (here the reference's idle
+    block slow) moves that cycle's figures only: the result is the median over the cycles."""
+    with _benchmarks_on_path():
+        bench_cnn = importlib.import_module("bench_cnn")
+    ref = "Patchwork++"
+    cycles = [({ref: 15.0, "m": 4.0}, {ref: 15.0, "m": 5.0}),
+              ({ref: 24.0, "m": 4.0}, {ref: 15.0, "m": 5.0}),   # the reference's idle slow
+              ({ref: 15.0, "m": 4.4}, {ref: 16.5, "m": 6.6})]
+    out = bench_cnn.load_slowdowns(cycles)
+    assert out[ref][2:4] == (1.0, 1.0) and out[ref][4] == [1.0, 1.0, 1.0]
+    idle, loaded, slow, rel, each = out["m"]
+    assert (idle, loaded, slow) == (4.0, 5.0, 1.25)
+    assert each == pytest.approx([1.25, 1.25 / 0.625, 1.5 / 1.1])
+    # the median of the cycles' own ratios: not 2.0 (the odd cycle alone), nor 1.25 (the
+    # ratio of the medians, which pairs blocks of different cycles)
+    assert rel == pytest.approx(1.5 / 1.1)
+    # the old single pair of blocks would have taken that cycle alone
+    assert bench_cnn.load_slowdowns(cycles[1:2])["m"][3] == pytest.approx(2.0)
+
+
 def test_the_kept_patchwork_reference_makes_one_instance(monkeypatch):
     """bench_cnn's second reference: one Patchwork++ instance for every frame (as on a
     sequence), against pw_mask's new instance per frame; both give the ground indices' mask."""
