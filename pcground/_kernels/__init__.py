@@ -37,15 +37,21 @@ if "numba" not in _sys.modules and not _os.environ.get("NUMBA_CACHE_DIR"):
         pass
 
 
+def _aot():
+    """:mod:`pcground._kernels.aot`, imported on the first kernel lookup and kept (every
+    kernel call of the pipeline looks one up: no import statement per lookup)."""
+    mod = _aot_module[0]
+    if mod is None:
+        from . import aot as mod
+
+        _aot_module[0] = mod
+    return mod
+
+
 def kernels(module: str, *names: str):
     """The kernels ``names`` of ``pcground._kernels.<module>``, compiled ahead where a library
     for this CPU and these sources exists, else numba's JIT (:mod:`pcground._kernels.aot`)."""
-    fn = _aot_kernels[0]
-    if fn is None:   # imported on the first call (every kernel call of the pipeline asks)
-        from .aot import kernels as fn
-
-        _aot_kernels[0] = fn
-    return fn(module, *names)
+    return _aot().kernels(module, *names)
 
 
 def kernel_or_form(module: str, name: str):
@@ -54,12 +60,7 @@ def kernel_or_form(module: str, name: str):
     (:mod:`pcground._numpy_forms`: the same results, nothing compiled here;
     :func:`pcground._kernels.aot.helper_compiles`). For the kernels of
     :data:`pcground._kernels.prewarm.DEFERRED`."""
-    aot = _aot_module[0]
-    if aot is None:   # imported on the first call (a CNN frame asks ten times)
-        from . import aot
-
-        _aot_module[0] = aot
-    if aot.helper_compiles(module, name):
+    if _aot().helper_compiles(module, name):
         from .. import _numpy_forms
 
         if not (name in _numpy_forms.SCALAR_LIBM and _svml()):
@@ -74,5 +75,4 @@ def _svml() -> bool:
     return bool(getattr(config, "USING_SVML", False))
 
 
-_aot_kernels: list = [None]
 _aot_module: list = [None]
