@@ -115,7 +115,9 @@ class GroundResult:
         (:func:`pcground.as_cloud`, and reading a file given as a path), ``"detect"`` (the
         sensor detection) and, for ``cnn``, ``"encode"``, ``"infer"``, ``"calibrate"`` (the
         far-range calibration and the vertical-surface veto on the bins), ``"backproject"``
-        and ``"refine"`` (the per-point refinement).
+        and ``"refine"`` (the per-point refinement); where the refinement is on, the points'
+        back-projection runs in its kernel and ``"refine"`` includes it (no
+        ``"backproject"`` stage).
     """
 
     mask: np.ndarray

@@ -135,11 +135,10 @@ def test_warmup_fills_an_empty_kernel_cache(tmp_path):
     assert "cnn:" in out.stdout and "io:" in out.stdout and str(cache) in out.stdout
     names = {p.name.split("-")[0] for p in cache.rglob("*.nbi")}
     for kernel in ("encoding.azimuth_positions", "encoding.bin_points", "encoding.finish_image",
-                   "encoding.backproject_1",
                    "rings.wrap_rings", "mount.near_sample", "mount.lowest_two",
                    "mount.cone_elevations", "mount.ring_medians_spread", "mount.ransac_plane",
                    "mount.plane_moments", "mount.plane_below", "cloud.copy_xyz",
-                   "cloud.split_rows4", "cloud.valid_rows", "refine.gate_scores",
+                   "cloud.split_rows4", "cloud.valid_rows", "refine.gate_bins",
                    "refine.assign_cells",
                    "lzf.lzf_decompress"):
         assert kernel in names, (kernel, sorted(names))

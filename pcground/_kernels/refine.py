@@ -264,15 +264,13 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
 
 
 @njit(cache=True, nogil=True)
-def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, inlier,
-                iterations):
-    """``score`` times the height gate of :func:`pcground.cnn.inference.refine_scores`, with
-    the planes fitted to the points scoring at least ``threshold``, given every point's cell
-    and the cells' ``start`` (:func:`assign_cells`); float32 (N,)."""
+def _gate_into(xyz, score, cell, start, threshold, height, band, min_points, inlier,
+               iterations, out):
+    """``score`` times the height gate (:func:`gate_scores`) into ``out`` (which may be
+    ``score`` itself)."""
     n = xyz.shape[0]
     planes, have = _fit_planes(xyz, score, threshold, cell, start, min_points, inlier,
                                iterations)
-    out = np.empty(n, dtype=np.float32)
     top = height + 0.5 * band
     for i in range(n):
         k = cell[i]
@@ -283,6 +281,42 @@ def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, in
                 s = s * np.float32(0.0 if 0.0 > g else g)
         out[i] = s
     return out
+
+
+@njit(cache=True, nogil=True)
+def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, inlier,
+                iterations):
+    """``score`` times the height gate of :func:`pcground.cnn.inference.refine_scores`, with
+    the planes fitted to the points scoring at least ``threshold``, given every point's cell
+    and the cells' ``start`` (:func:`assign_cells`); float32 (N,)."""
+    return _gate_into(xyz, score, cell, start, threshold, height, band, min_points, inlier,
+                      iterations, np.empty(xyz.shape[0], dtype=np.float32))
+
+
+@njit(cache=True, nogil=True)
+def gate_bins(xyz, pred, index, cell, start, threshold, height, band, min_points, inlier,
+              iterations):
+    """:func:`gate_scores` of the points' scores back-projected from their bins, in one
+    kernel call: ``pred`` (float32 (R * C,), the network's flat bin probabilities) at
+    ``index`` (int32 (N,), each point's flat bin; -1 or beyond ``pred``: no bin, score 0),
+    each a number in [0, 1] (NaN: 0, the rest clipped, as
+    :func:`pcground.cnn.inference.ground_scores` makes its bins'). The same float32 (N,), bit
+    for bit, as ``gate_scores(xyz, backproject_1(clip(pred), index, 0), ...)``, with the gate
+    written into the back-projected scores' array."""
+    n = xyz.shape[0]
+    if index.shape[0] != n or cell.shape[0] != n:
+        raise ValueError("refine bins: bin or cell ids of another number of points")
+    size = pred.shape[0]
+    score = np.empty(n, dtype=np.float32)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    for i in range(n):
+        b = index[i]
+        v = pred[b] if (b >= 0 and b < size) else zero
+        v = v if v >= zero else zero   # NaN too
+        score[i] = v if v <= one else one
+    return _gate_into(xyz, score, cell, start, threshold, height, band, min_points, inlier,
+                      iterations, score)
 
 
 @njit(cache=True, nogil=True)

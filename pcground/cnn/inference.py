@@ -26,9 +26,9 @@ from ..encoding import RangeImage, backproject, encode
 from ..sensors import SensorProfile
 
 __all__ = ["Engine", "OnnxEngine", "EnsembleEngine", "encode_frame", "ground_scores",
-           "export_onnx", "resolve_precision", "choose_precision", "refine_scores", "steep_bins",
-           "far_boost", "refine_cells", "RefineCells", "ONNX_INPUT", "ONNX_OUTPUT",
-           "ONNX_LOG_ODDS", "ONNX_META_KEY"]
+           "ground_bins", "export_onnx", "resolve_precision", "choose_precision", "refine_scores",
+           "refine_bins", "steep_bins", "far_boost", "refine_cells", "RefineCells", "ONNX_INPUT",
+           "ONNX_OUTPUT", "ONNX_LOG_ODDS", "ONNX_META_KEY"]
 
 ONNX_INPUT, ONNX_OUTPUT = "range_image", "logits"
 #: Output of an export of the nets' inference form: (B, R, C) ground log-odds ``l0 - l1``.
@@ -533,17 +533,71 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     float32 (N,)
     """
     from .._kernels import kernels
-    gate_scores = kernels("refine", "gate_scores")
 
+    xyz, score = _refine_inputs(xyz, score, len(score), height, band)
+    if not len(score):
+        return score
+    cell, start = _refine_cells_of(xyz, cells, len(score))
+    return kernels("refine", "gate_scores")(xyz, score, cell, start, np.float32(threshold),
+                                           float(height), float(band), 30, 0.15,
+                                           REFINE_ITERATIONS)
+
+
+def refine_bins(xyz: np.ndarray, prob: np.ndarray, index: np.ndarray, threshold: float,
+                height: float, band: float = 0.1, cells: RefineCells | None = None
+                ) -> np.ndarray:
+    """:func:`refine_scores` of the points' back-projected bin probabilities, in one kernel
+    call: ``refine_scores(xyz, backproject(p, index, fill=0), ...)`` with ``p`` the bins'
+    probabilities as numbers in [0, 1] (NaN: 0, the rest clipped, as :func:`ground_scores`
+    makes them), bit for bit, without the scores' pass and array of their own.
+
+    Parameters
+    ----------
+    xyz : float32 (N, 3)
+    prob : float32 (R, C)
+        The network's bin probabilities (after the far gain and the veto).
+    index : int32 (N,)
+        Every point's flat bin (``RangeImage.index``; -1: none, score 0).
+    threshold, height, band, cells
+        As :func:`refine_scores`.
+
+    Returns
+    -------
+    float32 (N,)
+    """
+    from .._kernels import kernels
+
+    index = np.ascontiguousarray(index, dtype=np.int32)
+    if index.ndim != 1:
+        raise ValueError(f"bin index must be 1-D, got shape {index.shape}")
+    prob = np.asarray(prob)
+    if prob.ndim != 2:
+        raise ValueError(f"bin probabilities must be (R, C), got shape {prob.shape}")
+    n = len(index)
+    xyz, _ = _refine_inputs(xyz, None, n, height, band)
+    if not n:
+        return np.zeros(0, dtype=np.float32)
+    cell, start = _refine_cells_of(xyz, cells, n)
+    return kernels("refine", "gate_bins")(
+        xyz, np.ascontiguousarray(prob.reshape(-1), np.float32), index, cell, start,
+        np.float32(threshold), float(height), float(band), 30, 0.15, REFINE_ITERATIONS)
+
+
+def _refine_inputs(xyz, score, n: int, height: float, band: float):
+    """The refinement's points (float32 C-contiguous (n, 3)) and scores (float32 (n,); None
+    stays None), checked with its ``height`` and ``band``."""
     if not (np.isfinite(height) and height > 0) or not (np.isfinite(band) and band > 0):
         raise ValueError(f"refine height and band must be positive, got {height!r}, {band!r}")
     xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-    score = np.ascontiguousarray(score, dtype=np.float32)
-    if not len(score):
-        return score
-    if xyz.shape != (len(score), 3):
-        raise ValueError(f"xyz must be ({len(score)}, 3) for {len(score)} scores, got "
-                         f"{xyz.shape}")
+    if score is not None:
+        score = np.ascontiguousarray(score, dtype=np.float32)
+    if n and xyz.shape != (n, 3):
+        raise ValueError(f"xyz must be ({n}, 3) for {n} scores, got {xyz.shape}")
+    return xyz, score
+
+
+def _refine_cells_of(xyz: np.ndarray, cells, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The checked (cell, start) of ``cells`` (:func:`refine_cells` of ``xyz`` where None)."""
     n_cells = (len(REFINE_R_EDGES) - 1) * REFINE_SECTORS
     if cells is None:
         cells = refine_cells(xyz)
@@ -551,14 +605,12 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
         raise ValueError(f"cells must be the RefineCells of refine_cells, got "
                          f"{type(cells).__name__}")
     cell, start = cells
-    if cell.shape != score.shape or cell.dtype != np.int32:
-        raise ValueError(f"cells must be int32 ({len(score)},), got {cell.dtype} {cell.shape}")
-    if start.shape != (n_cells + 1,) or start.dtype != np.int64 or start[-1] > len(score):
+    if cell.shape != (n,) or cell.dtype != np.int32:
+        raise ValueError(f"cells must be int32 ({n},), got {cell.dtype} {cell.shape}")
+    if start.shape != (n_cells + 1,) or start.dtype != np.int64 or start[-1] > n:
         raise ValueError(f"cells' start must be int64 ({n_cells + 1},) counting at most "
-                         f"{len(score)} points, got {start.dtype} {start.shape}")
-    return gate_scores(xyz, score, np.ascontiguousarray(cell), np.ascontiguousarray(start),
-                       np.float32(threshold), float(height), float(band), 30, 0.15,
-                       REFINE_ITERATIONS)
+                         f"{n} points, got {start.dtype} {start.shape}")
+    return np.ascontiguousarray(cell), np.ascontiguousarray(start)
 
 
 def bin_ranges(img: RangeImage) -> np.ndarray:
@@ -665,12 +717,12 @@ def far_boost(prob: np.ndarray, img: RangeImage, gain: float,
 def _vetoed(p: np.ndarray, img: RangeImage, angle_deg: float, step: float,
             dist: np.ndarray) -> np.ndarray:
     """``p`` (float32 (R, C), the engine's fresh output: written in place) with the bins of
-    :func:`steep_bins` at 0, as numbers in [0, 1] (:func:`_in_unit_range`): the kernel sets
-    the steep bins itself, so the veto makes no pass of its own."""
+    :func:`steep_bins` at 0: the kernel sets the steep bins itself, so the veto makes no pass
+    of its own."""
     if not (p.dtype == np.float32 and p.flags.c_contiguous and p.flags.writeable):
         p = np.array(p, dtype=np.float32)   # a copy of its own to write
     steep_bins(img, angle_deg, step, dist=dist, veto=p)
-    return _in_unit_range(p)
+    return p
 
 
 def _in_unit_range(p: np.ndarray) -> np.ndarray:
@@ -706,8 +758,32 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     """
     import time
 
+    probs, imgs = ground_bins(engine, clouds, columns=columns, n_rings=n_rings, sensor=sensor,
+                              height_norm=height_norm, what=what, timings=timings, fill=fill,
+                              steep=steep, far_gain=far_gain, extra=extra)
+    t0 = time.perf_counter()
+    # numbers in [0, 1] (NaN: 0), checked on the bins, so the points' scores need no check
+    out = [backproject(_in_unit_range(p), im, fill=0.0) for p, im in zip(probs, imgs)]
+    if timings is not None:
+        timings["backproject"] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
+def ground_bins(engine, clouds: Sequence, *, columns: int, n_rings: int,
+                sensor: str | SensorProfile, height_norm: float = 3.0,
+                what: str = "the weights", timings: dict | None = None,
+                fill: str = "ring", steep: tuple[float, float] | None = None,
+                far_gain: float = 0.0, extra: Sequence[str] = ()
+                ) -> tuple[list[np.ndarray], list[RangeImage]]:
+    """What :func:`ground_scores` back-projects: each cloud's bin probabilities (float32
+    (R, C), with the far gain and the veto; not yet checked to lie in [0, 1]: a NaN or a
+    value outside may remain, which :func:`refine_bins` and :func:`ground_scores` make 0 or
+    clip) and its range image. The parameters are :func:`ground_scores`'; ``timings``
+    receives ``encode`` / ``infer`` / ``calibrate``."""
+    import time
+
     if not len(clouds):
-        return []
+        return [], []
     t0 = time.perf_counter()
     imgs = [encode_frame(c, columns=columns, n_rings=n_rings, sensor=sensor,
                          height_norm=height_norm, what=what, fill=fill, extra=extra)
@@ -723,12 +799,8 @@ def ground_scores(engine, clouds: Sequence, *, columns: int, n_rings: int,
     if steep is not None:   # the veto written into the bins by the steep bins' kernel
         probs = [_vetoed(p, im, *steep, d) for p, im, d in zip(probs, imgs, dists)]
     else:
-        # numbers in [0, 1] (NaN: 0), checked on the bins, so the points' scores need no check
-        probs = [_in_unit_range(p) for p in probs]
-    t3 = time.perf_counter()
-    out = [backproject(p, im, fill=0.0) for p, im in zip(probs, imgs)]
+        probs = list(probs)
     if timings is not None:
         timings.update(encode=(t1 - t0) * 1e3, infer=(t2 - t1) * 1e3,
-                       calibrate=(t3 - t2) * 1e3,
-                       backproject=(time.perf_counter() - t3) * 1e3)
-    return out
+                       calibrate=(time.perf_counter() - t2) * 1e3)
+    return probs, imgs

@@ -17,7 +17,15 @@ import numpy as np
 
 from ..methods import SCORES_IN_RANGE, GroundSegmenter, MethodConfig
 from . import MODEL_NAMES
-from .inference import Engine, choose_precision, encode_frame, ground_scores, resolve_precision
+from .inference import (
+    Engine,
+    choose_precision,
+    encode_frame,
+    ground_bins,
+    ground_scores,
+    refine_bins,
+    resolve_precision,
+)
 
 __all__ = ["CNNConfig", "CNNSegmenter", "network_cloud", "calibrate_weights", "resolve_backend",
            "INT8_FIRST", "HEIGHT_ENVELOPE", "TILT_ENVELOPE"]
@@ -539,18 +547,23 @@ class CNNSegmenter(GroundSegmenter):
         h = self._setting("refine_height")
         return float(h) if h else None
 
-    def _refine(self, cloud, score, cells=None, timings=None):
-        """``score`` after the per-point refinement (as it is where that is off); ``cells``: a
-        :meth:`_cells_beside` job; ``timings`` receives ``refine`` (ms, waiting for the cells
-        included)."""
+    def _refined(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
+        """The ground probabilities of valid-only clouds (``sensor`` as :meth:`_scores`),
+        refined where the refinement is on: then each cloud's bin probabilities are
+        back-projected inside the refinement's kernel
+        (:func:`pcground.cnn.inference.refine_bins`: the same scores as ``refine_scores`` of
+        :meth:`_scores`, without a pass of their own), and ``timings["refine"]`` (ms, waiting
+        for the cells included) takes in the back-projection (no ``"backproject"``)."""
         h = self.refine_height
         if h is None:
-            return score
-        from .inference import refine_scores
-
+            return self._scores(clouds, timings, sensor)
+        cells = [self._cells_beside(c) for c in clouds]   # on a helper, beside the network
+        probs, imgs = ground_bins(self.engine, clouds, timings=timings, steep=self.steep,
+                                  far_gain=self.far_gain, **self._encoding(sensor))
         t0 = time.perf_counter()
-        out = refine_scores(cloud.xyz, score, self.threshold, float(h),
-                            cells=cells.result() if cells is not None else None)
+        out = [refine_bins(c.xyz, p, im.index, self.threshold, float(h),
+                           cells=cc.result() if cc is not None else None)
+               for c, p, im, cc in zip(clouds, probs, imgs, cells)]
         if timings is not None:
             timings["refine"] = (time.perf_counter() - t0) * 1e3
         return out
@@ -704,15 +717,12 @@ class CNNSegmenter(GroundSegmenter):
             return self._fallback(cloud, setup, why, timings)
         if which == "anybeam":
             net = self._anybeam()
-            cells = net._cells_beside(net_cloud)
-            score = net._refine(net_cloud, net._scores([net_cloud], timings,
-                                                       sensor=setup.sensor)[0], cells, timings)
+            score = net._refined([net_cloud], timings, sensor=setup.sensor)[0]
             return score, score >= net.threshold, {
                 "detected": setup.to_dict(), "engine": net.engine_info,
                 "weights_used": {"anybeam": net.weights_path, "reason": self._coverage(setup)},
                 SCORES_IN_RANGE: True}
-        cells = self._cells_beside(net_cloud)
-        score = self._refine(net_cloud, self._scores([net_cloud], timings)[0], cells, timings)
+        score = self._refined([net_cloud], timings)[0]
         # ground_scores' bins in [0, 1], and the refinement's gate in [0, 1]
         return score, score >= self.threshold, {"detected": setup.to_dict(),
                                                 "engine": self.engine_info,
@@ -760,10 +770,8 @@ class CNNSegmenter(GroundSegmenter):
             else:
                 batch.append((i, c, net_cloud, setup))
         if batch:
-            nets = [b[2] for b in batch]
-            cells = [self._cells_beside(nc) for nc in nets]   # (started during the detection)
-            scores = [self._refine(nc, sc, cc) for nc, sc, cc in
-                      zip(nets, self._scores(nets), cells)]
+            # (the refinement's cells started during the detection)
+            scores = self._refined([b[2] for b in batch])
             total = (time.perf_counter() - t0) * 1e3
             for (i, c, _, setup), sub_score in zip(batch, scores):
                 s = np.zeros(len(c), np.float32)

@@ -82,6 +82,66 @@ def test_refine_scores_takes_the_cells_computed_beforehand():
         refine_scores(xyz[:-1], score, 0.5, 0.3)
 
 
+def test_refine_bins_is_refine_scores_of_the_back_projected_bins():
+    """The CNN's refinement from its bins (the back-projection inside the refinement's kernel):
+    bit for bit refine_scores of the points' back-projected scores, with the bins as
+    ground_scores makes them (NaN 0, the rest clipped into [0, 1]) and 0 for a point without a
+    bin (-1, or an index beyond the image); its inputs checked."""
+    from pcground.cnn.inference import _in_unit_range, refine_bins, refine_cells
+    from pcground.encoding import backproject
+
+    xyz, is_box = _scene(4)
+    rng = np.random.default_rng(4)
+    prob = rng.uniform(0.0, 1.0, (16, 40)).astype(np.float32)
+    index = rng.integers(0, prob.size, len(xyz)).astype(np.int32)
+    # the box's points in bins of their own that score ground: the gate must act
+    box_bins = rng.integers(0, 40, is_box.sum())
+    index[is_box] = box_bins
+    prob.reshape(-1)[:40] = 0.95
+    index[rng.random(len(xyz)) < 0.02] = -1
+    index[:3] = prob.size + np.arange(3)   # beyond the image: no bin
+    bad = prob.copy()
+    bad.reshape(-1)[[50, 51, 52, 53]] = [np.nan, 1.5, -0.25, np.inf]
+    cells = refine_cells(xyz)
+    for p in (prob, bad):
+        want = refine_scores(xyz, backproject(_in_unit_range(p), index, fill=0.0), 0.5, 0.3,
+                             cells=cells)
+        got = refine_bins(xyz, p, index, 0.5, 0.3, cells=cells)
+        assert got.dtype == np.float32 and got.shape == (len(xyz),)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(refine_bins(xyz, p, index, 0.5, 0.3), want)  # own cells
+    assert (got[is_box] < 0.5).mean() > 0.5 and np.isfinite(got).all()
+    assert (got[:3] == 0).all() and (got[index == -1] == 0).all()
+    assert refine_bins(np.zeros((0, 3), np.float32), prob, np.zeros(0, np.int32), 0.5,
+                       0.3).shape == (0,)
+    with pytest.raises(ValueError, match="xyz must be"):
+        refine_bins(xyz[:-1], prob, index, 0.5, 0.3)
+    with pytest.raises(ValueError, match="bin index must be 1-D"):
+        refine_bins(xyz, prob, index[:, None], 0.5, 0.3)
+    with pytest.raises(ValueError, match=r"bin probabilities must be \(R, C\)"):
+        refine_bins(xyz, prob.reshape(-1), index, 0.5, 0.3)
+    with pytest.raises(ValueError, match="cells must be int32"):
+        refine_bins(xyz, prob, index, 0.5, 0.3, cells=refine_cells(xyz[:-1]))
+    with pytest.raises(ValueError, match="positive"):
+        refine_bins(xyz, prob, index, 0.5, band=0.0, height=0.3)
+
+
+def test_gate_bins_kernel_refuses_ids_of_another_number_of_points():
+    """The kernel itself checks the bin and cell ids' lengths (no read beyond an array)."""
+    from pcground._kernels.refine import gate_bins
+    from pcground.cnn.inference import REFINE_ITERATIONS, refine_cells
+
+    xyz, _ = _scene(5)
+    cell, start = refine_cells(xyz)
+    pred = np.full(10, 0.9, np.float32)
+    with pytest.raises(ValueError, match="refine bins"):
+        gate_bins(xyz, pred, np.zeros(len(xyz) - 1, np.int32), cell, start, np.float32(0.5),
+                  0.3, 0.1, 30, 0.15, REFINE_ITERATIONS)
+    with pytest.raises(ValueError, match="refine bins"):
+        gate_bins(xyz, pred, np.zeros(len(xyz), np.int32), cell[:-1], start, np.float32(0.5),
+                  0.3, 0.1, 30, 0.15, REFINE_ITERATIONS)
+
+
 def _refine_reference(xyz, score, threshold, height, band=0.1, min_points=30, inlier=0.15):
     """refine_scores in plain numpy: each cell's least-squares plane of its points scoring
     >= threshold, refitted to the points from 1 m below to ``inlier`` above it until they stay
@@ -466,11 +526,11 @@ def test_far_gain_and_veto_with_the_ranges_given_are_the_same():
         steep_bins(img, 30.0, 0.05, dist=np.ascontiguousarray(dist[:, :3]))
 
 
-def test_the_veto_kernel_is_the_steep_bins_at_zero_with_the_range_check():
+def test_the_veto_kernel_is_the_steep_bins_at_zero():
     """ground_scores' veto inside the steep bins' kernel: the probabilities with the steep
     bins at 0, in place where they are writable (a read-only array is copied, not written);
-    a NaN or an out-of-range value outside the steep bins goes through _in_unit_range (NaN 0,
-    the rest clipped), one inside them is 0."""
+    a NaN or an out-of-range value outside the steep bins stays for the range check that
+    follows (_in_unit_range: NaN 0, the rest clipped), one inside them is 0."""
     from pcground.cnn.inference import _in_unit_range, _vetoed, bin_ranges, steep_bins
 
     rng = np.random.default_rng(9)
@@ -487,8 +547,11 @@ def test_the_veto_kernel_is_the_steep_bins_at_zero_with_the_range_check():
     bad = p.copy()
     r, c = np.argwhere(~steep)[:3].T
     bad[r[0], c[0]], bad[r[1], c[1]], bad[r[2], c[2]] = np.nan, 1.5, -0.25
-    got = _vetoed(bad, img, 30.0, 0.05, bin_ranges(img))
-    np.testing.assert_array_equal(got, _in_unit_range(np.where(steep, np.float32(0.0), bad)))
+    got = _vetoed(bad.copy(), img, 30.0, 0.05, bin_ranges(img))
+    # outside the steep bins the values stay for ground_scores' / refine_bins' range check
+    np.testing.assert_array_equal(got, np.where(steep, np.float32(0.0), bad))
+    assert np.isnan(got[r[0], c[0]]) and got[r[1], c[1]] == 1.5 and got[r[2], c[2]] == -0.25
+    got = _in_unit_range(got)
     assert got[r[0], c[0]] == 0.0 and got[r[1], c[1]] == 1.0 and got[r[2], c[2]] == 0.0
     inside = p.copy()
     inside[steep] = np.nan   # vetoed: 0, and the check passes

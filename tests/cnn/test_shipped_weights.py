@@ -41,19 +41,21 @@ def test_shipped_weights_load_and_record_their_training(model):
 
 def test_default_reports_the_time_of_every_stage():
     """The default's ``timings``: every stage of its pipeline, none negative, adding up to no
-    more than the whole call (what bench_cnn.py's per-stage rows read)."""
+    more than the whole call (what bench_cnn.py's per-stage rows read); the back-projection is
+    a stage of its own only without the refinement (with it, it runs in the refinement's
+    kernel)."""
     from pcground import sim
 
     seg = pcground.make_segmenter("cnn")
     assert seg.refine_height and seg.steep  # the stages below all run
     cloud, _ = sim.scan(sim.scenes.urban(seed=3), seed=3)
     res = seg.segment(cloud)
-    stages = ("input", "detect", "encode", "infer", "calibrate", "backproject", "refine")
+    stages = ("input", "detect", "encode", "infer", "calibrate", "refine")
     assert set(res.timings) == {*stages, "total"}
     assert all(res.timings[k] >= 0 for k in stages)
     assert sum(res.timings[k] for k in stages) <= res.timings["total"]
     off = pcground.make_segmenter("cnn", refine_height=0).segment(cloud)
-    assert "refine" not in off.timings and "encode" in off.timings
+    assert set(off.timings) == {*stages[:-1], "backproject", "total"}
 
 
 def test_cnn_is_the_default():

@@ -85,7 +85,8 @@ def test_segmenter_from_trained_weights(tiny_run):
     from pcground.evaluation import evaluate
 
     m = evaluate(res, ground)
-    assert m.f1 > 0.85 and set(res.timings) >= {"encode", "infer", "backproject", "total"}
+    assert m.f1 > 0.85 and set(res.timings) >= {"encode", "infer", "total"}
+    assert ("refine" if seg.refine_height else "backproject") in res.timings
     batch = seg.segment_batch([cloud, cloud])
     np.testing.assert_allclose(batch[0].score, res.score, atol=1e-5)
 
