@@ -10,7 +10,8 @@ Run: ``python benchmarks/bench_cnn.py [--part accuracy,speed,stream,load,first-c
 * ``speed``: the whole pipeline per 124k-point KITTI frame (sensor detection + encode +
   network + back-projection; ring recovery and detection also alone), every backend x
   precision x threads, batch 1 (and batch 4 with adaptive threads), network-only time, and
-  the pipeline around the network, all as ratios to Patchwork++ measured in the same process;
+  the pipeline around the network (also alternated with Patchwork++ frame by frame), all as
+  ratios to Patchwork++ measured in the same process;
   then each model's default (backend, precision and threads auto; and with
   ``backend="torch"`` where the default is onnxruntime) timed alternately with Patchwork++,
   frame by frame, each engine on its own (the median of the per-pair ratios: robust to a
@@ -191,8 +192,15 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
                                for c in sample]))
     around = float(np.median([median_ms(lambda c=c: backproject(p, encode(c, 360, prof)),
                                         repeat) for c in sample]))
+    # the same alternated with Patchwork++ frame by frame: both sides of each ratio in one
+    # phase of a noisy machine (the block medians above are minutes apart)
+    pts = [c.to_numpy() for c in sample]
+    alt, pw_alt = alternate({"around": lambda i: backproject(p, encode(sample[i], 360, prof))},
+                            lambda i: pw_mask(pts[i]), list(range(len(sample))), repeat)
     print(f"ring recovery {ring_ms:.2f} ms; ring recovery + encode + back-projection "
-          f"{around:.2f} ms = {around / pw:.3f}x Patchwork++ (target <= 0.1x)")
+          f"{around:.2f} ms = {around / pw:.3f}x Patchwork++ (target <= 0.1x); alternated with "
+          f"Patchwork++ frame by frame {alt['around']:.3f}x (Patchwork++ {pw_alt:.2f} ms; "
+          "median of per-pair ratios)")
     # what the segmenter runs instead of ring recovery: sensor="auto" detection
     from pcground.autodetect import detect_setup
 
@@ -219,7 +227,7 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
           f"{eng['precision']} here; backend='torch' with precision='auto' runs {torch_auto}")
     print("| model | engine | pipeline b1 ms | x PW++ | network ms | b4 ms/frame | x PW++ |")
     print("|---|---|---:|---:|---:|---:|---:|")
-    res = {"pw": pw, "around": around, "rows": {}}
+    res = {"pw": pw, "around": around, "around_alternated": alt["around"], "rows": {}}
     for m in models:
         for label, params in _engines(m, ncores, info):
             seg = pcground.make_segmenter("cnn", **params)

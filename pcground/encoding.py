@@ -137,13 +137,16 @@ def encode(
 
     limits.check("MAX_RINGS", r_count, "n_rings")
     limits.check("MAX_GRID_CELLS", r_count * int(columns), "range image rings x columns")
+    # the azimuth positions (of x and y alone: a height offset leaves them) on a helper thread
+    # where one is free, beside the ring recovery, unless a caller started them already
+    positions = _positions_beside(c, int(columns))
     rg = rings_of(c, prof, rings) if len(c) else np.zeros(0, np.int32)
     xyz = c.xyz
     if height_offset:
         xyz = np.ascontiguousarray(xyz + np.float32([0.0, 0.0, height_offset]))
     inten = c.intensity if c.intensity is not None else np.zeros(len(c), np.float32)
     valid = np.ascontiguousarray(c.valid, dtype=np.bool_)
-    pos, rng = _positions(c, xyz, int(columns))
+    pos, rng = positions.result()
     index, sums, counts = bin_points(xyz, np.ascontiguousarray(inten, np.float32), rg, valid,
                                      r_count, int(columns), pos, rng)
     data = np.empty((3 + len(extra), r_count, int(columns)), dtype=np.float32)
@@ -167,16 +170,19 @@ def encode(
 AZIMUTH_AHEAD = "_azimuth"
 
 
-def _positions(c, xyz: np.ndarray, columns: int) -> tuple[np.ndarray, np.ndarray]:
-    """The fractional columns and horizontal ranges of ``xyz`` (the points :func:`encode`
-    bins): those computed ahead (:data:`AZIMUTH_AHEAD`) where they are of this very array and
-    column count, else computed now."""
+def _positions_beside(c, columns: int):
+    """The fractional columns and horizontal ranges of the points of ``c`` (what
+    :func:`encode` bins) as a job whose ``result()`` gives them: the one computed ahead
+    (:data:`AZIMUTH_AHEAD`) where it is of this very array and column count, else one started
+    now on a helper thread where :func:`pcground.runtime.run_beside` finds a core free (run at
+    ``result()`` otherwise)."""
     from ._kernels import kernel_or_form
+    from .runtime import run_beside
 
     ahead = c.meta.get(AZIMUTH_AHEAD)
-    if ahead is not None and ahead[0] is xyz and ahead[1] == columns:
-        return ahead[2].result()
-    return kernel_or_form("encoding", "azimuth_positions")(xyz, columns)
+    if ahead is not None and ahead[0] is c.xyz and ahead[1] == columns:
+        return ahead[2]
+    return run_beside(len(c), kernel_or_form("encoding", "azimuth_positions"), c.xyz, columns)
 
 
 def check_extra(extra: Sequence[str]) -> tuple[str, ...]:

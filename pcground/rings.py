@@ -28,6 +28,7 @@ profile's own numbering (e.g. nuScenes' HDL-32E counts from the bottom beam).
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -70,10 +71,15 @@ def _ring_elevation_medians(el: np.ndarray, rings: np.ndarray, n: int) -> np.nda
 
 
 def _falls(med: np.ndarray, tolerance: float = 0.9) -> bool:
-    m = med[np.isfinite(med)]
-    if m.size < 2:
+    """Whether at least ``tolerance`` of the steps between consecutive finite values of
+    ``med`` (the rings' mean slopes, top first) go down; True with fewer than two. In Python
+    over the rings' few values: the five numpy calls it took before cost 0.1 ms a frame after
+    another method's work had run (2026-12-25)."""
+    m = [v for v in np.asarray(med, dtype=np.float64).tolist() if math.isfinite(v)]
+    if len(m) < 2:
         return True
-    return float(np.mean(np.diff(m) < 0)) >= tolerance
+    down = sum(1 for a, b in zip(m, m[1:]) if b - a < 0.0)
+    return down / (len(m) - 1) >= tolerance
 
 
 def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
@@ -99,16 +105,15 @@ def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
 
 def _ring_mean_slope(xyz: np.ndarray, valid: np.ndarray, rings: np.ndarray, n: int,
                      stride: int) -> np.ndarray:
-    """Per-ring mean of z / ||(x, y)|| (tangent of the elevation) over every ``stride``-th
-    point; NaN for rings without such a point. (numpy: a few thousand points, and one kernel
-    less to compile on a first call.)"""
-    x, y, z = (xyz[::stride, k].astype(np.float64) for k in range(3))
-    r = rings[::stride]
-    d = np.hypot(x, y)
-    ok = valid[::stride] & (r >= 0) & (r < n) & (d > 1e-3)
-    sums = np.bincount(r[ok], weights=z[ok] / d[ok], minlength=n)[:n]
-    counts = np.bincount(r[ok], minlength=n)[:n]
-    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    """Per-ring mean of z / ||(x, y)|| (the tangent of the elevation) over every
+    ``stride``-th point; NaN for rings without such a point (the kernel
+    ``rings.ring_mean_slopes``: one pass over the sample, against about a dozen numpy passes
+    over its copies, 158 us per KITTI frame)."""
+    from ._kernels import kernels
+
+    return kernels("rings", "ring_mean_slopes")(
+        np.ascontiguousarray(xyz, dtype=np.float32), np.ascontiguousarray(valid, np.bool_),
+        np.ascontiguousarray(rings, np.int32), int(n), int(stride))
 
 
 def _merge_splinters(rings: np.ndarray, valid: np.ndarray, n: int, share: float = 0.02):

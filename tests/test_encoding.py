@@ -245,13 +245,48 @@ def test_encode_takes_azimuth_positions_computed_ahead_for_these_points_only(urb
     short, job = with_job(cloud.xyz, 360, (pos[:-1], rng[:-1]))
     with pytest.raises(ValueError, match="azimuth positions of another number of points"):
         encode(short, 360)
-    # of another array (a copy), of another column count, with a height offset: not taken
-    for xyz, columns, kw in ((cloud.xyz.copy(), 360, {}), (cloud.xyz, 720, {}),
-                             (cloud.xyz, 360, {"height_offset": 0.5})):
+    # of another array (a copy), of another column count: not taken
+    for xyz, columns in ((cloud.xyz.copy(), 360), (cloud.xyz, 720)):
         other, job = with_job(xyz, columns, (pos[:-1], rng[:-1]))
-        np.testing.assert_array_equal(encode(other, 360, **kw).data,
-                                      encode(cloud, 360, **kw).data)
+        np.testing.assert_array_equal(encode(other, 360).data, encode(cloud, 360).data)
         assert job.asked == 0
+    # with a height offset: taken (the positions are of x and y alone)
+    shifted, job = with_job(cloud.xyz, 360, (pos, rng))
+    np.testing.assert_array_equal(encode(shifted, 360, height_offset=0.5).data,
+                                  encode(cloud, 360, height_offset=0.5).data)
+    assert job.asked == 1
+
+
+def test_encode_computes_the_positions_beside_the_ring_recovery(urban_scan, monkeypatch):
+    """Without positions computed ahead, encode hands the azimuth positions to
+    runtime.run_beside (a helper thread where a core is free) before it recovers the rings,
+    and the image is the one computed on the calling thread alone."""
+    from pcground import encoding, runtime
+
+    cloud = urban_scan[0]
+    events = []
+    real_beside, real_rings = runtime.run_beside, encoding.rings_of
+
+    def beside(n, fn, *args):
+        events.append(("beside", getattr(fn, "__name__", None) or fn.name, n))
+        return real_beside(n, fn, *args)
+
+    def rings_of(*args, **kw):
+        events.append(("rings",))
+        return real_rings(*args, **kw)
+
+    monkeypatch.setattr(runtime, "run_beside", beside)
+    monkeypatch.setattr(encoding, "rings_of", rings_of)
+    img = encode(cloud, 360)
+    assert events == [("beside", "azimuth_positions", len(cloud)), ("rings",)]
+    monkeypatch.undo()
+    runtime.set_kernel_threads(1)   # every step on the calling thread
+    try:
+        alone = encode(cloud, 360)
+    finally:
+        runtime.set_kernel_threads(None)
+    for a, b in ((img.data, alone.data), (img.index, alone.index), (img.rings, alone.rings)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_bin_points_refuses_positions_of_another_length():

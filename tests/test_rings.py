@@ -89,3 +89,44 @@ def test_argoverse_merged_cloud():
     assert len(np.unique(rings)) >= 30
     med = _median_elevation(xyz, rings, (0.0, 0.0, 1.9))
     assert np.all(np.diff(med) < 0)
+
+
+def _mean_slope_reference(xyz, valid, rings, n, stride):
+    """The scan-order check's per-ring mean of z / ||(x, y)|| in numpy."""
+    x, y, z = (xyz[::stride, k].astype(np.float64) for k in range(3))
+    r = rings[::stride]
+    d = np.hypot(x, y)
+    ok = valid[::stride] & (r >= 0) & (r < n) & (d > 1e-3)
+    sums = np.bincount(r[ok], weights=z[ok] / d[ok], minlength=n)[:n]
+    counts = np.bincount(r[ok], minlength=n)[:n]
+    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+
+def test_ring_mean_slopes_kernel_is_the_numpy_sums(urban_scan):
+    """The scan-order check's per-ring elevation slopes: the kernel's values bit for bit those
+    of numpy's bincount sums, on a scan and on random points with rings outside [0, n),
+    invalid points and points on the z axis; NaN for a ring without a sampled point; ids of
+    another length refused."""
+    from pcground._kernels.rings import front_crossing_rings, ring_mean_slopes
+
+    cloud = urban_scan[0]
+    valid = np.ascontiguousarray(cloud.valid)
+    rings = front_crossing_rings(cloud.xyz, valid)
+    for n, stride in ((64, 1), (64, len(cloud) // 6400), (40, 7)):
+        got = ring_mean_slopes(cloud.xyz, valid, rings, n, stride)
+        assert got.shape == (n,) and got.dtype == np.float64
+        np.testing.assert_array_equal(got, _mean_slope_reference(cloud.xyz, valid, rings, n,
+                                                                 stride))
+    assert np.all(np.diff(got[np.isfinite(got)]) < 0.01)   # the rings fall (top first)
+    rng = np.random.default_rng(5)
+    for m in (1, 17, 2500):
+        xyz = rng.normal(0.0, 10.0, (m, 3)).astype(np.float32)
+        xyz[rng.random(m) < 0.1, :2] = 0.0
+        ok = rng.random(m) > 0.2
+        r = rng.integers(-2, 30, m).astype(np.int32)
+        for n, stride in ((1, 1), (30, 3), (45, 1), (30, 50)):
+            np.testing.assert_array_equal(ring_mean_slopes(xyz, ok, r, n, stride),
+                                          _mean_slope_reference(xyz, ok, r, n, stride))
+    assert np.isnan(ring_mean_slopes(xyz, ok, r, 45, 1)[30:]).all()   # no point in them
+    with pytest.raises(ValueError, match="another number of points"):
+        ring_mean_slopes(xyz, ok[:-1], r, 30, 1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -24,20 +26,62 @@ def front_crossing_rings(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """
     n = xyz.shape[0]
     out = np.empty(n, dtype=np.int32)
-    ring = 0
-    have_prev = False
+    ring = np.int32(0)
+    # whether the last valid point lay in [-90 deg, 0): False before the first one, so no
+    # crossing there. The tests and the kept state are selects, not jumps (0.16 against
+    # 0.20 ms per KITTI frame with the branches)
     prev_neg = False
     for i in range(n):
-        if valid[i]:
-            x = xyz[i, 0]
-            y = xyz[i, 1]
-            # atan2(y, x) in [0, 90 deg) <=> x > 0, y >= 0; in [-90 deg, 0) <=> x >= 0, y < 0
-            now_pos = x > 0.0 and y >= 0.0
-            if have_prev and prev_neg and now_pos:
-                ring += 1
-            prev_neg = x >= 0.0 and y < 0.0
-            have_prev = True
+        v = valid[i]
+        x = xyz[i, 0]
+        y = xyz[i, 1]
+        # atan2(y, x) in [0, 90 deg) <=> x > 0, y >= 0; in [-90 deg, 0) <=> x >= 0, y < 0
+        ring += np.int32(v & (x > 0.0) & (y >= 0.0) & prev_neg)
+        prev_neg = ((x >= 0.0) & (y < 0.0)) if v else prev_neg
         out[i] = ring
+    return out
+
+
+@njit(cache=True, nogil=True)
+def ring_mean_slopes(xyz: np.ndarray, valid: np.ndarray, rings: np.ndarray, n: int,
+                     stride: int) -> np.ndarray:
+    """Per-ring mean of ``z / hypot(x, y)`` (the tangent of the elevation) over every
+    ``stride``-th point (from the first) that is valid, has a ring in [0, ``n``) and lies more
+    than 1 mm from the z axis; NaN for a ring without one. The sums run in float64 in point
+    order, as ``numpy.bincount``'s with weights do.
+
+    Parameters
+    ----------
+    xyz : float32 (N, 3); valid : bool (N,); rings : int32 (N,)
+    n : int
+        Rings.
+    stride : int
+        >= 1.
+
+    Returns
+    -------
+    float64 (n,)
+    """
+    m = xyz.shape[0]
+    if valid.shape[0] != m or rings.shape[0] != m:
+        raise ValueError("ring mean slopes: valid flags or rings of another number of points")
+    step = stride if stride > 1 else 1
+    sums = np.empty(n, dtype=np.float64)
+    sums[:] = 0.0
+    counts = np.empty(n, dtype=np.int64)
+    counts[:] = 0
+    for i in range(0, m, step):
+        r = rings[i]
+        if valid[i] and r >= 0 and r < n:
+            x = np.float64(xyz[i, 0])
+            y = np.float64(xyz[i, 1])
+            d = math.hypot(x, y)
+            if d > 1e-3:
+                sums[r] += np.float64(xyz[i, 2]) / d
+                counts[r] += 1
+    out = np.empty(n, dtype=np.float64)
+    for k in range(n):
+        out[k] = sums[k] / counts[k] if counts[k] > 0 else np.nan
     return out
 
 

@@ -242,14 +242,14 @@ def test_cnn_takes_the_azimuth_positions_started_during_the_detection(urban_scan
     from pcground import encoding, runtime
     from pcground.cnn.segmenter import HEIGHT_ENVELOPE
 
-    real_positions = encoding._positions
+    real_positions = encoding._positions_beside
     real_queue = {"soon": runtime.queue_beside, "late": runtime.queue_late}
     taken, queued = [], []
 
-    def positions(c, xyz, columns):
+    def positions(c, columns):
         ahead = c.meta.get(encoding.AZIMUTH_AHEAD)
-        taken.append(None if ahead is None else (ahead[0] is xyz and ahead[1] == columns))
-        return real_positions(c, xyz, columns)
+        taken.append(None if ahead is None else (ahead[0] is c.xyz and ahead[1] == columns))
+        return real_positions(c, columns)
 
     def queue(when):
         def q(n, fn, *args):
@@ -257,7 +257,7 @@ def test_cnn_takes_the_azimuth_positions_started_during_the_detection(urban_scan
             return real_queue[when](n, fn, *args)
         return q
 
-    monkeypatch.setattr(encoding, "_positions", positions)
+    monkeypatch.setattr(encoding, "_positions_beside", positions)
     monkeypatch.setattr(runtime, "queue_beside", queue("soon"))
     monkeypatch.setattr(runtime, "queue_late", queue("late"))
     cloud = urban_scan[0]
@@ -270,8 +270,8 @@ def test_cnn_takes_the_azimuth_positions_started_during_the_detection(urban_scan
     taken.clear()
     b = seg.segment(high)
     assert taken == [False]
-    monkeypatch.setattr(encoding, "_positions", lambda c, xyz, columns: real_positions(
-        _without_ahead(c), xyz, columns))
+    monkeypatch.setattr(encoding, "_positions_beside", lambda c, columns: real_positions(
+        _without_ahead(c), columns))
     for scan, res in ((cloud, a), (high, b)):
         np.testing.assert_array_equal(res.score,
                                       pcground.make_segmenter("cnn").segment(scan).score)
