@@ -1,6 +1,8 @@
-"""The benchmark scripts' own bookkeeping (benchmarks/bench_cv.py): which recipe variant a run
-is, where its runs are cached and which grid point it installs. The scripts' figures come from
-running them (docs/); these tests keep their caches from handing out the wrong runs."""
+"""The benchmark scripts' own bookkeeping (benchmarks/bench_cv.py; bench_cnn.py's and
+bench_encoding.py's measuring helpers): which recipe variant a run is, where its runs are cached
+and which grid point it installs, how a ratio or a memory figure is taken. The scripts' figures
+come from running them (docs/); these tests keep their caches from handing out the wrong runs
+and their helpers from measuring the wrong thing."""
 
 import argparse
 import contextlib
@@ -486,3 +488,23 @@ def test_stream_times_every_call_after_a_sleep_with_the_policy_on_and_off(monkey
     assert gaps[:half] == [gap] * half and gaps[half:] == [float("inf")] * half
     table = capsys.readouterr().out
     assert "| m1 (onnxruntime fp32) | on |" in table and "| m2 (onnxruntime fp32) | off |" in table
+
+
+def test_encoding_memory_is_the_resident_growth_of_one_call(tmp_path, urban_scan):
+    """bench_encoding's memory row: the resident set's growth during one encode +
+    back-projection, in a child process whose allocator unmaps every large block when it is
+    freed (tracemalloc misses the numba kernels' arrays). The peak covers the outputs that stay
+    (the image, the index map and the values: over 8 bytes a point) and the temporaries that do
+    not (azimuth positions and float64 ranges: 12 bytes a point, not all held at the peak)."""
+    from pcground import io
+
+    with _benchmarks_on_path():
+        bench_encoding = importlib.import_module("bench_encoding")
+    cloud = urban_scan[0]
+    frame = tmp_path / "scan.bin"
+    io.write_kitti_bin(frame, np.c_[cloud.xyz, cloud.intensity].astype(np.float32))
+    peak, gone = bench_encoding.peak_memory_mb(frame)
+    n_mib = len(cloud) / 2**20
+    assert peak > gone > 8 * n_mib, (peak, gone, len(cloud))
+    assert peak - gone > 8 * n_mib   # what stays: the index map and the values at least
+    assert np.isnan(bench_encoding.peak_memory_mb(tmp_path / "missing.bin")).all()

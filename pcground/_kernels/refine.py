@@ -264,13 +264,15 @@ def height_above_ground(xyz, ground, r_edges, n_sectors, min_points, inlier, ite
 
 
 @njit(cache=True, nogil=True)
-def _gate_into(xyz, score, cell, start, threshold, height, band, min_points, inlier,
-               iterations, out):
-    """``score`` times the height gate (:func:`gate_scores`) into ``out`` (which may be
-    ``score`` itself)."""
+def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, inlier,
+                iterations):
+    """``score`` times the height gate of :func:`pcground.cnn.inference.refine_scores`, with
+    the planes fitted to the points scoring at least ``threshold``, given every point's cell
+    and the cells' ``start`` (:func:`assign_cells`); float32 (N,)."""
     n = xyz.shape[0]
     planes, have = _fit_planes(xyz, score, threshold, cell, start, min_points, inlier,
                                iterations)
+    out = np.empty(n, dtype=np.float32)
     top = height + 0.5 * band
     for i in range(n):
         k = cell[i]
@@ -284,16 +286,6 @@ def _gate_into(xyz, score, cell, start, threshold, height, band, min_points, inl
 
 
 @njit(cache=True, nogil=True)
-def gate_scores(xyz, score, cell, start, threshold, height, band, min_points, inlier,
-                iterations):
-    """``score`` times the height gate of :func:`pcground.cnn.inference.refine_scores`, with
-    the planes fitted to the points scoring at least ``threshold``, given every point's cell
-    and the cells' ``start`` (:func:`assign_cells`); float32 (N,)."""
-    return _gate_into(xyz, score, cell, start, threshold, height, band, min_points, inlier,
-                      iterations, np.empty(xyz.shape[0], dtype=np.float32))
-
-
-@njit(cache=True, nogil=True)
 def gate_bins(xyz, pred, index, cell, start, threshold, height, band, min_points, inlier,
               iterations):
     """:func:`gate_scores` of the points' scores back-projected from their bins, in one
@@ -301,8 +293,9 @@ def gate_bins(xyz, pred, index, cell, start, threshold, height, band, min_points
     ``index`` (int32 (N,), each point's flat bin; -1 or beyond ``pred``: no bin, score 0),
     each a number in [0, 1] (NaN: 0, the rest clipped, as
     :func:`pcground.cnn.inference.ground_scores` makes its bins'). The same float32 (N,), bit
-    for bit, as ``gate_scores(xyz, backproject_1(clip(pred), index, 0), ...)``, with the gate
-    written into the back-projected scores' array."""
+    for bit, as ``gate_scores(xyz, backproject_1(clip(pred), index, 0), ...)``. (It calls
+    :func:`gate_scores` itself: a gate of its own, written into the scores' array, compiled
+    0.25-0.45 s longer on a cold first call.)"""
     n = xyz.shape[0]
     if index.shape[0] != n or cell.shape[0] != n:
         raise ValueError("refine bins: bin or cell ids of another number of points")
@@ -315,8 +308,8 @@ def gate_bins(xyz, pred, index, cell, start, threshold, height, band, min_points
         v = pred[b] if (b >= 0 and b < size) else zero
         v = v if v >= zero else zero   # NaN too
         score[i] = v if v <= one else one
-    return _gate_into(xyz, score, cell, start, threshold, height, band, min_points, inlier,
-                      iterations, score)
+    return gate_scores(xyz, score, cell, start, threshold, height, band, min_points, inlier,
+                       iterations)
 
 
 @njit(cache=True, nogil=True)
