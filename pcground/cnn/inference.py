@@ -549,7 +549,8 @@ def refine_bins(xyz: np.ndarray, prob: np.ndarray, index: np.ndarray, threshold:
     """:func:`refine_scores` of the points' back-projected bin probabilities, in one kernel
     call: ``refine_scores(xyz, backproject(p, index, fill=0), ...)`` with ``p`` the bins'
     probabilities as numbers in [0, 1] (NaN: 0, the rest clipped, as :func:`ground_scores`
-    makes them), bit for bit, without the scores' pass and array of their own.
+    makes them), bit for bit, without the Python steps of the back-projection and of the
+    bins' range check.
 
     Parameters
     ----------

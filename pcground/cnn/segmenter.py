@@ -552,8 +552,8 @@ class CNNSegmenter(GroundSegmenter):
         refined where the refinement is on: then each cloud's bin probabilities are
         back-projected inside the refinement's kernel
         (:func:`pcground.cnn.inference.refine_bins`: the same scores as ``refine_scores`` of
-        :meth:`_scores`, without a pass of their own), and ``timings["refine"]`` (ms, waiting
-        for the cells included) takes in the back-projection (no ``"backproject"``)."""
+        :meth:`_scores`, with fewer Python steps), and ``timings["refine"]`` (ms, waiting for
+        the cells included) takes in the back-projection (no ``"backproject"``)."""
         h = self.refine_height
         if h is None:
             return self._scores(clouds, timings, sensor)
