@@ -190,13 +190,16 @@ def speed(models: list[str], clouds, repeat: int, tag: str) -> dict:
     p = np.zeros((64, 360), np.float32)
     ring_ms = float(np.median([median_ms(lambda c=c: rings_of(c, prof), repeat)
                                for c in sample]))
-    around = float(np.median([median_ms(lambda c=c: backproject(p, encode(c, 360, prof)),
-                                        repeat) for c in sample]))
+
+    def around_net(i: int):   # ring recovery + encoding + back-projection of sample[i]
+        return backproject(p, encode(sample[i], 360, prof))
+
+    frames = list(range(len(sample)))
+    around = float(np.median([median_ms(lambda i=i: around_net(i), repeat) for i in frames]))
     # the same alternated with Patchwork++ frame by frame: both sides of each ratio in one
     # phase of a noisy machine (the block medians above are minutes apart)
     pts = [c.to_numpy() for c in sample]
-    alt, pw_alt = alternate({"around": lambda i: backproject(p, encode(sample[i], 360, prof))},
-                            lambda i: pw_mask(pts[i]), list(range(len(sample))), repeat)
+    alt, pw_alt = alternate({"around": around_net}, lambda i: pw_mask(pts[i]), frames, repeat)
     print(f"ring recovery {ring_ms:.2f} ms; ring recovery + encode + back-projection "
           f"{around:.2f} ms = {around / pw:.3f}x Patchwork++ (target <= 0.1x); alternated with "
           f"Patchwork++ frame by frame {alt['around']:.3f}x (Patchwork++ {pw_alt:.2f} ms; "

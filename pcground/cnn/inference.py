@@ -534,7 +534,8 @@ def refine_scores(xyz: np.ndarray, score: np.ndarray, threshold: float, height: 
     """
     from .._kernels import kernels
 
-    xyz, score = _refine_inputs(xyz, score, len(score), height, band)
+    score = np.ascontiguousarray(score, dtype=np.float32)
+    xyz = _refine_points(xyz, len(score), height, band)
     if not len(score):
         return score
     cell, start = _refine_cells_of(xyz, cells, len(score))
@@ -575,7 +576,7 @@ def refine_bins(xyz: np.ndarray, prob: np.ndarray, index: np.ndarray, threshold:
     if prob.ndim != 2:
         raise ValueError(f"bin probabilities must be (R, C), got shape {prob.shape}")
     n = len(index)
-    xyz, _ = _refine_inputs(xyz, None, n, height, band)
+    xyz = _refine_points(xyz, n, height, band)
     if not n:
         return np.zeros(0, dtype=np.float32)
     cell, start = _refine_cells_of(xyz, cells, n)
@@ -584,17 +585,15 @@ def refine_bins(xyz: np.ndarray, prob: np.ndarray, index: np.ndarray, threshold:
         np.float32(threshold), float(height), float(band), 30, 0.15, REFINE_ITERATIONS)
 
 
-def _refine_inputs(xyz, score, n: int, height: float, band: float):
-    """The refinement's points (float32 C-contiguous (n, 3)) and scores (float32 (n,); None
-    stays None), checked with its ``height`` and ``band``."""
+def _refine_points(xyz, n: int, height: float, band: float) -> np.ndarray:
+    """The refinement's points of ``n`` scores, float32 C-contiguous (n, 3), checked with its
+    ``height`` and ``band``."""
     if not (np.isfinite(height) and height > 0) or not (np.isfinite(band) and band > 0):
         raise ValueError(f"refine height and band must be positive, got {height!r}, {band!r}")
     xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-    if score is not None:
-        score = np.ascontiguousarray(score, dtype=np.float32)
     if n and xyz.shape != (n, 3):
         raise ValueError(f"xyz must be ({n}, 3) for {n} scores, got {xyz.shape}")
-    return xyz, score
+    return xyz
 
 
 def _refine_cells_of(xyz: np.ndarray, cells, n: int) -> tuple[np.ndarray, np.ndarray]:

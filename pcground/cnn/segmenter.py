@@ -513,12 +513,6 @@ class CNNSegmenter(GroundSegmenter):
             return None
         return encode_frame(net_cloud, **self._encoding())
 
-    def _scores(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
-        """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
-        only) sets the rows."""
-        return ground_scores(self.engine, clouds, timings=timings, steep=self.steep,
-                             far_gain=self.far_gain, **self._encoding(sensor))
-
     def _setting(self, name: str, default=None):
         """A post-network setting in force: the config's value, or where that is None the
         weights' (``meta[name]``), else ``default``."""
@@ -548,18 +542,20 @@ class CNNSegmenter(GroundSegmenter):
         return float(h) if h else None
 
     def _refined(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
-        """The ground probabilities of valid-only clouds (``sensor`` as :meth:`_scores`),
-        refined where the refinement is on: then each cloud's bin probabilities are
+        """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
+        only) sets the rows. Where the refinement is on, each cloud's bin probabilities are
         back-projected inside the refinement's kernel
         (:func:`pcground.cnn.inference.refine_bins`: the same scores as ``refine_scores`` of
-        :meth:`_scores`, with fewer Python steps), and ``timings["refine"]`` (ms, waiting for
-        the cells included) takes in the back-projection (no ``"backproject"``)."""
+        :func:`~pcground.cnn.inference.ground_scores`' scores, with fewer Python steps), and
+        ``timings["refine"]`` (ms, waiting for the cells included) takes in the
+        back-projection (no ``"backproject"``)."""
+        net = dict(timings=timings, steep=self.steep, far_gain=self.far_gain,
+                   **self._encoding(sensor))
         h = self.refine_height
         if h is None:
-            return self._scores(clouds, timings, sensor)
+            return ground_scores(self.engine, clouds, **net)
         cells = [self._cells_beside(c) for c in clouds]   # on a helper, beside the network
-        probs, imgs = ground_bins(self.engine, clouds, timings=timings, steep=self.steep,
-                                  far_gain=self.far_gain, **self._encoding(sensor))
+        probs, imgs = ground_bins(self.engine, clouds, **net)
         t0 = time.perf_counter()
         out = [refine_bins(c.xyz, p, im.index, self.threshold, float(h),
                            cells=cc.result() if cc is not None else None)
