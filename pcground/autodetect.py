@@ -1330,7 +1330,7 @@ def detect_setup(cloud: Any, sensor: str | SensorProfile | None = AUTO, *,
         return known  # resolved on the whole cloud by GroundSegmenter.segment
     sources: dict[str, str] = {}
     details: dict[str, Any] = {}
-    n_valid = int(np.count_nonzero(c.valid))
+    n_valid = c.n_valid
     given_prof = get_sensor(sensor) if _given(sensor) else None
     if n_valid < MIN_POINTS:
         prof = given_prof or get_sensor("HDL-64E")

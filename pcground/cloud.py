@@ -103,6 +103,16 @@ class Cloud:
         """True when every point is valid."""
         return bool(self.valid.all())
 
+    @property
+    def n_valid(self) -> int:
+        """Number of valid points, counted on first use (the cloud's arrays are not changed
+        in place: :func:`as_cloud` makes them read-only)."""
+        n = self.__dict__.get("_n_valid")
+        if n is None:
+            n = int(np.count_nonzero(self.valid))
+            object.__setattr__(self, "_n_valid", n)
+        return n
+
     def with_attrs(self, **attrs: np.ndarray) -> Cloud:
         """Return a new cloud sharing ``xyz`` with attributes added or replaced."""
         new = dict(self.attrs)
@@ -404,6 +414,9 @@ def as_cloud(
     The input is never modified. A C-contiguous float32 (N, 3) array is used without a copy
     (as a read-only view). Rows with NaN/inf coordinates are kept and flagged invalid.
     """
+    if (type(obj) is Cloud and intensity is None and ring is None and time is None
+            and not attrs and not meta):
+        return obj   # a Cloud as it is (the pipeline's steps pass theirs on: no checks again)
     kind = input_kind(obj)
     if kind == "array_like":
         obj = _as_numpy(obj)

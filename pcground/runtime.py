@@ -252,18 +252,39 @@ def free_cores(cores: int | None = None) -> int:
 
     Reads the machine's count of runnable tasks (``/proc/loadavg``), subtracts this process's
     own runnable threads, and takes the rest from ``cores`` (default
-    :func:`available_cores`). Where ``/proc`` is missing it returns ``cores``.
+    :func:`available_cores`). The count is read again after the scan of this process's
+    threads, and the smaller of the two readings counts: another task that was runnable for
+    a moment only takes no core. Where ``/proc`` is missing it returns ``cores``.
     """
     total = available_cores() if cores is None else int(cores)
     try:
-        running = int(_read_loadavg().split()[3].split(b"/")[0])
+        running = _runnable_tasks()
+        # this process's own runnable threads are counted in ``running`` and are at least the
+        # calling one: with one runnable task in all, nothing else runs (and the scan of this
+        # process's threads, ~60 us, is skipped)
+        if running <= 1:
+            return max(1, total)
+        own = _own_running_threads()
+        # read again after the scan: a task of another process still runnable then is load;
+        # one that ran for a moment (a kernel thread's wake-up) is not (on the 2-core VM such
+        # a reading made 9-17 % of the frames of an L03+deconv-inc run single-threaded,
+        # 2026-12-25)
+        running = min(running, _runnable_tasks())
     except (OSError, ValueError, IndexError):
         return max(1, total)
-    # this process's own runnable threads are counted in ``running`` and are at least the
-    # calling one: with one runnable task in all, nothing else runs (and the scan of this
-    # process's threads, ~60 us, is skipped)
-    others = max(0, running - _own_running_threads()) if running > 1 else 0
+    others = max(0, running - own)
     return max(1, min(total, total - others))
+
+
+def _runnable_tasks() -> int:
+    """The machine's runnable tasks now (``/proc/loadavg``'s fourth field, before the slash).
+
+    Raises
+    ------
+    OSError, ValueError, IndexError
+        ``/proc/loadavg`` missing or not in its format.
+    """
+    return int(_read_loadavg().split()[3].split(b"/")[0])
 
 
 class ThreadPolicy:

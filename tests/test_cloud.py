@@ -224,10 +224,28 @@ def test_open3d_inputs(small_cloud):
 def test_cloud_passthrough_and_subset(small_cloud):
     c = as_cloud(small_cloud)
     assert as_cloud(c) is c
+    # with anything to add, a new cloud, the given one unchanged
+    ring = np.arange(len(c), dtype=np.int32) % 4
+    r = as_cloud(c, ring=ring)
+    assert r is not c and np.array_equal(r.ring, ring) and c.ring is None
+    m = as_cloud(c, meta={"source": "test"})
+    assert m is not c and m.meta["source"] == "test" and "source" not in c.meta
+    assert as_cloud(c, attrs={}) is c and as_cloud(c, meta={}) is c
     s = c.subset(np.arange(10))
     assert len(s) == 10 and s.intensity.shape == (10,)
     assert "Cloud(n=400" in repr(c)
     assert isinstance(c, pcground.Cloud)
+
+
+def test_valid_point_count():
+    pts = np.ones((6, 4), np.float32)
+    pts[1, 0] = np.nan
+    pts[4, 2] = np.inf
+    c = as_cloud(pts)
+    assert c.n_valid == 4 == int(c.valid.sum())
+    assert c.n_valid == 4   # counted once, kept
+    assert as_cloud(np.zeros((0, 3), np.float32)).n_valid == 0
+    assert c.subset(np.array([0, 1, 2])).n_valid == 2
 
 
 def test_array_protocol_objects_torch_tensors():

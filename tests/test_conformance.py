@@ -149,6 +149,15 @@ def test_params_are_recorded(method):
     assert set(extra) <= {"detected", "fallback_used"}
     if s.detects_sensor:
         assert set(extra["detected"]["sources"]) >= {"sensor", "sensor_height"}
+    # each result's params are its own: changing them (their lists too) changes no later
+    # result's and not the segmenter's
+    for v in res.params.values():
+        if isinstance(v, list):
+            v.append("changed")
+    res.params["threshold"] = "changed"
+    again = s.segment(np.array([[10.0, 0.0, -1.73]], np.float32))
+    assert again.params is not res.params
+    assert {k: v for k, v in again.params.items() if k in s.params} == s.params
 
 
 def test_config_builds_from_defaults(method):

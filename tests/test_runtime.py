@@ -156,6 +156,29 @@ def test_free_cores_counts_others_from_the_runnable_tasks(monkeypatch):
     assert free_cores(4) == 1
 
 
+def test_free_cores_takes_no_core_for_a_task_runnable_for_a_moment(monkeypatch):
+    import pcground.runtime as rt
+
+    readings = []
+
+    def read():
+        return f"0.50 0.40 0.30 {readings.pop(0)}/120 4242\n".encode()
+
+    monkeypatch.setattr(rt, "_read_loadavg", read)
+    monkeypatch.setattr(rt, "_own_running_threads", lambda: 1)
+    # another task runnable at the first reading, gone by the one after the thread scan
+    readings[:] = [2, 1]
+    assert free_cores(2) == 2 and not readings
+    # one still runnable then: it takes a core
+    readings[:] = [2, 2]
+    assert free_cores(2) == 1
+    # the smaller reading counts, whichever comes first
+    readings[:] = [3, 2]
+    assert free_cores(4) == 3
+    readings[:] = [2, 3]
+    assert free_cores(4) == 3
+
+
 def test_thread_policy():
     assert ThreadPolicy(3).next() == 3 and not ThreadPolicy(3).adaptive
     auto = ThreadPolicy(None, max_threads=1)

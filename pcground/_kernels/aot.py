@@ -241,7 +241,7 @@ def _fits(actual: tuple | str | None, param: Any) -> bool:
 class _Kernel:
     """A kernel: the compiled entry point whose signature fits the call, else the JIT."""
 
-    __slots__ = ("module", "name", "_compiled", "_jit", "_chosen")
+    __slots__ = ("module", "name", "_compiled", "_jit", "_chosen", "_raw")
 
     def __init__(self, module: str, name: str, compiled: list):
         self.module = module
@@ -249,9 +249,21 @@ class _Kernel:
         self._compiled = compiled  # [(param keys, function)]
         self._jit = None
         self._chosen: dict[tuple, Callable | None] = {}   # argument keys -> entry (None: JIT)
+        self._raw: dict[tuple, Callable | None] = {}   # raw argument keys -> entry
 
     def __call__(self, *args):
-        fn = self._choose(tuple(map(_argkey, args)))
+        # the entry kept per raw key of the arguments (an array's dtype, ndim and flag bits,
+        # a float's and an int's key written out, another value's _argkey): no _argkey call
+        # per argument on every kernel call
+        raw = tuple([(a.dtype, a.ndim, a.flags.num) if type(a) is _NDARRAY
+                     else "f8" if type(a) is float
+                     else ("i8" if -_I8 <= a < _I8 else None) if type(a) is int
+                     else _argkey(a) for a in args])
+        fn = self._raw.get(raw, _UNSEEN)
+        if fn is _UNSEEN:
+            fn = self._choose(tuple(map(_argkey, args)))
+            if len(self._raw) < 64:
+                self._raw[raw] = fn
         return fn(*args) if fn is not None else self.jit(*args)
 
     def _choose(self, keys: tuple) -> Callable | None:
@@ -290,6 +302,11 @@ def kernels(module: str, *names: str) -> Any:
     the kernel's compiled entry points (module docstring; with none, it imports the JIT when
     first called).
     """
+    if _given_of[0] is not _handles:   # the handles replaced: hand every kernel out anew
+        _forget_given()
+    got = _given.get((module, names))
+    if got is not None:   # handed out before (every kernel call of a frame looks one up)
+        return got
     target = _target()
     out = []
     for name in names:
@@ -297,10 +314,35 @@ def kernels(module: str, *names: str) -> Any:
         if handle is None:
             handle = _handles[(target, module, name)] = _handle(module, name)
         out.append(handle)
-    return out[0] if len(out) == 1 else tuple(out)
+    got = out[0] if len(out) == 1 else tuple(out)
+    _given[(module, names)] = got
+    return got
 
 
 _handles: dict[tuple[str, str, str], Any] = {}
+#: (module, names) -> what :func:`kernels` gave for them (cleared with the handles)
+_given: dict[tuple, Any] = {}
+#: (module, name) -> the kernel that :func:`pcground._kernels.kernel_or_form` gives from now
+#: on: a compiled-ahead one, or one numba's JIT holds (cleared with the handles)
+settled: dict[tuple[str, str], Any] = {}
+_given_of: list = [None]   # the handles dict that _given and settled were filled from
+_NDARRAY = np.ndarray
+_I8 = 2 ** 63
+_UNSEEN = object()
+
+
+def _forget_given() -> None:
+    _given.clear()
+    settled.clear()
+    _given_of[0] = _handles
+
+
+def settled_kernel(module: str, name: str) -> Any:
+    """The kernel that :func:`pcground._kernels.kernel_or_form` settled on for ``name`` of
+    ``pcground._kernels.<module>`` (:func:`holds`), or None."""
+    if _given_of[0] is not _handles:
+        _forget_given()
+    return settled.get((module, name))
 #: (target, module, name) -> whether numba's JIT holds the kernel (:func:`ready`)
 _jit_ready: dict[tuple[str, str, str], bool] = {}
 #: (target, module, name) of the kernels that numba's JIT holds compiled in this process
@@ -325,6 +367,13 @@ def ready(module: str, name: str, *args: Any) -> bool:
         got = bool(disp.signatures) or jit_cache_empty(disp) is False
         _jit_ready[key] = got
     return got
+
+
+def holds(module: str, name: str) -> bool:
+    """Whether the kernel ``name`` of ``pcground._kernels.<module>`` runs machine code this
+    process holds for good: a compiled-ahead library is in use, or numba's JIT holds the
+    kernel compiled (:func:`helper_compiles` found it so); until :func:`reset`."""
+    return (_target(), module, name) in _held or isinstance(kernels(module, name), _Kernel)
 
 
 def helper_compiles(module: str, name: str) -> bool:
@@ -417,6 +466,7 @@ class _Cold:
                 helper[1](self.module, self.name)
             self._waited = True
             _handles[(_target(), self.module, self.name)] = self.disp
+            _forget_given()   # handed out from now on: the dispatcher itself
         return self.disp(*args)
 
     def __getattr__(self, attr: str) -> Any:
@@ -630,6 +680,7 @@ def reset() -> None:
     with _lock:
         _state.clear()
         _handles.clear()
+        _forget_given()
         _jit_ready.clear()
         _held.clear()
         _target_seen[0] = None

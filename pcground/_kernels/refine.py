@@ -303,11 +303,20 @@ def gate_bins(xyz, pred, index, cell, start, threshold, height, band, min_points
     score = np.empty(n, dtype=np.float32)
     zero = np.float32(0.0)
     one = np.float32(1.0)
-    for i in range(n):
-        b = index[i]
-        v = pred[b] if (b >= 0 and b < size) else zero
-        v = v if v >= zero else zero   # NaN too
-        score[i] = v if v <= one else one
+    if size == 0:   # no bins: every score 0
+        score[:] = zero
+    else:
+        # one unsigned comparison for both ends (-1 wraps beyond the bins), and a load from
+        # an index always in range, taken or not: no branch (0.20 -> 0.15 ms per KITTI
+        # frame, 2026-12-25)
+        top = np.uint32(size)
+        for i in range(n):
+            b = np.uint32(index[i])
+            ok = b < top
+            v = pred[b if ok else np.uint32(0)]
+            v = v if ok else zero
+            v = v if v >= zero else zero   # NaN too
+            score[i] = v if v <= one else one
     return gate_scores(xyz, score, cell, start, threshold, height, band, min_points, inlier,
                        iterations)
 

@@ -125,27 +125,36 @@ def test_guard_sends_every_other_argument_type_to_the_jit(isolated):
     pred_ro = pred.copy()
     pred_ro.flags.writeable = False
     index = np.array([0, 5, -1, 9], np.int32)
-    assert k(pred, index, np.float32(-1)) == "compiled"      # writable into a read-only param
-    assert k(pred_ro, index, np.float32(-1)) == "compiled"
+    # misaligned float32 values (a view at an odd byte offset of a buffer)
+    buf = np.zeros(pred.nbytes + 1, np.uint8)
+    pred_odd = buf[1:].view(np.float32)
+    pred_odd[:] = pred
+    assert not pred_odd.flags.aligned
+    ro_index = index.copy()
+    ro_index.flags.writeable = False                         # read-only into a writable param
     expect = np.array([0, 5, -1, -1], np.float32)
     cases = [
         (pred.astype(np.float64), index, np.float32(-1)),   # dtype
         (pred[::2], np.array([0, 2, -1], np.int32), np.float32(-1)),  # strided: layout A
         (pred, index.astype(np.int64), np.float32(-1)),     # index dtype
         (pred, index, -1.0),                                # Python float is float64
+        (pred, ro_index, np.float32(-1)),
+        (pred_odd, index, np.float32(-1)),
     ]
-    for args in cases:
-        out = k(*args)
-        assert not isinstance(out, str), args
-        if args[0].shape[0] == 3:
-            np.testing.assert_array_equal(out, [0, 4, -1])
-        else:
-            np.testing.assert_array_equal(out, expect)
-    assert len(calls) == 2
-    ro_index = index.copy()
-    ro_index.flags.writeable = False                         # read-only into a writable param
-    np.testing.assert_array_equal(k(pred, ro_index, np.float32(-1)), expect)
-    assert len(calls) == 2
+    # twice over, in turn with fitting calls: the second round takes the entries kept per
+    # raw argument key (an array's dtype, ndim and flag bits), which must route alike
+    for rnd in range(2):
+        assert k(pred, index, np.float32(-1)) == "compiled"  # writable into a read-only param
+        assert k(pred_ro, index, np.float32(-1)) == "compiled"
+        for args in cases:
+            out = k(*args)
+            assert not isinstance(out, str), (rnd, args)
+            if args[0].shape[0] == 3:
+                np.testing.assert_array_equal(out, [0, 4, -1])
+            else:
+                np.testing.assert_array_equal(out, expect)
+            assert k(pred, index, np.float32(-1)) == "compiled"
+        assert len(calls) == 2 * (rnd + 1) + len(cases) * (rnd + 1)
 
 
 def test_argument_keys():

@@ -461,10 +461,13 @@ def test_cnn_far_gain_parameter(urban_scan):
     cloud = urban_scan[0]
     off = pcground.make_segmenter("cnn", precision="fp32", refine_height=0, steep_deg=0,
                                   far_gain=0)
+    a = off.segment(cloud)   # before with_params: what off keeps of its settings is copied
     on = off.with_params(far_gain=1.5)
     assert off.far_gain == 0.0 and on.far_gain == 1.5 and on.params["far_gain"] == 1.5
     assert on.engine is off.engine               # the loaded networks are shared
-    a, b = off.segment(cloud), on.segment(cloud)
+    b = on.segment(cloud)
+    assert b.params["far_gain"] == 1.5
+    np.testing.assert_array_equal(off.segment(cloud).score, a.score)   # off unchanged
     sa, sb = a.score[a.valid], b.score[b.valid]
     r = horizontal_range(pcground.as_cloud(cloud).xyz[a.valid])
     img = on.network_input(cloud)
