@@ -320,6 +320,11 @@ def kernels(module: str, *names: str) -> Any:
 
 
 _handles: dict[tuple[str, str, str], Any] = {}
+#: (target, module, name) -> whether numba's JIT holds the kernel (:func:`ready`)
+_jit_ready: dict[tuple[str, str, str], bool] = {}
+#: (target, module, name) of the kernels that numba's JIT holds compiled in this process
+#: (:func:`helper_compiles` found them so; a dispatcher never drops an overload)
+_held: set[tuple[str, str, str]] = set()
 #: (module, names) -> what :func:`kernels` gave for them (cleared with the handles)
 _given: dict[tuple, Any] = {}
 #: (module, name) -> the kernel that :func:`pcground._kernels.kernel_or_form` gives from now
@@ -343,11 +348,6 @@ def settled_kernel(module: str, name: str) -> Any:
     if _given_of[0] is not _handles:
         _forget_given()
     return settled.get((module, name))
-#: (target, module, name) -> whether numba's JIT holds the kernel (:func:`ready`)
-_jit_ready: dict[tuple[str, str, str], bool] = {}
-#: (target, module, name) of the kernels that numba's JIT holds compiled in this process
-#: (:func:`helper_compiles` found them so; a dispatcher never drops an overload)
-_held: set[tuple[str, str, str]] = set()
 
 
 def ready(module: str, name: str, *args: Any) -> bool:
