@@ -97,7 +97,8 @@ def test_own_running_threads_through_kept_descriptors():
         while not stop.is_set():
             spin(2_000_000)
 
-    base = rt._own_running_threads()
+    # the count before, without a thread of another test that happened to run at one reading
+    base = min(rt._own_running_threads() for _ in range(5))
     th = threading.Thread(target=busy)
     th.start()
     try:
