@@ -290,22 +290,7 @@ class GroundSegmenter:
                 mask[valid] = m
         valid = np.array(valid, dtype=bool)
         timings["total"] = (time.perf_counter() - t0) * 1e3
-        return GroundResult(mask, score, valid, self.name, {**self._frame_params(), **info},
-                            timings)
-
-    def _frame_params(self) -> dict[str, Any]:
-        """:attr:`params` for one frame's result: a new dict (and new lists) from the config's
-        dict kept while ``config`` is the same object (a frozen dataclass: every frame's is
-        equal), so a frame makes no pass over the config's fields."""
-        kept = self.__dict__.get("_params_kept")
-        if kept is None or kept[0] is not self.config:
-            d = self.config.to_dict()
-            kept = self.__dict__["_params_kept"] = (
-                self.config, d, tuple(k for k, v in d.items() if type(v) is list))
-        out = dict(kept[1])
-        for k in kept[2]:
-            out[k] = list(out[k])
-        return out
+        return GroundResult(mask, score, valid, self.name, {**self.params, **info}, timings)
 
     def _detect_kwargs(self) -> dict[str, Any]:
         """The given sensor fields of the config (``sensor``, ``sensor_height``, ``roll_deg``,

@@ -453,36 +453,12 @@ def test_finish_images_form_is_not_handed_out_with_svml(monkeypatch):
     from pcground._kernels import aot
 
     monkeypatch.setattr(aot, "helper_compiles", lambda module, name: True)
-    aot.reset()   # no kernel settled on yet (see the test below)
     assert K.kernel_or_form("encoding", "finish_image") is nf.finish_image
     assert K.kernel_or_form("encoding", "bin_points") is nf.bin_points
     monkeypatch.setattr(K, "_svml", lambda: True)
     assert K.kernel_or_form("encoding", "finish_image") is K.kernels("encoding",
                                                                      "finish_image")
     assert K.kernel_or_form("encoding", "bin_points") is nf.bin_points
-
-
-def test_kernel_or_form_settles_on_a_kernel_this_process_holds(monkeypatch):
-    """Once this process holds a kernel for good (compiled ahead, or in numba's JIT),
-    kernel_or_form hands it out without asking whether a helper compiles it; until
-    aot.reset()."""
-    import pcground._kernels as K
-    from pcground._kernels import aot
-
-    asked = []
-    aot.reset()
-    monkeypatch.setattr(aot, "helper_compiles", lambda m, n: asked.append(n) or False)
-    monkeypatch.setattr(aot, "holds", lambda m, n: n == "bin_points")
-    k = K.kernel_or_form("encoding", "bin_points")
-    assert k is K.kernels("encoding", "bin_points") and asked == ["bin_points"]
-    assert K.kernel_or_form("encoding", "bin_points") is k and asked == ["bin_points"]
-    # one not held for good is asked about every time
-    K.kernel_or_form("encoding", "finish_image")
-    K.kernel_or_form("encoding", "finish_image")
-    assert asked == ["bin_points", "finish_image", "finish_image"]
-    aot.reset()   # forgets what it settled on, with the kernels handed out
-    assert K.kernel_or_form("encoding", "bin_points") is K.kernels("encoding", "bin_points")
-    assert asked[-1] == "bin_points" and len(asked) == 4
 
 
 def test_assign_cells_is_the_kernels():

@@ -60,19 +60,12 @@ def kernel_or_form(module: str, name: str):
     (:mod:`pcground._numpy_forms`: the same results, nothing compiled here;
     :func:`pcground._kernels.aot.helper_compiles`). For the kernels of
     :data:`pcground._kernels.prewarm.DEFERRED`."""
-    aot = _aot()
-    got = aot.settled_kernel(module, name)
-    if got is not None:   # the kernel from now on (every frame asks for its kernels)
-        return got
-    if aot.helper_compiles(module, name):
+    if _aot().helper_compiles(module, name):
         from .. import _numpy_forms
 
         if not (name in _numpy_forms.SCALAR_LIBM and _svml()):
             return getattr(_numpy_forms, name)
-    got = kernels(module, name)
-    if aot.holds(module, name):
-        aot.settled[(module, name)] = got
-    return got
+    return kernels(module, name)
 
 
 def _svml() -> bool:

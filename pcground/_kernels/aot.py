@@ -302,11 +302,6 @@ def kernels(module: str, *names: str) -> Any:
     the kernel's compiled entry points (module docstring; with none, it imports the JIT when
     first called).
     """
-    if _given_of[0] is not _handles:   # the handles replaced: hand every kernel out anew
-        _forget_given()
-    got = _given.get((module, names))
-    if got is not None:   # handed out before (every kernel call of a frame looks one up)
-        return got
     target = _target()
     out = []
     for name in names:
@@ -314,9 +309,7 @@ def kernels(module: str, *names: str) -> Any:
         if handle is None:
             handle = _handles[(target, module, name)] = _handle(module, name)
         out.append(handle)
-    got = out[0] if len(out) == 1 else tuple(out)
-    _given[(module, names)] = got
-    return got
+    return out[0] if len(out) == 1 else tuple(out)
 
 
 _handles: dict[tuple[str, str, str], Any] = {}
@@ -325,29 +318,9 @@ _jit_ready: dict[tuple[str, str, str], bool] = {}
 #: (target, module, name) of the kernels that numba's JIT holds compiled in this process
 #: (:func:`helper_compiles` found them so; a dispatcher never drops an overload)
 _held: set[tuple[str, str, str]] = set()
-#: (module, names) -> what :func:`kernels` gave for them (cleared with the handles)
-_given: dict[tuple, Any] = {}
-#: (module, name) -> the kernel that :func:`pcground._kernels.kernel_or_form` gives from now
-#: on: a compiled-ahead one, or one numba's JIT holds (cleared with the handles)
-settled: dict[tuple[str, str], Any] = {}
-_given_of: list = [None]   # the handles dict that _given and settled were filled from
 _NDARRAY = np.ndarray
 _I8 = 2 ** 63
 _UNSEEN = object()
-
-
-def _forget_given() -> None:
-    _given.clear()
-    settled.clear()
-    _given_of[0] = _handles
-
-
-def settled_kernel(module: str, name: str) -> Any:
-    """The kernel that :func:`pcground._kernels.kernel_or_form` settled on for ``name`` of
-    ``pcground._kernels.<module>`` (:func:`holds`), or None."""
-    if _given_of[0] is not _handles:
-        _forget_given()
-    return settled.get((module, name))
 
 
 def ready(module: str, name: str, *args: Any) -> bool:
@@ -367,13 +340,6 @@ def ready(module: str, name: str, *args: Any) -> bool:
         got = bool(disp.signatures) or jit_cache_empty(disp) is False
         _jit_ready[key] = got
     return got
-
-
-def holds(module: str, name: str) -> bool:
-    """Whether the kernel ``name`` of ``pcground._kernels.<module>`` runs machine code this
-    process holds for good: a compiled-ahead library is in use, or numba's JIT holds the
-    kernel compiled (:func:`helper_compiles` found it so); until :func:`reset`."""
-    return (_target(), module, name) in _held or isinstance(kernels(module, name), _Kernel)
 
 
 def helper_compiles(module: str, name: str) -> bool:
@@ -466,7 +432,6 @@ class _Cold:
                 helper[1](self.module, self.name)
             self._waited = True
             _handles[(_target(), self.module, self.name)] = self.disp
-            _forget_given()   # handed out from now on: the dispatcher itself
         return self.disp(*args)
 
     def __getattr__(self, attr: str) -> Any:
@@ -680,7 +645,6 @@ def reset() -> None:
     with _lock:
         _state.clear()
         _handles.clear()
-        _forget_given()
         _jit_ready.clear()
         _held.clear()
         _target_seen[0] = None

@@ -541,15 +541,6 @@ class CNNSegmenter(GroundSegmenter):
         h = self._setting("refine_height")
         return float(h) if h else None
 
-    def _in_force(self) -> tuple:
-        """(:attr:`steep`, :attr:`far_gain`, :attr:`refine_height`, :meth:`_encoding`) of
-        this segmenter, kept while ``config`` is the same object (every frame asks)."""
-        kept = self.__dict__.get("_in_force_kept")
-        if kept is None or kept[0] is not self.config:
-            kept = self.__dict__["_in_force_kept"] = (
-                self.config, (self.steep, self.far_gain, self.refine_height, self._encoding()))
-        return kept[1]
-
     def _refined(self, clouds, timings=None, sensor=None) -> list[np.ndarray]:
         """Ground probabilities of valid-only clouds; ``sensor`` (a profile, any-beam weights
         only) sets the rows. Where the refinement is on, each cloud's bin probabilities are
@@ -558,9 +549,9 @@ class CNNSegmenter(GroundSegmenter):
         :func:`~pcground.cnn.inference.ground_scores`' scores, with fewer Python steps), and
         ``timings["refine"]`` (ms, waiting for the cells included) takes in the
         back-projection (no ``"backproject"``)."""
-        steep, far_gain, h, enc = self._in_force()
-        net = dict(timings=timings, steep=steep, far_gain=far_gain,
-                   **(enc if sensor is None else self._encoding(sensor)))
+        net = dict(timings=timings, steep=self.steep, far_gain=self.far_gain,
+                   **self._encoding(sensor))
+        h = self.refine_height
         if h is None:
             return ground_scores(self.engine, clouds, **net)
         cells = [self._cells_beside(c) for c in clouds]   # on a helper, beside the network
@@ -578,7 +569,7 @@ class CNNSegmenter(GroundSegmenter):
         and the network) where a core is free; None without refinement. The cells started
         during the detection (:meth:`_beside_detection`) where they are of this cloud's
         points."""
-        if self._in_force()[2] is None:
+        if self.refine_height is None:
             return None
         early = cloud.meta.get("_cells")
         if early is not None and early[0] is cloud.xyz:
@@ -603,7 +594,7 @@ class CNNSegmenter(GroundSegmenter):
         out = {AZIMUTH_AHEAD: (sub.xyz, self.columns, queue_beside(
             len(sub), kernel_or_form("encoding", "azimuth_positions"), sub.xyz,
             self.columns))}
-        if self._in_force()[2] is not None:
+        if self.refine_height is not None:
             from .inference import refine_cells
 
             # needed last: on the helper also after an idle gap (runtime.queue_late)

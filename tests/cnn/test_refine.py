@@ -461,7 +461,7 @@ def test_cnn_far_gain_parameter(urban_scan):
     cloud = urban_scan[0]
     off = pcground.make_segmenter("cnn", precision="fp32", refine_height=0, steep_deg=0,
                                   far_gain=0)
-    a = off.segment(cloud)   # before with_params: what off keeps of its settings is copied
+    a = off.segment(cloud)   # a frame before with_params: on follows its own settings
     on = off.with_params(far_gain=1.5)
     assert off.far_gain == 0.0 and on.far_gain == 1.5 and on.params["far_gain"] == 1.5
     assert on.engine is off.engine               # the loaded networks are shared
