@@ -130,3 +130,28 @@ def test_ring_mean_slopes_kernel_is_the_numpy_sums(urban_scan):
     assert np.isnan(ring_mean_slopes(xyz, ok, r, 45, 1)[30:]).all()   # no point in them
     with pytest.raises(ValueError, match="another number of points"):
         ring_mean_slopes(xyz, ok[:-1], r, 30, 1)
+
+
+def test_front_crossing_ids_never_fall(urban_scan):
+    """``_scan_order`` takes the last id as the ring count less one: the kernel's ids must
+    never fall along the scan, whatever the points (a scan, invalid rows, points in every
+    quadrant in random order, one point), and the ring count it gives is that of the ids."""
+    from pcground._kernels.rings import front_crossing_rings
+    from pcground.rings import _scan_order
+    from pcground.sensors import get_sensor
+
+    cloud = urban_scan[0]
+    rng = np.random.default_rng(11)
+    cases = [(cloud.xyz, np.ascontiguousarray(cloud.valid))]
+    for m in (1, 2, 50, 5000):
+        xyz = rng.normal(0.0, 10.0, (m, 3)).astype(np.float32)
+        cases.append((xyz, rng.random(m) > 0.3))
+    for xyz, valid in cases:
+        ids = front_crossing_rings(xyz, valid)
+        assert ids.shape == (len(xyz),) and ids.dtype == np.int32
+        assert np.all(np.diff(ids) >= 0) and ids[0] >= 0
+        assert ids[-1] == ids.max()
+    # the count on the simulated HDL-64E scan: its 64 rings, as the ids say
+    rings = _scan_order(cloud, get_sensor("HDL-64E"))
+    assert rings is not None and int(rings.max()) + 1 == 64
+    np.testing.assert_array_equal(rings, cloud.ring)
