@@ -89,8 +89,8 @@ def _scan_order(cloud: Cloud, sensor: SensorProfile) -> np.ndarray | None:
     valid = np.ascontiguousarray(cloud.valid)
     rings = front_crossing_rings(cloud.xyz, valid)
     # the kernel's ids never fall along the scan (a count of crossings), so the last one is
-    # the largest: no pass over every point's id (rings.max() took 50-70 us per KITTI frame
-    # after another method's work, 2026-12-25)
+    # the largest: no pass over every point's id (about 20 us less per KITTI frame of the
+    # encoding alternated with Patchwork++, 2026-12-25)
     n = int(rings[-1]) + 1 if rings.size else 0
     if n > sensor.n_beams:
         rings, n = _merge_splinters(rings, valid, n)
