@@ -414,9 +414,6 @@ def as_cloud(
     The input is never modified. A C-contiguous float32 (N, 3) array is used without a copy
     (as a read-only view). Rows with NaN/inf coordinates are kept and flagged invalid.
     """
-    if (type(obj) is Cloud and intensity is None and ring is None and time is None
-            and not attrs and not meta):
-        return obj   # a Cloud as it is (the pipeline's steps pass theirs on: no checks again)
     kind = input_kind(obj)
     if kind == "array_like":
         obj = _as_numpy(obj)

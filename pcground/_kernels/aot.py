@@ -241,7 +241,7 @@ def _fits(actual: tuple | str | None, param: Any) -> bool:
 class _Kernel:
     """A kernel: the compiled entry point whose signature fits the call, else the JIT."""
 
-    __slots__ = ("module", "name", "_compiled", "_jit", "_chosen", "_raw")
+    __slots__ = ("module", "name", "_compiled", "_jit", "_chosen")
 
     def __init__(self, module: str, name: str, compiled: list):
         self.module = module
@@ -249,21 +249,9 @@ class _Kernel:
         self._compiled = compiled  # [(param keys, function)]
         self._jit = None
         self._chosen: dict[tuple, Callable | None] = {}   # argument keys -> entry (None: JIT)
-        self._raw: dict[tuple, Callable | None] = {}   # raw argument keys -> entry
 
     def __call__(self, *args):
-        # the entry kept per raw key of the arguments (an array's dtype, ndim and flag bits,
-        # a float's and an int's key written out, another value's _argkey): no _argkey call
-        # per argument on every kernel call
-        raw = tuple([(a.dtype, a.ndim, a.flags.num) if type(a) is _NDARRAY
-                     else "f8" if type(a) is float
-                     else ("i8" if -_I8 <= a < _I8 else None) if type(a) is int
-                     else _argkey(a) for a in args])
-        fn = self._raw.get(raw, _UNSEEN)
-        if fn is _UNSEEN:
-            fn = self._choose(tuple(map(_argkey, args)))
-            if len(self._raw) < 64:
-                self._raw[raw] = fn
+        fn = self._choose(tuple(map(_argkey, args)))
         return fn(*args) if fn is not None else self.jit(*args)
 
     def _choose(self, keys: tuple) -> Callable | None:
@@ -318,9 +306,6 @@ _jit_ready: dict[tuple[str, str, str], bool] = {}
 #: (target, module, name) of the kernels that numba's JIT holds compiled in this process
 #: (:func:`helper_compiles` found them so; a dispatcher never drops an overload)
 _held: set[tuple[str, str, str]] = set()
-_NDARRAY = np.ndarray
-_I8 = 2 ** 63
-_UNSEEN = object()
 
 
 def ready(module: str, name: str, *args: Any) -> bool:

@@ -142,7 +142,7 @@ def test_guard_sends_every_other_argument_type_to_the_jit(isolated):
         (pred_odd, index, np.float32(-1)),
     ]
     # twice over, in turn with fitting calls: the second round takes the entries kept per
-    # raw argument key (an array's dtype, ndim and flag bits), which must route alike
+    # argument keys, which must route alike
     for rnd in range(2):
         assert k(pred, index, np.float32(-1)) == "compiled"  # writable into a read-only param
         assert k(pred_ro, index, np.float32(-1)) == "compiled"
