@@ -462,7 +462,9 @@ def test_finish_images_form_is_not_handed_out_with_svml(monkeypatch):
 
 
 def test_assign_cells_is_the_kernels():
+    import pcground._kernels as K
     from pcground import sim
+    from pcground._kernels import refine as refine_kernels
     from pcground._kernels.refine import assign_cells
     from pcground.cnn.inference import REFINE_R_EDGES, REFINE_SECTORS
 
@@ -480,12 +482,23 @@ def test_assign_cells_is_the_kernels():
     bad = rng.random(xyz.shape) < 0.02
     xyz[bad] = rng.choice(np.float32([np.nan, np.inf, -np.inf]), bad.sum())
     clouds += [xyz, xyz[:0], xyz[:1]]
+    # the kernel works in blocks of points: a last block short by one, full, and one point over
+    blk = refine_kernels._CELL_BLOCK
+    clouds += [xyz[:blk - 1], xyz[:blk], xyz[:blk + 1], xyz[:2 * blk + 1]]
     for edges, sectors in ((np.asarray(REFINE_R_EDGES, np.float64), REFINE_SECTORS),
                            (np.array([-2.0, 0.0, 4.0, 4.0, 9.5, 30.0]), 7),
                            (np.array([1.0, 2.0]), 1)):
         for x in clouds:
             x = np.ascontiguousarray(x)
             _same(nf.assign_cells(x, edges, sectors), assign_cells(x, edges, sectors))
+    # the kernel the pipeline calls: compiled ahead where a library is in use (pycc compiles
+    # the exported kernel with its own flags; the block callee keeps numba's numpy error
+    # model, so a point on the axis divides by zero without an exception)
+    in_use = K.kernels("refine", "assign_cells")
+    edges = np.asarray(REFINE_R_EDGES, np.float64)
+    for x in clouds[2:]:
+        x = np.ascontiguousarray(x)
+        _same(nf.assign_cells(x, edges, REFINE_SECTORS), in_use(x, edges, REFINE_SECTORS))
 
 
 def test_steep_bins_is_the_kernels():

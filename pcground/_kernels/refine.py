@@ -6,28 +6,57 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+#: Points per block of :func:`assign_cells`: the block's coordinates, squared ranges and radial
+#: bins (4 x 4 KiB) stay in the first-level cache through its passes.
+_CELL_BLOCK = 512
 
-@njit(cache=True, nogil=True)
-def _cell_of(x, y, r2_edges, n_sectors):
-    """Cell of a point: radial bin by squared range, azimuth sector by the "diamond angle"
-    (a monotonic stand-in for atan2 in [0, 4): one division, no trigonometry)."""
-    d2 = x * x + y * y
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cells_of_block(xyz, b0, m, r2_edges, n_sectors, xs, ys, d2, kk, cell):
+    """The cells of points ``b0 : b0 + m`` (``m`` at most the length of the scratch arrays
+    ``xs``, ``ys``, ``d2``, ``kk``) into ``cell``: the radial bin by the squared range against
+    the squared edges ``r2_edges`` (increasing), the azimuth sector by the "diamond angle" (a
+    monotonic stand-in for atan2 in [0, 4): one division, no trigonometry), -1 outside the
+    edges (NaN too).
+
+    Branch-free loops over the block, so that they vectorise: the radial bin is the count of
+    inner edges at or below the squared range (what a walk up the edges finds), one pass per
+    edge; the angle's quadrant picks its offset, numerator and denominator by selects
+    (``1 + (-x) / (y - x)`` is ``1 - x / (y - x)`` bit for bit: IEEE division and
+    subtraction are sign-symmetric). numba's numpy error model: a division by zero gives inf
+    or NaN, not an exception whose check stops the vectorisation; the one such case, a point
+    on the axis (squared range 0), gets sector 0 by a select, as before. 0.61 -> 0.50 and
+    1.06 -> 0.81 ms per KITTI frame, taking turns in one process (2026-12-25)."""
     n_r = r2_edges.shape[0] - 1
-    if not (d2 >= r2_edges[0] and d2 < r2_edges[n_r]):
-        return -1
-    k = 0
-    while d2 >= r2_edges[k + 1]:
-        k += 1
-    if d2 == 0.0:
-        return k * n_sectors
-    if y >= 0.0:
-        a = y / (x + y) if x >= 0.0 else 1.0 - x / (y - x)
-    else:
-        a = 2.0 - y / (-x - y) if x < 0.0 else 3.0 + x / (x - y)
-    s = np.int64(a * (n_sectors / 4.0))
-    if s >= n_sectors:
-        s = n_sectors - 1
-    return k * n_sectors + s
+    for j in range(m):
+        x = np.float64(xyz[b0 + j, 0])
+        y = np.float64(xyz[b0 + j, 1])
+        xs[j] = x
+        ys[j] = y
+        d2[j] = x * x + y * y
+        kk[j] = 0
+    for e in range(1, n_r):
+        r2 = r2_edges[e]
+        for j in range(m):
+            kk[j] += d2[j] >= r2
+    lo2 = r2_edges[0]
+    hi2 = r2_edges[n_r]
+    q = n_sectors / 4.0
+    top = n_sectors - 1
+    for j in range(m):
+        x = xs[j]
+        y = ys[j]
+        up = y >= 0.0
+        right = x >= 0.0
+        num = (y if right else -x) if up else (x if right else -y)
+        den = (x + y if right else y - x) if up else (x - y if right else -x - y)
+        base = (0.0 if right else 1.0) if up else (3.0 if right else 2.0)
+        s = np.int64((base + num / den) * q)
+        s = top if s >= n_sectors else s
+        r2 = d2[j]
+        s = 0 if r2 == 0.0 else s
+        inside = r2 >= lo2 and r2 < hi2
+        cell[b0 + j] = np.int32(kk[j] * n_sectors + s) if inside else np.int32(-1)
 
 
 @njit(cache=True, nogil=True)
@@ -59,15 +88,23 @@ def assign_cells(xyz, r_edges, n_sectors):
     n = xyz.shape[0]
     n_cells = (r_edges.shape[0] - 1) * n_sectors
     cell = np.empty(n, dtype=np.int32)
+    blk = _CELL_BLOCK
+    xs = np.empty(blk, dtype=np.float64)
+    ys = np.empty(blk, dtype=np.float64)
+    d2 = np.empty(blk, dtype=np.float64)
+    kk = np.empty(blk, dtype=np.int64)
+    for b0 in range(0, n, blk):
+        _cells_of_block(xyz, b0, n - b0 if n - b0 < blk else blk, r2_edges, n_sectors, xs, ys,
+                        d2, kk, cell)
     start = np.empty(n_cells + 1, dtype=np.int64)
     start[:] = 0
     # the counts of runs of one cell (scan order), added when the cell changes: one count in
-    # memory per point made a chain of dependent stores and loads
+    # memory per point made a chain of dependent stores and loads. (A pass of its own: within
+    # each block it was slower, 0.585 against 0.499 ms.)
     cur = -1
     run = 0
     for i in range(n):
-        k = _cell_of(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), r2_edges, n_sectors)
-        cell[i] = k
+        k = cell[i]
         if k != cur:
             start[cur + 1] += run   # k = -1 counts in start[0], cleared below
             cur = k
