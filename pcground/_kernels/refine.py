@@ -53,9 +53,9 @@ def _cells_of_block(xyz, b0, m, r2_edges, n_sectors, xs, ys, d2, kk, cell):
         base = (0.0 if right else 1.0) if up else (3.0 if right else 2.0)
         s = np.int64((base + num / den) * q)
         s = top if s >= n_sectors else s
-        r2 = d2[j]
-        s = 0 if r2 == 0.0 else s
-        inside = r2 >= lo2 and r2 < hi2
+        dd = d2[j]
+        s = 0 if dd == 0.0 else s
+        inside = dd >= lo2 and dd < hi2
         cell[b0 + j] = np.int32(kk[j] * n_sectors + s) if inside else np.int32(-1)
 
 
